@@ -1,0 +1,272 @@
+"""Cube maps: the OpenGL face table, the CubeMap pytree, loaders and exporters.
+
+Conventions (DESIGN.md section 2): faces are indexed 0 +X, 1 -X, 2 +Y, 3 -Y, 4 +Z, 5 -Z; a face
+image is stored top row first, row 0 is t = 0 and column 0 is s = 0, with no flips.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float, Int
+
+from ._errors import InputError
+from ._image import read_image
+
+__all__ = ["CubeMap", "FACE_NAMES", "cube_face_st", "face_st_to_direction"]
+
+FACE_NAMES = ("posx", "negx", "posy", "negy", "posz", "negz")
+LECTURE_NAMES = ("right", "left", "top", "bottom", "front", "back")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".exr", ".hdr", ".npy")
+
+
+def _face_st(xp, d):
+    """Face table of DESIGN.md, written once for numpy and jax.numpy (``xp``)."""
+    rx, ry, rz = d[..., 0], d[..., 1], d[..., 2]
+    ax, ay, az = xp.abs(rx), xp.abs(ry), xp.abs(rz)
+    # Ties go X before Y before Z; >= 0 is the positive face.
+    is_x = (ax >= ay) & (ax >= az)
+    is_y = ~is_x & (ay >= az)
+    face = xp.where(is_x, xp.where(rx >= 0, 0, 1), xp.where(is_y, xp.where(ry >= 0, 2, 3), xp.where(rz >= 0, 4, 5)))
+    sc = xp.where(
+        is_x,
+        xp.where(rx >= 0, -rz, rz),
+        xp.where(is_y, rx, xp.where(rz >= 0, rx, -rx)),
+    )
+    tc = xp.where(is_x, -ry, xp.where(is_y, xp.where(ry >= 0, rz, -rz), -ry))
+    ma = xp.abs(xp.where(is_x, rx, xp.where(is_y, ry, rz)))
+    nz = ma > 0
+    # Double where: a zero direction has ma = 0; dividing by 1 there keeps gradients finite.
+    inv = xp.where(nz, 1.0 / xp.where(nz, ma, 1.0), 0.0)
+    s = (sc * inv + 1.0) * 0.5
+    t = (tc * inv + 1.0) * 0.5
+    return face.astype(xp.int32), s, t
+
+
+def cube_face_st(
+    directions: Float[ArrayLike, "*batch 3"],
+) -> tuple[Int[Array, "*batch"], Float[Array, "*batch"], Float[Array, "*batch"]]:
+    """Face index and face coordinates ``(s, t)`` in [0, 1] for lookup directions (OpenGL 4.6, 8.13).
+
+    The major axis is the component of largest magnitude (ties: X before Y before Z); its sign
+    picks the face (``>= 0`` positive). Then ``s = (sc/|ma| + 1)/2`` and ``t = (tc/|ma| + 1)/2``
+    with the table of DESIGN.md. Directions need not be unit length. A zero direction gives
+    face 0 and ``s = t = 0.5`` (and zero derivatives).
+    """
+    return _face_st(jnp, jnp.asarray(directions))
+
+
+def face_st_to_direction(face, s, t, xp=np):
+    """Inverse of :func:`cube_face_st`: the direction on the unit cube (``|ma| = 1``) for a face and (s, t).
+
+    ``s, t`` may lie outside [0, 1] (then the point is past the face edge, in the plane of the face).
+    """
+    sc = 2.0 * xp.asarray(s) - 1.0
+    tc = 2.0 * xp.asarray(t) - 1.0
+    one = xp.ones_like(sc)
+    table = [
+        (one, -tc, -sc),  # +X: sc = -rz, tc = -ry
+        (-one, -tc, sc),  # -X: sc = +rz, tc = -ry
+        (sc, one, tc),  # +Y: sc = +rx, tc = +rz
+        (sc, -one, -tc),  # -Y: sc = +rx, tc = -rz
+        (sc, -tc, one),  # +Z: sc = +rx, tc = -ry
+        (-sc, -tc, -one),  # -Z: sc = -rx, tc = -ry
+    ]
+    face = xp.asarray(face)
+    out = xp.zeros(xp.broadcast_shapes(face.shape, sc.shape) + (3,))
+    for f, comps in enumerate(table):
+        out = xp.where((face == f)[..., None], xp.stack(xp.broadcast_arrays(*comps), axis=-1), out)
+    return out
+
+
+class CubeMap(eqx.Module):
+    """An environment cube map: six square RGB faces ``(6, S, S, 3)``.
+
+    Values are used as stored (8-bit files scale to [0, 1]); ``linear=True`` on the loaders decodes
+    sRGB. Construct with :meth:`from_faces`, :meth:`from_files`, :meth:`from_folder`,
+    :meth:`from_cross` or :meth:`from_equirect`; sample with :func:`diffenv.sample`.
+    """
+
+    faces: Float[Array, "6 S S 3"]
+
+    def __init__(self, faces: Float[ArrayLike, "6 S S 3"]):
+        self.faces = jnp.asarray(faces)
+
+    def __check_init__(self):
+        f = self.faces
+        if f.ndim != 4 or f.shape[0] != 6:
+            raise InputError(f"expected faces of shape (6, S, S, 3), got {tuple(f.shape)}", field="CubeMap.faces")
+        if f.shape[1] != f.shape[2]:
+            raise InputError(f"faces must be square, got {f.shape[1]}x{f.shape[2]}", field="CubeMap.faces")
+        if f.shape[3] != 3:
+            raise InputError(f"expected 3 channels (RGB), got {f.shape[3]}", field="CubeMap.faces")
+        if not jnp.issubdtype(f.dtype, jnp.floating):
+            raise InputError(f"faces must be floating point, got {f.dtype}", field="CubeMap.faces")
+
+    @property
+    def size(self) -> int:
+        """Face edge length ``S`` in texels."""
+        return int(self.faces.shape[1])
+
+    @classmethod
+    def from_faces(cls, faces: Float[ArrayLike, "6 S S 3"], dtype=None) -> "CubeMap":
+        """From an array ``(6, S, S, 3)`` in face order +X, -X, +Y, -Y, +Z, -Z, rows top first."""
+        arr = np.asarray(faces) if not isinstance(faces, jnp.ndarray) else faces
+        if np.issubdtype(arr.dtype, np.integer):
+            arr = np.asarray(arr, dtype=np.float64) / np.iinfo(arr.dtype).max
+        # Default: JAX's default float (float32 unless x64 is enabled).
+        return cls(jnp.asarray(arr, dtype=dtype or jnp.result_type(float)))
+
+    @classmethod
+    def from_files(cls, paths, *, linear: bool = False, dtype=None) -> "CubeMap":
+        """From six image files in face order (a sequence) or a mapping ``{face name: path}``.
+
+        Names may be ``posx negx posy negy posz negz`` or the lecture's ``right left top bottom
+        front back``. All faces must be square and of one size.
+        """
+        if isinstance(paths, dict):
+            lookup = {}
+            for k, v in paths.items():
+                key = k.lower()
+                if key in LECTURE_NAMES:
+                    key = FACE_NAMES[LECTURE_NAMES.index(key)]
+                if key not in FACE_NAMES:
+                    raise InputError(f"unknown face name {k!r}; expected one of {FACE_NAMES} or {LECTURE_NAMES}", field="faces")
+                lookup[key] = v
+            missing = [n for n in FACE_NAMES if n not in lookup]
+            if missing:
+                raise InputError(f"missing face(s) {missing}", field="faces")
+            paths = [lookup[n] for n in FACE_NAMES]
+        paths = list(paths)
+        if len(paths) != 6:
+            raise InputError(f"expected 6 face files, got {len(paths)}", field="faces")
+        imgs = [read_image(p, linear=linear) for p in paths]
+        for p, img in zip(paths, imgs):
+            if img.shape[0] != img.shape[1]:
+                raise InputError(f"cube-map face must be square, got {img.shape[1]}x{img.shape[0]}", path=p)
+        sizes = {img.shape[0] for img in imgs}
+        if len(sizes) != 1:
+            desc = ", ".join(f"{Path(p).name}: {img.shape[0]}" for p, img in zip(paths, imgs))
+            raise InputError(f"faces have different sizes ({desc})", path=Path(paths[0]).parent)
+        return cls.from_faces(np.stack(imgs), dtype=dtype)
+
+    @classmethod
+    def from_folder(cls, folder: str | os.PathLike, *, prefix: str | None = None, linear: bool = False, dtype=None) -> "CubeMap":
+        """From a folder holding six face images named ``[prefix]posx.png`` ... or ``[prefix]right.jpg`` ...
+
+        The prefix (e.g. ``cm_``) is detected when not given. The image format is any imageio reads.
+        """
+        folder = Path(folder)
+        if not folder.is_dir():
+            raise InputError("cube-map folder not found", path=folder)
+        files = [p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()]
+        for names in (FACE_NAMES, LECTURE_NAMES):
+            found = {}
+            pattern = re.compile(rf"^({re.escape(prefix) if prefix is not None else '.*?'})({'|'.join(names)})$", re.I)
+            for p in sorted(files):
+                m = pattern.match(p.stem)
+                if m:
+                    found.setdefault(m.group(2).lower(), p)
+            if len(found) == 6:
+                return cls.from_files([found[n] for n in names], linear=linear, dtype=dtype)
+            if found:
+                missing = [n for n in names if n not in found]
+                raise InputError(f"missing face file(s) for {missing}", path=folder)
+        raise InputError(f"no face files found (expected {'/'.join(FACE_NAMES)} or {'/'.join(LECTURE_NAMES)} images)", path=folder)
+
+    @classmethod
+    def from_cross(cls, image, *, linear: bool = False, dtype=None) -> "CubeMap":
+        """From a horizontal (4x3 faces) or vertical (3x4) cross, given as a path or an array ``(H, W, 3)``.
+
+        Horizontal layout: row 0 ``. +Y . .``, row 1 ``-X +Z +X -Z``, row 2 ``. -Y . .``.
+        Vertical layout: the same first three rows (3 wide) and ``-Z`` rotated by 180 degrees
+        below ``-Y``. This is the layout in which all faces are unflipped under the DESIGN table.
+        """
+        path = None
+        if isinstance(image, (str, os.PathLike)):
+            path = image
+            image = read_image(image, linear=linear)
+        img = np.asarray(image, dtype=np.float64)
+        h, w = img.shape[:2]
+        if w * 3 == h * 4 and w % 4 == 0:
+            s = w // 4
+            cells = {0: (1, 2), 1: (1, 0), 2: (0, 1), 3: (2, 1), 4: (1, 1), 5: (1, 3)}
+            faces = [img[r * s : (r + 1) * s, c * s : (c + 1) * s] for r, c in (cells[f] for f in range(6))]
+        elif h * 3 == w * 4 and w % 3 == 0:
+            s = w // 3
+            cells = {0: (1, 2), 1: (1, 0), 2: (0, 1), 3: (2, 1), 4: (1, 1)}
+            faces = [img[r * s : (r + 1) * s, c * s : (c + 1) * s] for r, c in (cells[f] for f in range(5))]
+            faces.append(img[3 * s : 4 * s, s : 2 * s][::-1, ::-1])
+        else:
+            raise InputError(f"a cross must be 4:3 (horizontal) or 3:4 (vertical) with whole faces, got {w}x{h}", path=path)
+        return cls.from_faces(np.stack(faces), dtype=dtype)
+
+    def to_cross(self, layout: str = "horizontal") -> np.ndarray:
+        """Export as a cross image ``(3S, 4S, 3)`` (``"horizontal"``) or ``(4S, 3S, 3)`` (``"vertical"``); empty cells are 0."""
+        f = np.asarray(self.faces)
+        s = self.size
+        if layout == "horizontal":
+            out = np.zeros((3 * s, 4 * s, 3), f.dtype)
+            cells = {0: (1, 2), 1: (1, 0), 2: (0, 1), 3: (2, 1), 4: (1, 1), 5: (1, 3)}
+        elif layout == "vertical":
+            out = np.zeros((4 * s, 3 * s, 3), f.dtype)
+            cells = {0: (1, 2), 1: (1, 0), 2: (0, 1), 3: (2, 1), 4: (1, 1)}
+            out[3 * s :, s : 2 * s] = f[5][::-1, ::-1]
+        else:
+            raise ValueError(f"layout must be 'horizontal' or 'vertical', got {layout!r}")
+        for face, (r, c) in cells.items():
+            out[r * s : (r + 1) * s, c * s : (c + 1) * s] = f[face]
+        return out
+
+    @classmethod
+    def from_equirect(cls, image, size: int | None = None, *, linear: bool = False, dtype=None) -> "CubeMap":
+        """From a lat-long image (path or array ``(H, W, 3)``), resampled bilinearly at each texel centre.
+
+        Mapping (Mitsuba/redner): ``u = atan2(x, -z)/(2 pi)`` in [0, 1) with column centres at
+        ``(col + 0.5)/W``; ``v = acos(y)/pi`` with rows at ``v = row/(H - 1)``. ``size`` defaults
+        to ``W // 4``.
+        """
+        path = None
+        if isinstance(image, (str, os.PathLike)):
+            path = image
+            image = read_image(image, linear=linear)
+        img = np.asarray(image, dtype=np.float64)
+        if img.ndim != 3 or img.shape[0] < 2 or img.shape[1] < 2:
+            raise InputError(f"expected a lat-long image (H >= 2, W >= 2, C), got shape {img.shape}", path=path)
+        h, w = img.shape[:2]
+        size = size or max(1, w // 4)
+        c = (np.arange(size) + 0.5) / size
+        t, s = np.meshgrid(c, c, indexing="ij")
+        faces = []
+        for f in range(6):
+            d = face_st_to_direction(np.full(s.shape, f), s, t)
+            d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+            u = (np.arctan2(d[..., 0], -d[..., 2]) / (2 * np.pi)) % 1.0
+            v = np.arccos(np.clip(d[..., 1], -1.0, 1.0)) / np.pi
+            x = u * w - 0.5
+            y = v * (h - 1)
+            x0 = np.floor(x).astype(int)
+            y0 = np.clip(np.floor(y).astype(int), 0, h - 2)
+            fx = (x - x0)[..., None]
+            fy = (y - y0)[..., None]
+            xa, xb = x0 % w, (x0 + 1) % w
+            top = img[y0, xa] * (1 - fx) + img[y0, xb] * fx
+            bot = img[y0 + 1, xa] * (1 - fx) + img[y0 + 1, xb] * fx
+            faces.append(top * (1 - fy) + bot * fy)
+        return cls.from_faces(np.stack(faces), dtype=dtype)
+
+    def to_equirect(self, height: int, width: int | None = None, *, filter: str = "bilinear", edges: str = "seamless") -> np.ndarray:
+        """Export as a lat-long image ``(height, width, 3)`` (width defaults to ``2*height``), same mapping as :meth:`from_equirect`."""
+        from .sampling import sample
+
+        width = width or 2 * height
+        phi = 2 * np.pi * (np.arange(width) + 0.5) / width
+        theta = np.pi * np.arange(height) / (height - 1)
+        th, ph = np.meshgrid(theta, phi, indexing="ij")
+        d = np.stack([np.sin(ph) * np.sin(th), np.cos(th), -np.cos(ph) * np.sin(th)], axis=-1)
+        return np.asarray(sample(self, jnp.asarray(d, self.faces.dtype), filter=filter, edges=edges))

@@ -1,0 +1,59 @@
+"""A plane, infinite or a square of given half-extent."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from .._errors import InputError
+from .._math import dot, orthonormal_basis, safe_div
+from ._hits import Hits
+from .sphere import _concrete_vec3
+
+__all__ = ["Plane"]
+
+
+class Plane(eqx.Module):
+    """The plane through ``point`` with unit ``normal``; ``extent`` is the half-width of a square.
+
+    The square's edges follow the frame :func:`diffenv._math.orthonormal_basis` builds from the
+    normal (for ``normal = +y`` they are the world z and x axes). ``extent=None`` (or ``inf``) is
+    an infinite plane. The plane is two-sided; ``Hits.inside`` is true on its back side. It is
+    not a closed object, so two-interface refraction does not apply to it.
+    """
+
+    point: Float[Array, "3"]
+    normal: Float[Array, "3"]
+    extent: float = eqx.field(static=True, default=float("inf"))
+    closed = False
+
+    def __init__(self, point=(0.0, 0.0, 0.0), normal=(0.0, 1.0, 0.0), extent: float | None = None):
+        n = np.asarray(normal, dtype=np.float64)
+        if n.shape != (3,) or not np.all(np.isfinite(n)) or np.linalg.norm(n) == 0:
+            raise InputError(f"expected 3 finite numbers, not all zero, got {n.tolist()}", field="plane.normal")
+        self.point = jnp.asarray(point, dtype=float)
+        self.normal = jnp.asarray(n / np.linalg.norm(n), dtype=float)
+        self.extent = float("inf") if extent is None else float(extent)
+
+    def __check_init__(self):
+        _concrete_vec3(self.point, "plane.point")
+        if not self.extent > 0:
+            raise InputError(f"must be positive (or null for an infinite plane), got {self.extent}", field="plane.extent")
+
+    @property
+    def scale(self):
+        return jnp.where(jnp.isfinite(self.extent), self.extent, 1.0)
+
+    def intersect(self, origins, directions, t_min=0.0) -> Hits:
+        """Hit where the ray crosses the plane at ``t > t_min`` inside the extent; rays parallel to it miss."""
+        denom = dot(directions, self.normal)
+        t = safe_div(dot(self.point - origins, self.normal), denom)  # denom = 0: parallel, masked below
+        mask = (denom != 0) & (t > t_min)
+        if np.isfinite(self.extent):
+            u, v = orthonormal_basis(self.normal)
+            rel = origins + jnp.where(mask, t, 0.0)[..., None] * directions - self.point
+            mask = mask & (jnp.abs(dot(rel, u)) <= self.extent) & (jnp.abs(dot(rel, v)) <= self.extent)
+        n = jnp.broadcast_to(self.normal, jnp.shape(directions))
+        return Hits.build(mask, t, origins, directions, n)

@@ -1,0 +1,81 @@
+"""Analytic sphere."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from .._errors import InputError
+from .._math import dot, safe_div, safe_sqrt
+from ._hits import Hits
+
+__all__ = ["Sphere"]
+
+
+def _concrete_positive(x, field):
+    try:
+        v = np.asarray(x)
+    except Exception:  # a tracer inside jit: values are checked when the object is built outside jit
+        return
+    if v.shape != () or not np.isfinite(v) or v <= 0:
+        raise InputError(f"must be a positive finite number, got {v.tolist() if v.size < 5 else v.shape}", field=field)
+
+
+def _concrete_vec3(x, field):
+    try:
+        v = np.asarray(x)
+    except Exception:
+        return
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise InputError(f"expected 3 finite numbers, got {v.tolist() if v.size < 7 else v.shape}", field=field)
+
+
+class Sphere(eqx.Module):
+    """A sphere ``|p - center| = radius`` (``radius > 0``); a closed object.
+
+    Intersection is differentiable with respect to ``center`` and ``radius`` (and the rays).
+    """
+
+    center: Float[Array, "3"]
+    radius: Float[Array, ""]
+    closed = True
+
+    def __init__(self, center: Float[ArrayLike, "3"] = (0.0, 0.0, 0.0), radius: float | Float[ArrayLike, ""] = 1.0):
+        self.center = jnp.asarray(center, dtype=float)
+        self.radius = jnp.asarray(radius, dtype=float)
+
+    def __check_init__(self):
+        _concrete_vec3(self.center, "sphere.center")
+        _concrete_positive(self.radius, "sphere.radius")
+
+    @property
+    def scale(self):
+        """Characteristic size (for ray offsets)."""
+        return self.radius
+
+    def intersect(self, origins: Float[Array, "*batch 3"], directions: Float[Array, "*batch 3"], t_min: float | Array = 0.0) -> Hits:
+        """First hit with ``t > t_min`` along unit ``directions``; works from inside too.
+
+        Uses the perpendicular-distance discriminant and the cancellation-free root pair
+        (Ray Tracing Gems, ch. 7). A tangent ray (discriminant exactly 0) counts as a hit; the
+        sqrt's derivative there is taken as 0 (the analytic one is infinite).
+        """
+        oc = origins - self.center
+        b = dot(oc, directions)
+        perp = oc - b[..., None] * directions
+        r2 = self.radius * self.radius
+        disc = r2 - dot(perp, perp)
+        sq = safe_sqrt(disc)
+        c = dot(oc, oc) - r2
+        q = -b - jnp.where(b >= 0, 1.0, -1.0) * sq  # no cancellation between -b and sq
+        ta = safe_div(c, q)
+        tb = q
+        t0 = jnp.minimum(ta, tb)
+        t1 = jnp.maximum(ta, tb)
+        mask = (disc >= 0) & (t1 > t_min)
+        t = jnp.where(t0 > t_min, t0, t1)
+        tt = jnp.where(mask, t, 0.0)
+        n = (origins + tt[..., None] * directions - self.center) / self.radius
+        return Hits.build(mask, t, origins, directions, n)

@@ -1,0 +1,166 @@
+"""GLSL optics: reflect, refract, the lecture's empirical Fresnel weight, and Phong.
+
+All functions broadcast over leading dimensions; vectors are on the last axis (size 3).
+Forward values are exactly the GLSL formulas (see DESIGN.md section 3); derivatives are finite
+everywhere and equal to the analytic ones wherever those exist.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+from ._math import dot, safe_normalize, safe_pow, safe_sqrt
+
+__all__ = ["Light", "fresnel_weight", "phong", "reflect", "refract", "tir_mask"]
+
+
+def reflect(I: Float[ArrayLike, "*batch 3"], N: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 3"]:
+    """GLSL ``reflect``: ``I - 2*dot(N, I)*N``.
+
+    Args:
+        I: incident direction (from the eye towards the surface), shape ``(*batch, 3)``.
+        N: unit surface normal, shape ``(*batch, 3)``. Not normalized here (as in GLSL).
+
+    Returns:
+        The reflected direction, ``(*batch, 3)``. Unit length when ``I`` and ``N`` are.
+    """
+    I = jnp.asarray(I)
+    N = jnp.asarray(N)
+    return I - 2.0 * dot(N, I)[..., None] * N
+
+
+def _refract_k(I, N, eta):
+    d = dot(N, I)
+    return d, 1.0 - eta * eta * (1.0 - d * d)
+
+
+def refract(
+    I: Float[ArrayLike, "*batch 3"], N: Float[ArrayLike, "*batch 3"], eta: Float[ArrayLike, "*batch"]
+) -> Float[Array, "*batch 3"]:
+    """GLSL ``refract``.
+
+    ``k = 1 - eta^2 (1 - dot(N, I)^2)``; if ``k < 0`` (total internal reflection) the result is
+    the zero vector, otherwise ``eta*I - (eta*dot(N, I) + sqrt(k))*N``.
+
+    Args:
+        I: unit incident direction ``(*batch, 3)``.
+        N: unit normal facing the incoming ray (``dot(N, I) <= 0``), ``(*batch, 3)``.
+        eta: ratio n_incident / n_transmitted (air to glass is about 1/1.5), broadcast
+            against ``*batch``.
+
+    Returns:
+        The refracted direction ``(*batch, 3)``, or zeros where ``k < 0``.
+
+    Degenerate inputs: at ``k = 0`` exactly (onset of TIR) the value is the GLSL one (with
+    ``sqrt(0) = 0``) and the derivative of the sqrt term is taken as 0 (the analytic one is
+    infinite there); for ``k < 0`` the value and its derivatives are 0.
+    """
+    I = jnp.asarray(I)
+    N = jnp.asarray(N)
+    eta = jnp.asarray(eta)
+    d, k = _refract_k(I, N, eta)
+    # safe_sqrt: k <= 0 would give sqrt's derivative 1/(2 sqrt(k)) = Inf/NaN; its double where
+    # keeps every derivative finite and the outer where returns GLSL's zero vector for k < 0.
+    t = eta[..., None] * I - (eta * d + safe_sqrt(k))[..., None] * N
+    return jnp.where((k < 0)[..., None], jnp.zeros_like(t), t)
+
+
+def tir_mask(I: Float[ArrayLike, "*batch 3"], N: Float[ArrayLike, "*batch 3"], eta: Float[ArrayLike, "*batch"]) -> Array:
+    """Boolean ``(*batch)`` mask, true where ``refract(I, N, eta)`` is total internal reflection."""
+    return _refract_k(jnp.asarray(I), jnp.asarray(N), jnp.asarray(eta))[1] < 0
+
+
+def fresnel_weight(
+    I: Float[ArrayLike, "*batch 3"],
+    N: Float[ArrayLike, "*batch 3"],
+    bias: Float[ArrayLike, "*batch"],
+    scale: Float[ArrayLike, "*batch"],
+    power: Float[ArrayLike, "*batch"],
+) -> Float[Array, "*batch"]:
+    """The lecture's empirical Fresnel weight (its shader code, and the Cg Tutorial ch. 7).
+
+    ``w = clamp(bias + scale * pow(1 + dot(N, I), power), 0, 1)``; the colour is then
+    ``w*reflection + (1 - w)*refraction``.
+
+    ``1 + dot(N, I)`` lies in ``[0, 1]`` for unit vectors with ``N`` facing the ray; rounding can
+    push it a hair below 0, where it is treated as 0 (GLSL's pow is undefined for negative bases).
+    At normal incidence (base exactly 0) ``pow`` is 0 for ``power > 0`` with a zero derivative in
+    ``power`` (the limit of ``x^p ln x``). The clamp's derivative is 0 outside ``[0, 1]`` and 1
+    inside; at the kinks exactly (``w`` = 0 or 1 before clamping) it is 1 (``jnp.clip``'s choice).
+    """
+    base = 1.0 + dot(N, I)
+    w = jnp.asarray(bias) + jnp.asarray(scale) * safe_pow(base, power)
+    return jnp.clip(w, 0.0, 1.0)
+
+
+class Light(eqx.Module):
+    """A point or directional light for the Phong model.
+
+    Attributes:
+        vector: position (``kind="point"``) or direction the light travels *from* towards the
+            scene is ``-vector``: for ``kind="directional"``, ``vector`` points from the scene
+            towards the light. Shape ``(3,)``.
+        color: RGB intensity ``(3,)``.
+        kind: ``"point"`` or ``"directional"`` (static).
+    """
+
+    vector: Float[Array, "3"]
+    color: Float[Array, "3"]
+    kind: str = eqx.field(static=True, default="directional")
+
+    def __init__(self, vector, color=(1.0, 1.0, 1.0), kind: str = "directional"):
+        self.vector = jnp.asarray(vector, dtype=float)
+        self.color = jnp.broadcast_to(jnp.asarray(color, dtype=float), (3,))
+        self.kind = kind
+
+    def __check_init__(self):
+        if self.kind not in ("point", "directional"):
+            raise ValueError(f"Light.kind must be 'point' or 'directional', got {self.kind!r}")
+        if self.vector.shape != (3,):
+            raise ValueError(f"Light.vector must have shape (3,), got {self.vector.shape}")
+
+    def direction_from(self, position: Float[Array, "*batch 3"]) -> Float[Array, "*batch 3"]:
+        """Unit direction from ``position`` towards the light (zero if the light is at ``position``)."""
+        if self.kind == "point":
+            return safe_normalize(self.vector - position)
+        return jnp.broadcast_to(safe_normalize(self.vector), jnp.shape(position))
+
+
+def phong(
+    position: Float[ArrayLike, "*batch 3"],
+    N: Float[ArrayLike, "*batch 3"],
+    V: Float[ArrayLike, "*batch 3"],
+    lights: tuple[Light, ...] | list[Light],
+    ambient: Float[ArrayLike, "3"],
+    diffuse: Float[ArrayLike, "3"],
+    specular: Float[ArrayLike, "3"],
+    shininess: Float[ArrayLike, ""],
+) -> Float[Array, "*batch 3"]:
+    """Phong shading: ``ambient + sum_lights color * (diffuse*max(N.L, 0) + specular*max(R.V, 0)^shininess)``.
+
+    Args:
+        position: surface points ``(*batch, 3)`` (used by point lights).
+        N: unit normals facing the viewer ``(*batch, 3)``.
+        V: unit directions from the surface towards the eye ``(*batch, 3)``.
+        lights: sequence of :class:`Light`.
+        ambient, diffuse, specular: RGB coefficients (or scalars), broadcast to 3.
+        shininess: specular exponent (> 0).
+
+    ``R = reflect(-L, N)``. The specular term is only lit where ``N.L > 0`` (no highlights from
+    lights behind the surface). ``max(R.V, 0)^shininess`` uses the safe pow, so a zero base
+    gives 0 with finite derivatives.
+    """
+    position = jnp.asarray(position)
+    N = jnp.asarray(N)
+    V = jnp.asarray(V)
+    color = jnp.broadcast_to(jnp.asarray(ambient), position.shape[:-1] + (3,)).astype(position.dtype)
+    for light in lights:
+        L = light.direction_from(position)
+        ndl = dot(N, L)
+        R = reflect(-L, N)
+        spec = jnp.where(ndl > 0, safe_pow(jnp.maximum(dot(R, V), 0.0), shininess), 0.0)
+        lit = jnp.asarray(diffuse) * jnp.maximum(ndl, 0.0)[..., None] + jnp.asarray(specular) * spec[..., None]
+        color = color + light.color * lit
+    return color

@@ -1,0 +1,137 @@
+"""Scenes and rendering: the cached geometry pass, then shading."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._errors import InputError
+from .camera import Camera
+from .cubemap import CubeMap
+from .geometry import Hits
+from .materials import MODELS, make_params
+from .optics import Light
+from .sampling import EDGES, FILTERS, prepare
+from .shading import EXIT_MODES, TIR_POLICIES, shade
+
+__all__ = ["GeometryPass", "Scene", "render", "trace"]
+
+
+class Scene(eqx.Module):
+    """Everything but the material parameters: camera, one object, environment, model and options.
+
+    Attributes:
+        camera: :class:`Camera` (its ``spp`` sets the supersampling).
+        geometry: ``Sphere``, ``Torus``, ``Plane``, ``Mesh`` or ``None`` (environment only).
+        envmap: :class:`CubeMap`.
+        model: ``"skybox" | "mirror" | "glossy" | "glass" | "fresnel" | "dispersion"`` (static).
+        filter: ``"nearest" | "bilinear" | "trilinear"`` (static, default bilinear).
+        edges: ``"clamp" | "seamless"`` (static, default clamp, the lecture's GL_CLAMP).
+        tir: ``"reflect"`` (default: a TIR ray takes the reflected colour) or ``"black"``.
+        interfaces: 1 (the lecture's single refraction) or 2 (enter and leave the closed object).
+        max_bounces: internal TIR reflections followed with ``interfaces=2`` (default 4).
+        exit: ``"transmit"`` (no weight at the exit) or ``"fresnel"`` (``1 - w`` at the exit).
+        lod: fixed trilinear level of detail, or ``None`` for the ray footprint (static).
+        lights: lights for the ``glossy`` model's Phong term.
+    """
+
+    camera: Camera
+    geometry: object
+    envmap: CubeMap
+    model: str = eqx.field(static=True, default="mirror")
+    filter: str = eqx.field(static=True, default="bilinear")
+    edges: str = eqx.field(static=True, default="clamp")
+    tir: str = eqx.field(static=True, default="reflect")
+    interfaces: int = eqx.field(static=True, default=1)
+    max_bounces: int = eqx.field(static=True, default=4)
+    exit: str = eqx.field(static=True, default="transmit")
+    lod: float | None = eqx.field(static=True, default=None)
+    lights: tuple = ()
+
+    def __check_init__(self):
+        def bad(field, value, allowed):
+            raise InputError(f"expected one of {list(allowed)}, got {value!r}", field=f"scene.{field}")
+
+        if self.model not in MODELS:
+            bad("model", self.model, MODELS)
+        if self.filter not in FILTERS:
+            bad("filter", self.filter, FILTERS)
+        if self.edges not in EDGES:
+            bad("edges", self.edges, EDGES)
+        if self.tir not in TIR_POLICIES:
+            bad("tir", self.tir, TIR_POLICIES)
+        if self.exit not in EXIT_MODES:
+            bad("exit", self.exit, EXIT_MODES)
+        if self.interfaces not in (1, 2):
+            bad("interfaces", self.interfaces, (1, 2))
+        if self.geometry is None and self.model != "skybox":
+            raise InputError(f"model {self.model!r} needs a geometry", field="scene.geometry")
+        if self.interfaces == 2 and self.model in ("glass", "fresnel", "dispersion") and not getattr(self.geometry, "closed", False):
+            raise InputError(
+                f"interfaces=2 needs a closed (watertight) object, got {type(self.geometry).__name__}"
+                + (" that is not watertight" if hasattr(self.geometry, "watertight") else ""),
+                field="scene.interfaces",
+            )
+        if not isinstance(self.camera, Camera):
+            raise InputError(f"expected a Camera, got {type(self.camera).__name__}", field="scene.camera")
+        if not isinstance(self.envmap, CubeMap):
+            raise InputError(f"expected a CubeMap, got {type(self.envmap).__name__}", field="scene.envmap")
+        if not all(isinstance(x, Light) for x in self.lights):
+            raise InputError("expected a sequence of Light", field="scene.lights")
+
+
+class GeometryPass(eqx.Module):
+    """The primary rays of a camera and their hits; independent of the material parameters."""
+
+    directions: Float[Array, "spp H W 3"]
+    hits: Hits
+
+
+def trace(scene: Scene) -> GeometryPass:
+    """Primary rays and first hits ``(spp, H, W)`` for ``scene`` (compute once, reuse across parameters)."""
+    origins, directions = scene.camera.rays()
+    if scene.geometry is None:
+        z = jnp.zeros(directions.shape[:-1], bool)
+        hits = Hits.build(z, jnp.zeros(z.shape, directions.dtype), origins, directions, jnp.zeros_like(directions))
+    else:
+        hits = scene.geometry.intersect(origins, directions)
+    return GeometryPass(directions, hits)
+
+
+def render(scene: Scene, params=None, geometry_pass: GeometryPass | None = None) -> Float[Array, "H W 3"]:
+    """Render ``scene`` with material ``params`` into an ``(H, W, 3)`` float image.
+
+    Args:
+        scene: the :class:`Scene`.
+        params: the model's parameter pytree (e.g. :class:`diffenv.Fresnel`) or a dict of the same
+            names (``eta``, ``bias``, ``scale``, ``power``, ``w``, ...); ``None`` uses defaults.
+        geometry_pass: a precomputed :func:`trace` of the same scene, to skip the hit search.
+
+    The result is the mean over the camera's samples per pixel. Differentiable (forward and
+    reverse mode) with respect to the parameters, the cube-map texels and the analytic geometry
+    parameters; jit it with ``equinox.filter_jit``. Values are as stored in the cube map.
+    """
+    params = make_params(scene.model, params)
+    gp = trace(scene) if geometry_pass is None else geometry_pass
+    tex = prepare(scene.envmap, scene.filter, scene.edges)
+    col = shade(
+        params,
+        tex,
+        gp.directions,
+        gp.hits,
+        tir=scene.tir,
+        lights=tuple(scene.lights),
+        interfaces=scene.interfaces,
+        geometry=scene.geometry,
+        max_bounces=scene.max_bounces,
+        exit_mode=scene.exit,
+        lod=scene.lod,
+    )
+    return jnp.mean(col, axis=0)
+
+
+render_jit = eqx.filter_jit(render)
+trace_jit = eqx.filter_jit(trace)
+del jax

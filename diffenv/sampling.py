@@ -1,0 +1,230 @@
+"""Differentiable cube-map lookups: nearest, bilinear and trilinear; clamp or seamless edges.
+
+Each face (and each mip level) is padded by one texel on every side before lookup: with
+``edges="clamp"`` the border repeats the face's edge texels (clamp-to-edge inside each face);
+with ``edges="seamless"`` it holds the neighbouring face's texels (ARB_seamless_cube_map), and a
+corner holds the average of the three texels that exist. A bilinear tap then never leaves its
+padded face, so one gather kernel serves every mode, and derivatives with respect to the texels
+flow through the padding.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from ._math import safe_norm
+from .cubemap import CubeMap, _face_st, face_st_to_direction
+
+__all__ = ["FILTERS", "EDGES", "Texture", "mip_chain", "prepare", "lookup", "sample"]
+
+FILTERS = ("nearest", "bilinear", "trilinear")
+EDGES = ("clamp", "seamless")
+
+
+def mip_chain(faces: Float[Array, "6 S S C"]) -> list[Array]:
+    """Mip levels by 2x2 box averaging (as gluBuild2DMipmaps), level 0 first.
+
+    The chain halves the size while it is even, down to 1x1 for power-of-two faces; for other
+    sizes it stops at the first odd size.
+    """
+    levels = [faces]
+    f = faces
+    while f.shape[1] > 1 and f.shape[1] % 2 == 0:
+        s = f.shape[1] // 2
+        f = f.reshape(6, s, 2, s, 2, f.shape[-1]).mean(axis=(2, 4))
+        levels.append(f)
+    return levels
+
+
+@functools.lru_cache(maxsize=32)
+def _seam_table(size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gather indices ``(6, S+2, S+2, 3)`` into the flat ``(6*S*S)`` texels, and weights, for seamless padding."""
+    S = size
+    P = S + 2
+    idx = np.zeros((6, P, P, 3), np.int64)
+    wts = np.zeros((6, P, P, 3), np.float64)
+
+    def own(f, r, c):
+        return (f * S + r) * S + c
+
+    def across(f, r, c):
+        # Texel centre of (r, c) past the edge of face f, re-projected onto the face it lies on.
+        d = face_st_to_direction(np.array(f), np.array((c + 0.5) / S), np.array((r + 0.5) / S))
+        g, s, t = _face_st(np, d[None])
+        g, s, t = int(g[0]), float(s[0]), float(t[0])
+        return own(g, min(max(int(np.floor(t * S)), 0), S - 1), min(max(int(np.floor(s * S)), 0), S - 1))
+
+    for f in range(6):
+        for pr in range(P):
+            for pc in range(P):
+                r, c = pr - 1, pc - 1
+                r_in, c_in = 0 <= r < S, 0 <= c < S
+                rc, cc = min(max(r, 0), S - 1), min(max(c, 0), S - 1)
+                if r_in and c_in:
+                    idx[f, pr, pc] = own(f, r, c)
+                    wts[f, pr, pc] = (1, 0, 0)
+                elif r_in or c_in:
+                    idx[f, pr, pc] = across(f, r, c)
+                    wts[f, pr, pc] = (1, 0, 0)
+                else:
+                    # Corner: the missing texel is the average of the three that exist.
+                    idx[f, pr, pc] = (own(f, rc, cc), across(f, rc, c), across(f, r, cc))
+                    wts[f, pr, pc] = 1.0 / 3.0
+    return idx, wts
+
+
+def _pad(faces: Array, edges: str) -> Array:
+    if edges == "clamp":
+        return jnp.pad(faces, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="edge")
+    S, C = faces.shape[1], faces.shape[-1]
+    idx, wts = _seam_table(S)
+    flat = faces.reshape(6 * S * S, C)
+    return jnp.einsum("fpqk,fpqkc->fpqc", jnp.asarray(wts, faces.dtype), flat[jnp.asarray(idx)])
+
+
+class Texture(eqx.Module):
+    """A cube map prepared for lookups: padded levels, flattened channel-planar ``(C, N)``.
+
+    Build it once with :func:`prepare` and use it for many :func:`lookup` calls (the renderer does
+    this per render); it is a pytree, so derivatives reach the original texels.
+    """
+
+    table: Float[Array, "C N"]
+    sizes: tuple[int, ...] = eqx.field(static=True)
+    offsets: tuple[int, ...] = eqx.field(static=True)
+    filter: str = eqx.field(static=True)
+
+
+def prepare(cubemap: CubeMap, filter: str = "bilinear", edges: str = "clamp") -> Texture:
+    """Pad (and for ``trilinear``, mip-map) a cube map for :func:`lookup`. See :func:`sample`."""
+    if filter not in FILTERS:
+        raise ValueError(f"filter must be one of {FILTERS}, got {filter!r}")
+    if edges not in EDGES:
+        raise ValueError(f"edges must be one of {EDGES}, got {edges!r}")
+    levels = mip_chain(cubemap.faces) if filter == "trilinear" else [cubemap.faces]
+    padded = [_pad(lv, edges) for lv in levels]
+    sizes = tuple(int(lv.shape[1]) for lv in levels)
+    offsets = tuple(int(x) for x in np.cumsum([0] + [6 * (s + 2) ** 2 for s in sizes[:-1]]))
+    table = jnp.concatenate([p.reshape(-1, p.shape[-1]).T for p in padded], axis=1)
+    return Texture(table, sizes, offsets, filter)
+
+
+def _bilinear(table, face, s, t, size, offset):
+    P = size + 2
+    u = s * size - 0.5
+    v = t * size - 0.5
+    # Texel centres per DESIGN: weights from floor(u); u is in [-0.5, S - 0.5] so floor is in [-1, S-1].
+    fu0 = jnp.clip(jnp.floor(u), -1, size - 1)
+    fv0 = jnp.clip(jnp.floor(v), -1, size - 1)
+    au = jnp.clip(u - fu0, 0.0, 1.0)
+    av = jnp.clip(v - fv0, 0.0, 1.0)
+    c0 = fu0.astype(jnp.int32) + 1
+    r0 = fv0.astype(jnp.int32) + 1
+    base = offset + (face * P + r0) * P + c0
+    g = lambda i: table[:, i]  # noqa: E731 (gathers all channels of the table at once)
+    top = g(base) * (1 - au) + g(base + 1) * au
+    bot = g(base + P) * (1 - au) + g(base + P + 1) * au
+    return top * (1 - av) + bot * av
+
+
+def _nearest(table, face, s, t, size, offset):
+    P = size + 2
+    c = jnp.clip(jnp.floor(s * size), 0, size - 1).astype(jnp.int32) + 1
+    r = jnp.clip(jnp.floor(t * size), 0, size - 1).astype(jnp.int32) + 1
+    return table[:, offset + (face * P + r) * P + c]
+
+
+def footprint_lod(directions: Float[Array, "*batch H W 3"], size: int) -> Float[Array, "*batch H W"]:
+    """Level of detail from the footprint of neighbouring lookups, as GPUs do from screen derivatives.
+
+    ``lod = log2(max(|d(s,t)/dx|, |d(s,t)/dy|) * S)`` with forward differences between neighbouring
+    pixels along the last two batch axes (backward at the last row/column), projected on the face
+    of each lookup. Treated as a constant in derivatives (like a GPU). Needs ``H, W >= 2``.
+    """
+    d = jax.lax.stop_gradient(directions)
+
+    def diff(axis):
+        fwd = jnp.diff(d, axis=axis)
+        last = jax.lax.slice_in_dim(fwd, fwd.shape[axis] - 1, fwd.shape[axis], axis=axis)
+        return jnp.concatenate([fwd, last], axis=axis)
+
+    def st(x):
+        _, s, t = _face_st(jnp, x)
+        return jnp.stack([s, t], axis=-1)
+
+    _, dx = jax.jvp(st, (d,), (diff(-2),))
+    _, dy = jax.jvp(st, (d,), (diff(-3),))
+    rho = jnp.maximum(safe_norm(dx), safe_norm(dy)) * size
+    return jnp.log2(jnp.maximum(rho, 1.0))
+
+
+def lookup(
+    tex: Texture,
+    directions: Float[ArrayLike, "*batch 3"],
+    lod: Float[ArrayLike, "*batch"] | float | None = None,
+    channel: int | None = None,
+) -> Float[Array, "*batch C"]:
+    """Look up a prepared :class:`Texture`; ``channel`` restricts the gather to one channel ``(*batch, 1)``."""
+    d = jnp.asarray(directions)
+    table = tex.table if channel is None else tex.table[channel : channel + 1]
+    face, s, t = _face_st(jnp, d)
+    if tex.filter == "nearest":
+        out = _nearest(table, face, s, t, tex.sizes[0], 0)
+    elif tex.filter == "bilinear":
+        out = _bilinear(table, face, s, t, tex.sizes[0], 0)
+    else:
+        nlev = len(tex.sizes)
+        if lod is None:
+            lod = footprint_lod(d, tex.sizes[0]) if d.ndim >= 3 and d.shape[-2] > 1 and d.shape[-3] > 1 else 0.0
+        lod = jnp.clip(jnp.broadcast_to(jnp.asarray(lod, s.dtype), s.shape), 0.0, nlev - 1)
+        l0 = jnp.floor(lod)
+        frac = lod - l0
+        l0 = l0.astype(jnp.int32)
+        l1 = jnp.minimum(l0 + 1, nlev - 1)
+        sizes = jnp.asarray(tex.sizes, jnp.int32)
+        offs = jnp.asarray(tex.offsets, jnp.int32)
+        a = _bilinear(table, face, s, t, sizes[l0], offs[l0])
+        b = _bilinear(table, face, s, t, sizes[l1], offs[l1])
+        out = a * (1 - frac) + b * frac
+    # A zero direction samples to 0 with zero gradient.
+    nonzero = jnp.any(d != 0, axis=-1)
+    return jnp.moveaxis(jnp.where(nonzero, out, 0.0), 0, -1)
+
+
+def sample(
+    cubemap: CubeMap,
+    directions: Float[ArrayLike, "*batch 3"],
+    filter: Literal["nearest", "bilinear", "trilinear"] = "bilinear",
+    edges: Literal["clamp", "seamless"] = "clamp",
+    lod: Float[ArrayLike, "*batch"] | float | None = None,
+) -> Float[Array, "*batch 3"]:
+    """Sample a cube map along lookup directions, differentiably (forward and reverse mode).
+
+    Args:
+        cubemap: the :class:`CubeMap`.
+        directions: ``(*batch, 3)``; need not be unit length (only the direction matters).
+        filter: ``"nearest"``, ``"bilinear"`` (GL_LINEAR) or ``"trilinear"``
+            (GL_LINEAR_MIPMAP_LINEAR over a 2x2-box mip chain).
+        edges: ``"clamp"`` (clamp-to-edge inside each face, the lecture's GL_CLAMP) or
+            ``"seamless"`` (ARB_seamless_cube_map; corners average the three existing texels).
+        lod: trilinear level of detail (0 is full resolution), scalar or ``(*batch)``; ``None``
+            derives it from the footprint between neighbouring lookups (:func:`footprint_lod`,
+            for ``(*batch, H, W, 3)`` inputs; 0 for smaller inputs). Ignored by other filters.
+
+    Returns:
+        ``(*batch, 3)`` values as stored in the cube map.
+
+    Texel centres are at ``u = s*S - 0.5``, ``v = t*S - 0.5`` with weights from ``floor(u)``.
+    Derivatives: with respect to the texels everywhere; with respect to the directions they are
+    those of the piecewise-bilinear interpolant (a kink at each texel centre and face seam; the
+    nearest filter has zero derivative in the directions). A zero direction gives 0 with zero
+    derivatives.
+    """
+    return lookup(prepare(cubemap, filter, edges), directions, lod)

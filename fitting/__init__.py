@@ -1,0 +1,1 @@
+"""fitting: recover material parameters (eta, Fresnel bias/scale/power, ...) from images with optimistix."""

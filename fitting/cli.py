@@ -1,0 +1,105 @@
+"""The ``diffenv`` command line: a thin layer over the library (no numerics here)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["main"]
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = text.lower().split("x")
+        w, h = int(w), int(h)
+        if w < 1 or h < 1:
+            raise ValueError
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT with positive integers, got {text!r}") from None
+    return w, h
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return v
+
+
+def _cmd_render(args) -> int:
+    import numpy as np
+
+    import diffenv
+    from diffenv._image import write_image
+
+    out = Path(args.output)
+    if out.exists() and not args.force:
+        raise FileExistsError(f"{out}: exists (use --force to overwrite)")
+    if args.x64:
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+    w, h = args.size if args.size else (None, None)
+    sf = diffenv.load_scene(args.scene, spp=args.spp, width=w, height=h, filter=args.filter, edges=args.edges, interfaces=args.interfaces)
+    if not 0 <= args.camera < len(sf.scenes):
+        raise diffenv.InputError(f"camera index {args.camera} out of range (the file has {len(sf.scenes)})", field="--camera")
+    import equinox as eqx
+
+    img = eqx.filter_jit(diffenv.render)(sf.scenes[args.camera], sf.params)
+    write_image(out, np.asarray(img), force=args.force)
+    if not args.quiet:
+        print(f"wrote {out} ({img.shape[1]}x{img.shape[0]}, model {sf.model})")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="diffenv", description="Differentiable environment-map rendering and material fitting.")
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("render", help="render a scene file to an image", description="Render a scene file to PNG (8-bit), EXR/HDR or NPY (float).")
+    r.add_argument("scene", help="scene JSON file")
+    r.add_argument("-o", "--output", required=True, help="output image (.png, .jpg, .npy, .exr, .hdr)")
+    r.add_argument("--spp", type=_positive_int, default=None, help="samples per pixel (overrides the scene)")
+    r.add_argument("--filter", choices=["nearest", "bilinear", "trilinear"], default=None, help="cube-map filter")
+    r.add_argument("--edges", choices=["clamp", "seamless"], default=None, help="cube-map edge mode")
+    r.add_argument("--interfaces", type=int, choices=[1, 2], default=None, help="refracting interfaces")
+    r.add_argument("--size", type=_size, default=None, help="image size WIDTHxHEIGHT (overrides the camera)")
+    r.add_argument("--camera", type=int, default=0, help="which camera of a multi-view scene (default 0)")
+    r.add_argument("--x64", action="store_true", help="render in float64")
+    r.add_argument("--force", action="store_true", help="overwrite an existing output")
+    r.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
+    r.set_defaults(func=_cmd_render)
+    _add_more(sub)
+    return p
+
+
+def _add_more(sub) -> None:
+    """Subcommands defined in other modules (kept out of this file to keep it thin)."""
+    try:
+        from . import _cli_fit
+    except ImportError:  # pragma: no cover - fit CLI not present
+        return
+    _cli_fit.register(sub)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point. Exits non-zero with a one-line message (no traceback) on bad input."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from diffenv import InputError
+
+    try:
+        return int(args.func(args) or 0)
+    except (InputError, FileExistsError, FileNotFoundError, NotADirectoryError, PermissionError) as e:
+        print(f"diffenv {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"diffenv {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
