@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import ClassVar
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -124,13 +125,15 @@ def make_params(model: str, params=None, *, source: object = None):
     if unknown:
         raise InputError(f"model {model!r} has no parameter(s) {unknown}; it uses {list(cls.names)}", path=source, field="params")
     for k, v in params.items():
-        try:
-            shape = np.shape(v)
-            ok = np.all(np.isfinite(np.asarray(v, dtype=float)))
-        except (TypeError, ValueError):
-            raise InputError(f"expected a number or a list of numbers, got {v!r}", path=source, field=f"params.{k}") from None
-        except Exception:  # a tracer: shapes are still checked
-            ok = True
+        if isinstance(v, jax.Array):
+            # Possibly a tracer inside jit: only the shape can be checked here.
+            shape, ok = tuple(v.shape), True
+        else:
+            try:
+                shape = np.shape(v)
+                ok = bool(np.all(np.isfinite(np.asarray(v, dtype=float))))
+            except (TypeError, ValueError):
+                raise InputError(f"expected a number or a list of numbers, got {v!r}", path=source, field=f"params.{k}") from None
         allowed = _SHAPES.get(k, ((), (3,)))
         if model == "dispersion" and k == "eta":
             allowed = ((), (3,))

@@ -1,0 +1,222 @@
+"""Which parameters a model frees, their bounds, and the unconstrained reparametrisation.
+
+The solver works on an unconstrained vector ``z``; the natural parameters ``theta`` (the
+material's own values, or for ordered dispersion a base ratio and a spread) are bijective
+functions of it:
+
+======================  ====================  =========================================
+parameter               range                 map from unconstrained z
+======================  ====================  =========================================
+``eta`` (each channel)  (0, inf)              ``exp(z)``
+``power``               (0, inf)              ``exp(z)``
+``shininess``           (0, inf)              ``exp(z)``
+``bias``                (-1, 1)               ``-1 + 2 sigmoid(z)``
+``scale``               (-1, 4)               ``-1 + 5 sigmoid(z)``
+``w``                   (-0.5, 1.5)           ``-0.5 + 2 sigmoid(z)``
+Phong colours           unbounded             ``z``
+ordered: ``eta_base``   (0, inf)              ``exp(z)``; eta_g = eta_base
+ordered: ``eta_spread`` (0, inf)              ``exp(z)``; eta_r = base*exp(spread),
+                                              eta_b = base*exp(-spread)
+======================  ====================  =========================================
+
+The ranges are wide enough to contain every physically sensible value, and the clamp of the
+Fresnel weight makes values beyond them indistinguishable anyway.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import diffenv
+from diffenv import InputError
+
+__all__ = ["BOUNDS", "PLAUSIBLE", "ParamSpace", "DEFAULT_INIT"]
+
+BOUNDS = {
+    "eta": (0.0, np.inf),
+    "power": (0.0, np.inf),
+    "shininess": (0.0, np.inf),
+    "bias": (-1.0, 1.0),
+    "scale": (-1.0, 4.0),
+    "w": (-0.5, 1.5),
+    "ambient": (-np.inf, np.inf),
+    "diffuse": (-np.inf, np.inf),
+    "specular": (-np.inf, np.inf),
+    "eta_base": (0.0, np.inf),
+    "eta_spread": (0.0, np.inf),
+}
+
+# The box random starts are drawn from (and the default eta scan range).
+PLAUSIBLE = {"eta": (0.5, 0.95), "bias": (0.0, 0.5), "scale": (0.0, 2.0), "power": (0.5, 8.0)}
+
+DEFAULT_INIT = {"eta": 0.72, "bias": 0.1, "scale": 1.0, "power": 2.0, "w": 0.5, "ambient": 0.05, "diffuse": 0.5, "specular": 0.3, "shininess": 16.0}
+
+
+def _to_theta(name, z):
+    lo, hi = BOUNDS[name]
+    if lo == 0.0 and hi == np.inf:
+        return jnp.exp(z)
+    if np.isinf(lo):
+        return z
+    return lo + (hi - lo) * jax.nn.sigmoid(z)
+
+
+def _to_z(name, theta):
+    lo, hi = BOUNDS[name]
+    theta = np.asarray(theta, dtype=np.float64)
+    if lo == 0.0 and hi == np.inf:
+        return np.log(theta)
+    if np.isinf(lo):
+        return theta
+    u = (theta - lo) / (hi - lo)
+    return np.log(u) - np.log1p(-u)
+
+
+def _check_in_bounds(name, value, what):
+    lo, hi = BOUNDS[name]
+    v = np.asarray(value, dtype=np.float64)
+    if not np.all(np.isfinite(v)) or np.any(v <= lo) or np.any(v >= hi):
+        rng = f"({lo:g}, {hi:g})"
+        raise InputError(f"{v.tolist()} is outside the open range {rng}", field=f"{what}.{name}")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ParamSpace:
+    """The free parameters of one fit and how they map to a material.
+
+    Attributes:
+        model: the shading model.
+        free: names of the natural parameters the solver moves (in order).
+        fixed: values of the material parameters held fixed (material names).
+        shapes: shape of each free natural parameter.
+        ordered: ``True`` when ``eta`` is parametrised as ordered dispersion
+            (``eta_r >= eta_g >= eta_b`` via ``eta_base``, ``eta_spread``).
+    """
+
+    model: str
+    free: tuple[str, ...]
+    fixed: dict
+    shapes: dict
+    ordered: bool = False
+
+    @classmethod
+    def build(cls, model: str, free=None, fixed=None, ordered: bool = False) -> "ParamSpace":
+        """Free = the model's parameters minus ``fixed`` (or exactly ``free`` when given).
+
+        Raises :class:`InputError` for a name the model does not use (a mirror has no eta).
+        """
+        cls_ = diffenv.MODELS.get(model)
+        if cls_ is None:
+            raise InputError(f"unknown model {model!r}; expected one of {sorted(diffenv.MODELS)}", field="model")
+        names = cls_.names
+        fixed = dict(fixed or {})
+        for k in list(fixed) + list(free or []):
+            if k not in names:
+                raise InputError(f"model {model!r} has no parameter {k!r}; it uses {list(names) or 'none'}", field="fix" if k in fixed else "free")
+        chosen = [n for n in (free if free is not None else names) if n not in fixed]
+        for k, v in fixed.items():
+            _check_in_bounds(k, v, "fix")
+        shapes = {}
+        for n in chosen:
+            if n == "eta":
+                shapes[n] = (3,) if model == "dispersion" else ()
+            elif n in ("ambient", "diffuse", "specular"):
+                shapes[n] = (3,)
+            else:
+                shapes[n] = ()
+        if ordered:
+            if model != "dispersion" or "eta" not in chosen:
+                raise InputError("ordered dispersion needs model 'dispersion' with eta free", field="ordered")
+            i = chosen.index("eta")
+            chosen[i : i + 1] = ["eta_base", "eta_spread"]
+            shapes.pop("eta")
+            shapes["eta_base"] = ()
+            shapes["eta_spread"] = ()
+        return cls(model, tuple(chosen), fixed, shapes, ordered)
+
+    def _key(self):
+        return (self.model, self.free, tuple(sorted(self.fixed)), tuple(sorted(self.shapes.items())), self.ordered)
+
+    # Hash and equality by structure only: the fixed *values* reach jitted code as dynamic
+    # arguments (see ``fixed_arrays``), so one compiled solve serves every value.
+    def __hash__(self):
+        return hash(self._key())
+
+    def __eq__(self, other):
+        return isinstance(other, ParamSpace) and self._key() == other._key()
+
+    def fixed_arrays(self) -> dict:
+        return {k: jnp.asarray(v, dtype=float) for k, v in self.fixed.items()}
+
+    @property
+    def size(self) -> int:
+        return int(sum(int(np.prod(self.shapes[n])) for n in self.free))
+
+    def labels(self) -> list[str]:
+        """One label per entry of the flat natural-parameter vector, e.g. ``eta[0]``."""
+        out = []
+        for n in self.free:
+            k = int(np.prod(self.shapes[n]))
+            out += [n] if self.shapes[n] == () else [f"{n}[{i}]" for i in range(k)]
+        return out
+
+    # -- conversions ---------------------------------------------------------------------------
+    def theta_to_flat(self, theta: dict) -> jnp.ndarray:
+        return jnp.concatenate([jnp.ravel(jnp.asarray(theta[n], dtype=float)) for n in self.free]) if self.free else jnp.zeros((0,))
+
+    def flat_to_theta(self, flat) -> dict:
+        out, i = {}, 0
+        for n in self.free:
+            k = int(np.prod(self.shapes[n]))
+            out[n] = flat[i : i + k].reshape(self.shapes[n])
+            i += k
+        return out
+
+    def z_to_theta(self, z: dict) -> dict:
+        return {n: _to_theta(n, z[n]) for n in self.free}
+
+    def theta_to_z(self, theta: dict) -> dict:
+        return {n: jnp.asarray(_to_z(n, theta[n]), dtype=float).reshape(self.shapes[n]) for n in self.free}
+
+    def material_dict(self, theta: dict, fixed: dict | None = None) -> dict:
+        """Material parameter dict (``eta``, ``bias``, ...) from natural parameters plus the fixed ones.
+
+        ``fixed`` overrides the stored fixed values (jitted code passes them as arrays).
+        """
+        m = dict(self.fixed_arrays() if fixed is None else fixed)
+        for n in self.free:
+            if n in ("eta_base", "eta_spread"):
+                continue
+            m[n] = theta[n]
+        if self.ordered:
+            b, s = theta["eta_base"], theta["eta_spread"]
+            m["eta"] = jnp.stack([b * jnp.exp(s), b, b * jnp.exp(-s)])
+        return m
+
+    def material(self, theta: dict, fixed: dict | None = None):
+        return diffenv.make_params(self.model, self.material_dict(theta, fixed))
+
+    def init_theta(self, init: dict | None) -> dict:
+        """Natural-parameter start values from a material-name dict (defaults where absent)."""
+        init = dict(init or {})
+        for k in init:
+            if k not in diffenv.MODELS[self.model].names:
+                raise InputError(f"model {self.model!r} has no parameter {k!r}", field=f"init.{k}")
+        theta = {}
+        for n in self.free:
+            if n in ("eta_base", "eta_spread"):
+                eta = np.broadcast_to(np.asarray(init.get("eta", DEFAULT_INIT["eta"]), dtype=float), (3,))
+                _check_in_bounds("eta", eta, "init")
+                if not (eta[0] >= eta[1] >= eta[2]):
+                    raise InputError(f"ordered dispersion needs eta_r >= eta_g >= eta_b, got {eta.tolist()}", field="init.eta")
+                theta["eta_base"] = float(eta[1])
+                theta["eta_spread"] = max(0.5 * float(np.log(eta[0] / eta[2])), 1e-3)
+                continue
+            v = np.broadcast_to(np.asarray(init.get(n, DEFAULT_INIT[n]), dtype=float), self.shapes[n])
+            _check_in_bounds(n, v, "init")
+            theta[n] = np.array(v)
+        return theta

@@ -1,0 +1,120 @@
+"""Residuals over one or many views: the geometry pass is computed once per view."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import diffenv
+from diffenv import InputError
+
+__all__ = ["Problem", "with_model"]
+
+
+def with_model(scene: diffenv.Scene, model: str) -> diffenv.Scene:
+    """The same scene shaded with another model."""
+    return dataclasses.replace(scene, model=model)
+
+
+class Problem(eqx.Module):
+    """Targets, masks and cached geometry passes for a set of views.
+
+    Attributes:
+        scenes: one :class:`diffenv.Scene` per view (all with the same model).
+        passes: the cached :func:`diffenv.trace` of each view.
+        targets: per view ``(H, W, 3)``.
+        weights: per view ``(H, W, 1)``, the mask (1 = fit, 0 = ignore; fractional allowed).
+    """
+
+    scenes: tuple
+    passes: tuple
+    targets: tuple
+    weights: tuple
+
+    @classmethod
+    def build(cls, scenes, targets, masks=None, model: str | None = None) -> "Problem":
+        """Validate shapes and trace each view once.
+
+        Raises :class:`InputError` when a target or mask does not match its camera, or a target
+        holds NaN/Inf.
+        """
+        if isinstance(scenes, diffenv.Scene):
+            scenes = [scenes]
+        scenes = list(scenes)
+        if not isinstance(targets, (list, tuple)):
+            targets = [targets]
+        targets = list(targets)
+        if len(scenes) == 1 and len(targets) > 1:
+            scenes = scenes * len(targets)
+        if len(scenes) != len(targets):
+            raise InputError(f"got {len(scenes)} scenes for {len(targets)} target images", field="targets")
+        if masks is None:
+            masks = [None] * len(targets)
+        masks = list(masks) if isinstance(masks, (list, tuple)) else [masks]
+        if len(masks) != len(targets):
+            raise InputError(f"got {len(masks)} masks for {len(targets)} target images", field="masks")
+        if model is not None:
+            scenes = [with_model(s, model) for s in scenes]
+        dtype = jnp.result_type(float)
+        tg, wt, ps = [], [], []
+        for i, (s, t, m) in enumerate(zip(scenes, targets, masks)):
+            t = np.asarray(t, dtype=np.float64)
+            H, W = s.camera.height, s.camera.width
+            if t.shape != (H, W, 3):
+                raise InputError(f"target of shape {t.shape} does not match its camera ({H}x{W}x3)", field=f"targets[{i}]")
+            if not np.all(np.isfinite(t)):
+                raise InputError(f"target holds {int((~np.isfinite(t)).sum())} NaN/Inf value(s)", field=f"targets[{i}]")
+            if m is None:
+                m = np.ones((H, W, 1))
+            m = np.asarray(m, dtype=np.float64)
+            if m.ndim == 2:
+                m = m[..., None]
+            if m.shape[:2] != (H, W) or m.shape[2] not in (1, 3):
+                raise InputError(f"mask of shape {m.shape} does not match its camera ({H}x{W})", field=f"masks[{i}]")
+            m = m.mean(axis=-1, keepdims=True)
+            tg.append(jnp.asarray(t, dtype))
+            wt.append(jnp.asarray(m, dtype))
+            ps.append(_trace(s))
+        return cls(tuple(scenes), tuple(ps), tuple(tg), tuple(wt))
+
+    @property
+    def model(self) -> str:
+        return self.scenes[0].model
+
+    @property
+    def num_residuals(self) -> int:
+        """Number of residual entries that carry weight (masked pixels x 3 channels)."""
+        return int(sum(float(np.sum(np.asarray(w) > 0)) * 3 for w in self.weights))
+
+    def renders(self, material) -> tuple:
+        return tuple(diffenv.render(s, material, gp) for s, gp in zip(self.scenes, self.passes))
+
+    def residuals(self, material) -> tuple:
+        """Per view ``sqrt(weight) * (render - target)``, ``(H, W, 3)`` each."""
+        return tuple(jnp.sqrt(w) * (img - t) for img, t, w in zip(self.renders(material), self.targets, self.weights))
+
+    def channel_sse(self, material) -> jnp.ndarray:
+        """Sum of squared residuals per colour channel ``(3,)``."""
+        return sum(jnp.sum(r * r, axis=(0, 1)) for r in self.residuals(material))
+
+    def downsample(self, factor: int) -> "Problem":
+        """The same problem at ``1/factor`` resolution (box-filtered targets and masks, re-traced)."""
+        if factor == 1:
+            return self
+        scenes, tg, wt = [], [], []
+        for s, t, w in zip(self.scenes, self.targets, self.weights):
+            H, W = s.camera.height // factor, s.camera.width // factor
+            scenes.append(dataclasses.replace(s, camera=s.camera.with_size(W, H)))
+            tt = np.asarray(t)[: H * factor, : W * factor].reshape(H, factor, W, factor, 3).mean(axis=(1, 3))
+            ww = np.asarray(w)[: H * factor, : W * factor].reshape(H, factor, W, factor, 1).min(axis=(1, 3))
+            tg.append(jnp.asarray(tt, t.dtype))
+            wt.append(jnp.asarray(ww, w.dtype))
+        return Problem(tuple(scenes), tuple(_trace(s) for s in scenes), tuple(tg), tuple(wt))
+
+
+_trace = eqx.filter_jit(diffenv.trace)
+del jax

@@ -1,0 +1,213 @@
+"""Fit results: values, standard errors, correlations, identifiability, and their JSON form."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import diffenv
+
+from .params import ParamSpace
+from .problem import Problem
+
+__all__ = ["FitResult", "uncertainty"]
+
+# Columns of the scaled Jacobian closer to dependent than sqrt(float64 eps) are not separable.
+_NULL_TOL = 1e-7
+
+
+@dataclasses.dataclass
+class FitResult:
+    """The outcome of :func:`fitting.fit`.
+
+    Attributes:
+        model: the shading model fitted.
+        params: the fitted material pytree (same structure the renderer takes).
+        stderr: per material parameter name, the standard error in the parameter's units
+            (``0`` for fixed parameters).
+        correlation: ``(p, p)`` correlation matrix of the free natural parameters (``labels``).
+        labels: names of the free natural-parameter entries (``eta[0]``, ``bias``, ...).
+        cost: final ``0.5 * sum(residual^2)``; rmse: root mean square residual per entry.
+        steps: solver steps of the final local solve (plus earlier stages in ``stage_steps``).
+        seconds: wall time of the whole fit.
+        result: optimistix result message (``"successful"`` or the failure).
+        solution: the optimistix ``Solution`` of the final local solve (``None`` if interrupted early).
+        flags: per label, why the data does not determine it (absent when it is determined).
+        condition_number: of the column-scaled Jacobian; rank: its numerical rank.
+        history: cost after each residual evaluation of every local solve, in order.
+        strategy: a log of what the global strategy did.
+        interrupted: true when the fit was stopped (Ctrl-C / SIGTERM) and holds the best so far.
+        fixed: the parameters held fixed.
+        selection: for ``model="auto"``, each candidate's cost, BIC and the reason for the choice.
+    """
+
+    model: str
+    params: object
+    stderr: dict
+    correlation: np.ndarray
+    labels: list
+    cost: float
+    rmse: float
+    steps: int
+    seconds: float
+    result: str
+    solution: object
+    flags: dict
+    condition_number: float
+    rank: int
+    history: list
+    strategy: list
+    interrupted: bool = False
+    fixed: dict = dataclasses.field(default_factory=dict)
+    selection: dict | None = None
+    num_residuals: int = 0
+
+    @property
+    def params_dict(self) -> dict:
+        return diffenv.materials.params_to_dict(self.params)
+
+    def to_json(self) -> dict:
+        """The ``result.json`` form: plain numbers and lists."""
+
+        def clean(x):
+            if isinstance(x, dict):
+                return {k: clean(v) for k, v in x.items()}
+            if isinstance(x, (list, tuple)):
+                return [clean(v) for v in x]
+            if isinstance(x, (np.ndarray, jnp.ndarray)):
+                return clean(np.asarray(x).tolist())
+            if isinstance(x, float) and not math.isfinite(x):
+                return None
+            return x
+
+        return clean(
+            {
+                "model": self.model,
+                "params": self.params_dict,
+                "stderr": self.stderr,
+                "flags": self.flags,
+                "fixed": self.fixed,
+                "rmse": float(self.rmse),
+                "cost": float(self.cost),
+                "steps": int(self.steps),
+                "seconds": float(self.seconds),
+                "result": self.result,
+                "interrupted": self.interrupted,
+                "condition_number": float(self.condition_number),
+                "rank": int(self.rank),
+                "labels": self.labels,
+                "correlation": np.asarray(self.correlation),
+                "strategy": self.strategy,
+                "selection": self.selection,
+            }
+        )
+
+    def summary(self) -> str:
+        """A short human-readable table of values and standard errors."""
+        lines = [f"model {self.model}: rmse {self.rmse:.3g}, {self.steps} steps, {self.seconds:.2f} s, {self.result}"]
+        for k, v in self.params_dict.items():
+            se = self.stderr.get(k)
+            lines.append(f"  {k:10s} {json.dumps(np.round(v, 6).tolist())}  +- {json.dumps(np.round(se, 6).tolist()) if se is not None else '-'}")
+        for k, why in self.flags.items():
+            lines.append(f"  flag {k}: {why}")
+        return "\n".join(lines)
+
+
+@eqx.filter_jit
+def _residual_and_jacobian(problem, space, flat, fixed):
+    def resid(f):
+        th = space.flat_to_theta(f)
+        return jnp.concatenate([jnp.ravel(r) for r in problem.residuals(space.material(th, fixed))])
+
+    return resid(flat), jax.jacfwd(resid)(flat)
+
+
+def uncertainty(problem: Problem, space: ParamSpace, theta: dict):
+    """Standard errors, correlations and identifiability from the Jacobian at ``theta``.
+
+    ``cov = s^2 (J^T J)^+`` with ``s^2 = RSS / (n - p)`` and ``J`` the Jacobian of the weighted
+    residuals with respect to the natural parameters (their own units); material standard errors
+    follow by the delta method (for ordered dispersion: the RGB eta from base and spread).
+    Returns ``(stderr_by_material_name, correlation, flags, condition_number, rank, rss)``.
+    """
+    fixed = space.fixed_arrays()
+    flat0 = space.theta_to_flat(theta)
+
+    def mat_flat(flat):
+        m = space.material_dict(space.flat_to_theta(flat), fixed)
+        names = [n for n in diffenv.MODELS[space.model].names if n in m and n not in space.fixed]
+        return jnp.concatenate([jnp.ravel(m[n]) for n in names]), names
+
+    r, J = _residual_and_jacobian(problem, space, flat0, fixed)
+    r = np.asarray(r)
+    J = np.asarray(J)
+    n_eff = problem.num_residuals
+    p = J.shape[1]
+    rss = float(r @ r)
+    labels = space.labels()
+    flags: dict = {}
+    if p == 0:
+        return {}, np.zeros((0, 0)), flags, 1.0, 0, rss
+    dof = max(n_eff - p, 1)
+    s2 = rss / dof
+    colnorm = np.linalg.norm(J, axis=0)
+    scale_ref = max(colnorm.max(), 1e-300)
+    dead = colnorm <= 1e-9 * scale_ref
+    Js = J / np.where(dead, 1.0, colnorm)
+    Js[:, dead] = 0.0
+    _, sv, vt = np.linalg.svd(Js, full_matrices=False)
+    smax = sv.max() if sv.size else 1.0
+    live_sv = sv[sv > 0]
+    cond = float(smax / live_sv.min()) if live_sv.size else math.inf
+    if dead.any():
+        cond = math.inf
+    small = sv <= _NULL_TOL * smax
+    rank = int((~small).sum())
+    # Pseudo-inverse on the scaled problem, back to parameter units.
+    inv_s2 = np.where(small, 0.0, 1.0 / np.where(small, 1.0, sv) ** 2)
+    cov_s = (vt.T * inv_s2) @ vt
+    denom = np.where(dead, 1.0, colnorm)
+    cov = s2 * cov_s / np.outer(denom, denom)
+    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.outer(np.where(se > 0, se, 1.0), np.where(se > 0, se, 1.0))
+    theta_vals = np.asarray(flat0)
+    for i, lab in enumerate(labels):
+        if dead[i]:
+            flags[lab] = "not determined: the images do not depend on it (zero sensitivity)"
+            se[i] = math.inf
+            continue
+        partners = set()
+        for k in np.nonzero(small)[0]:
+            v = vt[k]
+            if abs(v[i]) > 0.1:
+                partners |= {labels[j] for j in np.nonzero(np.abs(v) > 0.1)[0] if j != i}
+        if partners:
+            flags[lab] = f"not determined: not separable from {sorted(partners)} (Jacobian rank {rank} < {p})"
+            se[i] = math.inf
+        elif se[i] > max(abs(theta_vals[i]), 1e-12):
+            flags[lab] = f"poorly determined: standard error {se[i]:.3g} exceeds the value {theta_vals[i]:.3g}"
+    # Delta method to the material's own parameters.
+    (mvals, names) = mat_flat(flat0)
+    G = np.asarray(jax.jacfwd(lambda f: mat_flat(f)[0])(flat0))
+    finite = np.isfinite(se)
+    cov_f = np.where(np.outer(finite, finite), cov, 0.0)
+    var_m = np.einsum("ij,jk,ik->i", G, cov_f, G)
+    inf_m = (np.abs(G[:, ~finite]) > 0).any(axis=1) if (~finite).any() else np.zeros(G.shape[0], bool)
+    se_m = np.where(inf_m, np.inf, np.sqrt(np.maximum(var_m, 0.0)))
+    stderr, i = {}, 0
+    m_shapes = {n: np.shape(np.asarray(space.material_dict(space.flat_to_theta(flat0), fixed)[n])) for n in names}
+    for n in names:
+        k = int(np.prod(m_shapes[n]))
+        vals = se_m[i : i + k]
+        stderr[n] = float(vals[0]) if m_shapes[n] == () else vals.tolist()
+        i += k
+    for n in space.fixed:
+        stderr[n] = 0.0 if np.ndim(space.fixed[n]) == 0 else [0.0] * int(np.size(space.fixed[n]))
+    return stderr, corr, flags, cond, rank, rss
