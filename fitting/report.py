@@ -113,7 +113,8 @@ class FitResult:
         lines = [f"model {self.model}: rmse {self.rmse:.3g}, {self.steps} steps, {self.seconds:.2f} s, {self.result}"]
         for k, v in self.params_dict.items():
             se = self.stderr.get(k)
-            lines.append(f"  {k:10s} {json.dumps(np.round(v, 6).tolist())}  +- {json.dumps(np.round(se, 6).tolist()) if se is not None else '-'}")
+            fmt = lambda x: "[" + ", ".join(f"{float(e):.6g}" for e in np.ravel(x)) + "]" if np.ndim(x) else f"{float(x):.6g}"  # noqa: E731
+            lines.append(f"  {k:10s} {fmt(v)}  +- {fmt(se) if se is not None else '-'}")
         for k, why in self.flags.items():
             lines.append(f"  flag {k}: {why}")
         return "\n".join(lines)
