@@ -16,6 +16,8 @@ from .geometry import Mesh as Mesh
 from .geometry import Plane as Plane
 from .geometry import Sphere as Sphere
 from .geometry import Torus as Torus
+from .glsl import export_glsl as export_glsl
+from .glsl import viewer_html as viewer_html
 from .materials import MODELS as MODELS
 from .materials import Dispersion as Dispersion
 from .materials import Fresnel as Fresnel

@@ -11,6 +11,7 @@ import re
 from pathlib import Path
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
@@ -27,6 +28,15 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".exr", ".hd
 
 def _face_st(xp, d):
     """Face table of DESIGN.md, written once for numpy and jax.numpy (``xp``)."""
+    if xp is jnp:
+        # s, t depend on the direction only, not its length. Without this rescaling the derivative's
+        # 1/ma^2 underflows for tiny directions (|d| < 1e-19 in float32, 1e-154 in float64) and gives
+        # Inf/NaN. Scaling by a power of two near 1/max|d_i| is exact (bit-identical values), and
+        # holding it constant for AD is exact too (s and t are scale invariant: d . grad s = 0).
+        m = jax.lax.stop_gradient(jnp.max(jnp.abs(d), axis=-1, keepdims=True))
+        _, e = jnp.frexp(m)
+        lim = jnp.finfo(d.dtype).maxexp - 2  # keep 2**-e finite for subnormal m
+        d = d * jax.lax.stop_gradient(jnp.ldexp(jnp.ones_like(m), jnp.clip(-e, -lim, lim)))
     rx, ry, rz = d[..., 0], d[..., 1], d[..., 2]
     ax, ay, az = xp.abs(rx), xp.abs(ry), xp.abs(rz)
     # Ties go X before Y before Z; >= 0 is the positive face.
@@ -103,6 +113,9 @@ class CubeMap(eqx.Module):
             raise InputError(f"expected faces of shape (6, S, S, 3), got {tuple(f.shape)}", field="CubeMap.faces")
         if f.shape[1] != f.shape[2]:
             raise InputError(f"faces must be square, got {f.shape[1]}x{f.shape[2]}", field="CubeMap.faces")
+        # An empty face (e.g. "size": 0 in a scene file) would only fail later, inside a lookup.
+        if f.shape[1] < 1:
+            raise InputError(f"faces must be at least 1x1 texel, got shape {tuple(f.shape)}", field="CubeMap.faces")
         if f.shape[3] != 3:
             raise InputError(f"expected 3 channels (RGB), got {f.shape[3]}", field="CubeMap.faces")
         if not jnp.issubdtype(f.dtype, jnp.floating):

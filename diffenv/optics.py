@@ -88,11 +88,13 @@ def fresnel_weight(
     push it a hair below 0, where it is treated as 0 (GLSL's pow is undefined for negative bases).
     At normal incidence (base exactly 0) ``pow`` is 0 for ``power > 0`` with a zero derivative in
     ``power`` (the limit of ``x^p ln x``). The clamp's derivative is 0 outside ``[0, 1]`` and 1
-    inside; at the kinks exactly (``w`` = 0 or 1 before clamping) it is 1 (``jnp.clip``'s choice).
+    inside; at the kinks exactly (``w`` = 0 or 1 before clamping) it is 1 (the inner side's).
     """
     base = 1.0 + dot(N, I)
     w = jnp.asarray(bias) + jnp.asarray(scale) * safe_pow(base, power)
-    return jnp.clip(w, 0.0, 1.0)
+    # Not jnp.clip: its max/min split ties evenly, giving the derivative 1/2 at w = 0 or 1 exactly.
+    # Strict comparisons keep the documented derivative 1 there (and 0 strictly outside [0, 1]).
+    return jnp.where(w < 0, 0.0, jnp.where(w > 1, 1.0, w))
 
 
 class Light(eqx.Module):

@@ -139,15 +139,21 @@ def _camera(r: _Reader, in_list: bool):
     if in_list:
         keys |= {"image", "mask"}
     r.check_keys(keys)
-    cam = Camera.look_at(
-        r.get("eye", "vec3"),
-        r.get("target", "vec3", [0.0, 0.0, 0.0]),
-        r.get("up", "vec3", [0.0, 1.0, 0.0]),
-        r.get("fov_y", "number", 45.0),
-        r.get("width", "int"),
-        r.get("height", "int"),
-        spp=r.get("spp", "int", 1),
-        seed=r.get("seed", "int", 0),
+    # _with_field: Camera's own errors (zero-length up, eye == target, width 0, ...) name the
+    # field but not the file; add the scene file so the message names both.
+    cam = _with_field(
+        lambda: Camera.look_at(
+            r.get("eye", "vec3"),
+            r.get("target", "vec3", [0.0, 0.0, 0.0]),
+            r.get("up", "vec3", [0.0, 1.0, 0.0]),
+            r.get("fov_y", "number", 45.0),
+            r.get("width", "int"),
+            r.get("height", "int"),
+            spp=r.get("spp", "int", 1),
+            seed=r.get("seed", "int", 0),
+        ),
+        r.path,
+        r.prefix,
     )
     image = r.get("image", "path", None) if in_list else None
     mask = r.get("mask", "path", None) if in_list else None
@@ -194,7 +200,12 @@ def _geometry(r: _Reader):
         tm = tm.copy()
         tm.apply_scale(r.get("scale", "number", 1.0))
         tm.apply_translation(r.get("translate", "vec3", [0.0, 0.0, 0.0]))
-        return Mesh.from_trimesh(tm, smooth=r.get("smooth", "bool", True), backend=r.get("backend", "str", "auto"), source=mpath)
+        # _with_field: an unknown backend is reported by Mesh without the scene file.
+        return _with_field(
+            lambda: Mesh.from_trimesh(tm, smooth=r.get("smooth", "bool", True), backend=r.get("backend", "str", "auto"), source=mpath),
+            r.path,
+            "geometry",
+        )
     raise r.err("type", f"expected one of ['sphere', 'torus', 'plane', 'mesh'], got {kind!r}")
 
 
@@ -214,14 +225,18 @@ def _envmap(r: _Reader):
     if src == "cross":
         r.check_keys({"cross", "linear"})
         return CubeMap.from_cross(r.get("cross", "path"), linear=linear)
+    # A face size below 1 would build an empty cube map: reject it here, naming the field.
+    size = r.get("size", "int", None)
+    if size is not None and size < 1:
+        raise r.err("size", f"must be a positive integer, got {size}")
     if src == "equirect":
         r.check_keys({"equirect", "size", "linear"})
-        return CubeMap.from_equirect(r.get("equirect", "path"), r.get("size", "int", None), linear=linear)
+        return CubeMap.from_equirect(r.get("equirect", "path"), size, linear=linear)
     r.check_keys({"procedural", "size"})
     kind = r.get("procedural", "str")
     if kind not in ENVIRONMENTS:
         raise r.err("procedural", f"expected one of {list(ENVIRONMENTS)}, got {kind!r}")
-    return procedural_envmap(r.get("size", "int", 64), kind)
+    return procedural_envmap(64 if size is None else size, kind)
 
 
 def _light(r: _Reader):

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax.numpy as jnp
+from jaxtyping import Array
 
 from ._math import safe_div, safe_normalize
 from .geometry import Hits
@@ -10,7 +13,7 @@ from .materials import Fresnel, Glass, Glossy, Mirror, Skybox
 from .optics import Light, fresnel_weight, phong, reflect, refract, tir_mask
 from .sampling import Texture, lookup
 
-__all__ = ["shade", "TIR_POLICIES", "EXIT_MODES"]
+__all__ = ["shade", "trace_through", "Through", "TIR_POLICIES", "EXIT_MODES"]
 
 TIR_POLICIES = ("reflect", "black")
 EXIT_MODES = ("transmit", "fresnel")
@@ -21,42 +24,120 @@ def _eta_for_side(eta, inside):
     return jnp.where(inside, safe_div(1.0, eta, fill=1.0), eta)
 
 
-def _through(geometry, origin, d, eta, params, tir, max_bounces, exit_mode, rel_eps):
-    """Trace a refracted ray inside a closed object to its exit; returns (outgoing direction, weight, escaped).
+# interfaces=2: the exit trace. `_through` (what `shade` calls) is a thin wrapper over the public
+# `trace_through`, which also reports the exit point, masks and bounce counts for tests and fits.
+class Through(NamedTuple):
+    """What :func:`trace_through` found for each ray (all arrays share the ray batch shape).
 
-    At the exit the ray refracts with ``1/eta``; on TIR it reflects internally and continues,
-    up to ``max_bounces`` internal reflections. ``exit_mode="fresnel"`` scales the transmitted
-    light by ``1 - w`` with the same Fresnel parameters (the internally reflected part is not
-    followed); ``"transmit"`` applies no weight at the exit.
+    Attributes:
+        direction: ``(*batch, 3)`` outgoing unit direction: the exit refraction for rays that
+            left; the unbent direction for rays that found no exit (``lost``); the direction
+            after the last internal reflection for rays still ``trapped`` (the TIR policy
+            ``"reflect"`` looks the environment up along it).
+        weight: ``(*batch)`` light weight: ``1 - w`` at the exit with ``exit_mode="fresnel"``,
+            0 for trapped rays with ``tir="black"``, else 1.
+        position: ``(*batch, 3)`` exit point for rays that left; the last surface point reached
+            otherwise (the start point when no surface was reached).
+        exited: ``(*batch)`` bool, refracted out of the object.
+        lost: ``(*batch)`` bool, found no surface ahead (numerically grazing, or a zero direction).
+        trapped: ``(*batch)`` bool, still inside after ``max_bounces`` internal reflections.
+        bounces: ``(*batch)`` int32, internal (TIR) reflections met; a trapped ray has
+            ``max_bounces + 1``.
+        prim: ``(*batch)`` int32 primitive (triangle) index at ``position`` for meshes, -1
+            elsewhere (and where no surface was reached).
+    """
+
+    direction: Array
+    weight: Array
+    position: Array
+    exited: Array
+    lost: Array
+    trapped: Array
+    bounces: Array
+    prim: Array
+
+
+def trace_through(
+    geometry,
+    origin,
+    direction,
+    eta,
+    *,
+    params=None,
+    tir: str = "reflect",
+    max_bounces: int = 4,
+    exit_mode: str = "transmit",
+    rel_eps: float = 1e-5,
+) -> Through:
+    """Trace rays that have just entered a closed object to where they leave it (``interfaces=2``).
+
+    Args:
+        geometry: a closed object (``Sphere``, ``Torus``, watertight ``Mesh``).
+        origin: ``(*batch, 3)`` entry points on the surface.
+        direction: ``(*batch, 3)`` unit directions of the refracted rays inside the object.
+        eta: the entry ratio n_outside / n_inside (DESIGN.md: n_incident / n_transmitted, glass
+            about 1/1.5); the exit refracts with ``1/eta``. Scalar or ``(*batch)``.
+        params: the material (only a :class:`~diffenv.Fresnel` with ``exit_mode="fresnel"`` is used).
+        tir: ``"reflect"`` or ``"black"``: what a ray still trapped after ``max_bounces`` gives.
+        max_bounces: internal TIR reflections followed (static); the ray meets the surface at most
+            ``max_bounces + 1`` times.
+        exit_mode: ``"transmit"`` (no weight at the exit) or ``"fresnel"`` (scale the transmitted
+            light by ``1 - w``, the lecture's weight with the facing normal at the exit; the
+            internally reflected part is not followed).
+        rel_eps: surface offset for the next hit, relative to ``geometry.scale``.
+
+    Returns:
+        A :class:`Through`. Differentiable (forward and reverse) in ``eta``, the params, the rays
+        and the analytic geometry; the masks are piecewise constant.
     """
     t_min = rel_eps * geometry.scale
+    eta = jnp.asarray(eta)
     inv_eta = safe_div(1.0, eta, fill=1.0)
-    weight = jnp.ones(d.shape[:-1], d.dtype)
-    out = d
-    escaped = jnp.zeros(d.shape[:-1], bool)
-    pos, cur = origin, d
+    batch = direction.shape[:-1]
+    weight = jnp.ones(batch, direction.dtype)
+    out = direction
+    exit_pos = origin
+    exited = jnp.zeros(batch, bool)
+    lost = jnp.zeros(batch, bool)
+    bounces = jnp.zeros(batch, jnp.int32)
+    prim = jnp.full(batch, -1, jnp.int32)
+    pos, cur = origin, direction
     for _ in range(max_bounces + 1):
+        done = exited | lost
         h = geometry.intersect(pos, cur, t_min)
         N = -h.normal  # the ray travels outward: the facing normal is the inward one
         T = refract(cur, N, inv_eta)
         tir_here = tir_mask(cur, N, inv_eta)
-        leave = h.mask & ~tir_here & ~escaped
+        leave = h.mask & ~tir_here & ~done
+        bounce = h.mask & tir_here & ~done
+        # A ray that finds no exit (numerically grazing, or a zero direction) leaves unbent.
+        lost_here = ~h.mask & ~done
         if exit_mode == "fresnel" and isinstance(params, Fresnel):
             w = fresnel_weight(cur, N, params.bias, params.scale, params.power)
             weight = jnp.where(leave, weight * (1.0 - w), weight)
         out = jnp.where(leave[..., None], safe_normalize(T), out)
-        # A ray that finds no exit (numerically grazing) leaves unbent.
-        lost = ~h.mask & ~escaped
-        out = jnp.where(lost[..., None], cur, out)
-        escaped = escaped | leave | lost
-        pos = jnp.where(escaped[..., None], pos, h.position)
-        cur = jnp.where(escaped[..., None], cur, reflect(cur, N))
+        out = jnp.where(lost_here[..., None], cur, out)
+        exit_pos = jnp.where(leave[..., None], h.position, exit_pos)
+        prim = jnp.where(leave | bounce, h.prim, prim)
+        exited = exited | leave
+        lost = lost | lost_here
+        bounces = bounces + bounce.astype(jnp.int32)
+        # Trapped rays reflect internally and continue from the hit; finished rays stay put.
+        pos = jnp.where(bounce[..., None], h.position, pos)
+        cur = jnp.where(bounce[..., None], reflect(cur, N), cur)
     # Still trapped after max_bounces internal reflections: the TIR policy decides.
-    trapped = ~escaped
+    trapped = ~(exited | lost)
     out = jnp.where(trapped[..., None], cur, out)
+    exit_pos = jnp.where(trapped[..., None], pos, exit_pos)
     if tir == "black":
         weight = jnp.where(trapped, 0.0, weight)
-    return out, weight
+    return Through(out, weight, exit_pos, exited, lost, trapped, bounces, prim)
+
+
+def _through(geometry, origin, d, eta, params, tir, max_bounces, exit_mode, rel_eps):
+    """``(outgoing direction, weight)`` of :func:`trace_through`, as :func:`shade` uses them."""
+    th = trace_through(geometry, origin, d, eta, params=params, tir=tir, max_bounces=max_bounces, exit_mode=exit_mode, rel_eps=rel_eps)
+    return th.direction, th.weight
 
 
 def shade(

@@ -78,11 +78,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _add_more(sub) -> None:
     """Subcommands defined in other modules (kept out of this file to keep it thin)."""
-    try:
-        from . import _cli_fit
-    except ImportError:  # pragma: no cover - fit CLI not present
-        return
-    _cli_fit.register(sub)
+    import importlib
+
+    for name in ("_cli_fit", "_cli_glsl"):
+        try:
+            mod = importlib.import_module(f"fitting.{name}")
+        except ModuleNotFoundError as e:  # a subcommand module that is not there (yet)
+            if e.name != f"fitting.{name}":
+                raise
+            continue
+        mod.register(sub)
 
 
 def main(argv: list[str] | None = None) -> int:

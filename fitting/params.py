@@ -76,12 +76,16 @@ def _to_z(name, theta):
     return np.log(u) - np.log1p(-u)
 
 
-def _check_in_bounds(name, value, what):
+def _check_in_bounds(name, value, what, closed=False):
     lo, hi = BOUNDS[name]
     v = np.asarray(value, dtype=np.float64)
-    if not np.all(np.isfinite(v)) or np.any(v <= lo) or np.any(v >= hi):
-        rng = f"({lo:g}, {hi:g})"
-        raise InputError(f"{v.tolist()} is outside the open range {rng}", field=f"{what}.{name}")
+    # Fix (fitting tests): a *fixed* value never goes through the z <-> theta map, so it only needs
+    # to lie in the closed range (bias = 1 fixed, i.e. w = 1 everywhere, is a legitimate choice);
+    # start values of free parameters must lie strictly inside (the map's image is the open range).
+    outside = (np.any(v < lo) or np.any(v > hi)) if closed else (np.any(v <= lo) or np.any(v >= hi))
+    if not np.all(np.isfinite(v)) or outside:
+        rng = f"[{lo:g}, {hi:g}]" if closed else f"({lo:g}, {hi:g})"
+        raise InputError(f"{v.tolist()} is outside the {'closed' if closed else 'open'} range {rng}", field=f"{what}.{name}")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -119,7 +123,7 @@ class ParamSpace:
                 raise InputError(f"model {model!r} has no parameter {k!r}; it uses {list(names) or 'none'}", field="fix" if k in fixed else "free")
         chosen = [n for n in (free if free is not None else names) if n not in fixed]
         for k, v in fixed.items():
-            _check_in_bounds(k, v, "fix")
+            _check_in_bounds(k, v, "fix", closed=True)
         shapes = {}
         for n in chosen:
             if n == "eta":

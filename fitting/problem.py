@@ -75,6 +75,10 @@ class Problem(eqx.Module):
                 m = m[..., None]
             if m.shape[:2] != (H, W) or m.shape[2] not in (1, 3):
                 raise InputError(f"mask of shape {m.shape} does not match its camera ({H}x{W})", field=f"masks[{i}]")
+            # Fix (fitting tests): a mask with NaN or negative weights made residuals NaN (sqrt of
+            # the weight) and the fit died late with numpy's "SVD did not converge"; reject it here.
+            if not np.all(np.isfinite(m)) or np.any(m < 0):
+                raise InputError("mask weights must be finite and >= 0", field=f"masks[{i}]")
             m = m.mean(axis=-1, keepdims=True)
             tg.append(jnp.asarray(t, dtype))
             wt.append(jnp.asarray(m, dtype))

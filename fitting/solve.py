@@ -18,6 +18,7 @@ basin about half of the time. When eta is free, ``strategy="scan"`` (the default
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import threading
 import time
@@ -31,7 +32,7 @@ import optimistix as optx
 import diffenv
 from diffenv import InputError
 
-from .params import PLAUSIBLE, ParamSpace
+from .params import DEFAULT_INIT, PLAUSIBLE, ParamSpace, _check_in_bounds
 from .problem import Problem, with_model
 from .report import FitResult, uncertainty
 
@@ -68,16 +69,66 @@ class _Recorder:
         self.progress = progress
         self.history: list[float] = []
         self.best = (math.inf, None)
+        # Fix (fitting tests): remember which space each best point belongs to, so an interrupt
+        # during an earlier stage (e.g. the Fresnel sub-solve at a fixed eta) can still return
+        # the best parameters evaluated, instead of falling back to the start values.
+        self.stage = space
+        self.best_stage = None
+        # Fix (fitting tests): set on interrupt; the next evaluation then raises inside the
+        # callback, which aborts the XLA computation so the worker thread ends (a worker left
+        # running in XLA aborted the process at exit, and kept recording into later fits).
+        self.stopped = False
         self.lock = threading.Lock()
 
     def __call__(self, cost, z):
+        if self.stopped:
+            raise _Stopped("fit interrupted")
         cost = float(cost)
         with self.lock:
             self.history.append(cost)
             if math.isfinite(cost) and cost < self.best[0]:
                 self.best = (cost, jax.tree_util.tree_map(np.asarray, z))
+                self.best_stage = self.stage
         if self.progress is not None:
             self.progress(len(self.history), cost)
+
+    def best_theta(self, space):
+        """The best point evaluated so far as natural parameters of ``space`` (``None`` if none)."""
+        cost, z = self.best
+        stage = self.best_stage
+        if z is None or stage is None:
+            return None
+        if stage == space and stage.fixed == space.fixed:
+            return {k: np.asarray(v) for k, v in space.z_to_theta(z).items()}
+        m = {k: np.asarray(v) for k, v in stage.material_dict(stage.z_to_theta(z)).items()}
+        th = {}
+        for n in space.free:
+            if n in ("eta_base", "eta_spread"):
+                continue
+            if n not in m:
+                return None
+            th[n] = np.array(np.broadcast_to(m[n], space.shapes[n]))
+        if space.ordered:
+            if "eta" not in m:
+                return None
+            eta = np.broadcast_to(m["eta"], (3,))
+            th["eta_base"] = float(eta[1])
+            th["eta_spread"] = max(0.5 * float(np.log(max(eta[0], 1e-6) / max(eta[2], 1e-6))), 1e-3)
+        return th
+
+
+class _Stopped(Exception):
+    """Raised inside the residual callback after an interrupt, to end the worker's computation."""
+
+
+class _QuietStop(logging.Filter):
+    """Drop jax's "jax.debug.callback failed" traceback when the failure is our own stop request."""
+
+    def filter(self, record):
+        return not (record.exc_info and isinstance(record.exc_info[1], _Stopped))
+
+
+logging.getLogger("jax._src.debugging").addFilter(_QuietStop())
 
 
 # The recorder of the fit in progress. Jitted code calls ``_record`` (a fixed function, so the
@@ -150,25 +201,43 @@ def _profile_batch(mirror_imgs, problem_glass, grid):
     return jax.lax.map(one, grid, batch_size=4)
 
 
-def _interruptible(fn):
+def _interruptible(fn, on_interrupt=None):
     """Run ``fn`` in a worker thread so Ctrl-C reaches Python while XLA computes.
 
-    Returns ``(value, interrupted)``; on interrupt the worker is left to finish in the background.
+    Returns ``(value, interrupted)``. On interrupt ``on_interrupt()`` is called (it makes the
+    worker's computation stop at its next residual evaluation) and the worker is waited for; a
+    second Ctrl-C stops waiting and leaves it to finish in the background.
     """
     box = {}
+    # Fix (fitting tests): wait on an Event, not Thread.join: on Python 3.11 a KeyboardInterrupt
+    # inside Thread.join can leave the thread marked as stopped while it still runs, so a join
+    # loop after the interrupt returned at once.
+    done = threading.Event()
 
     def work():
         try:
             box["value"] = fn()
         except BaseException as e:  # re-raised in the caller's thread
             box["error"] = e
+        finally:
+            done.set()
 
     t = threading.Thread(target=work, daemon=True)
     t.start()
     try:
-        while t.is_alive():
-            t.join(0.05)
+        while not done.wait(0.05):
+            pass
     except KeyboardInterrupt:
+        # Fix (fitting tests): stop the worker and wait for it instead of abandoning it inside XLA
+        # (a daemon thread still in XLA at interpreter exit aborted the process: "FATAL: exception
+        # not rethrown", exit status -6).
+        if on_interrupt is not None:
+            on_interrupt()
+        try:
+            while not done.wait(0.05):
+                pass
+        except KeyboardInterrupt:
+            pass
         return None, True
     if "error" in box:
         raise box["error"]
@@ -183,8 +252,11 @@ def _num_steps(sol) -> int:
 
 
 def _local(problem, space, theta, solver, max_steps, loss, delta, recorder):
+    if recorder.stopped:  # interrupted between stages
+        raise _Stopped("fit interrupted")
     z0 = space.theta_to_z(theta)
     _CURRENT[0] = recorder
+    recorder.stage = space
     sol = _solve(problem, z0, space.fixed_arrays(), space, solver, max_steps, loss, delta)
     theta = {k: np.asarray(v) for k, v in space.z_to_theta(sol.value).items()}
     return theta, sol
@@ -214,6 +286,8 @@ def _global_scan(problem, space, theta, solver, max_steps, recorder, log, eta_ra
         theta = {**theta, **sub_theta}
         log.append("Fresnel parameters at that eta: " + ", ".join(f"{k} {float(v):.4g}" for k, v in sub_theta.items()) + f" ({_num_steps(sol)} steps)")
     # Stage 3: per-channel (or scalar) eta scan with the other parameters fixed, then refine.
+    if recorder.stopped:  # interrupted between stages
+        raise _Stopped("fit interrupted")
     base = {k: v for k, v in theta.items() if k not in ("eta", "eta_base", "eta_spread")}
     scan_space = ParamSpace.build(space.model, free=[n for n in space.free if n in base], fixed=space.fixed)
     etas = np.repeat(grid[:, None], 3, axis=1) if rgb else grid
@@ -248,6 +322,16 @@ _render_jit = eqx.filter_jit(diffenv.render)
 
 
 def _fit_one(problem, model, init, free, fixed, solver_name, strategy, max_steps, rtol, atol, loss, delta, ordered, eta_range, n_grid, progress, t0):
+    if free is not None and model in diffenv.MODELS:
+        # Fix (fitting tests): parameters neither free nor fixed are held at their start values
+        # (``init``, else DEFAULT_INIT). They were left out of the material, which then took the
+        # class defaults (e.g. Fresnel scale 0.9, not the given init), silently ignoring ``init``.
+        fixed = dict(fixed or {})
+        held = [n for n in diffenv.MODELS[model].names if n not in free and n not in fixed]
+        for n in held:
+            v = (init or {}).get(n, DEFAULT_INIT[n])
+            _check_in_bounds(n, v, "init")
+            fixed[n] = v
     space = ParamSpace.build(model, free=free, fixed=fixed, ordered=ordered)
     theta = space.init_theta(init)
     solver = make_solver(solver_name, rtol, atol)
@@ -269,10 +353,15 @@ def _fit_one(problem, model, init, free, fixed, solver_name, strategy, max_steps
         log.append(f"joint {solver_name} solve of {list(space.free)}: {_num_steps(sol)} steps, {sol.result == optx.RESULTS.successful and 'converged' or 'stopped'}")
         return th, sol
 
-    value, interrupted = _interruptible(run)
+    def stop():
+        recorder.stopped = True
+
+    value, interrupted = _interruptible(run, stop)
+    if _CURRENT[0] is recorder:
+        _CURRENT[0] = None
     if interrupted:
-        cost, zbest = recorder.best
-        theta = {k: np.asarray(v) for k, v in space.z_to_theta(zbest).items()} if zbest is not None and set(zbest) == set(space.free) else stage_state["theta"]
+        best = recorder.best_theta(space)
+        theta = best if best is not None else stage_state["theta"]
         sol = None
         log.append("interrupted: keeping the best parameters evaluated so far")
     else:

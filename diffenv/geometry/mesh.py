@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
+import threading
 import warnings
+from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import equinox as eqx
@@ -29,21 +33,102 @@ def embree_available() -> bool:
     return bool(getattr(trimesh.ray, "has_embree", False))
 
 
-_EMBREE_CACHE: dict = {}
+# -- Embree hit search -------------------------------------------------------------------------
+# The BVH is built straight with embreex (what trimesh's RayMeshIntersector wraps), so a query is
+# one float32 conversion and one `scene.run` per chunk: trimesh's `intersects_first` adds
+# float64 round trips, a unitize and a per-call mesh hash that cost about 2x the Embree time.
+_EMBREE_CACHE: OrderedDict = OrderedDict()
+_EMBREE_CACHE_SIZE = 8
+_EMBREE_LOCK = threading.Lock()
+_EMBREE_POOL: ThreadPoolExecutor | None = None
+# Below this many rays a query runs on the calling thread (a pool hand-off costs more than it saves).
+_EMBREE_CHUNK = 16384
+# Threads for one query (embreex releases the GIL); None: os.cpu_count(), at most 8. The
+# DIFFENV_EMBREE_THREADS environment variable overrides it; read at every query, not at trace time.
+_EMBREE_THREADS: int | None = None
 
 
-def _embree_intersector(verts: np.ndarray, faces: np.ndarray):
-    """Embree BVH for a mesh, cached by content (a fit traces the same mesh many times)."""
-    import hashlib
+def _embree_threads() -> int:
+    n = os.environ.get("DIFFENV_EMBREE_THREADS") or _EMBREE_THREADS or min(os.cpu_count() or 1, 8)
+    return max(1, int(n))
 
-    from trimesh.ray.ray_pyembree import RayMeshIntersector
 
-    key = hashlib.sha1(verts.tobytes() + faces.tobytes()).hexdigest()
-    if key not in _EMBREE_CACHE:
-        if len(_EMBREE_CACHE) > 8:
-            _EMBREE_CACHE.clear()
-        _EMBREE_CACHE[key] = RayMeshIntersector(trimesh.Trimesh(verts, faces, process=False))
-    return _EMBREE_CACHE[key]
+class _EmbreeBVH:
+    """An Embree scene of one mesh, shifted and scaled to a ~100-unit box as trimesh does (float32 precision)."""
+
+    def __init__(self, verts: np.ndarray, faces: np.ndarray):
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+
+        v = np.asarray(verts, np.float64)
+        self.origin = v.min(axis=0)
+        extent = float(np.linalg.norm(v.max(axis=0) - self.origin))
+        self.factor = 100.0 / extent if extent > 0 else 1.0
+        self.scene = rtcore_scene.EmbreeScene()
+        TriangleMesh(scene=self.scene, vertices=((v - self.origin) * self.factor).astype(np.float32), indices=np.asarray(faces, np.int32))
+        # embreex commits the scene on its first run; do it now, on one thread, so that later
+        # runs can go concurrently (Embree's queries on a committed scene are thread-safe).
+        self.scene.run(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32))
+
+    def first(self, o: np.ndarray, d: np.ndarray, t_min: float) -> np.ndarray:
+        """Index of the first triangle hit with ``t > t_min`` (-1 on a miss), int32 ``(R,)``."""
+        # Embree has no t_min: start the rays at t_min (the hit is recomputed in JAX anyway).
+        # Shift and scale in the rays' own precision (float32 rays stay float32, no copies to
+        # float64); Embree itself works in float32.
+        dt = np.float32 if o.dtype == np.float32 else np.float64
+        x = o.astype(dt, copy=True)
+        if t_min:
+            x += dt(t_min) * d
+        x -= self.origin.astype(dt)
+        x *= dt(self.factor)
+        x = np.ascontiguousarray(x, np.float32)
+        # Directions need not be unit length for a first-hit index, so no unitize.
+        dd = np.ascontiguousarray(d, np.float32)
+        R = x.shape[0]
+        out = np.empty(R, np.int32)
+        workers = min(_embree_threads(), max(1, R // _EMBREE_CHUNK))
+        if workers == 1:
+            out[:] = self.scene.run(x, dd)
+            return out
+        # embreex releases the GIL inside run: contiguous slices on a few threads.
+        bounds = np.linspace(0, R, workers + 1).astype(int)
+
+        def run(k):
+            a, b = bounds[k], bounds[k + 1]
+            out[a:b] = self.scene.run(x[a:b], dd[a:b])
+
+        list(_pool(workers).map(run, range(workers)))
+        return out
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    global _EMBREE_POOL
+    with _EMBREE_LOCK:
+        if _EMBREE_POOL is None or _EMBREE_POOL._max_workers < workers:
+            # An old, smaller pool is left to finish its work and be collected.
+            _EMBREE_POOL = ThreadPoolExecutor(workers, thread_name_prefix="diffenv-embree")
+        return _EMBREE_POOL
+
+
+def _embree_bvh(verts: np.ndarray, faces: np.ndarray) -> _EmbreeBVH:
+    """Embree BVH for a mesh, cached by content (a fit traces the same mesh many times).
+
+    The key hashes the vertex and face bytes (about 0.3 ms for 10k triangles, against ~25 ms
+    for a 512x512 query): the callback sees fresh numpy views of the JAX buffers every call,
+    so neither object identity nor buffer addresses can tell whether the mesh changed.
+    """
+    key = (verts.shape, verts.dtype.str, faces.shape, hashlib.blake2b(verts.tobytes() + faces.tobytes(), digest_size=16).digest())
+    with _EMBREE_LOCK:
+        bvh = _EMBREE_CACHE.get(key)
+        if bvh is not None:
+            _EMBREE_CACHE.move_to_end(key)
+            return bvh
+    bvh = _EmbreeBVH(verts, faces)
+    with _EMBREE_LOCK:
+        _EMBREE_CACHE[key] = bvh
+        while len(_EMBREE_CACHE) > _EMBREE_CACHE_SIZE:
+            _EMBREE_CACHE.popitem(last=False)  # least recently used
+    return bvh
 
 
 def _moller_trumbore(o, d, v0, v1, v2):
@@ -153,34 +238,53 @@ class Mesh(eqx.Module):
         return trimesh.Trimesh(np.asarray(self.vertices), np.asarray(self.faces), process=False)
 
     # -- hit search (no gradients) -------------------------------------------------------------
-    def _search_jax(self, o, d, t_min, ray_chunk=2048, tri_chunk=1024):
-        tri = self.vertices[self.faces]  # (F, 3, 3)
-        F = tri.shape[0]
+    def _search_jax(self, o, d, t_min, ray_chunk=512, tri_chunk=256):
+        # Brute force over (ray chunk x triangle chunk) tiles. Structure of arrays: each tile is a
+        # few (ray_chunk, tri_chunk) planes, no trailing axis of size 3, and small enough to stay
+        # in cache (the earlier (2048, 1024, 3) tiles ran ~20x slower on CPU).
+        tri = jax.lax.stop_gradient(self.vertices)[self.faces]  # (F, 3, 3)
+        v0 = tri[:, 0]
+        comps = jnp.concatenate([v0, tri[:, 1] - v0, tri[:, 2] - v0], axis=-1).T  # (9, F): v0, e1, e2
+        F = comps.shape[1]
         nt = -(-F // tri_chunk)
-        pad = nt * tri_chunk - F
-        tri = jnp.concatenate([tri, jnp.zeros((pad, 3, 3), tri.dtype)])  # zero triangles: det = 0, no hit
-        tri = tri.reshape(nt, tri_chunk, 3, 3)
+        # Zero triangles pad the last chunk: det = 0, never a hit.
+        comps = jnp.pad(comps, ((0, 0), (0, nt * tri_chunk - F))).reshape(9, nt, tri_chunk).transpose(1, 0, 2)
         R = o.shape[0]
+        ray_chunk = max(1, min(ray_chunk, R))
         nr = -(-R // ray_chunk)
         rpad = nr * ray_chunk - R
-        oo = jnp.concatenate([o, jnp.zeros((rpad, 3), o.dtype)]).reshape(nr, ray_chunk, 1, 3)
-        dd = jnp.concatenate([d, jnp.ones((rpad, 3), d.dtype)]).reshape(nr, ray_chunk, 1, 3)
+        oo = jnp.concatenate([o, jnp.zeros((rpad, 3), o.dtype)]).reshape(nr, ray_chunk, 3)
+        dd = jnp.concatenate([d, jnp.ones((rpad, 3), d.dtype)]).reshape(nr, ray_chunk, 3)
+        t_min = jnp.asarray(t_min, o.dtype)
 
         def per_rays(args):
             ro, rd = args
+            ox, oy, oz = (ro[:, i : i + 1] for i in range(3))
+            dx, dy, dz = (rd[:, i : i + 1] for i in range(3))
 
             def step(carry, xs):
                 best_t, best_i = carry
-                k, tr = xs
-                ok, t, _, _ = _moller_trumbore(ro, rd, tr[None, :, 0], tr[None, :, 1], tr[None, :, 2])
-                t = jnp.where(ok & (t > t_min), t, jnp.inf)
+                k, c = xs
+                ax, ay, az, e1x, e1y, e1z, e2x, e2y, e2z = (c[i][None, :] for i in range(9))
+                # Möller-Trumbore, as _moller_trumbore, written out per component.
+                px, py, pz = dy * e2z - dz * e2y, dz * e2x - dx * e2z, dx * e2y - dy * e2x
+                det = e1x * px + e1y * py + e1z * pz
+                nz = det != 0
+                inv = jnp.where(nz, 1.0 / jnp.where(nz, det, 1.0), 0.0)
+                sx, sy, sz = ox - ax, oy - ay, oz - az
+                u = (sx * px + sy * py + sz * pz) * inv
+                qx, qy, qz = sy * e1z - sz * e1y, sz * e1x - sx * e1z, sx * e1y - sy * e1x
+                v = (dx * qx + dy * qy + dz * qz) * inv
+                t = (e2x * qx + e2y * qy + e2z * qz) * inv
+                ok = nz & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > t_min)
+                t = jnp.where(ok, t, jnp.inf)
                 j = jnp.argmin(t, axis=-1).astype(jnp.int32)
-                tj = jnp.take_along_axis(t, j[:, None], axis=-1)[:, 0]
+                tj = jnp.min(t, axis=-1)
                 better = tj < best_t
                 return (jnp.where(better, tj, best_t), jnp.where(better, j + k * tri_chunk, best_i)), None
 
             init = (jnp.full((ray_chunk,), jnp.inf, o.dtype), jnp.full((ray_chunk,), -1, jnp.int32))
-            (bt, bi), _ = jax.lax.scan(step, init, (jnp.arange(nt, dtype=jnp.int32), tri))
+            (bt, bi), _ = jax.lax.scan(step, init, (jnp.arange(nt, dtype=jnp.int32), comps))
             return jnp.where(jnp.isfinite(bt), bi, -1)
 
         idx = jax.lax.map(per_rays, (oo, dd)).reshape(-1)[:R]
@@ -188,19 +292,17 @@ class Mesh(eqx.Module):
 
     def _search_embree(self, o, d, t_min):
         def cb(verts, faces, o_, d_, tmin_):
-            o_ = np.asarray(o_, np.float64)
-            d_ = np.asarray(d_, np.float64)
-            out = np.full(o_.shape[0], -1, np.int32)
+            o_ = np.asarray(o_)
             if o_.shape[0] == 0:
-                return out
-            inter = _embree_intersector(np.asarray(verts, np.float64), np.asarray(faces, np.int64))
-            # Embree has no t_min: start the rays at t_min (the hit is recomputed in JAX anyway).
-            out[:] = inter.intersects_first(o_ + float(tmin_) * d_, d_)
-            return out
+                return np.full(0, -1, np.int32)
+            return _embree_bvh(np.asarray(verts), np.asarray(faces)).first(o_, np.asarray(d_), float(tmin_))
 
         shape = jax.ShapeDtypeStruct((o.shape[0],), jnp.int32)
         verts = jax.lax.stop_gradient(self.vertices)
-        return jax.pure_callback(cb, shape, verts, self.faces, o, d, jnp.asarray(t_min, o.dtype), vmap_method="sequential")
+        # Every operand carries no tangent: pure_callback has no JVP rule, and t_min (e.g.
+        # rel_eps * self.scale, a function of the vertices) would otherwise give it one.
+        t_min = jax.lax.stop_gradient(jnp.asarray(t_min, o.dtype))
+        return jax.pure_callback(cb, shape, verts, self.faces, o, d, t_min, vmap_method="sequential")
 
     def intersect(self, origins, directions, t_min=0.0) -> Hits:
         """First hit with ``t > t_min`` (see the class docstring)."""

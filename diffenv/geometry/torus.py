@@ -112,10 +112,13 @@ class Torus(eqx.Module):
         o = jax.lax.stop_gradient(self._local(origins - self.center)) / L
         d = jax.lax.stop_gradient(self._local(directions))
         tmin = jnp.asarray(t_min, dtype) / L
-        # Bounding sphere of radius R + r = 1 in normalized units.
+        # Bounding sphere of radius R + r = 1 in normalized units, padded by 1e-3: the unpadded
+        # sphere touches the torus along its outer equator, so a ray entering there (every ray in
+        # the equatorial plane) started its search on the surface (quartic = 0, no sign change)
+        # and missed that first root.
         b = dot(o, d)
         perp = o - b[..., None] * d
-        disc = 1.0 - dot(perp, perp)
+        disc = (1.0 + 1e-3) ** 2 - dot(perp, perp)
         sq = safe_sqrt(disc)
         ta = jnp.maximum(-b - sq, tmin)
         tb = -b + sq

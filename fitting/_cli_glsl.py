@@ -1,0 +1,325 @@
+"""``diffenv export-glsl`` and ``diffenv view``: the command-line layer over :mod:`diffenv.glsl`.
+
+Also the headless-Chromium runner that the ``--snapshot`` option and the GLSL parity tests use:
+:func:`run_page` opens a page made by :func:`diffenv.glsl.viewer_html` (or
+:func:`~diffenv.glsl.compile_check_html`) in a fresh headless Chromium with SwiftShader's WebGL2,
+dumps the DOM (``--dump-dom``) and returns the JSON the page wrote into
+``<pre id="diffenv-result">`` (``canvas.toDataURL()`` per model in snapshot mode).
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import os
+import re
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+__all__ = ["ChromiumError", "decode_png_data_url", "find_chromium", "load_target", "register", "run_page", "screenshot", "snapshot_images"]
+
+CHROMIUM_NAMES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable", "chrome")
+_RESULT = re.compile(r'<pre id="diffenv-result">(.*?)</pre>', re.S)
+
+
+class ChromiumError(RuntimeError):
+    """Chromium is missing, failed, or the page reported an error."""
+
+
+def find_chromium() -> str | None:
+    """The Chromium executable: ``$DIFFENV_CHROMIUM`` if set, else the first of CHROMIUM_NAMES on PATH."""
+    env = os.environ.get("DIFFENV_CHROMIUM")
+    if env:
+        return env if (Path(env).is_file() or shutil.which(env)) else None
+    for name in CHROMIUM_NAMES:
+        p = shutil.which(name)
+        if p:
+            return p
+    return None
+
+
+def _chromium_args(exe, user_dir):
+    return [
+        exe,
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--use-angle=swiftshader",
+        "--enable-unsafe-swiftshader",
+        "--disable-background-networking",
+        "--no-first-run",
+        "--disable-component-update",
+        "--disable-sync",
+        "--disable-extensions",
+        "--disable-dev-shm-usage",
+        "--force-color-profile=srgb",
+        "--force-device-scale-factor=1",
+        "--allow-file-access-from-files",
+        f"--user-data-dir={user_dir}",
+    ]
+
+
+def run_page(page_html: str, *, timeout: float = 120.0, budget_ms: int = 60000) -> dict:
+    """Open ``page_html`` in a fresh headless Chromium and return the JSON the page reported.
+
+    The virtual-time budget lets the page's asynchronous image decoding and rendering finish
+    before the DOM is dumped (virtual time runs ahead when nothing is pending, so it costs no
+    wall time).
+
+    Raises:
+        ChromiumError: no Chromium, it failed or timed out, or the page reported an error.
+    """
+    exe = find_chromium()
+    if exe is None:
+        raise ChromiumError(
+            f"Chromium not found (looked for {', '.join(CHROMIUM_NAMES)} on PATH, and $DIFFENV_CHROMIUM); "
+            "install it, e.g. apt-get install chromium"
+        )
+    with tempfile.TemporaryDirectory(prefix="diffenv-chromium-") as tmp:
+        page = Path(tmp) / "page.html"
+        page.write_text(page_html, encoding="utf-8")
+        args = _chromium_args(exe, Path(tmp) / "profile") + [f"--virtual-time-budget={int(budget_ms)}", "--dump-dom", page.as_uri()]
+        try:
+            proc = subprocess.run(args, capture_output=True, timeout=timeout, stdin=subprocess.DEVNULL)
+        except subprocess.TimeoutExpired:
+            raise ChromiumError(f"Chromium did not finish within {timeout:g} s") from None
+        except OSError as e:
+            raise ChromiumError(f"cannot run {exe} ({e})") from None
+    out = proc.stdout.decode("utf-8", "replace")
+    m = _RESULT.search(out)
+    if m is None:
+        err = proc.stderr.decode("utf-8", "replace").strip().splitlines()
+        raise ChromiumError(f"Chromium exited with {proc.returncode} and no page result" + (f" ({err[-1][:300]})" if err else ""))
+    text = html.unescape(m.group(1))
+    if text.strip() == "pending":
+        raise ChromiumError("the page did not finish rendering (is WebGL2 available in this Chromium?)")
+    try:
+        res = json.loads(text)
+    except json.JSONDecodeError:
+        raise ChromiumError(f"unreadable page result: {text[:200]!r}") from None
+    if res.get("status") != "ok":
+        raise ChromiumError(f"the page reported: {res.get('error', res)}")
+    return res
+
+
+def decode_png_data_url(url: str):
+    """A ``data:image/png;base64,...`` URL as a ``uint8 (H, W, C)`` array."""
+    import imageio.v3 as iio
+
+    head, _, data = url.partition(",")
+    if not head.startswith("data:image/png;base64"):
+        raise ChromiumError(f"not a PNG data URL: {head[:40]!r}")
+    return iio.imread(base64.b64decode(data), extension=".png")
+
+
+def snapshot_images(page_html: str, *, timeout: float = 120.0) -> dict:
+    """Run a snapshot page (``viewer_html(..., snapshot=[...])``): ``{model: uint8 (H, W, 3)}``."""
+    res = run_page(page_html, timeout=timeout)
+    return {m: decode_png_data_url(u)[..., :3] for m, u in res.get("images", {}).items()}
+
+
+def screenshot(page_html: str, out_png: str | os.PathLike, *, window=(1000, 700), timeout: float = 120.0) -> None:
+    """A screenshot of the whole (interactive) page, panel included, as PNG (for documentation)."""
+    exe = find_chromium()
+    if exe is None:
+        raise ChromiumError("Chromium not found; install it, e.g. apt-get install chromium")
+    with tempfile.TemporaryDirectory(prefix="diffenv-chromium-") as tmp:
+        page = Path(tmp) / "page.html"
+        page.write_text(page_html, encoding="utf-8")
+        shot = Path(tmp) / "shot.png"
+        args = _chromium_args(exe, Path(tmp) / "profile") + [
+            "--hide-scrollbars",
+            f"--window-size={int(window[0])},{int(window[1])}",
+            "--virtual-time-budget=60000",
+            f"--screenshot={shot}",
+            page.as_uri(),
+        ]
+        try:
+            proc = subprocess.run(args, capture_output=True, timeout=timeout, stdin=subprocess.DEVNULL)
+        except subprocess.TimeoutExpired:
+            raise ChromiumError(f"Chromium did not finish within {timeout:g} s") from None
+        if not shot.is_file():
+            raise ChromiumError(f"Chromium exited with {proc.returncode} and wrote no screenshot")
+        shutil.copyfile(shot, out_png)
+
+
+# ------------------------------------------------------------------------------------------------
+# Reading a scene file or a fit result
+# ------------------------------------------------------------------------------------------------
+def load_target(path, scene_path=None, *, camera: int = 0, size=None, interfaces=None):
+    """Read RESULT_OR_SCENE: ``(scene, params, stderr, source, fitted)``.
+
+    A scene JSON (it has ``camera`` or ``cameras``) gives its own model and parameters. A fit's
+    ``result.json`` (``{"model", "params", "stderr", ...}``) gives the fitted ones, on the scene
+    of ``scene_path``, else ``scene.json`` beside it or in the folder above (``diffenv fit``
+    writes FOLDER/fit/result.json by default).
+    """
+    import diffenv
+    from diffenv import InputError
+    from diffenv.render import Scene
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("file not found", path=path)
+    try:
+        obj = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise InputError(f"invalid JSON at line {e.lineno} column {e.colno}: {e.msg}", path=path) from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"cannot read ({e})", path=path) from None
+    if not isinstance(obj, dict):
+        raise InputError("expected a JSON object (a scene file or a fit's result.json)", path=path)
+    over = {"width": size[0] if size else None, "height": size[1] if size else None, "interfaces": interfaces}
+    is_scene = "camera" in obj or "cameras" in obj
+    if is_scene:
+        if scene_path is not None:
+            raise InputError("--scene applies to a fit's result.json only; this is a scene file", path=path)
+        sf = diffenv.load_scene(path, **over)
+        model, params, stderr, fitted = sf.model, sf.params, None, False
+    elif "model" in obj and "params" in obj:
+        if scene_path is None:
+            cands = [path.parent / "scene.json", path.parent.parent / "scene.json"]
+            found = [c for c in cands if c.is_file()]
+            if not found:
+                raise InputError("no scene.json beside the result or in the folder above it; give it with --scene", path=path)
+            scene_path = found[0]
+        sf = diffenv.load_scene(scene_path, **over)
+        model = obj["model"]
+        if not isinstance(model, str) or model not in diffenv.MODELS:
+            raise InputError(f"expected one of {sorted(diffenv.MODELS)}, got {model!r}", path=path, field="model")
+        params = diffenv.make_params(model, obj["params"], source=path)
+        stderr = obj.get("stderr") if isinstance(obj.get("stderr"), dict) else None
+        fitted = True
+    else:
+        raise InputError("neither a scene file (no 'camera'/'cameras') nor a fit result (no 'model' and 'params')", path=path)
+    if not 0 <= camera < len(sf.scenes):
+        raise InputError(f"camera index {camera} out of range (the scene has {len(sf.scenes)})", field="--camera")
+    sc = sf.scenes[camera]
+    if sc.model != model:
+        sc = Scene(sc.camera, sc.geometry, sc.envmap, model, filter=sc.filter, edges=sc.edges, tir=sc.tir, interfaces=sc.interfaces,
+                   max_bounces=sc.max_bounces, exit=sc.exit, lod=sc.lod, lights=sc.lights)  # fmt: skip
+    return sc, params, stderr, str(path), fitted
+
+
+# ------------------------------------------------------------------------------------------------
+# Commands
+# ------------------------------------------------------------------------------------------------
+def _x64():
+    # Fitted values are float64 in result.json: keep them so (as `diffenv fit` computes).
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+
+
+def _write(path, data: bytes, force: bool) -> None:
+    from diffenv._image import write_bytes_atomic
+
+    write_bytes_atomic(path, data, force=force)
+    # write_bytes_atomic's temporary file is created 0600 (mkstemp); give the output the usual mode.
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, 0o666 & ~umask)
+
+
+def _cmd_export(args) -> int:
+    _x64()
+    from diffenv.glsl import export_glsl
+
+    out = Path(args.output)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"{out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not args.force:
+        raise FileExistsError(f"{out}: exists and is not empty (use --force to overwrite)")
+    scene, params, stderr, source, fitted = load_target(args.input, args.scene, camera=args.camera)
+    files = export_glsl(scene, params, stderr=stderr, source=source, fitted=fitted, envmap=not args.no_envmap)
+    for rel, data in files.items():
+        _write(out / rel, data.encode("utf-8") if isinstance(data, str) else data, True)
+    if not args.quiet:
+        n = sum(1 for k in files if k.endswith((".vert", ".frag")))
+        print(f"wrote {out}/ ({n} shader files in glsl300es/ and glsl330/, README.md, params.json; model {scene.model})")
+    return 0
+
+
+def _cmd_view(args) -> int:
+    import numpy as np
+
+    _x64()
+    from diffenv import InputError
+    from diffenv.glsl import viewer_html
+
+    if args.output is None and args.snapshot is None:
+        raise InputError("give -o PAGE.html, --snapshot OUT.png, or both", field="view")
+    for p in (args.output, args.snapshot):
+        if p is not None and Path(p).exists() and not args.force:
+            raise FileExistsError(f"{p}: exists (use --force to overwrite)")
+    scene, params, stderr, source, fitted = load_target(args.input, args.scene, camera=args.camera, interfaces=args.interfaces)
+    w, h = args.size if args.size else (None, None)
+    if args.output is not None:
+        page = viewer_html(scene, params, stderr=stderr, source=source, width=w, height=h)
+        _write(args.output, page.encode("utf-8"), args.force)
+        if not args.quiet:
+            print(f"wrote {args.output} (model {scene.model}; open it in a browser with WebGL2)")
+    if args.snapshot is not None:
+        if w is not None:
+            scene = _resized(scene, w, h)
+        page = viewer_html(scene, params, stderr=stderr, source=source, snapshot=[scene.model])
+        try:
+            img = snapshot_images(page, timeout=args.timeout)[scene.model]
+        except ChromiumError as e:
+            raise InputError(str(e), field="--snapshot") from None
+        if Path(args.snapshot).suffix.lower() != ".png":
+            raise InputError("the snapshot is written as PNG: name it *.png", field="--snapshot")
+        import imageio.v3 as iio
+
+        _write(args.snapshot, iio.imwrite("<bytes>", np.ascontiguousarray(img, np.uint8), extension=".png"), args.force)
+        if not args.quiet:
+            print(f"wrote {args.snapshot} ({img.shape[1]}x{img.shape[0]}, headless Chromium WebGL2)")
+    return 0
+
+
+def _resized(scene, w, h):
+    import equinox as eqx
+
+    return eqx.tree_at(lambda s: s.camera, scene, scene.camera.with_size(w, h))
+
+
+def register(sub) -> None:
+    from fitting.cli import _size
+
+    e = sub.add_parser(
+        "export-glsl",
+        help="write the lecture's GLSL programs with a scene's or fit's values",
+        description="Write the lecture's vertex and fragment programs (mirror, glass, fresnel, dispersion, glossy) and the "
+        "viewer's ray caster, in GLSL ES 3.00 and GLSL 3.30, with the material values written in, plus README.md.",
+    )
+    e.add_argument("input", metavar="RESULT_OR_SCENE", help="a scene JSON file or a fit's result.json")
+    e.add_argument("-o", "--output", required=True, metavar="DIR", help="output folder")
+    e.add_argument("--scene", default=None, help="the scene of a result.json (default: scene.json beside it or one folder up)")
+    e.add_argument("--camera", type=int, default=0, help="which camera of a multi-view scene (default 0)")
+    e.add_argument("--no-envmap", action="store_true", help="do not write the cube-map faces (envmap/*.png)")
+    e.add_argument("--force", action="store_true", help="write into an existing, non-empty folder")
+    e.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
+    e.set_defaults(func=_cmd_export)
+
+    v = sub.add_parser(
+        "view",
+        help="write a WebGL2 viewer page (and optionally a headless snapshot)",
+        description="Write one self-contained HTML page (WebGL2) showing the object with its material in the environment: "
+        "orbit, zoom, model switch, parameter sliders. --snapshot renders it in headless Chromium at the scene camera.",
+    )
+    v.add_argument("input", metavar="RESULT_OR_SCENE", help="a scene JSON file or a fit's result.json")
+    v.add_argument("-o", "--output", default=None, metavar="PAGE.html", help="the HTML page to write")
+    v.add_argument(
+        "--snapshot", default=None, metavar="OUT.png", help="render at the scene camera in headless Chromium; write an 8-bit PNG"
+    )
+    v.add_argument("--size", type=_size, default=None, help="snapshot size WIDTHxHEIGHT (default: the camera's)")
+    v.add_argument("--scene", default=None, help="the scene of a result.json (default: scene.json beside it or one folder up)")
+    v.add_argument("--camera", type=int, default=0, help="which camera of a multi-view scene (default 0)")
+    v.add_argument("--interfaces", type=int, choices=[1, 2], default=None, help="refracting interfaces (overrides the scene)")
+    v.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for Chromium (default 120)")
+    v.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    v.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
+    v.set_defaults(func=_cmd_view)

@@ -1,0 +1,532 @@
+"""Tests of ``fitting``: recovery of material parameters, uncertainty, identifiability, solvers.
+
+Everything runs in float64 (``conftest`` enables x64) on small images that share one shape
+(32x32, a 32^2-face procedural cube map), so the jitted solves compile once per parameter space
+and are reused across tests.
+
+Tolerances:
+* Noise-free recovery, ``1e-4`` absolute (the brief's figure): the targets are float64 renders of
+  the same model, so the exact truth is a zero-residual minimum; LM converges quadratically there
+  and lands within ~1e-10 of it (the rtol/atol of the solver), far inside 1e-4. Truth values are
+  chosen off the eta scan grid (0.40, 0.41, ... and its 0.0025 refinement) so the final local
+  solve has real work to do.
+* Everything else states its own tolerance where it is used.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import equinox as eqx
+import numpy as np
+import optimistix as optx
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import diffenv
+import fitting
+from diffenv import InputError
+from fitting import ParamSpace
+from fitting.params import BOUNDS, PLAUSIBLE
+
+SIZE = 32
+ENV = diffenv.procedural_envmap(32, "studio")
+SPHERE = diffenv.Sphere([0.0, 0.0, 0.0], 1.0)
+CAM_A = diffenv.Camera.look_at([0.0, 0.5, 4.0], [0, 0, 0], [0, 1, 0], 38.0, SIZE, SIZE)
+CAM_B = diffenv.Camera.look_at([2.8, 0.8, 2.8], [0, 0, 0], [0, 1, 0], 38.0, SIZE, SIZE)
+LIGHT = diffenv.Light([1.0, 1.0, 1.0], [1.0, 1.0, 1.0], "directional")
+
+_render = eqx.filter_jit(diffenv.render)
+
+# Truths (off the eta scan grid, see the module docstring).
+DISP_TRUTH = {"eta": [0.6613, 0.6718, 0.6839], "bias": 0.1, "scale": 0.9, "power": 2.0}
+FRESNEL_TRUTH = {"eta": 0.7137, "bias": 0.05, "scale": 1.2, "power": 3.0}
+GLASS_TRUTH = {"eta": 0.6873}
+GLOSSY_TRUTH = {"w": 0.4, "ambient": [0.05, 0.05, 0.05], "diffuse": [0.6, 0.3, 0.2], "specular": [0.4, 0.4, 0.4], "shininess": 24.0}
+
+# Non-trivial starts inside the plausible box (fitting.PLAUSIBLE): eta [0.5, 0.95], bias [0, 0.5],
+# scale [0, 2], power [0.5, 8]; per-channel etas deliberately unordered and far from the truth.
+FRESNEL_STARTS = [
+    {"eta": 0.55, "bias": 0.4, "scale": 0.3, "power": 6.0},
+    {"eta": 0.90, "bias": 0.02, "scale": 1.8, "power": 0.8},
+    {"eta": 0.78, "bias": 0.25, "scale": 1.2, "power": 4.0},
+]
+DISP_STARTS = [
+    {"eta": [0.55, 0.90, 0.70], "bias": 0.4, "scale": 0.3, "power": 6.0},
+    {"eta": [0.90, 0.60, 0.52], "bias": 0.02, "scale": 1.8, "power": 0.8},
+    {"eta": [0.80, 0.80, 0.80], "bias": 0.25, "scale": 1.2, "power": 4.0},
+]
+GLOSSY_STARTS = [
+    {"w": 0.7, "ambient": 0.2, "diffuse": 0.3, "specular": 0.1, "shininess": 8.0},
+    {"w": 0.2, "ambient": 0.0, "diffuse": 0.8, "specular": 0.8, "shininess": 50.0},
+    {},  # the defaults of fitting.params.DEFAULT_INIT
+]
+RECOVERY_ATOL = 1e-4
+# Moderate starts for tests of something other than the global strategy (local solves only).
+NEAR = {"eta": 0.70, "bias": 0.1, "scale": 1.0, "power": 2.5}
+DISP_NEAR = {"eta": [0.65, 0.68, 0.69], "bias": 0.15, "scale": 1.0, "power": 2.5}
+
+
+def scene(model, camera=CAM_A, env=ENV):
+    lights = (LIGHT,) if model == "glossy" else ()
+    return diffenv.Scene(camera, SPHERE, env, model, filter="bilinear", edges="seamless", lights=lights)
+
+
+def target(model, truth, camera=CAM_A, noise=0.0, seed=0, env=ENV):
+    img = np.asarray(_render(scene(model, camera, env), diffenv.make_params(model, truth)), dtype=np.float64)
+    if noise:
+        img = img + np.random.default_rng(seed).normal(0.0, noise, img.shape)
+    return img
+
+
+def max_abs_err(result, truth):
+    got = result.params_dict
+    return {k: float(np.max(np.abs(np.asarray(got[k], dtype=float) - np.asarray(v, dtype=float)))) for k, v in truth.items()}
+
+
+def assert_recovered(result, truth, atol=RECOVERY_ATOL, what=""):
+    err = max_abs_err(result, truth)
+    bad = {k: e for k, e in err.items() if not e <= atol}
+    assert not bad, f"{what}: not recovered to {atol:g}: errors {err}; got {result.params_dict}; log {result.strategy}"
+
+
+@pytest.fixture(scope="module")
+def disp_target():
+    return target("dispersion", DISP_TRUTH)
+
+
+@pytest.fixture(scope="module")
+def fresnel_target():
+    return target("fresnel", FRESNEL_TRUTH)
+
+
+@pytest.fixture(scope="module")
+def disp_noisy():
+    """Dispersion target with Gaussian pixel noise sigma 0.01 (fixed seed) and its fit."""
+    img = target("dispersion", DISP_TRUTH, noise=0.01, seed=7)
+    return img, fitting.fit(scene("dispersion"), img, init=DISP_STARTS[2])
+
+
+# -- recovery from noise-free targets ------------------------------------------------------------
+@pytest.mark.parametrize("start", range(3))
+def test_recovers_dispersion(disp_target, start):
+    res = fitting.fit(scene("dispersion"), disp_target, init=DISP_STARTS[start])
+    assert_recovered(res, DISP_TRUTH, what=f"dispersion from start {start}")
+    assert res.result == "successful"
+    assert res.flags == {}
+
+
+@pytest.mark.parametrize("start", range(3))
+def test_recovers_fresnel(fresnel_target, start):
+    res = fitting.fit(scene("fresnel"), fresnel_target, init=FRESNEL_STARTS[start])
+    assert_recovered(res, FRESNEL_TRUTH, what=f"fresnel from start {start}")
+    assert np.shape(res.params.eta) == ()  # a fresnel scene fits one scalar eta
+
+
+def test_recovers_glass_eta_only():
+    img = target("glass", GLASS_TRUTH)
+    for s in FRESNEL_STARTS:
+        res = fitting.fit(scene("glass"), img, init={"eta": s["eta"]})
+        assert_recovered(res, GLASS_TRUTH, what=f"glass from eta {s['eta']}")
+        # Model only what the scene requires: glass carries eta and nothing else.
+        assert res.labels == ["eta"]
+        assert set(res.params_dict) == {"eta"} and set(res.stderr) == {"eta"}
+
+
+def test_recovers_glossy():
+    img = target("glossy", GLOSSY_TRUTH)
+    for i, s in enumerate(GLOSSY_STARTS):
+        res = fitting.fit(scene("glossy"), img, init=s)
+        assert_recovered(res, GLOSSY_TRUTH, what=f"glossy from start {i}")
+        assert set(res.params_dict) == set(GLOSSY_TRUTH)
+
+
+@pytest.mark.slow
+def test_recovers_dispersion_on_checker_map():
+    """The rough checkered map of MEASUREMENTS.md (small here): the default scan strategy still recovers."""
+    env = diffenv.procedural_envmap(32, "checker")
+    img = target("dispersion", DISP_TRUTH, env=env)
+    for i, s in enumerate(DISP_STARTS):
+        res = fitting.fit(scene("dispersion", env=env), img, init=s)
+        assert_recovered(res, DISP_TRUTH, what=f"checker dispersion from start {i}")
+
+
+# -- noisy targets: the truth lies within the reported uncertainty -------------------------------
+def test_noisy_truth_within_three_stderr(disp_noisy):
+    _, res = disp_noisy
+    got, se = res.params_dict, res.stderr
+    assert set(se) == set(DISP_TRUTH)
+    for k, v in DISP_TRUTH.items():
+        g, s, t = np.atleast_1d(got[k]), np.atleast_1d(se[k]), np.atleast_1d(v)
+        assert np.all(np.isfinite(s)) and np.all(s > 0), f"{k}: stderr {s}"
+        z = np.abs(g - t) / s
+        assert np.all(z <= 3.0), f"{k}: fitted {g}, truth {t}, stderr {s}: |error|/stderr = {z}"
+    # rmse estimates the noise level: sigma 0.01 over ~3000 residuals, ~2.5% relative spread.
+    assert 0.009 < res.rmse < 0.011
+
+
+# -- the parameter set is what the scene requires ------------------------------------------------
+def test_mirror_has_nothing_to_fit():
+    img = np.asarray(_render(scene("mirror"), None))
+    res = fitting.fit(scene("mirror"), img)
+    assert res.params_dict == {} and res.stderr == {} and res.labels == [] and res.flags == {}
+    assert res.interrupted is False and res.steps == 0
+    d = res.to_json()
+    assert d["params"] == {} and d["stderr"] == {}
+    json.dumps(d, allow_nan=False)
+
+
+@pytest.mark.parametrize("kw", [{"fixed": {"eta": 0.7}}, {"free": ["eta"]}, {"init": {"eta": 0.7}}])
+def test_mirror_rejects_eta(kw):
+    img = np.zeros((SIZE, SIZE, 3))
+    with pytest.raises(InputError) as e:
+        fitting.fit(scene("mirror"), img, **kw)
+    assert "eta" in str(e.value)
+
+
+def test_fixed_parameters_stay_exact(fresnel_target):
+    res = fitting.fit(scene("fresnel"), fresnel_target, init=NEAR, fixed={"power": 3.0}, strategy="local")
+    assert float(res.params.power) == 3.0  # exactly: a fixed value is never transformed
+    assert res.stderr["power"] == 0.0
+    assert "power" not in res.labels and res.fixed == {"power": 3.0}
+    assert_recovered(res, FRESNEL_TRUTH, what="fresnel with power fixed at the truth")
+
+
+def test_free_restricts_and_holds_the_rest_at_init(fresnel_target):
+    # Only eta moves; bias/scale/power are held at their init values (here the truth).
+    init = {"eta": 0.6, "bias": 0.05, "scale": 1.2, "power": 3.0}
+    res = fitting.fit(scene("fresnel"), fresnel_target, init=init, free=["eta"], strategy="local")
+    assert res.labels == ["eta"]
+    for k in ("bias", "scale", "power"):
+        assert float(getattr(res.params, k)) == init[k], k
+        assert res.stderr[k] == 0.0
+    assert abs(float(res.params.eta) - FRESNEL_TRUTH["eta"]) <= RECOVERY_ATOL
+
+
+def test_free_unknown_name_raises():
+    with pytest.raises(InputError, match="w"):
+        fitting.fit(scene("fresnel"), np.zeros((SIZE, SIZE, 3)), free=["eta", "w"])
+
+
+# -- identifiability -----------------------------------------------------------------------------
+def test_power_flagged_when_scale_fixed_at_zero(fresnel_target):
+    res = fitting.fit(scene("fresnel"), fresnel_target, init=FRESNEL_STARTS[2], fixed={"scale": 0.0}, strategy="local")
+    assert "power" in res.flags, res.flags
+    assert "eta" not in res.flags and "bias" not in res.flags
+    assert res.stderr["power"] == math.inf
+
+
+def test_power_flagged_when_scale_fitted_to_zero():
+    img = target("fresnel", {"eta": 0.7137, "bias": 0.2, "scale": 0.0, "power": 3.0})
+    res = fitting.fit(scene("fresnel"), img, init={"eta": 0.70, "bias": 0.1, "scale": 1.0, "power": 2.5}, strategy="local")
+    assert abs(float(res.params.scale)) < 1e-8
+    assert "power" in res.flags, res.flags
+
+
+def test_eta_flagged_when_bias_fixed_at_one(fresnel_target):
+    # bias = 1 and scale >= 0: w = clamp(1 + scale*pow(...)) = 1 everywhere, refraction invisible.
+    res = fitting.fit(scene("fresnel"), fresnel_target, fixed={"bias": 1.0}, init={"scale": 0.5}, strategy="local")
+    assert "eta" in res.flags, res.flags
+    assert res.stderr["eta"] == math.inf
+    assert res.stderr["bias"] == 0.0
+    json.dumps(res.to_json(), allow_nan=False)  # infinite stderr become null in JSON
+
+
+def test_well_posed_fit_has_no_flags(disp_noisy):
+    _, res = disp_noisy
+    assert res.flags == {}
+    assert math.isfinite(res.condition_number) and res.condition_number >= 1.0
+    assert res.rank == len(res.labels) == 6
+
+
+# -- uncertainty ---------------------------------------------------------------------------------
+def test_stderr_matches_finite_difference_jacobian(disp_noisy):
+    """Independent: numpy central differences of the residual at the solution, J^T J, s^2 = RSS/(n - p).
+
+    Tolerance 2e-3 relative: the FD step h = 1e-6 gives truncation ~h^2 |r'''| ~ 1e-12 and
+    rounding ~1e-16/1e-6 = 1e-10 per entry (negligible), but bilinear lookups are only piecewise
+    smooth: a pixel whose refracted ray crosses a texel boundary within +-h has an O(1) error in
+    its FD derivative. With ~3000 pixels and a texel-coordinate speed of ~100 per unit eta, about
+    h*100*3000 ~ 0.3 pixels are affected, i.e. a relative change of J^T J of order 1e-3 at worst.
+    A wrong variance formula (missing s^2, wrong dof, a transform Jacobian left out) is off by
+    percent to orders of magnitude.
+    """
+    img, res = disp_noisy
+    sc = scene("dispersion")
+    p0 = res.params_dict
+    theta = np.array(p0["eta"] + [p0["bias"], p0["scale"], p0["power"]], dtype=np.float64)
+
+    def resid(v):
+        m = {"eta": v[:3], "bias": v[3], "scale": v[4], "power": v[5]}
+        return (np.asarray(_render(sc, diffenv.make_params("dispersion", m)), dtype=np.float64) - img).ravel()
+
+    r0 = resid(theta)
+    h = 1e-6
+    J = np.empty((r0.size, theta.size))
+    for j in range(theta.size):
+        e = np.zeros_like(theta)
+        e[j] = h
+        J[:, j] = (resid(theta + e) - resid(theta - e)) / (2 * h)
+    n, p = r0.size, theta.size
+    s2 = float(r0 @ r0) / (n - p)
+    cov = s2 * np.linalg.inv(J.T @ J)
+    se_fd = np.sqrt(np.diag(cov))
+    se = np.array(res.stderr["eta"] + [res.stderr["bias"], res.stderr["scale"], res.stderr["power"]])
+    np.testing.assert_allclose(se, se_fd, rtol=2e-3, err_msg="stderr vs numpy FD-Jacobian stderr")
+    corr_fd = cov / np.outer(se_fd, se_fd)
+    np.testing.assert_allclose(res.correlation, corr_fd, atol=2e-3, err_msg="correlation vs FD")
+    # RSS/cost reported consistently.
+    np.testing.assert_allclose(2 * res.cost, float(r0 @ r0), rtol=1e-9)
+    np.testing.assert_allclose(res.rmse, math.sqrt(float(r0 @ r0) / n), rtol=1e-9)
+
+
+def test_correlation_symmetric_unit_diagonal(disp_noisy):
+    _, res = disp_noisy
+    C = np.asarray(res.correlation)
+    assert C.shape == (6, 6)
+    np.testing.assert_allclose(C, C.T, atol=1e-12)
+    np.testing.assert_allclose(np.diag(C), 1.0, atol=1e-12)
+    assert np.all(np.abs(C) <= 1.0 + 1e-12)
+
+
+# -- views and masks -----------------------------------------------------------------------------
+def test_two_views_fit_jointly():
+    imgs = [target("dispersion", DISP_TRUTH, CAM_A), target("dispersion", DISP_TRUTH, CAM_B)]
+    scenes = [scene("dispersion", CAM_A), scene("dispersion", CAM_B)]
+    # A local solve from a moderate start keeps this test to one compile of the two-view problem;
+    # the global strategy over two views is exercised by the slow test below.
+    res = fitting.fit(scenes, imgs, init=DISP_NEAR, strategy="local")
+    assert_recovered(res, DISP_TRUTH, what="two views")
+    assert res.num_residuals == 2 * SIZE * SIZE * 3
+    # Each view is matched (the residual of the joint fit is ~0 in both).
+    for sc, img in zip(scenes, imgs):
+        assert np.max(np.abs(np.asarray(_render(sc, res.params)) - img)) < 1e-8
+
+
+@pytest.mark.slow
+def test_two_views_global_strategy():
+    imgs = [target("dispersion", DISP_TRUTH, CAM_A), target("dispersion", DISP_TRUTH, CAM_B)]
+    res = fitting.fit([scene("dispersion", CAM_A), scene("dispersion", CAM_B)], imgs, init=DISP_STARTS[0])
+    assert_recovered(res, DISP_TRUTH, what="two views, scan")
+
+
+def test_mismatched_views_raise():
+    with pytest.raises(InputError):
+        fitting.fit([scene("dispersion", CAM_A), scene("dispersion", CAM_B)], [np.zeros((SIZE, SIZE, 3))] * 3)
+    with pytest.raises(InputError, match="targets"):
+        fitting.fit(scene("dispersion"), np.zeros((SIZE, SIZE + 1, 3)))
+
+
+def test_masked_pixels_do_not_influence_the_fit(disp_target):
+    mask = np.ones((SIZE, SIZE))
+    mask[:, : SIZE // 3] = 0.0  # a third of the image, sphere included
+    mask[5:9, 20:30] = 0.0
+    garbage = disp_target.copy()
+    rng = np.random.default_rng(3)
+    garbage[mask == 0] = rng.uniform(-50.0, 50.0, (int((mask == 0).sum()), 3))
+    sc = scene("dispersion")
+    clean = fitting.fit(sc, disp_target, init=DISP_STARTS[1], masks=[mask])
+    dirty = fitting.fit(sc, garbage, init=DISP_STARTS[1], masks=[mask[..., None]])
+    assert_recovered(dirty, DISP_TRUTH, what="masked garbage")
+    # Weight 0 multiplies the garbage by exactly 0: the two fits do identical arithmetic.
+    for k in DISP_TRUTH:
+        np.testing.assert_allclose(np.asarray(dirty.params_dict[k]), np.asarray(clean.params_dict[k]), rtol=0, atol=1e-12, err_msg=k)
+    assert dirty.num_residuals == int(mask.sum()) * 3
+    # Without the mask the garbage ruins the fit (the check above is not vacuous).
+    assert fitting.fit(sc, garbage, init=DISP_STARTS[1], strategy="local").rmse > 1.0
+
+
+def test_mask_of_wrong_size_raises(disp_target):
+    with pytest.raises(InputError, match="mask"):
+        fitting.fit(scene("dispersion"), disp_target, masks=[np.ones((SIZE, SIZE - 1))])
+
+
+@pytest.mark.parametrize("bad", [math.nan, -1.0, math.inf])
+def test_mask_with_bad_weights_raises(disp_target, bad):
+    mask = np.ones((SIZE, SIZE))
+    mask[2, 3] = bad
+    with pytest.raises(InputError) as e:
+        fitting.fit(scene("dispersion"), disp_target, masks=[mask])
+    assert e.value.field == "masks[0]"
+
+
+def test_nan_target_raises(disp_target):
+    bad = disp_target.copy()
+    bad[1, 2, 0] = math.nan
+    with pytest.raises(InputError, match="NaN"):
+        fitting.fit(scene("dispersion"), bad)
+
+
+# -- solvers and strategies ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "solver,loss",
+    [("lm", "l2"), ("gn", "l2"), pytest.param("dogleg", "l2", marks=pytest.mark.slow), ("bfgs", "l2"), pytest.param("bfgs", "huber", marks=pytest.mark.slow)],
+)
+def test_solvers(fresnel_target, solver, loss):
+    res = fitting.fit(scene("fresnel"), fresnel_target, init=NEAR, strategy="local", solver=solver, loss=loss)
+    # bfgs is a general minimiser (no Gauss-Newton model): noise-free it stops within ~1e-10.
+    assert_recovered(res, FRESNEL_TRUTH, what=f"{solver}/{loss}")
+    assert isinstance(res.solution, optx.Solution)
+    assert res.result == "successful"
+
+
+def test_robust_loss_needs_bfgs(fresnel_target):
+    with pytest.raises(InputError, match="bfgs"):
+        fitting.fit(scene("fresnel"), fresnel_target, solver="lm", loss="huber")
+
+
+@pytest.mark.parametrize("kw", [{"solver": "newton"}, {"strategy": "global"}, {"loss": "l1"}, {"model": "metal"}])
+def test_bad_options_raise(fresnel_target, kw):
+    with pytest.raises(InputError):
+        fitting.fit(scene("fresnel"), fresnel_target, **kw)
+
+
+def test_local_vs_scan_strategy(fresnel_target):
+    loc = fitting.fit(scene("fresnel"), fresnel_target, init=NEAR, strategy="local")
+    scan = fitting.fit(scene("fresnel"), fresnel_target, init=NEAR, strategy="scan")
+    assert_recovered(loc, FRESNEL_TRUTH, what="local")
+    assert_recovered(scan, FRESNEL_TRUTH, what="scan")
+    assert any("profile scan" in s for s in scan.strategy)
+    assert not any("scan" in s for s in loc.strategy)
+
+
+@pytest.mark.slow
+def test_ordered_dispersion_recovers_an_ordered_truth():
+    # The ordered parametrisation is two-parameter (eta_g = base, eta_r/b = base*exp(+-spread)),
+    # so the truth is taken from that family: eta_r >= eta_g >= eta_b, physically ordered.
+    base, spread = 0.6718, 0.017
+    truth = {"eta": [base * math.exp(spread), base, base * math.exp(-spread)], "bias": 0.1, "scale": 0.9, "power": 2.0}
+    img = target("dispersion", truth)
+    res = fitting.fit(scene("dispersion"), img, ordered=True, init={"eta": [0.9, 0.8, 0.55], "bias": 0.4, "scale": 0.3, "power": 6.0})
+    assert_recovered(res, truth, what="ordered")
+    eta = np.asarray(res.params.eta)
+    assert eta[0] >= eta[1] >= eta[2]
+    assert res.labels == ["eta_base", "eta_spread", "bias", "scale", "power"]
+    assert len(res.stderr["eta"]) == 3  # delta method back to the RGB eta
+    with pytest.raises(InputError, match="init.eta"):
+        fitting.fit(scene("dispersion"), img, ordered=True, init={"eta": [0.6, 0.7, 0.8]})
+
+
+@pytest.mark.slow
+def test_auto_picks_fresnel_for_scalar_eta():
+    img = target("fresnel", FRESNEL_TRUTH, noise=0.01, seed=11)
+    res = fitting.fit(scene("fresnel"), img, model="auto", init={"eta": 0.8})
+    assert res.model == "fresnel", res.selection
+    assert res.selection["chosen"] == "fresnel"
+    assert "fresnel" in res.selection["reason"] and "BIC" in res.selection["reason"]
+    assert set(res.selection["candidates"]) == {"glass", "fresnel", "dispersion"}
+
+
+@pytest.mark.slow
+def test_auto_picks_dispersion_for_dispersive_truth():
+    truth = {"eta": [0.64, 0.6718, 0.71], "bias": 0.1, "scale": 0.9, "power": 2.0}
+    img = target("dispersion", truth, noise=0.01, seed=12)
+    res = fitting.fit(scene("dispersion"), img, model="auto")
+    assert res.model == "dispersion", res.selection
+    assert isinstance(res.selection["reason"], str) and "dispersion" in res.selection["reason"]
+
+
+# -- bounds and the reparametrisation ------------------------------------------------------------
+@pytest.mark.parametrize(
+    "init,field",
+    [({"bias": 1.5}, "init.bias"), ({"eta": -0.1}, "init.eta"), ({"power": 0.0}, "init.power"), ({"scale": 4.0}, "init.scale"), ({"eta": [0.7, 0.7, math.nan]}, "init.eta")],
+)
+def test_init_outside_bounds_raises(init, field):
+    model = "dispersion" if np.ndim(init.get("eta", 0)) else "fresnel"
+    with pytest.raises(InputError) as e:
+        fitting.fit(scene(model), np.zeros((SIZE, SIZE, 3)), init=init)
+    assert e.value.field == field and field in str(e.value)
+
+
+def test_fixed_outside_bounds_raises():
+    with pytest.raises(InputError) as e:
+        fitting.fit(scene("fresnel"), np.zeros((SIZE, SIZE, 3)), fixed={"scale": 4.5})
+    assert e.value.field == "fix.scale"
+
+
+def _sigmoid(z):
+    return 1.0 / (1.0 + np.exp(-z))
+
+
+# The closed-form maps of the fitting.params docstring.
+CLOSED_FORM = {
+    "eta": np.exp,
+    "power": np.exp,
+    "shininess": np.exp,
+    "bias": lambda z: -1 + 2 * _sigmoid(z),
+    "scale": lambda z: -1 + 5 * _sigmoid(z),
+    "w": lambda z: -0.5 + 2 * _sigmoid(z),
+    "ambient": lambda z: z,
+    "diffuse": lambda z: z,
+    "specular": lambda z: z,
+    "eta_base": np.exp,
+    "eta_spread": np.exp,
+}
+
+
+@pytest.mark.parametrize("model,ordered", [("glass", False), ("fresnel", False), ("dispersion", False), ("dispersion", True), ("glossy", False)])
+@settings(max_examples=25, deadline=None)
+@given(zs=st.lists(st.floats(-4.0, 4.0), min_size=11, max_size=11))
+def test_reparametrisation_closed_form_and_round_trip(model, ordered, zs):
+    space = ParamSpace.build(model, ordered=ordered)
+    it = iter(zs)
+    z = {n: np.array([next(it) for _ in range(int(np.prod(space.shapes[n])))]).reshape(space.shapes[n]) for n in space.free}
+    theta = space.z_to_theta(z)
+    for n in space.free:
+        # float64 elementwise maps: exp/sigmoid agree with jax's to a few ulp.
+        np.testing.assert_allclose(np.asarray(theta[n]), CLOSED_FORM[n](z[n]), rtol=1e-13, atol=1e-15, err_msg=n)
+        lo, hi = BOUNDS[n]
+        assert np.all(np.asarray(theta[n]) > lo) and np.all(np.asarray(theta[n]) < hi)
+    back = space.theta_to_z({n: np.asarray(v) for n, v in theta.items()})
+    for n in space.free:
+        # theta -> z inverts with log / logit; |z| <= 4 keeps sigmoid away from 0/1, so the round
+        # trip loses at most ~1e-16/(u(1-u)) ~ 1e-14 absolute.
+        np.testing.assert_allclose(np.asarray(back[n]), z[n], rtol=0, atol=1e-12, err_msg=n)
+    if ordered:
+        m = space.material_dict(theta)
+        b, s = float(theta["eta_base"]), float(theta["eta_spread"])
+        np.testing.assert_allclose(np.asarray(m["eta"]), [b * np.exp(s), b, b * np.exp(-s)], rtol=1e-14)
+        eta = np.asarray(m["eta"])
+        assert eta[0] >= eta[1] >= eta[2]
+
+
+def test_param_space_structure():
+    assert ParamSpace.build("mirror").free == ()
+    assert ParamSpace.build("glass").free == ("eta",) and ParamSpace.build("glass").shapes["eta"] == ()
+    assert ParamSpace.build("dispersion").shapes["eta"] == (3,)
+    assert ParamSpace.build("dispersion").size == 6
+    assert ParamSpace.build("glossy").size == 1 + 3 * 3 + 1
+    assert ParamSpace.build("fresnel", fixed={"power": 2.0}).free == ("eta", "bias", "scale")
+    assert ParamSpace.build("dispersion", ordered=True).labels() == ["eta_base", "eta_spread", "bias", "scale", "power"]
+    with pytest.raises(InputError):
+        ParamSpace.build("fresnel", ordered=True)
+    # the plausible box lies inside the bounds
+    for n, (lo, hi) in PLAUSIBLE.items():
+        assert BOUNDS[n][0] < lo < hi < BOUNDS[n][1]
+
+
+# -- the FitResult ---------------------------------------------------------------------------------
+def test_fit_result_solution_history_and_json(disp_target):
+    res = fitting.fit(scene("dispersion"), disp_target, init=DISP_STARTS[0])
+    assert isinstance(res.solution, optx.Solution)
+    h = res.history
+    assert len(h) >= 2 and all(math.isfinite(c) for c in h)
+    assert res.cost <= h[0]
+    # The final cost is the lowest evaluated (rounding aside: the report re-evaluates the
+    # residual outside the solver's jit; 1e-20 absolute covers a zero residual).
+    assert res.cost <= min(h) * (1 + 1e-9) + 1e-20
+    running_min = np.minimum.accumulate(h)
+    assert np.all(np.diff(running_min) <= 0)
+    d = res.to_json()
+    for k in ("model", "params", "stderr", "flags", "rmse", "steps", "seconds"):
+        assert k in d, k
+    assert d["model"] == "dispersion"
+    assert set(d["params"]) == set(DISP_TRUTH) and len(d["params"]["eta"]) == 3
+    assert isinstance(d["steps"], int) and d["steps"] == res.steps > 0
+    assert d["seconds"] > 0 and d["interrupted"] is False
+    json.loads(json.dumps(d, allow_nan=False))
+    assert "eta" in res.summary()
