@@ -29,55 +29,24 @@ def linear_to_srgb(x: np.ndarray) -> np.ndarray:
 
 
 def _read_png16_colour(path: Path) -> np.ndarray | None:
-    """Decode a non-interlaced 16-bit RGB or RGBA PNG to ``uint16 (H, W, C)``; ``None`` for any other file.
+    """Decode a 16-bit RGB/RGBA PNG to ``uint16 (H, W, C)`` with pypng; ``None`` for any other file.
 
-    Pillow, behind imageio, keeps 16 bits only for grey PNGs and silently drops 16-bit colour to
-    8 bits, so these files are decoded here with zlib and the PNG row filters (spec section 9).
+    Pillow, behind imageio, keeps 16 bits only for grey PNGs and silently reduces 16-bit colour
+    to 8 bits, so those files go through pypng instead.
     """
     import struct
-    import zlib
 
     with open(path, "rb") as f:
-        head = f.read(33)
-    if len(head) < 33 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        head = f.read(29)
+    if len(head) < 29 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
         return None
-    w, h, depth, ctype, _, _, interlace = struct.unpack(">IIBBBBB", head[16:29])
-    if depth != 16 or ctype not in (2, 6) or interlace != 0:
+    _, _, depth, ctype = struct.unpack(">IIBB", head[16:26])
+    if depth != 16 or ctype not in (2, 6):
         return None
-    data = path.read_bytes()
-    pos, idat = 8, []
-    while pos + 8 <= len(data):
-        n = int.from_bytes(data[pos : pos + 4], "big")
-        tag = data[pos + 4 : pos + 8]
-        if tag == b"IDAT":
-            idat.append(data[pos + 8 : pos + 8 + n])
-        elif tag == b"IEND":
-            break
-        pos += 12 + n
-    ch = 3 if ctype == 2 else 4
-    bpp = 2 * ch
-    raw = np.frombuffer(zlib.decompress(b"".join(idat)), np.uint8).reshape(h, 1 + bpp * w)
-    ftype = raw[:, 0].astype(np.int64)
-    if np.any(ftype > 4):
-        raise ValueError(f"invalid PNG filter type {int(ftype.max())}")
-    data = raw[:, 1:].reshape(h, w, bpp).astype(np.int64)
-    # Undo the row filters. Pixel (r, i) depends on its left, upper and upper-left neighbours,
-    # so whole anti-diagonals r + i = k are independent: h + w - 1 vectorized steps. `out` has a
-    # zero row above and a zero column left of the image (the PNG rule for missing neighbours).
-    out = np.zeros((h + 1, w + 1, bpp), np.int64)
-    for k in range(h + w - 1):
-        r = np.arange(max(0, k - w + 1), min(h, k + 1))
-        i = k - r
-        a, b, c = out[r + 1, i], out[r, i + 1], out[r, i]
-        p = a + b - c
-        pa, pb, pc = np.abs(p - a), np.abs(p - b), np.abs(p - c)
-        paeth = np.where((pa <= pb) & (pa <= pc), a, np.where(pb <= pc, b, c))
-        ft = ftype[r][:, None]
-        pred = np.select([ft == 0, ft == 1, ft == 2, ft == 3], [np.zeros_like(a), a, b, (a + b) // 2], paeth)
-        out[r + 1, i + 1] = (data[r, i] + pred) & 255
-    out = out[1:, 1:]
-    px = out.reshape(h, w, ch, 2)
-    return ((px[..., 0] << 8) | px[..., 1]).astype(np.uint16)
+    import png  # pypng
+
+    w, h, rows, info = png.Reader(filename=str(path)).asDirect()
+    return np.vstack([np.asarray(r, np.uint16) for r in rows]).reshape(h, w, info["planes"])
 
 
 def read_image(path: str | os.PathLike, *, linear: bool = False, channels: int = 3) -> np.ndarray:
@@ -146,6 +115,10 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes, *, force: bool = Fa
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+        # mkstemp creates the file owner-only (0600); give it the mode a plain open() would.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -238,11 +238,13 @@ def check_one_sided(f, args, tangents, *, eps: float, rtol: float, atol: float, 
     assert_close(jv, bwd, rtol=rtol, atol=atol, what=f"{name}: JVP vs backward FD")
 
 
-def check_f32_against_f64(f, args64, *, name: str, seed: int = 0, rtol: float | None = None, atol: float | None = None):
+def check_f32_against_f64(f, args64, *, name: str, seed: int = 0, rtol: float | None = None, atol: float | None = None, k: int = 3):
     """Forward and reverse derivatives of ``f`` in float32 agree with float64 ones at the same inputs.
 
     ``args64`` are float64 pytrees; they are rounded to float32 first and the float64 reference
     is evaluated at the rounded values, so the comparison measures only float32 arithmetic.
+    ``k`` random tangents (pick the ``k`` of an earlier :func:`check_grads` on the same function
+    to share its compiled float64 computation).
     """
     rtol = F32_VS_F64["rtol"] if rtol is None else rtol
     atol = F32_VS_F64["atol"] if atol is None else atol
@@ -250,7 +252,7 @@ def check_f32_against_f64(f, args64, *, name: str, seed: int = 0, rtol: float | 
     args64 = tuple(_tmap(lambda a: jnp.asarray(a, jnp.float64), a) for a in args32)
     flat, unravel = ravel_pytree(args64)
     rng = np.random.default_rng(seed)
-    v = rng.standard_normal((3, flat.size))
+    v = rng.standard_normal((k, flat.size))
     v /= np.linalg.norm(v, axis=-1, keepdims=True)
     u = rng.standard_normal(_out_size(f, args64))
     out = {}

@@ -192,7 +192,10 @@ def test_bad_input_one_line_error_nothing_written(folder, capsys, case):
 
 
 def test_subprocess_exit_code_and_no_traceback(folder):
-    r = subprocess.run([str(DIFFENV_EXE), "fit", str(folder), "-q"], capture_output=True, text=True, timeout=600, cwd=REPO)
+    # A local solve from a near start keeps the fresh process's compile short; the global
+    # strategy is exercised in-process above.
+    argv = [str(DIFFENV_EXE), "fit", str(folder), "-q", "--strategy", "local", "--init", "eta=0.65,0.68,0.69"]
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=600, cwd=REPO)
     assert r.returncode == 0, r.stderr
     assert "Traceback" not in r.stderr
     assert_near_truth(json.loads((folder / "fit" / "result.json").read_text())["params"])

@@ -245,13 +245,12 @@ def test_well_posed_fit_has_no_flags(disp_noisy):
 def test_stderr_matches_finite_difference_jacobian(disp_noisy):
     """Independent: numpy central differences of the residual at the solution, J^T J, s^2 = RSS/(n - p).
 
-    Tolerance 2e-3 relative: the FD step h = 1e-6 gives truncation ~h^2 |r'''| ~ 1e-12 and
-    rounding ~1e-16/1e-6 = 1e-10 per entry (negligible), but bilinear lookups are only piecewise
-    smooth: a pixel whose refracted ray crosses a texel boundary within +-h has an O(1) error in
-    its FD derivative. With ~3000 pixels and a texel-coordinate speed of ~100 per unit eta, about
-    h*100*3000 ~ 0.3 pixels are affected, i.e. a relative change of J^T J of order 1e-3 at worst.
-    A wrong variance formula (missing s^2, wrong dof, a transform Jacobian left out) is off by
-    percent to orders of magnitude.
+    Tolerance 1e-5 relative. Central differences with h = 1e-6 in float64: truncation
+    ~h^2 |r'''| ~ 1e-12 and rounding ~eps |r| / h ~ 1e-16 / 1e-6 = 1e-10 per entry; the measured
+    agreement is ~2e-10 (h = 1e-5: 7e-11, h = 1e-7: 2e-9, the rounding trend). Bilinear lookups
+    are only piecewise smooth: a pixel whose ray crossed a texel boundary within +-h would change
+    J^T J by ~1/3000 and fail this check; none does for these fixed inputs. A wrong variance
+    formula (s^2 missing, wrong dof, the transform Jacobian left out) is off by percent or more.
     """
     img, res = disp_noisy
     sc = scene("dispersion")
@@ -274,9 +273,9 @@ def test_stderr_matches_finite_difference_jacobian(disp_noisy):
     cov = s2 * np.linalg.inv(J.T @ J)
     se_fd = np.sqrt(np.diag(cov))
     se = np.array(res.stderr["eta"] + [res.stderr["bias"], res.stderr["scale"], res.stderr["power"]])
-    np.testing.assert_allclose(se, se_fd, rtol=2e-3, err_msg="stderr vs numpy FD-Jacobian stderr")
+    np.testing.assert_allclose(se, se_fd, rtol=1e-5, err_msg="stderr vs numpy FD-Jacobian stderr")
     corr_fd = cov / np.outer(se_fd, se_fd)
-    np.testing.assert_allclose(res.correlation, corr_fd, atol=2e-3, err_msg="correlation vs FD")
+    np.testing.assert_allclose(res.correlation, corr_fd, rtol=0, atol=1e-5, err_msg="correlation vs FD")
     # RSS/cost reported consistently.
     np.testing.assert_allclose(2 * res.cost, float(r0 @ r0), rtol=1e-9)
     np.testing.assert_allclose(res.rmse, math.sqrt(float(r0 @ r0) / n), rtol=1e-9)

@@ -162,8 +162,7 @@ def test_sphere_float32_matches_float64():
     rng = np.random.default_rng(2)
     center, radius = np.array([0.3, -0.2, 0.1]), 1.2
     o, d = sphere_rays(rng, NRAY, center, radius, max_offset=0.7)
-    f32 = lambda c, r, o, d: sphere_fn(c, r, o, d)  # noqa: E731
-    check_f32_against_f64(f32, (center, np.asarray(radius), o, d), name="sphere float32", rtol=1e-3, atol=1e-3)
+    check_f32_against_f64(sphere_fn, (center, np.asarray(radius), o, d), name="sphere float32", rtol=1e-3, atol=1e-3)
     o, d = tangent_rays()
     for dt in (jnp.float32, jnp.float64):
         args = (jnp.zeros(3, dt), jnp.asarray(1.0, dt), jnp.asarray(np.concatenate([o] * 4), dt), jnp.asarray(np.concatenate([d] * 4), dt))
@@ -174,8 +173,11 @@ def test_sphere_float32_matches_float64():
 TORUS = de.Torus((0.0, 0.0, 0.0), (0.2, 1.0, 0.1), 1.0, 0.4)
 
 
-def torus_fn(center, major, minor, origins, dirs):
-    t = eqx.tree_at(lambda t: (t.center, t.major, t.minor), TORUS, (center, major, minor))
+AXIS = np.asarray(TORUS.axis)
+
+
+def torus_fn(center, axis, major, minor, origins, dirs):
+    t = eqx.tree_at(lambda t: (t.center, t.axis, t.major, t.minor), cast_tree(TORUS, origins.dtype), (center, axis, major, minor))
     h = t.intersect(origins, dirs)
     return outputs(h) + (h.mask.astype(origins.dtype),)
 
@@ -196,7 +198,7 @@ def torus_rays(rng, n, min_cos=0.3):
         d = unit(-nrm + 0.8 * random_units(rng, n))
         d = np.where((np.sum(d * nrm, -1) > -min_cos)[:, None], -nrm, d)
         o = p - 3.0 * d
-        t, _, _, mask = (np.asarray(x) for x in call(torus_fn, (c, jnp.asarray(R), jnp.asarray(r), o, d)))
+        t, _, _, mask = (np.asarray(x) for x in call(torus_fn, (c, AXIS, jnp.asarray(R), jnp.asarray(r), o, d)))
         ok = (mask > 0) & (np.abs(t - 3.0) < 1e-9)
         out_o.extend(o[ok])
         out_d.extend(d[ok])
@@ -210,10 +212,11 @@ def test_torus_grads_match_fd():
     the polished root equals the FD of the re-solved intersection."""
     rng = np.random.default_rng(3)
     o, d = torus_rays(rng, NRAY)
-    args = (np.zeros(3), jnp.asarray(1.0), jnp.asarray(0.4), o, d)
+    args = (np.zeros(3), AXIS, jnp.asarray(1.0), jnp.asarray(0.4), o, d)
     # FD of a bisection root: 56 halvings leave ~1e-16 relative error, far below eps*|dt|.
-    check_grads(torus_fn, args, **FD64, name="torus")
-    check_grads(torus_fn, args, **FD64, name="torus radii and centre", argnums=(0, 1, 2), basis=True, n_random=0)
+    # Each of centre x, y, z, major and minor on its own, plus random directions over all inputs
+    # (the axis included).
+    check_grads(torus_fn, args, **FD64, name="torus", basis=(0, 2, 3))
 
 
 def grazing_torus_rays():
@@ -231,23 +234,22 @@ def grazing_torus_rays():
 def test_torus_grazing_rays_are_finite(dtype):
     """Grazing rays (dF/dt = 0 at the root): the unpolished root with zero t-derivative, finite."""
     o, d = grazing_torus_rays()
-    torus_y = eqx.tree_at(lambda t: t.axis, TORUS, jnp.asarray([0.0, 1.0, 0.0]))
-    f = functools.partial(_torus_y_fn, torus_y)
-    args = (jnp.zeros(3, dtype), jnp.asarray(1.0, dtype), jnp.asarray(0.4, dtype), jnp.asarray(o, dtype), jnp.asarray(d, dtype))
-    r = all_derivatives_finite(f, args, name=f"torus grazing rays ({dtype.__name__})")
+    axis_y = jnp.asarray([0.0, 1.0, 0.0], dtype)
+    args = (jnp.zeros(3, dtype), axis_y, jnp.asarray(1.0, dtype), jnp.asarray(0.4, dtype), jnp.asarray(o, dtype), jnp.asarray(d, dtype))
+    r = all_derivatives_finite(torus_fn, args, name=f"torus grazing rays ({dtype.__name__})", jac_argnums=(0, 1, 2, 3))
     assert r.value[0].dtype == dtype
-
-
-def _torus_y_fn(torus, center, major, minor, origins, dirs):
-    t = eqx.tree_at(lambda t: (t.center, t.major, t.minor), cast_tree(torus, origins.dtype), (center, major, minor))
-    return outputs(t.intersect(origins, dirs))
+    # An exactly tangent ray is a double root of the quartic (no sign change): the bisection may
+    # report a miss there, unlike the sphere's tangent hit; either way nothing is NaN.
+    mask = np.asarray(r.value[3])
+    assert np.all(mask[[2, 6, 9]] == 1), f"1e-7 inside the silhouette is a hit: {mask}"
+    assert np.all(mask[[1, 5, 10]] == 0), f"1e-7 outside the silhouette is a miss: {mask}"
 
 
 def test_torus_float32_matches_float64():
     rng = np.random.default_rng(4)
     o, d = torus_rays(rng, NRAY, min_cos=0.5)
-    f = functools.partial(_torus_y_fn, TORUS)
-    check_f32_against_f64(f, (np.zeros(3), np.asarray(1.0), np.asarray(0.4), o, d), name="torus float32", rtol=2e-3, atol=2e-3)
+    # k = 8: the float64 side shares test_torus_grads_match_fd's compiled computation.
+    check_f32_against_f64(torus_fn, (np.zeros(3), AXIS, np.asarray(1.0), np.asarray(0.4), o, d), name="torus float32", rtol=2e-3, atol=2e-3, k=8)
 
 
 # -- plane -------------------------------------------------------------------------------------
@@ -303,16 +305,26 @@ def test_plane_parallel_rays_and_square_edges():
 ICO = trimesh.creation.icosphere(subdivisions=1)
 
 
-@functools.lru_cache(maxsize=None)
 def mesh_template(backend, smooth=True):
     if backend == "embree" and not de.geometry.embree_available():
         pytest.skip("embreex not installed")
-    return de.Mesh.from_trimesh(ICO, smooth=smooth, backend=backend)
+    return _mesh_template(backend, smooth)
 
 
 @functools.lru_cache(maxsize=None)
+def _mesh_template(backend, smooth):
+    return de.Mesh.from_trimesh(ICO, smooth=smooth, backend=backend)
+
+
 def mesh_fn(backend, smooth=True):
-    template = mesh_template(backend, smooth)
+    """One function object per (backend, smooth), so that its compilations are shared."""
+    mesh_template(backend, smooth)
+    return _mesh_fn(backend, smooth)
+
+
+@functools.lru_cache(maxsize=None)
+def _mesh_fn(backend, smooth):
+    template = _mesh_template(backend, smooth)
 
     def f(vertices, origins, dirs):
         m = eqx.tree_at(lambda m: m.vertices, cast_tree(template, vertices.dtype), vertices)
