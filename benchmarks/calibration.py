@@ -66,7 +66,7 @@ def main(argv=None):
     labels, t = flat(truth)
     rng = np.random.default_rng(args.seed)
     est, se, flagged, times = [], [], 0, []
-    for i in range(args.trials):
+    for _ in range(args.trials):
         img = clean + rng.normal(0.0, args.sigma, clean.shape)
         t0 = time.perf_counter()
         res = fitting.fit(scene, img, init=INITS[args.model])
@@ -77,9 +77,11 @@ def main(argv=None):
     est, se = np.array(est), np.array(se)
     inside = np.abs(est - t) <= args.k * se
     print()
-    print(f"{args.model} sphere, {args.size}x{args.size} view, {args.face}^2 '{args.env}' map, sigma {args.sigma}, "
-          f"{args.trials} trials (seed {args.seed}), {args.k:g}-sigma intervals; fits with flags: {flagged}; "
-          f"fit time median {np.median(times[1:]) if len(times) > 1 else times[0]:.3f} s (first, with compile, {times[0]:.2f} s)")
+    print(
+        f"{args.model} sphere, {args.size}x{args.size} view, {args.face}^2 '{args.env}' map, sigma {args.sigma}, "
+        f"{args.trials} trials (seed {args.seed}), {args.k:g}-sigma intervals; fits with flags: {flagged}; "
+        f"fit time median {np.median(times[1:]) if len(times) > 1 else times[0]:.3f} s (first, with compile, {times[0]:.2f} s)"
+    )
     print()
     print(f"| parameter | truth | coverage of +-{args.k:g} se | mean reported se | empirical sd | sd / se | mean bias / se |")
     print("|---|---|---|---|---|---|---|")
@@ -88,7 +90,8 @@ def main(argv=None):
         mse_ = se[:, j].mean()
         sd = est[:, j].std(ddof=1) if len(est) > 1 else math.nan
         bias = (est[:, j].mean() - t[j]) / mse_
-        print(f"| {lab} | {t[j]:g} | {100 * cov:.0f}% ({int(inside[:, j].sum())}/{len(est)}) | {mse_:.3g} | {sd:.3g} | {sd / mse_:.2f} | {bias:+.2f} |")
+        hits = f"{100 * cov:.0f}% ({int(inside[:, j].sum())}/{len(est)})"
+        print(f"| {lab} | {t[j]:g} | {hits} | {mse_:.3g} | {sd:.3g} | {sd / mse_:.2f} | {bias:+.2f} |")
     # binomial standard error of a 95% coverage over n trials
     print(f"\n(binomial sd of a 95.4% coverage over {len(est)} trials: {100 * math.sqrt(0.954 * 0.046 / len(est)):.1f} points)")
 

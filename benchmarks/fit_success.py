@@ -79,8 +79,11 @@ def run(env_kind, strategy, starts, scene, img, truth, tol, verbose):
             fails.append(res.params_dict)
         if verbose:
             worst = max(err, key=err.get)
-            print(f"  {env_kind:8s} {strategy:5s} start {i:2d}: {'ok  ' if good else 'FAIL'} worst {worst} {err[worst]:.2e} "
-                  f"eta {np.round(res.params_dict['eta'], 4).tolist()} ({times[-1]:.2f} s)", flush=True)
+            print(
+                f"  {env_kind:8s} {strategy:5s} start {i:2d}: {'ok  ' if good else 'FAIL'} worst {worst} {err[worst]:.2e} "
+                f"eta {np.round(res.params_dict['eta'], 4).tolist()} ({times[-1]:.2f} s)",
+                flush=True,
+            )
     return ok, times, fails
 
 
@@ -107,10 +110,12 @@ def main(argv=None):
             basins = sorted({tuple(round(float(e), 2) for e in f["eta"]) for f in fails})
             rows.append((env_kind, strategy, ok, len(starts), times[0], steady, basins))
     print()
-    print(f"dispersion sphere, one {args.size}x{args.size} view, {args.face}^2-face procedural maps, truth eta {truth['eta']}, "
-          f"bias {truth['bias']}, scale {truth['scale']}, power {truth['power']}; {args.n} random starts (seed {args.seed}); "
-          f"success = every parameter within {args.tol:g}; float64, {jax.devices()[0].platform}. The first fit of a "
-          f"strategy includes jit compilation; later maps of the same size reuse it.")
+    print(
+        f"dispersion sphere, one {args.size}x{args.size} view, {args.face}^2-face procedural maps, truth eta {truth['eta']}, "
+        f"bias {truth['bias']}, scale {truth['scale']}, power {truth['power']}; {args.n} random starts (seed {args.seed}); "
+        f"success = every parameter within {args.tol:g}; float64, {jax.devices()[0].platform}. The first fit of a "
+        f"strategy includes jit compilation; later maps of the same size reuse it."
+    )
     print()
     print("| map | strategy | success | first fit (compile) s | steady median s | wrong basins (eta, rounded) |")
     print("|---|---|---|---|---|---|")

@@ -50,7 +50,10 @@ def main(argv=None):
     out.parent.mkdir(parents=True, exist_ok=True)
     write_image(out, np.concatenate([one, gutter, two], axis=1), force=True)
     diff = float(np.abs(one - two).mean())
-    print(f"wrote {out} ({out.stat().st_size / 1024:.0f} KiB) in {time.perf_counter() - t:.1f} s; mean |interfaces=1 - interfaces=2| = {diff:.3f}")
+    print(
+        f"wrote {out} ({out.stat().st_size / 1024:.0f} KiB) in {time.perf_counter() - t:.1f} s; "
+        f"mean |interfaces=1 - interfaces=2| = {diff:.3f}"
+    )
 
 
 if __name__ == "__main__":

@@ -94,10 +94,43 @@ def _legacy_search(self, o, d, t_min):
 
 
 class LegacyMesh(diffenv.Mesh):
-    """diffenv.Mesh with the search callback of the previous revision."""
+    """diffenv.Mesh with the hit searches of the previous revision."""
 
     def _search_embree(self, o, d, t_min):
         return _legacy_search(self, o, d, t_min)
+
+    def _search_jax(self, o, d, t_min, ray_chunk=2048, tri_chunk=1024):
+        # The previous brute force: (2048, 1024, 3) array-of-structures tiles.
+        from diffenv.geometry.mesh import _moller_trumbore
+
+        tri = self.vertices[self.faces]
+        F = tri.shape[0]
+        nt = -(-F // tri_chunk)
+        tri = jnp.concatenate([tri, jnp.zeros((nt * tri_chunk - F, 3, 3), tri.dtype)]).reshape(nt, tri_chunk, 3, 3)
+        R = o.shape[0]
+        nr = -(-R // ray_chunk)
+        rpad = nr * ray_chunk - R
+        oo = jnp.concatenate([o, jnp.zeros((rpad, 3), o.dtype)]).reshape(nr, ray_chunk, 1, 3)
+        dd = jnp.concatenate([d, jnp.ones((rpad, 3), d.dtype)]).reshape(nr, ray_chunk, 1, 3)
+
+        def per_rays(args):
+            ro, rd = args
+
+            def step(carry, xs):
+                best_t, best_i = carry
+                k, tr = xs
+                ok, t, _, _ = _moller_trumbore(ro, rd, tr[None, :, 0], tr[None, :, 1], tr[None, :, 2])
+                t = jnp.where(ok & (t > t_min), t, jnp.inf)
+                j = jnp.argmin(t, axis=-1).astype(jnp.int32)
+                tj = jnp.take_along_axis(t, j[:, None], axis=-1)[:, 0]
+                better = tj < best_t
+                return (jnp.where(better, tj, best_t), jnp.where(better, j + k * tri_chunk, best_i)), None
+
+            init = (jnp.full((ray_chunk,), jnp.inf, o.dtype), jnp.full((ray_chunk,), -1, jnp.int32))
+            (bt, bi), _ = jax.lax.scan(step, init, (jnp.arange(nt, dtype=jnp.int32), tri))
+            return jnp.where(jnp.isfinite(bt), bi, -1)
+
+        return jax.lax.map(per_rays, (oo, dd)).reshape(-1)[:R]
 
 
 # -- scenes ------------------------------------------------------------------------------------
@@ -114,7 +147,7 @@ def camera_for(tm: trimesh.Trimesh, size: int) -> diffenv.Camera:
     r = 0.5 * float(np.linalg.norm(hi - lo))
     up = (0.0, 0.0, 1.0) if TEAPOT.is_file() and tm.faces.shape[0] == 9438 else (0.0, 1.0, 0.0)
     view = np.array([0.0, -1.0, 0.45]) if up[2] == 1.0 else np.array([0.0, 0.45, 1.0])
-    eye = c + 2.6 * r * view / np.linalg.norm(view)
+    eye = c + 2.2 * r * view / np.linalg.norm(view)
     return diffenv.Camera.look_at(eye, c, up=up, fov_y=40, width=size, height=size)
 
 
@@ -174,11 +207,14 @@ def bench_primary(tm, label, size, reps, legacy=True):
     agree = float(np.mean(np.asarray(h.prim).reshape(-1) == ref))
     base = med["trimesh intersects_first"]
     rows = [[k, fmt_ms(v), f"{compiles.get(k, 0.0):.2f}", f"{v / base:.2f}x"] for k, v in med.items()]
-    hdr = f"{label}: {len(tm.faces)} triangles, {size}x{size} = {size * size} rays, {float(np.mean(ref >= 0)):.1%} hit; diffenv/trimesh same triangle: {agree:.4%}"
+    hdr = (
+        f"{label}: {len(tm.faces)} triangles, {size}x{size} = {size * size} rays, {float(np.mean(ref >= 0)):.1%} hit; "
+        f"diffenv/trimesh same triangle: {agree:.4%}"
+    )
     return hdr, rows, med
 
 
-def bench_jax_backend(tm, size, reps):
+def bench_jax_backend(tm, size, reps, legacy=False):
     cam = camera_for(tm, size)
     o, d = cam.rays()
     o, d = o[0], d[0]
@@ -190,10 +226,22 @@ def bench_jax_backend(tm, size, reps):
     ray.intersects_first(on[:1], dn[:1])
     cj = first_call(lambda: f(mj, o, d))
     ce = first_call(lambda: f(me, o, d))
-    med = interleaved({"trimesh intersects_first": lambda: ray.intersects_first(on, dn), "diffenv embree": lambda: f(me, o, d), "diffenv jax (brute force)": lambda: f(mj, o, d)}, reps)
+    med = interleaved(
+        {
+            "trimesh intersects_first": lambda: ray.intersects_first(on, dn),
+            "diffenv embree": lambda: f(me, o, d),
+            "diffenv jax (brute force)": lambda: f(mj, o, d),
+        },
+        reps,
+    )
     same = float(jnp.mean(f(mj, o, d).prim == f(me, o, d).prim))
     base = med["trimesh intersects_first"]
     comp = {"diffenv embree": ce, "diffenv jax (brute force)": cj, "trimesh intersects_first": 0.0}
+    if legacy:
+        # One timed call after the compile: the old tiles take tens of seconds.
+        ml = LegacyMesh(mj.vertices, mj.faces, mj.vertex_normals, mj.smooth, mj.watertight, "jax")
+        comp["diffenv jax before (2048x1024x3 tiles)"] = first_call(lambda: f(ml, o, d))
+        med["diffenv jax before (2048x1024x3 tiles)"] = first_call(lambda: f(ml, o, d))
     rows = [[k, fmt_ms(v), f"{comp[k]:.2f}", f"{v / base:.2f}x"] for k, v in med.items()]
     return f"JAX brute-force backend, {len(tm.faces)} triangles, {size}x{size} rays; same triangle as Embree: {same:.4%}", rows
 
@@ -219,25 +267,34 @@ def main(argv=None):
     ap.add_argument("--size", type=int, default=512, help="image size for primary hits (default 512)")
     ap.add_argument("--jax-size", type=int, default=96, help="image size for the JAX brute-force backend (default 96)")
     ap.add_argument("--reps", type=int, default=9, help="interleaved repetitions per method (default 9)")
-    ap.add_argument("--big-sections", type=int, nargs=2, default=(320, 160), help="torus sections of the big mesh (default 320 160: 102,400 triangles)")
+    ap.add_argument(
+        "--big-sections", type=int, nargs=2, default=(320, 160), help="torus sections of the big mesh (default 320 160: 102,400 triangles)"
+    )
     ap.add_argument("--skip-big", action="store_true", help="skip the ~100k-triangle section")
+    ap.add_argument("--legacy-jax", action="store_true", help="also time the previous JAX brute force once (slow: tens of seconds)")
     ap.add_argument("--quick", action="store_true", help="size 128, 3 reps, small big mesh (smoke test)")
     a = ap.parse_args(argv)
     if a.quick:
         a.size, a.jax_size, a.reps, a.big_sections = 128, 32, 3, (80, 40)
-    print(f"# diffenv mesh benchmark\n\n{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}; "
-          f"python {sys.version.split()[0]}, jax {jax.__version__}, trimesh {trimesh.__version__}; dtype {jnp.result_type(float)}; "
-          f"command: {' '.join([Path(sys.argv[0]).name] + (argv if argv is not None else sys.argv[1:]))}\n")
+    print(
+        f"# diffenv mesh benchmark\n\n{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+        f"load average {os.getloadavg()[0]:.2f}; "
+        f"python {sys.version.split()[0]}, jax {jax.__version__}, trimesh {trimesh.__version__}; dtype {jnp.result_type(float)}; "
+        f"command: {' '.join([Path(sys.argv[0]).name] + (argv if argv is not None else sys.argv[1:]))}\n"
+    )
     header = ["method", "median ms", "compile/build s", "vs intersects_first"]
     tm, label = teapot()
     hdr, rows, _ = bench_primary(tm, label, a.size, a.reps)
     print(f"## {hdr}\n\n{table(rows, header)}\n")
-    hdr, rows = bench_jax_backend(tm, a.jax_size, a.reps)
+    hdr, rows = bench_jax_backend(tm, a.jax_size, a.reps, legacy=a.legacy_jax)
     print(f"## {hdr}\n\n{table(rows, header)}\n")
     if not a.skip_big:
         hdr, rows, info = bench_big(a.size, a.reps, a.big_sections)
         print(f"## {hdr}\n\n{table(rows, header)}\n")
-        print(f"peak RSS: {info['rss_after']:.0f} MiB (before the 100k render: {info['rss_before']:.0f} MiB); image finite: {info['finite']}\n")
+        print(
+            f"peak RSS: {info['rss_after']:.0f} MiB (before the 100k render: {info['rss_before']:.0f} MiB); "
+            f"image finite: {info['finite']}\n"
+        )
     print(f"load average at the end {os.getloadavg()[0]:.2f}; peak RSS {rss_mib():.0f} MiB")
 
 

@@ -66,6 +66,8 @@ class Scene(eqx.Module):
             bad("exit", self.exit, EXIT_MODES)
         if self.interfaces not in (1, 2):
             bad("interfaces", self.interfaces, (1, 2))
+        if self.exit == "fresnel" and self.model not in ("fresnel", "dispersion"):
+            raise InputError(f"exit='fresnel' needs a Fresnel model (fresnel or dispersion), got {self.model!r}", field="scene.exit")
         if self.geometry is None and self.model != "skybox":
             raise InputError(f"model {self.model!r} needs a geometry", field="scene.geometry")
         if self.interfaces == 2 and self.model in ("glass", "fresnel", "dispersion") and not getattr(self.geometry, "closed", False):

@@ -186,7 +186,11 @@ def shade(
         tirm = tir_mask(I, N, e_side)
         weight = jnp.ones(hit.shape, I.dtype)
         if interfaces == 2:
-            T, weight = _through(geometry, hits.position, safe_normalize(T), e_side, params, tir, max_bounces, exit_mode, rel_eps)
+            T_out, w_out = _through(geometry, hits.position, safe_normalize(T), e_side, params, tir, max_bounces, exit_mode, rel_eps)
+            # A ray that arrived from inside (camera inside the object) has just left it: it is
+            # not traced through again.
+            T = jnp.where(hits.inside[..., None], T, T_out)
+            weight = jnp.where(hits.inside, weight, w_out)
         col = lookup(tex, T, lod, channel=None if len(etas) == 1 else c) * weight[..., None]
         fallback = A if len(etas) == 1 else A[..., c : c + 1]
         if tir == "reflect":

@@ -98,7 +98,7 @@ class _Recorder:
         stage = self.best_stage
         if z is None or stage is None:
             return None
-        if stage == space and stage.fixed == space.fixed:
+        if stage is space:
             return {k: np.asarray(v) for k, v in space.z_to_theta(z).items()}
         m = {k: np.asarray(v) for k, v in stage.material_dict(stage.z_to_theta(z)).items()}
         th = {}

@@ -300,7 +300,7 @@ def test_two_views_fit_jointly():
     assert_recovered(res, DISP_TRUTH, what="two views")
     assert res.num_residuals == 2 * SIZE * SIZE * 3
     # Each view is matched (the residual of the joint fit is ~0 in both).
-    for sc, img in zip(scenes, imgs):
+    for sc, img in zip(scenes, imgs, strict=True):
         assert np.max(np.abs(np.asarray(_render(sc, res.params)) - img)) < 1e-8
 
 
@@ -363,7 +363,13 @@ def test_nan_target_raises(disp_target):
 
 @pytest.mark.parametrize(
     "solver,loss",
-    [("lm", "l2"), ("gn", "l2"), pytest.param("dogleg", "l2", marks=pytest.mark.slow), ("bfgs", "l2"), pytest.param("bfgs", "huber", marks=pytest.mark.slow)],
+    [
+        ("lm", "l2"),
+        ("gn", "l2"),
+        pytest.param("dogleg", "l2", marks=pytest.mark.slow),
+        ("bfgs", "l2"),
+        pytest.param("bfgs", "huber", marks=pytest.mark.slow),
+    ],
 )
 def test_solvers(fresnel_target, solver, loss):
     res = fitting.fit(scene("fresnel"), fresnel_target, init=NEAR, strategy="local", solver=solver, loss=loss)
@@ -432,7 +438,13 @@ def test_auto_picks_dispersion_for_dispersive_truth():
 # -- bounds and the reparametrisation ------------------------------------------------------------
 @pytest.mark.parametrize(
     "init,field",
-    [({"bias": 1.5}, "init.bias"), ({"eta": -0.1}, "init.eta"), ({"power": 0.0}, "init.power"), ({"scale": 4.0}, "init.scale"), ({"eta": [0.7, 0.7, math.nan]}, "init.eta")],
+    [
+        ({"bias": 1.5}, "init.bias"),
+        ({"eta": -0.1}, "init.eta"),
+        ({"power": 0.0}, "init.power"),
+        ({"scale": 4.0}, "init.scale"),
+        ({"eta": [0.7, 0.7, math.nan]}, "init.eta"),
+    ],
 )
 def test_init_outside_bounds_raises(init, field):
     model = "dispersion" if np.ndim(init.get("eta", 0)) else "fresnel"
@@ -467,7 +479,9 @@ CLOSED_FORM = {
 }
 
 
-@pytest.mark.parametrize("model,ordered", [("glass", False), ("fresnel", False), ("dispersion", False), ("dispersion", True), ("glossy", False)])
+@pytest.mark.parametrize(
+    "model,ordered", [("glass", False), ("fresnel", False), ("dispersion", False), ("dispersion", True), ("glossy", False)]
+)
 @settings(max_examples=25, deadline=None)
 @given(zs=st.lists(st.floats(-4.0, 4.0), min_size=11, max_size=11))
 def test_reparametrisation_closed_form_and_round_trip(model, ordered, zs):
@@ -529,3 +543,36 @@ def test_fit_result_solution_history_and_json(disp_target):
     assert d["seconds"] > 0 and d["interrupted"] is False
     json.loads(json.dumps(d, allow_nan=False))
     assert "eta" in res.summary()
+
+
+# -- interruption (Ctrl-C) -------------------------------------------------------------------------
+def test_interrupt_returns_best_so_far_and_stops_the_worker(fresnel_target):
+    """Ctrl-C during the fit (simulated with interrupt_main at the first residual evaluation).
+
+    The first evaluation is in the Fresnel sub-solve at the profile scan's eta, so the best point
+    so far already holds that eta (near the truth 0.7137, while the start is 0.9). The worker
+    thread must be finished when fit() returns (a worker left inside XLA aborted the process at
+    exit and recorded into later fits).
+    """
+    import _thread
+    import threading
+
+    fired = []
+
+    def progress(i, cost):
+        if not fired:
+            fired.append(cost)
+            _thread.interrupt_main()
+
+    before = threading.active_count()
+    res = fitting.fit(scene("fresnel"), fresnel_target, init=FRESNEL_STARTS[1], progress=progress)
+    assert res.interrupted and res.result == "interrupted" and res.solution is None
+    assert any("interrupted" in s for s in res.strategy)
+    assert threading.active_count() == before, threading.enumerate()
+    assert abs(float(res.params.eta) - FRESNEL_TRUTH["eta"]) < 0.02  # the scan's eta, not the start
+    assert res.cost <= fired[0] * (1 + 1e-9)
+    json.dumps(res.to_json(), allow_nan=False)
+    # The next fit is unaffected.
+    again = fitting.fit(scene("fresnel"), fresnel_target, init=FRESNEL_STARTS[1])
+    assert not again.interrupted
+    assert_recovered(again, FRESNEL_TRUTH, what="after an interrupted fit")

@@ -131,7 +131,9 @@ def smooth_envmap(size=32):
     d = np.stack([face_st_to_direction(np.full(s.shape, f), s, t) for f in range(6)])
     d /= np.linalg.norm(d, axis=-1, keepdims=True)
     x, y, z = d[..., 0], d[..., 1], d[..., 2]
-    rgb = np.stack([0.5 + 0.4 * np.sin(2.0 * x + 1.0) * np.cos(1.5 * y), 0.5 + 0.3 * np.cos(2.5 * z - 0.5 * x), 0.4 + 0.3 * y * y + 0.2 * x], -1)
+    rgb = np.stack(
+        [0.5 + 0.4 * np.sin(2.0 * x + 1.0) * np.cos(1.5 * y), 0.5 + 0.3 * np.cos(2.5 * z - 0.5 * x), 0.4 + 0.3 * y * y + 0.2 * x], -1
+    )
     return diffenv.CubeMap.from_faces(rgb)
 
 
@@ -446,7 +448,11 @@ def test_non_watertight_mesh_rejected_for_interfaces2():
 
 def _ico_scene(sub, smooth, W=32, H=32, backend="auto"):
     cam = diffenv.Camera.look_at((0.3, 0.6, 3.3), (0.0, 0.0, 0.0), fov_y=40, width=W, height=H)
-    geo = diffenv.Sphere() if sub is None else diffenv.Mesh.from_trimesh(trimesh.creation.icosphere(subdivisions=sub), smooth=smooth, backend=backend)
+    geo = (
+        diffenv.Sphere()
+        if sub is None
+        else diffenv.Mesh.from_trimesh(trimesh.creation.icosphere(subdivisions=sub), smooth=smooth, backend=backend)
+    )
     return diffenv.Scene(cam, geo, diffenv.procedural_envmap(32), model="fresnel", interfaces=2)
 
 
@@ -460,8 +466,11 @@ def test_icosphere_converges_to_the_analytic_sphere():
             img = np.asarray(render(_ico_scene(sub, smooth), p))
             assert np.all(np.isfinite(img))
             errs.append(float(np.abs(img - ref).mean()))
-        print(f"icosphere interfaces=2 ({'smooth' if smooth else 'flat'} normals), mean |mesh - sphere| for subdivisions 1..4:", ", ".join(f"{e:.4f}" for e in errs))
-        assert all(b < a for a, b in zip(errs, errs[1:])), errs
+        print(
+            f"icosphere interfaces=2 ({'smooth' if smooth else 'flat'} normals), mean |mesh - sphere| for subdivisions 1..4:",
+            ", ".join(f"{e:.4f}" for e in errs),
+        )
+        assert all(b < a for a, b in zip(errs, errs[1:], strict=False)), errs
         assert errs[-1] < 0.35 * errs[0]
     assert errs[-1] < 0.02  # smooth normals, 5120 triangles
 
@@ -474,23 +483,32 @@ def _fd_check(f, x0, h, rtol, label):
     for name, g in (("jvp", jvp), ("grad", grad)):
         err = abs(float(g) - float(fd))
         thr = rtol * max(abs(float(fd)), 1e-12)
-        print(f"{label} {name}: {float(g):.10g} vs central FD {float(fd):.10g}; |diff| {err:.2e}, threshold {thr:.2e}, excess {max(err - thr, 0):.2e}")
+        print(
+            f"{label} {name}: {float(g):.10g} vs central FD {float(fd):.10g}; "
+            f"|diff| {err:.2e}, threshold {thr:.2e}, excess {max(err - thr, 0):.2e}"
+        )
         assert np.isfinite(float(g))
         assert err <= thr
     return float(jvp)
 
 
-def test_sphere_eta_gradients_match_finite_differences():
+def _sphere_objective(model, **kw):
     env = smooth_envmap(32)
     W = jnp.asarray(np.random.default_rng(5).uniform(0.5, 1.5, (24, 24, 3)))
-    sc_glass = _sphere_scene("glass", env=env)
-    sc_fres = _sphere_scene("fresnel", env=env, exit="fresnel")
-    gp = trace(sc_glass)  # the geometry pass does not depend on eta
-    f_glass = lambda eta: jnp.sum(W * render(sc_glass, {"eta": eta}, gp))
-    f_fres = lambda eta: jnp.sum(W * render(sc_fres, {"eta": eta, "bias": 0.05, "scale": 0.8, "power": 1.5}, gp))
-    g = _fd_check(f_glass, 0.67, 1e-6, 1e-6, "sphere glass")
+    sc = _sphere_scene(model, env=env, **kw)
+    gp = trace(sc)  # the geometry pass does not depend on eta
+    p = {} if model == "glass" else {"bias": 0.05, "scale": 0.8, "power": 1.5}
+    return lambda eta: jnp.sum(W * render(sc, {"eta": eta, **p}, gp))
+
+
+def test_sphere_eta_gradients_match_finite_differences():
+    g = _fd_check(_sphere_objective("glass"), 0.67, 1e-6, 1e-6, "sphere glass")
     assert abs(g) > 1.0
-    _fd_check(f_fres, 0.7, 1e-6, 1e-6, "sphere fresnel exit=fresnel")
+
+
+@pytest.mark.slow
+def test_sphere_eta_gradients_with_fresnel_exit_match_finite_differences():
+    _fd_check(_sphere_objective("fresnel", exit="fresnel"), 0.7, 1e-6, 1e-6, "sphere fresnel exit=fresnel")
 
 
 @pytest.mark.parametrize("geometry", ["tetrahedron", pytest.param("torus", marks=pytest.mark.slow)])
@@ -501,7 +519,9 @@ def test_eta_gradient_is_finite_with_misses_and_internal_tir(geometry):
         # (Not a cube: through parallel faces the exit direction does not depend on eta.)
         tet = trimesh.convex.convex_hull(np.array([[1.0, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]]) * 0.8)
         cam = diffenv.Camera.look_at((1.2, 2.5, 2.8), (0.0, 0.0, 0.0), fov_y=50, width=16, height=16)
-        sc = diffenv.Scene(cam, diffenv.Mesh.from_trimesh(tet, smooth=False), smooth_envmap(16), model="fresnel", interfaces=2, max_bounces=1, tir="black")
+        sc = diffenv.Scene(
+            cam, diffenv.Mesh.from_trimesh(tet, smooth=False), smooth_envmap(16), model="fresnel", interfaces=2, max_bounces=1, tir="black"
+        )
     else:
         sc = _torus_scene("fresnel", W=16, H=16, max_bounces=1, tir="black")
     _, th = _primary_through(sc, 1 / 1.5, max_bounces=1)

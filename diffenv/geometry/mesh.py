@@ -161,6 +161,11 @@ class Mesh(eqx.Module):
     triangle with Möller-Trumbore in JAX, so ``t``, the position and the normal are
     differentiable with respect to the vertices and the rays (away from triangle edges, where
     the triangle changes). Rays exactly through an edge may hit either neighbour.
+
+    The Embree search runs in ``jax.pure_callback`` (CPU, float32, on up to 8 threads; see
+    ``DIFFENV_EMBREE_THREADS``) with the BVH cached by mesh content; its operands carry no
+    tangents, so ``jit``, ``vmap`` (one callback per batch element), ``jvp`` and ``grad`` all
+    work through it.
     """
 
     vertices: Float[Array, "V 3"]
