@@ -108,7 +108,7 @@ def _optics_configs(rng, n):
     k = np.arange(m)
     kinds = k % 12
     z = np.array([0.0, 0.0, 1.0])
-    for j, kind in zip(k, kinds):
+    for j, kind in zip(k, kinds, strict=True):
         if kind == 0:  # normal incidence exactly
             N[j], I[j] = z, -z
         elif kind == 1:  # grazing incidence exactly
@@ -174,7 +174,9 @@ def sweep_optics(n, dtype, fd_samples, seed):
         sl = slice(s, min(s + chunk, n))
         valid = sl.stop - sl.start
         # Pad the last chunk with a benign configuration: one compiled shape.
-        args = tuple(np.concatenate([a[sl], np.broadcast_to(b, (chunk - valid,) + np.shape(a)[1:])]) for a, b in zip(cfg, benign))
+        args = tuple(
+            np.concatenate([a[sl], np.broadcast_to(b, (chunk - valid,) + np.shape(a)[1:])]) for a, b in zip(cfg, benign, strict=True)
+        )
         tang = _random_tangents(rng, args)
         ct = rng.standard_normal((chunk, 7))
         out = _optics_step(tuple(jnp.asarray(a, dt) for a in args), tuple(jnp.asarray(t, dt) for t in tang), jnp.asarray(ct, dt))
@@ -263,7 +265,11 @@ def sweep_sampling(n, dtype, fd_samples, seed, mode):
             dd = np.concatenate([dd, np.tile([0.3, 0.5, 0.8], (chunk - valid, 1))])
             ll = np.concatenate([ll, np.full(chunk - valid, 0.5)])
         args = (faces, jnp.asarray(dd, dt), jnp.asarray(ll, dt))
-        tang = (jnp.asarray(rng.standard_normal(faces.shape), dt), jnp.asarray(rng.standard_normal(dd.shape), dt), jnp.asarray(rng.standard_normal(ll.shape), dt))
+        tang = (
+            jnp.asarray(rng.standard_normal(faces.shape), dt),
+            jnp.asarray(rng.standard_normal(dd.shape), dt),
+            jnp.asarray(rng.standard_normal(ll.shape), dt),
+        )
         ct = jnp.asarray(rng.standard_normal((chunk, 3)), dt)
         nf += np.asarray([int(np.asarray(o)[:valid].sum()) for o in _sampling_step(f, args, tang, ct)])
     fd = None
@@ -307,7 +313,14 @@ def _render_configs(rng, model, p):
         theta = np.concatenate([etas, rest], -1)[:, :k]
     elif model == "glossy":
         theta = np.concatenate(
-            [rng.uniform(0, 1, (p, 1)), rng.uniform(0, 0.2, (p, 3)), rng.uniform(0, 1, (p, 3)), rng.uniform(0, 1, (p, 3)), np.exp(rng.uniform(0, np.log(300), (p, 1)))], -1
+            [
+                rng.uniform(0, 1, (p, 1)),
+                rng.uniform(0, 0.2, (p, 3)),
+                rng.uniform(0, 1, (p, 3)),
+                rng.uniform(0, 1, (p, 3)),
+                np.exp(rng.uniform(0, np.log(300), (p, 1))),
+            ],
+            -1,
         )
     scale = np.exp(rng.uniform(np.log(0.5), np.log(2.0), p))
     center = rng.uniform(-0.3, 0.3, (p, 3))
@@ -454,15 +467,18 @@ def sweep(n=1_000_000, models=MODELS, dtypes=DTYPES, fd_samples=64, image=9, see
 
 
 def markdown(rows) -> str:
-    head = "| stage | model / mode | dtype | configs | param sets | NaN/Inf value | NaN/Inf JVP | NaN/Inf VJP | FD checked | FD entries excluded (kinks) | max rel. err AD vs FD |"
+    head = (
+        "| stage | model / mode | dtype | configs | param sets | NaN/Inf value | NaN/Inf JVP | NaN/Inf VJP "
+        "| FD checked | FD entries excluded (kinks) | max rel. err AD vs FD |"
+    )
     out = [head, "|" + "|".join(["---"] * (head.count("|") - 1)) + "|"]
     for r in sorted(rows, key=lambda r: (STAGES.index(r["stage"]), r["name"], r["dtype"])):
         fd = "-" if r["fd_max_rel_err"] is None else f"{r['fd_max_rel_err']:.1e}"
         excl = "-" if r["fd_max_rel_err"] is None else f"{r['fd_excluded']} / {r['fd_entries']}"
         checked = "-" if r["fd_max_rel_err"] is None else str(r["fd_checked"])
         out.append(
-            f"| {r['stage']} | {r['name']} | {r['dtype']} | {r['configs']:,} | {r['sets']:,} | {r['nonfinite_value']} | {r['nonfinite_jvp']} | "
-            f"{r['nonfinite_vjp']} | {checked} | {excl} | {fd} |"
+            f"| {r['stage']} | {r['name']} | {r['dtype']} | {r['configs']:,} | {r['sets']:,} | {r['nonfinite_value']} "
+            f"| {r['nonfinite_jvp']} | {r['nonfinite_vjp']} | {checked} | {excl} | {fd} |"
         )
     return "\n".join(out)
 
@@ -491,7 +507,8 @@ def main(argv=None):
     print()
     print(markdown(rows))
     print()
-    print(f"{len(rows)} rows, {sum(r['configs'] for r in rows):,} configurations, {sum(r['nonfinite'] for r in rows)} non-finite entries, {time.time() - t0:.0f} s")
+    total, bad = sum(r["configs"] for r in rows), sum(r["nonfinite"] for r in rows)
+    print(f"{len(rows)} rows, {total:,} configurations, {bad} non-finite entries, {time.time() - t0:.0f} s")
     return rows
 
 

@@ -27,6 +27,18 @@ def _name_value(text: str) -> tuple[str, object]:
     return name.strip(), vals[0] if len(vals) == 1 else vals
 
 
+def _positive_int(text: str) -> int:
+    import argparse
+
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return v
+
+
 def load_folder(folder: Path):
     """Read a fit folder: ``scene.json`` plus one target image per camera (and optional masks).
 
@@ -154,7 +166,10 @@ def _cmd_fit(args) -> int:
         if truth is not None:
             data["truth"] = truth
         (tmp / "result.json").write_text(json.dumps(data, indent=2) + "\n")
-        renders = fitting.Problem.build(sf.scenes, targets, masks, model=res.model).renders(res.params)
+        import equinox as eqx
+
+        problem = fitting.Problem.build(sf.scenes, targets, masks, model=res.model)
+        renders = eqx.filter_jit(lambda pr, p: pr.renders(p))(problem, res.params)
         for i, (img, t) in enumerate(zip(renders, targets)):
             img = np.asarray(img)
             write_image(tmp / f"fit_view{i}.png", img)
@@ -188,7 +203,7 @@ def register(sub) -> None:
     p.add_argument("--solver", choices=["lm", "gn", "dogleg", "bfgs"], default="lm", help="optimistix solver (default lm)")
     p.add_argument("--strategy", choices=["scan", "local"], default="scan", help="global eta scan first (default) or local only")
     p.add_argument("--ordered", action="store_true", help="physically ordered dispersion eta_r >= eta_g >= eta_b")
-    p.add_argument("--max-steps", type=int, default=200, help="solver step limit (default 200)")
+    p.add_argument("--max-steps", type=_positive_int, default=200, help="solver step limit (default 200)")
     p.add_argument("--out", default=None, help="output folder (default FOLDER/fit)")
     p.add_argument("--f32", action="store_true", help="compute in float32 (default float64)")
     p.add_argument("--force", action="store_true", help="overwrite an existing result")

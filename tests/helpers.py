@@ -62,7 +62,9 @@ def assert_close(actual, expected, *, rtol: float, atol: float, what: str):
     b = _as_np(expected).ravel()
     assert a.shape == b.shape, f"{what}: shapes differ {a.shape} vs {b.shape}"
     if not np.all(np.isfinite(a)):
-        raise AssertionError(f"{what}: non-finite values in the derivative: {a[~np.isfinite(a)][:5]} at {np.flatnonzero(~np.isfinite(a))[:5]}")
+        raise AssertionError(
+            f"{what}: non-finite values in the derivative: {a[~np.isfinite(a)][:5]} at {np.flatnonzero(~np.isfinite(a))[:5]}"
+        )
     if not np.all(np.isfinite(b)):
         raise AssertionError(f"{what}: non-finite reference values {b[~np.isfinite(b)][:5]} at {np.flatnonzero(~np.isfinite(b))[:5]}")
     err = np.abs(a - b)
@@ -97,6 +99,16 @@ def assert_zero(tree, what: str):
 # -- derivatives -------------------------------------------------------------------------------
 # Each helper below runs as ONE jitted computation per function object and input shapes (the
 # function is a static argument), so that checking many points costs one compilation.
+# Compilation dominates the test time and the checked programs run for milliseconds, so XLA's
+# backend optimisations are turned down (about a third less compile time); the arithmetic is
+# unchanged IEEE float math either way (the tolerances above do not depend on it).
+_FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+def _jit(static_argnums):
+    return functools.partial(jax.jit, static_argnums=static_argnums, compiler_options=_FAST_COMPILE)
+
+
 def _flat_out(y):
     return ravel_pytree(y)[0]
 
@@ -105,7 +117,7 @@ def _tmap(fn, *trees):
     return jax.tree_util.tree_map(fn, *trees)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 5))
+@_jit((0, 5))
 def _derivs(f, args, tangents, cotangent, eps, fd: bool):
     """Value, VJP of a cotangent, and for a batch of tangents (leading axis): JVPs and FDs."""
     y, pull = jax.vjp(lambda *a: _flat_out(f(*a)), *args)
@@ -122,12 +134,12 @@ def _derivs(f, args, tangents, cotangent, eps, fd: bool):
     return y, pulled, jax.vmap(one)(tangents)
 
 
-@functools.partial(jax.jit, static_argnums=(0,))
+@_jit((0,))
 def _call(f, args):
     return f(*args)
 
 
-@functools.partial(jax.jit, static_argnums=(0,))
+@_jit((0,))
 def _jvp(f, args, tangents):
     return jax.jvp(f, args, tangents)
 
@@ -195,11 +207,13 @@ def check_grads(
         dirs.append(v / np.linalg.norm(v))
         labels.append(f"random direction {k}")
     u = rng.standard_normal(_out_size(f, args))
-    y0, pulled, (jv, fd, _, _) = _derivs(f, args, _stack_tangents(unravel, dirs, flat.dtype), jnp.asarray(u, _out_dtype(f, args)), eps, True)
+    y0, pulled, (jv, fd, _, _) = _derivs(
+        f, args, _stack_tangents(unravel, dirs, flat.dtype), jnp.asarray(u, _out_dtype(f, args)), eps, True
+    )
     assert_finite(pulled, f"{name}: VJP")
     ct_flat = np.asarray(ravel_pytree(pulled)[0], np.float64)
     fd = np.asarray(fd, np.float64)
-    for k, (v, label) in enumerate(zip(dirs, labels)):
+    for k, (v, label) in enumerate(zip(dirs, labels, strict=True)):
         assert_close(jv[k], fd[k], rtol=rtol, atol=atol, what=f"{name}: JVP vs central FD ({label})")
         # Reverse mode: (u^T J) . v must equal u . (J v); compared with the FD, scaled by |u||FD|.
         rev = float(ct_flat @ v)
@@ -257,7 +271,7 @@ def check_f32_against_f64(f, args64, *, name: str, seed: int = 0, rtol: float | 
     u = rng.standard_normal(_out_size(f, args64))
     out = {}
     for dt, a in ((jnp.float32, args32), (jnp.float64, args64)):
-        t = _tmap(lambda x: x.astype(dt), _stack_tangents(unravel, v, jnp.float64))
+        t = _tmap(lambda x, dt=dt: x.astype(dt), _stack_tangents(unravel, v, jnp.float64))
         # float64 with fd=True: the same compiled computation as check_grads(n_random=3) uses.
         out[dt] = _derivs(f, a, t, jnp.asarray(u, dt), 1e-6, dt == jnp.float64)
     y32, p32, (j32, *_) = out[jnp.float32]
@@ -272,7 +286,7 @@ def check_f32_against_f64(f, args64, *, name: str, seed: int = 0, rtol: float | 
     assert_close(ravel_pytree(p32)[0], p64f, rtol=rtol, atol=atol * scale, what=f"{name}: float32 VJP vs float64 VJP")
 
 
-@functools.partial(jax.jit, static_argnums=(0, 4))
+@_jit((0, 4))
 def _finite_derivs(f, args, tangents, cotangent, jac_argnums):
     y, jv = jax.jvp(f, args, tangents)
     _, pull = jax.vjp(lambda *a: _flat_out(f(*a)), *args)

@@ -564,11 +564,15 @@ def test_interrupt_returns_best_so_far_and_stops_the_worker(fresnel_target):
             fired.append(cost)
             _thread.interrupt_main()
 
-    before = threading.active_count()
+    # Count Python threads only: XLA's own callback threads appear as _DummyThread entries.
+    def python_threads():
+        return [t for t in threading.enumerate() if not isinstance(t, threading._DummyThread)]
+
+    before = len(python_threads())
     res = fitting.fit(scene("fresnel"), fresnel_target, init=FRESNEL_STARTS[1], progress=progress)
     assert res.interrupted and res.result == "interrupted" and res.solution is None
     assert any("interrupted" in s for s in res.strategy)
-    assert threading.active_count() == before, threading.enumerate()
+    assert len(python_threads()) == before, threading.enumerate()
     assert abs(float(res.params.eta) - FRESNEL_TRUTH["eta"]) < 0.02  # the scan's eta, not the start
     assert res.cost <= fired[0] * (1 + 1e-9)
     json.dumps(res.to_json(), allow_nan=False)

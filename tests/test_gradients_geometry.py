@@ -245,11 +245,14 @@ def test_torus_grazing_rays_are_finite(dtype):
     assert np.all(mask[[1, 5, 10]] == 0), f"1e-7 outside the silhouette is a miss: {mask}"
 
 
+@pytest.mark.slow
 def test_torus_float32_matches_float64():
     rng = np.random.default_rng(4)
     o, d = torus_rays(rng, NRAY, min_cos=0.5)
     # k = 8: the float64 side shares test_torus_grads_match_fd's compiled computation.
-    check_f32_against_f64(torus_fn, (np.zeros(3), AXIS, np.asarray(1.0), np.asarray(0.4), o, d), name="torus float32", rtol=2e-3, atol=2e-3, k=8)
+    check_f32_against_f64(
+        torus_fn, (np.zeros(3), AXIS, np.asarray(1.0), np.asarray(0.4), o, d), name="torus float32", rtol=2e-3, atol=2e-3, k=8
+    )
 
 
 # -- plane -------------------------------------------------------------------------------------
@@ -278,7 +281,17 @@ def test_plane_grads_match_fd(scale):
     o[NRAY // 2 :, 1] = -3 * scale  # half the rays from below (back side)
     d = unit(rng.uniform(-0.5, 0.5, (NRAY, 3)) + np.where(o[:, 1:2] > point[1], [0, -1.0, 0], [0, 1.0, 0]))
     check_grads(plane_fn, (point, normal, o, d), eps=1e-6 * scale, rtol=1e-6, atol=1e-8 * max(scale, 1.0), name=f"plane (scale {scale})")
-    check_grads(plane_fn, (point, normal, o, d), eps=1e-6 * scale, rtol=1e-6, atol=1e-8 * max(scale, 1.0), name="plane position", argnums=(0,), basis=True, n_random=0)
+    check_grads(
+        plane_fn,
+        (point, normal, o, d),
+        eps=1e-6 * scale,
+        rtol=1e-6,
+        atol=1e-8 * max(scale, 1.0),
+        name="plane position",
+        argnums=(0,),
+        basis=True,
+        n_random=0,
+    )
 
 
 def test_plane_parallel_rays_and_square_edges():
@@ -349,8 +362,17 @@ def mesh_rays(rng, n, vertices, faces, margin=0.15, scale=1.0):
     return p - 3.0 * scale * d, d, tri
 
 
-@pytest.mark.parametrize("smooth", [True, False], ids=["smooth", "flat"])
-@pytest.mark.parametrize("backend", MESH_BACKENDS)
+# Each variant is one compilation: smooth normals with the jax search and flat ones with Embree by
+# default, the other two under the slow marker.
+MESH_CASES = [
+    pytest.param("jax", True, id="jax-smooth"),
+    pytest.param("embree", False, id="embree-flat"),
+    pytest.param("jax", False, id="jax-flat", marks=pytest.mark.slow),
+    pytest.param("embree", True, id="embree-smooth", marks=pytest.mark.slow),
+]
+
+
+@pytest.mark.parametrize("backend,smooth", MESH_CASES)
 def test_mesh_grads_wrt_vertices_match_fd(backend, smooth):
     """d(t, position, normal) / d(vertices, rays) at hits away from triangle edges."""
     m = mesh_template(backend, smooth)
@@ -379,7 +401,12 @@ def test_mesh_rays_through_edges_and_vertices_are_finite(backend):
     t close to 0: values and all derivatives finite."""
     m = mesh_template(backend)
     verts, faces = np.asarray(m.vertices), np.asarray(m.faces)
-    targets = [verts[faces[0, 0]], verts[faces[5, 1]], 0.5 * (verts[faces[0, 0]] + verts[faces[0, 1]]), 0.5 * (verts[faces[9, 1]] + verts[faces[9, 2]])]
+    targets = [
+        verts[faces[0, 0]],
+        verts[faces[5, 1]],
+        0.5 * (verts[faces[0, 0]] + verts[faces[0, 1]]),
+        0.5 * (verts[faces[9, 1]] + verts[faces[9, 2]]),
+    ]
     o, d = [], []
     for p in targets:
         n = unit(p)

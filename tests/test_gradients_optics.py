@@ -302,7 +302,9 @@ def test_fresnel_grazing_incidence_grads_match_fd():
     y = check_grads(fresnel_params_fn, args, **FD64, name="fresnel at grazing incidence", basis=False)
     assert_close(y, 0.55, rtol=0, atol=1e-15, what="w at grazing incidence")
     r = all_derivatives_finite(fresnel_params_fn, args, name="fresnel at grazing incidence")
-    assert float(np.ravel(r.jac[2])[0]) == 0.0, f"d w / d power at grazing incidence: expected ln(1) = 0, got {float(np.ravel(r.jac[2])[0])}"
+    assert float(np.ravel(r.jac[2])[0]) == 0.0, (
+        f"d w / d power at grazing incidence: expected ln(1) = 0, got {float(np.ravel(r.jac[2])[0])}"
+    )
 
 
 @pytest.mark.parametrize("bias,scale", [(1.5, 0.5), (-2.0, 0.5), (1.0 + 1e-9, 0.0), (2.0, -0.5)])
@@ -340,7 +342,9 @@ def test_fresnel_weight_derivative_at_clamp_kink_is_one(edge):
     assert float(de.fresnel_weight(I, N, bias_k, scale, power)) == edge
     args = lambda b: (b, jnp.asarray(scale), jnp.asarray(power), I, N)  # noqa: E731
     r = all_derivatives_finite(fresnel_params_fn, args(bias_k), name=f"fresnel at the kink w = {edge}")
-    assert float(np.ravel(r.jac[0])[0]) == 1.0, f"forward-mode d w/d bias at the kink w = {edge}: expected 1, got {float(np.ravel(r.jac[0])[0])}"
+    assert float(np.ravel(r.jac[0])[0]) == 1.0, (
+        f"forward-mode d w/d bias at the kink w = {edge}: expected 1, got {float(np.ravel(r.jac[0])[0])}"
+    )
     rev = float(jax.jit(jax.grad(fresnel_params_fn))(*args(bias_k)))
     assert rev == 1.0, f"reverse-mode d w/d bias at the kink w = {edge}: expected 1, got {rev}"
     inward = 1.0 if edge == 0.0 else -1.0

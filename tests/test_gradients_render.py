@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import (
+    _FAST_COMPILE,
     FD64_RENDER,
     _derivs,
     _out_dtype,
@@ -67,7 +68,9 @@ def render_fn(model, interfaces=1, filter="bilinear", lod=None, tir="reflect", e
     The geometry pass runs inside (so the sphere parameters are differentiable). The scene is
     cast to the dtype of ``faces`` (float32 checks).
     """
-    scene = de.Scene(CAMERA, SPHERE, ENV, model=model, filter=filter, edges=edges, tir=tir, interfaces=interfaces, exit=exit, lod=lod, lights=LIGHTS)
+    scene = de.Scene(
+        CAMERA, SPHERE, ENV, model=model, filter=filter, edges=edges, tir=tir, interfaces=interfaces, exit=exit, lod=lod, lights=LIGHTS
+    )
 
     def f(params, faces, center, radius, eye):
         s = cast_tree(scene, faces.dtype)
@@ -90,7 +93,9 @@ def tangents_for(args, basis, seed=0, n_random=N_RANDOM, argnums=(0, 1, 2, 3), l
     flat, unravel = ravel_pytree(args)
 
     def coords(nums):
-        m = ravel_pytree(tuple(jax.tree_util.tree_map(lambda a, i=i: jnp.full(jnp.shape(a), float(i in nums)), x) for i, x in enumerate(args)))[0]
+        m = ravel_pytree(
+            tuple(jax.tree_util.tree_map(lambda a, i=i: jnp.full(jnp.shape(a), float(i in nums)), x) for i, x in enumerate(args))
+        )[0]
         return np.flatnonzero(np.asarray(m) > 0)
 
     dirs, labels = [], []
@@ -118,21 +123,43 @@ def run_derivs(f, args, basis, seed=0, argnums=(0, 1, 2, 3), eps=FD64_RENDER["ep
     dirs, labels, unravel, dtype = tangents_for(args, basis, seed, argnums=argnums, length_scale=length_scale)
     u = np.random.default_rng(seed + 100).standard_normal(_out_size(f, args))
     y, pulled, (jv, fd, fwd, bwd) = _derivs(f, args, _stack_tangents(unravel, dirs, dtype), jnp.asarray(u, _out_dtype(f, args)), eps, True)
-    return dict(y=y, pulled=pulled, jv=np.asarray(jv, np.float64), fd=np.asarray(fd, np.float64), fwd=np.asarray(fwd, np.float64), bwd=np.asarray(bwd, np.float64), u=u, dirs=dirs, labels=labels)
+    return dict(
+        y=y,
+        pulled=pulled,
+        jv=np.asarray(jv, np.float64),
+        fd=np.asarray(fd, np.float64),
+        fwd=np.asarray(fwd, np.float64),
+        bwd=np.asarray(bwd, np.float64),
+        u=u,
+        dirs=dirs,
+        labels=labels,
+    )
 
 
 def check_render_grads(
-    f, args, *, basis, name, seed=0, kink=1e-4, max_excluded=0.05, rtol=FD64_RENDER["rtol"], atol=FD64_RENDER["atol"], eps=FD64_RENDER["eps"], length_scale=1.0
+    f,
+    args,
+    *,
+    basis,
+    name,
+    seed=0,
+    kink=1e-4,
+    max_excluded=0.05,
+    rtol=FD64_RENDER["rtol"],
+    atol=FD64_RENDER["atol"],
+    eps=FD64_RENDER["eps"],
+    length_scale=1.0,
 ):
     """Per-pixel JVP vs central FD, excluding pixels whose one-sided FDs disagree by more than
     ``kink*(1 + |FD|)`` (a kink or jump within one step: a smooth pixel's one-sided FDs differ by
-    eps*|f''| <~ 5e-5 here, a texel-centre kink by the jump of the slope, 1e-3 .. 1); the VJP against the JVP by duality (``u . Jv == (u^T J) . v``, exact
-    up to rounding) and, when nothing was excluded, against ``u . FD``."""
+    eps*|f''| <~ 5e-5 here, a texel-centre kink by the jump of the slope, 1e-3 .. 1); the VJP
+    against the JVP by duality (``u . Jv == (u^T J) . v``, exact up to rounding) and, when
+    nothing was excluded, against ``u . FD``."""
     r = run_derivs(f, args, basis, seed=seed, eps=eps, length_scale=length_scale)
     assert_finite((r["y"], r["pulled"], r["jv"]), f"{name}: value/VJP/JVP")
     ct = np.asarray(ravel_pytree(r["pulled"])[0], np.float64)
     excluded = []
-    for k, (v, label) in enumerate(zip(r["dirs"], r["labels"])):
+    for k, (v, label) in enumerate(zip(r["dirs"], r["labels"], strict=True)):
         jv, fd, fwd, bwd = r["jv"][k], r["fd"][k], r["fwd"][k], r["bwd"][k]
         smooth = np.abs(fwd - bwd) <= kink * (1 + np.abs(fd))
         frac = 1 - smooth.mean()
@@ -141,13 +168,21 @@ def check_render_grads(
             f"{name} ({label}): {int((~smooth).sum())} of {smooth.size} pixel channels ({frac:.1%}) have disagreeing one-sided FDs; "
             f"threshold {max_excluded:.0%} (max |fwd - bwd| = {np.max(np.abs(fwd - bwd)):.3e})"
         )
-        assert_close(jv[smooth], fd[smooth], rtol=rtol, atol=atol, what=f"{name}: JVP vs central FD per pixel ({label}, {frac:.1%} excluded)")
+        assert_close(
+            jv[smooth], fd[smooth], rtol=rtol, atol=atol, what=f"{name}: JVP vs central FD per pixel ({label}, {frac:.1%} excluded)"
+        )
         rev, dual = float(ct @ v), float(r["u"] @ jv)
         scale = float(np.linalg.norm(r["u"]) * np.linalg.norm(jv))
         assert_close(rev, dual, rtol=1e-9, atol=1e-12 * max(scale, 1.0), what=f"{name}: VJP vs JVP duality ({label})")
         if smooth.all():
             ref = float(r["u"] @ fd)
-            assert_close(rev, ref, rtol=rtol, atol=atol + rtol * float(np.linalg.norm(r["u"]) * np.linalg.norm(fd)), what=f"{name}: VJP vs central FD ({label})")
+            assert_close(
+                rev,
+                ref,
+                rtol=rtol,
+                atol=atol + rtol * float(np.linalg.norm(r["u"]) * np.linalg.norm(fd)),
+                what=f"{name}: VJP vs central FD ({label})",
+            )
     return r, excluded
 
 
@@ -179,12 +214,16 @@ def test_render_tir_onset_each_side(model):
     }[model]
     f = render_fn(model)
     args = default_args(model, params)
-    # TIR really happens on part of the sphere (else this would test nothing new).
-    gp = de.trace(de.Scene(CAMERA, SPHERE, ENV, model=model))
-    I, h = gp.directions, gp.hits
-    Nf = jnp.where(h.inside[..., None], -h.normal, h.normal)
-    tir = np.asarray(h.mask & de.tir_mask(I, Nf, 1.35))
-    assert 0.05 < tir[h.mask].mean() < 0.95, f"TIR fraction {tir[h.mask].mean():.2f}"
+    # TIR really happens on part of the sphere (else this would test nothing new): the unit
+    # sphere's hits in numpy, k = 1 - eta^2 (1 - d^2) < 0.
+    o, d = (np.asarray(x).reshape(-1, 3) for x in CAMERA.rays())
+    b = np.sum(o * d, -1)
+    disc = b * b - (np.sum(o * o, -1) - 1.0)
+    hit = disc > 0
+    p = o + (-b - np.sqrt(np.maximum(disc, 0)))[:, None] * d
+    cos = np.sum(p * d, -1)
+    tir = hit & (1 - 1.35**2 * (1 - cos**2) < 0)
+    assert 0.05 < tir[hit].mean() < 0.95, f"TIR fraction {tir[hit].mean():.2f}"
     check_render_grads(f, args, basis=BASIS[model], name=f"render[{model}] with TIR")
 
 
@@ -203,7 +242,9 @@ def test_render_fresnel_clamp_saturated_pixels():
 def test_render_fresnel_extreme_power(power):
     """power 1e-4 and 200, with the centre pixel at (near) normal incidence: finite and FD-correct."""
     f = render_fn("fresnel")
-    check_render_grads(f, default_args("fresnel", de.Fresnel(0.667, 0.1, 0.8, power)), basis=BASIS["fresnel"], name=f"render[fresnel] power={power}")
+    check_render_grads(
+        f, default_args("fresnel", de.Fresnel(0.667, 0.1, 0.8, power)), basis=BASIS["fresnel"], name=f"render[fresnel] power={power}"
+    )
 
 
 @pytest.mark.parametrize("eta", [1e-3, 1.0, 10.0])
@@ -213,7 +254,7 @@ def test_render_glass_extreme_eta_is_finite(eta):
     r = derivs_finite(f, default_args("glass", de.Glass(eta)), BASIS["glass"], f"render[glass] eta={eta}")
     if eta == 1.0:
         # eta = 1: the refracted ray is the view ray, so glass shows exactly the background.
-        sky = render_fn("skybox")(*default_args("skybox"))
+        sky = derivs_finite(render_fn("skybox"), default_args("skybox"), BASIS["skybox"], "skybox")["y"]
         assert_close(r["y"], sky, rtol=0, atol=1e-12, what="glass with eta = 1 equals the skybox")
 
 
@@ -245,8 +286,7 @@ def test_render_dispersion_jacobian_forward_equals_reverse():
         return f(p, faces, c, rad, eye)
 
     theta = jnp.asarray([0.65, 0.667, 0.69, 0.1, 0.8, 2.0])
-    jf = jax.jit(jax.jacfwd(g))(theta)
-    jr = jax.jit(jax.jacrev(g))(theta)
+    jf, jr = jax.jit(lambda th: (jax.jacfwd(g)(th), jax.jacrev(g)(th)), compiler_options=_FAST_COMPILE)(theta)
     assert jf.shape == (SIZE, SIZE, 3, 6)
     assert_finite((jf, jr), "dispersion Jacobians")
     # The stacked JVPs come from the FD check's compiled computation: axis i of the params.
@@ -262,8 +302,9 @@ def test_render_dispersion_jacobian_forward_equals_reverse():
 
 # -- variants: two interfaces, trilinear, TIR policy, float32 ----------------------------------
 VARIANTS = [
-    pytest.param("fresnel", dict(interfaces=2, exit="fresnel"), id="fresnel-2-interfaces"),
-    pytest.param("glass", dict(filter="trilinear", lod=0.7), id="glass-trilinear-lod"),
+    # Each variant is one more compilation (the two-interface trace ~ 30 s): under the slow marker.
+    pytest.param("fresnel", dict(interfaces=2, exit="fresnel"), id="fresnel-2-interfaces", marks=pytest.mark.slow),
+    pytest.param("glass", dict(filter="trilinear", lod=0.7), id="glass-trilinear-lod", marks=pytest.mark.slow),
     pytest.param("glass", dict(interfaces=2), id="glass-2-interfaces", marks=pytest.mark.slow),
     pytest.param("dispersion", dict(interfaces=2), id="dispersion-2-interfaces", marks=pytest.mark.slow),
     pytest.param("fresnel", dict(filter="trilinear", lod=1.3, edges="clamp"), id="fresnel-trilinear-clamp", marks=pytest.mark.slow),
@@ -280,7 +321,12 @@ def test_render_variant_grads_match_fd(model, options):
 
 @pytest.mark.parametrize(
     "model",
-    ["fresnel", "glossy", pytest.param("dispersion", marks=pytest.mark.slow), pytest.param("mirror", marks=pytest.mark.slow)],
+    [
+        "fresnel",
+        pytest.param("glossy", marks=pytest.mark.slow),
+        pytest.param("dispersion", marks=pytest.mark.slow),
+        pytest.param("mirror", marks=pytest.mark.slow),
+    ],
 )
 def test_render_float32_matches_float64(model):
     """float32 renders and their JVP/VJP agree with float64 ones (and are finite)."""

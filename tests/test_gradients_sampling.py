@@ -187,7 +187,7 @@ def extreme_directions(dtype):
     for e in ([1.0, 1.0, 0.0], [0.0, -1.0, 1.0]):
         add(np.asarray(e) + 1e-7 * rng.choice([-1.0, 1.0], 3), "near edge")
     u = unit(smooth_directions(rng, 2, "trilinear", [0.5, 0.5]))
-    for mag, d in zip(TINY[dtype], u):
+    for mag, d in zip(TINY[dtype], u, strict=True):
         add(d * mag, f"tiny {mag}")
     for d in u:
         add(d, "unit of tiny")
@@ -195,9 +195,9 @@ def extreme_directions(dtype):
     return np.stack(rows), tags
 
 
-# float64 in every mode; float32 in three modes by default (each is one more compilation), the
-# other three under the slow marker.
-F32_DEFAULT = {("nearest", "clamp"), ("bilinear", "seamless"), ("trilinear", "clamp")}
+# float64 in every mode; float32 in two modes by default (each is one more compilation), the
+# other four under the slow marker.
+F32_DEFAULT = {("bilinear", "seamless"), ("trilinear", "clamp")}
 EXTREME_CASES = [pytest.param(f, e, jnp.float64, id=f"{f}-{e}-float64") for f, e in MODES] + [
     pytest.param(f, e, jnp.float32, id=f"{f}-{e}-float32", marks=() if (f, e) in F32_DEFAULT else pytest.mark.slow) for f, e in MODES
 ]
@@ -225,7 +225,7 @@ def test_sample_extreme_directions_are_finite(filter, edges, dtype):
     # Regression (tiny directions gave NaN derivatives): the derivative scales like 1/|d|.
     tiny = np.flatnonzero(np.char.startswith(tags, "tiny"))
     units = np.flatnonzero(tags == "unit of tiny")
-    for i, j, mag in zip(tiny, units, TINY[dtype]):
+    for i, j, mag in zip(tiny, units, TINY[dtype], strict=True):
         assert_close(val[i], val[j], rtol=0, atol=1e-5, what=f"sample at |d| = {mag:g} equals the unit direction's")
         if filter != "nearest":
             assert_close(jac_d[i, :, i] * mag, jac_d[j, :, j], rtol=1e-3, atol=1e-3, what=f"jacfwd at |d| = {mag:g} times |d|")
@@ -259,5 +259,7 @@ def test_sample_directions_of_large_and_small_length_match_fd(scale):
     dirs = unit(smooth_directions(rng, NDIR, "bilinear", 0.0))
     f = sampler("bilinear", "seamless")
     lod = np.zeros(NDIR)
-    y = check_grads(f, (FACES, dirs * scale, lod), eps=1e-6 * scale, rtol=1e-6, atol=1e-8 / scale, name=f"sample at |d| = {scale}", argnums=(1,))
+    y = check_grads(
+        f, (FACES, dirs * scale, lod), eps=1e-6 * scale, rtol=1e-6, atol=1e-8 / scale, name=f"sample at |d| = {scale}", argnums=(1,)
+    )
     assert_close(y, f(FACES, dirs, lod), rtol=0, atol=1e-13, what=f"sample at |d| = {scale} vs |d| = 1")
