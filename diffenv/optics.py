@@ -8,6 +8,7 @@ everywhere and equal to the analytic ones wherever those exist.
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
@@ -89,9 +90,19 @@ def fresnel_weight(
     At normal incidence (base exactly 0) ``pow`` is 0 for ``power > 0`` with a zero derivative in
     ``power`` (the limit of ``x^p ln x``). The clamp's derivative is 0 outside ``[0, 1]`` and 1
     inside; at the kinks exactly (``w`` = 0 or 1 before clamping) it is 1 (the inner side's).
+    A base above 1 (a normal facing away from the ray, such as a missed ray's placeholder normal)
+    with a large power can overflow ``pow`` to ``inf``: ``w`` then takes its limit (1 for
+    ``scale > 0``, 0 for ``scale < 0``, ``clamp(bias)`` for ``scale = 0``), whose derivatives in
+    ``scale``, ``power`` and the directions are 0.
     """
     base = 1.0 + dot(N, I)
-    w = jnp.asarray(bias) + jnp.asarray(scale) * safe_pow(base, power)
+    bias, scale = jnp.asarray(bias), jnp.asarray(scale)
+    # pow overflow (e.g. 1.6**200 in float32): scale*inf is NaN for scale = 0, and reverse mode
+    # multiplies the clamp's zero cotangent by the infinite partials (0*inf = NaN). Double where:
+    # such bases are replaced by 1 inside the pow, and w by its limit (constant in scale).
+    big = ~jnp.isfinite(jax.lax.stop_gradient(safe_pow(base, power)))
+    w = bias + scale * safe_pow(jnp.where(big, 1.0, base), power)
+    w = jnp.where(big, jnp.where(scale > 0, 1.0, jnp.where(scale < 0, 0.0, bias)), w)
     # Not jnp.clip: its max/min split ties evenly, giving the derivative 1/2 at w = 0 or 1 exactly.
     # Strict comparisons keep the documented derivative 1 there (and 0 strictly outside [0, 1]).
     return jnp.where(w < 0, 0.0, jnp.where(w > 1, 1.0, w))

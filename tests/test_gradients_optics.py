@@ -321,6 +321,22 @@ def test_fresnel_saturated_clamp_has_zero_gradient(bias, scale):
     assert_zero((r.jvp, r.vjp), f"saturated fresnel JVP and VJP bias={bias} scale={scale}")
 
 
+@pytest.mark.parametrize("scale", [0.5, -0.5, 0.0])
+@pytest.mark.parametrize("dtype,power", [(jnp.float32, 200.0), (jnp.float64, 2000.0)], ids=["float32-200", "float64-2000"])
+def test_fresnel_weight_overflowing_pow_has_finite_gradient(dtype, power, scale):
+    """Regression: a base above 1 (here 1.6: a missed ray's placeholder normal in a render) and a
+    large power overflow pow to inf. The VJP was NaN (0 * inf behind the clamp) and the value NaN
+    for scale = 0. Now w is its limit (1, 0 or bias) with zero derivatives in scale and power."""
+    I = jnp.asarray([0.0, 0.6, 0.8], dtype)
+    N = jnp.asarray([0.0, 0.0, 1.0], dtype)
+    args = (jnp.asarray(0.1, dtype), jnp.asarray(scale, dtype), jnp.asarray(power, dtype), I, N)
+    r = all_derivatives_finite(fresnel_params_fn, args, name=f"fresnel with pow overflow ({dtype.__name__}, scale {scale})")
+    expect = {0.5: 1.0, -0.5: 0.0, 0.0: 0.1}[scale]
+    assert_close(r.value, expect, rtol=1e-6, atol=0, what="w when pow overflows")
+    assert_zero([r.vjp[1], r.vjp[2], r.vjp[3], r.vjp[4]], "VJP in scale, power, I and N when pow overflows")
+    assert float(np.ravel(r.jac[0])[0]) == (1.0 if scale == 0.0 else 0.0)
+
+
 @pytest.mark.parametrize("edge", [0.0, 1.0])
 def test_fresnel_weight_derivative_at_clamp_kink_is_one(edge):
     """Regression: at w = 0 or 1 exactly the docstring promises the derivative 1 (jnp.clip gave 1/2).

@@ -61,15 +61,28 @@ BASIS = {"skybox": (), "mirror": (2, 3), "glossy": (0,), "glass": (0,), "fresnel
 N_RANDOM = 3  # random directions over params, texels, centre and radius
 
 
+BACK_CAMERA = de.Camera.look_at(EYE * [1, 1, -1], (0.0, 0.0, 0.0), fov_y=45.0, width=SIZE, height=SIZE)  # looks along +z
+
+
 @functools.lru_cache(maxsize=None)
-def render_fn(model, interfaces=1, filter="bilinear", lod=None, tir="reflect", exit="transmit", edges="seamless"):
+def render_fn(model, interfaces=1, filter="bilinear", lod=None, tir="reflect", exit="transmit", edges="seamless", back=False):
     """``render`` as a function of ``(params, faces, center, radius, eye)``; one object per variant.
 
     The geometry pass runs inside (so the sphere parameters are differentiable). The scene is
     cast to the dtype of ``faces`` (float32 checks).
     """
     scene = de.Scene(
-        CAMERA, SPHERE, ENV, model=model, filter=filter, edges=edges, tir=tir, interfaces=interfaces, exit=exit, lod=lod, lights=LIGHTS
+        BACK_CAMERA if back else CAMERA,
+        SPHERE,
+        ENV,
+        model=model,
+        filter=filter,
+        edges=edges,
+        tir=tir,
+        interfaces=interfaces,
+        exit=exit,
+        lod=lod,
+        lights=LIGHTS,
     )
 
     def f(params, faces, center, radius, eye):
@@ -333,6 +346,22 @@ def test_render_float32_matches_float64(model):
     f = render_fn(model)
     k = len(tangents_for(default_args(model), BASIS[model])[0])  # share the float64 compilation
     check_f32_against_f64(f, default_args(model), name=f"render[{model}] float32", rtol=2e-3, atol=2e-3, k=k)
+
+
+@pytest.mark.parametrize("power", [200.0, 1e4])
+def test_render_fresnel_float32_large_power_vjp_is_finite(power):
+    """Regression (found by benchmarks/stability.py): in float32, power 200 made the VJP NaN on
+    missed pixels of a camera looking along +z: their placeholder normal +z gives 1 + dot(N, I)
+    near 2 and pow = inf (0 * inf behind the final where). Value, JVPs and VJP must be finite."""
+    f = render_fn("fresnel", back=True)
+    args = default_args("fresnel", de.Fresnel(0.667, 0.1, 0.8, power), dtype=jnp.float32)
+    args = args[:4] + (jnp.asarray(EYE * [1, 1, -1], jnp.float32),)
+    dirs, _, unravel, _ = tangents_for(default_args("fresnel"), BASIS["fresnel"])
+    t = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), _stack_tangents(unravel, dirs, jnp.float64))
+    u = jnp.asarray(np.random.default_rng(0).standard_normal(_out_size(f, args)), jnp.float32)
+    y, pulled, (jv, *_) = _derivs(f, args, t, u, 1e-6, False)
+    assert y.dtype == jnp.float32
+    assert_finite((y, jv, pulled), f"render[fresnel] float32, power {power}")
 
 
 def test_render_trilinear_footprint_lod_is_constant_in_derivatives(monkeypatch):
