@@ -45,7 +45,7 @@ DTYPES = ("float32", "float64")
 STAGES = ("optics", "sampling", "render")
 SAMPLING_MODES = tuple((f, e) for f in ("nearest", "bilinear", "trilinear") for e in ("clamp", "seamless"))
 FD_EPS = 1e-6
-KINK = 1e-3  # one-sided FDs differing by more than KINK*(1 + |FD|): a kink within one step
+KINK = 1e-4  # one-sided FDs differing by more than KINK*(1 + |FD|): a kink within one step
 CHUNK = 1 << 15  # configurations (optics, sampling) or pixels (render) per compiled call
 
 
@@ -277,7 +277,10 @@ def sweep_sampling(n, dtype, fd_samples, seed, mode):
         idx = rng.choice(n, min(fd_samples, n), replace=False)
         args = (faces, jnp.asarray(d[idx]), jnp.asarray(lod[idx]))
         # Direction and lod tangents (the texel derivative is exact: sample is linear in them).
-        tang = (jnp.zeros_like(faces), jnp.asarray(rng.standard_normal((len(idx), 3))), jnp.asarray(rng.standard_normal(len(idx))))
+        # Directions of length 1e-3 .. 1e3 (and tiny ones) get steps relative to their length.
+        length = np.linalg.norm(d[idx], axis=-1, keepdims=True)
+        td = rng.standard_normal((len(idx), 3)) * np.where(length > 0, length, 1.0)
+        tang = (jnp.zeros_like(faces), jnp.asarray(td), jnp.asarray(rng.standard_normal(len(idx))))
         err, excl, entries = _fd_errors(*_generic_fd(f, args, tang))
         fd = (float(err.max()), excl, entries, len(idx))
     return _row("sampling", f"{mode[0]}/{mode[1]}", dtype, n, n, nf, fd)

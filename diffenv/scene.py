@@ -299,15 +299,19 @@ def parse_scene(obj: dict, path: str | os.PathLike | None = None, *, overrides: 
     return SceneFile(path, scenes, params, has_params, [v[1] for v in views], [v[2] for v in views])
 
 
-def load_scene(path: str | os.PathLike, **overrides) -> SceneFile:
-    """Load and validate a scene file; errors are :class:`InputError` naming the file and the field."""
+def read_json(path: str | os.PathLike, what: str = "file"):
+    """Parse a JSON file; a missing file or invalid JSON is an :class:`InputError` naming the file."""
     path = Path(path)
     if not path.is_file():
-        raise InputError("scene file not found", path=path)
+        raise InputError(f"{what} not found", path=path)
     try:
-        obj = json.loads(path.read_text())
+        return json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise InputError(f"invalid JSON at line {e.lineno} column {e.colno}: {e.msg}", path=path) from None
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(f"cannot read ({e})", path=path) from None
-    return parse_scene(obj, path, overrides=overrides)
+
+
+def load_scene(path: str | os.PathLike, **overrides) -> SceneFile:
+    """Load and validate a scene file; errors are :class:`InputError` naming the file and the field."""
+    return parse_scene(read_json(path, "scene file"), Path(path), overrides=overrides)

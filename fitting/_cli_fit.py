@@ -9,6 +9,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from ._cli_types import positive_int
+
 __all__ = ["register", "load_folder"]
 
 TARGET_NAMES = ("target.png", "target.exr", "target.hdr", "target.npy", "target.jpg")
@@ -25,18 +27,6 @@ def _name_value(text: str) -> tuple[str, object]:
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected numbers after '{name}=', got {value!r}") from None
     return name.strip(), vals[0] if len(vals) == 1 else vals
-
-
-def _positive_int(text: str) -> int:
-    import argparse
-
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return v
 
 
 def load_folder(folder: Path):
@@ -203,7 +193,7 @@ def register(sub) -> None:
     p.add_argument("--solver", choices=["lm", "gn", "dogleg", "bfgs"], default="lm", help="optimistix solver (default lm)")
     p.add_argument("--strategy", choices=["scan", "local"], default="scan", help="global eta scan first (default) or local only")
     p.add_argument("--ordered", action="store_true", help="physically ordered dispersion eta_r >= eta_g >= eta_b")
-    p.add_argument("--max-steps", type=_positive_int, default=200, help="solver step limit (default 200)")
+    p.add_argument("--max-steps", type=positive_int, default=200, help="solver step limit (default 200)")
     p.add_argument("--out", default=None, help="output folder (default FOLDER/fit)")
     p.add_argument("--f32", action="store_true", help="compute in float32 (default float64)")
     p.add_argument("--force", action="store_true", help="overwrite an existing result")

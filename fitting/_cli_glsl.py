@@ -161,15 +161,10 @@ def load_target(path, scene_path=None, *, camera: int = 0, size=None, interfaces
     from diffenv import InputError
     from diffenv.render import Scene
 
+    from diffenv.scene import read_json
+
     path = Path(path)
-    if not path.is_file():
-        raise InputError("file not found", path=path)
-    try:
-        obj = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(f"invalid JSON at line {e.lineno} column {e.colno}: {e.msg}", path=path) from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"cannot read ({e})", path=path) from None
+    obj = read_json(path)
     if not isinstance(obj, dict):
         raise InputError("expected a JSON object (a scene file or a fit's result.json)", path=path)
     over = {"width": size[0] if size else None, "height": size[1] if size else None, "interfaces": interfaces}
@@ -287,7 +282,7 @@ def _resized(scene, w, h):
 
 
 def register(sub) -> None:
-    from fitting.cli import _size
+    from ._cli_types import size_arg as _size
 
     e = sub.add_parser(
         "export-glsl",

@@ -6,28 +6,9 @@ import argparse
 import sys
 from pathlib import Path
 
+from ._cli_types import positive_int, size_arg
+
 __all__ = ["main"]
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = text.lower().split("x")
-        w, h = int(w), int(h)
-        if w < 1 or h < 1:
-            raise ValueError
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT with positive integers, got {text!r}") from None
-    return w, h
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return v
 
 
 def _cmd_render(args) -> int:
@@ -62,11 +43,11 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("render", help="render a scene file to an image", description="Render a scene file to PNG (8-bit), EXR/HDR or NPY (float).")
     r.add_argument("scene", help="scene JSON file")
     r.add_argument("-o", "--output", required=True, help="output image (.png, .jpg, .npy, .exr, .hdr)")
-    r.add_argument("--spp", type=_positive_int, default=None, help="samples per pixel (overrides the scene)")
+    r.add_argument("--spp", type=positive_int, default=None, help="samples per pixel (overrides the scene)")
     r.add_argument("--filter", choices=["nearest", "bilinear", "trilinear"], default=None, help="cube-map filter")
     r.add_argument("--edges", choices=["clamp", "seamless"], default=None, help="cube-map edge mode")
     r.add_argument("--interfaces", type=int, choices=[1, 2], default=None, help="refracting interfaces")
-    r.add_argument("--size", type=_size, default=None, help="image size WIDTHxHEIGHT (overrides the camera)")
+    r.add_argument("--size", type=size_arg, default=None, help="image size WIDTHxHEIGHT (overrides the camera)")
     r.add_argument("--camera", type=int, default=0, help="which camera of a multi-view scene (default 0)")
     r.add_argument("--x64", action="store_true", help="render in float64")
     r.add_argument("--force", action="store_true", help="overwrite an existing output")
