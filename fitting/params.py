@@ -76,6 +76,17 @@ def _to_z(name, theta):
     return np.log(u) - np.log1p(-u)
 
 
+def ordered_eta_theta(eta) -> dict:
+    """Ordered-dispersion natural parameters ``{eta_base, eta_spread}`` closest to an RGB eta.
+
+    ``eta_base = eta_g`` and ``eta_spread = log(eta_r / eta_b) / 2``, floored at 1e-3 so the
+    ``exp`` reparametrisation stays finite (ratios below 1e-6 are clamped for the same reason).
+    """
+    eta = np.broadcast_to(np.asarray(eta, dtype=float), (3,))
+    spread = 0.5 * float(np.log(max(eta[0], 1e-6) / max(eta[2], 1e-6)))
+    return {"eta_base": float(eta[1]), "eta_spread": max(spread, 1e-3)}
+
+
 def _check_in_bounds(name, value, what, closed=False):
     lo, hi = BOUNDS[name]
     v = np.asarray(value, dtype=np.float64)
@@ -217,8 +228,7 @@ class ParamSpace:
                 _check_in_bounds("eta", eta, "init")
                 if not (eta[0] >= eta[1] >= eta[2]):
                     raise InputError(f"ordered dispersion needs eta_r >= eta_g >= eta_b, got {eta.tolist()}", field="init.eta")
-                theta["eta_base"] = float(eta[1])
-                theta["eta_spread"] = max(0.5 * float(np.log(eta[0] / eta[2])), 1e-3)
+                theta.update(ordered_eta_theta(eta))
                 continue
             v = np.broadcast_to(np.asarray(init.get(n, DEFAULT_INIT[n]), dtype=float), self.shapes[n])
             _check_in_bounds(n, v, "init")

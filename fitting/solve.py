@@ -32,7 +32,7 @@ import optimistix as optx
 import diffenv
 from diffenv import InputError
 
-from .params import DEFAULT_INIT, PLAUSIBLE, ParamSpace, _check_in_bounds
+from .params import DEFAULT_INIT, ParamSpace, _check_in_bounds, ordered_eta_theta
 from .problem import Problem, with_model
 from .report import FitResult, uncertainty
 
@@ -111,9 +111,7 @@ class _Recorder:
         if space.ordered:
             if "eta" not in m:
                 return None
-            eta = np.broadcast_to(m["eta"], (3,))
-            th["eta_base"] = float(eta[1])
-            th["eta_spread"] = max(0.5 * float(np.log(max(eta[0], 1e-6) / max(eta[2], 1e-6))), 1e-3)
+            th.update(ordered_eta_theta(m["eta"]))
         return th
 
 
@@ -306,9 +304,7 @@ def _global_scan(problem, space, theta, solver, max_steps, recorder, log, eta_ra
     log.append(f"eta scan with the other parameters fixed: eta {np.round(best, 5).tolist()}")
     out = dict(base)
     if space.ordered:
-        b = np.asarray(best)
-        out["eta_base"] = float(b[1])
-        out["eta_spread"] = max(0.5 * float(np.log(max(b[0], 1e-6) / max(b[2], 1e-6))), 1e-3)
+        out.update(ordered_eta_theta(best))
     else:
         out["eta"] = np.asarray(best)
     return out
