@@ -32,6 +32,10 @@ from .optics import phong as phong
 from .optics import reflect as reflect
 from .optics import refract as refract
 from .optics import tir_mask as tir_mask
+from .presets import PRESETS as PRESETS
+from .presets import Preset as Preset
+from .presets import apply_preset as apply_preset
+from .presets import get_preset as get_preset
 from .render import GeometryPass as GeometryPass
 from .render import Scene as Scene
 from .render import render as render
