@@ -28,16 +28,21 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".exr", ".hd
 
 def _face_st(xp, d):
     """Face table of DESIGN.md, written once for numpy and jax.numpy (``xp``)."""
+    return _face_st_xyz(xp, d[..., 0], d[..., 1], d[..., 2])
+
+
+def _face_st_xyz(xp, rx, ry, rz):
+    """:func:`_face_st` on the three components as separate arrays (the renderer's fast path)."""
     if xp is jnp:
         # s, t depend on the direction only, not its length. Without this rescaling the derivative's
         # 1/ma^2 underflows for tiny directions (|d| < 1e-19 in float32, 1e-154 in float64) and gives
         # Inf/NaN. Scaling by a power of two near 1/max|d_i| is exact (bit-identical values), and
         # holding it constant for AD is exact too (s and t are scale invariant: d . grad s = 0).
-        m = jax.lax.stop_gradient(jnp.max(jnp.abs(d), axis=-1, keepdims=True))
+        m = jax.lax.stop_gradient(jnp.maximum(jnp.maximum(jnp.abs(rx), jnp.abs(ry)), jnp.abs(rz)))
         _, e = jnp.frexp(m)
-        lim = jnp.finfo(d.dtype).maxexp - 2  # keep 2**-e finite for subnormal m
-        d = d * jax.lax.stop_gradient(jnp.ldexp(jnp.ones_like(m), jnp.clip(-e, -lim, lim)))
-    rx, ry, rz = d[..., 0], d[..., 1], d[..., 2]
+        lim = jnp.finfo(m.dtype).maxexp - 2  # keep 2**-e finite for subnormal m
+        k = jax.lax.stop_gradient(jnp.ldexp(jnp.ones_like(m), jnp.clip(-e, -lim, lim)))
+        rx, ry, rz = rx * k, ry * k, rz * k
     ax, ay, az = xp.abs(rx), xp.abs(ry), xp.abs(rz)
     # Ties go X before Y before Z; >= 0 is the positive face.
     is_x = (ax >= ay) & (ax >= az)

@@ -95,7 +95,11 @@ def fresnel_weight(
     ``scale > 0``, 0 for ``scale < 0``, ``clamp(bias)`` for ``scale = 0``), whose derivatives in
     ``scale``, ``power`` and the directions are 0.
     """
-    base = 1.0 + dot(N, I)
+    return _fresnel_from_base(1.0 + dot(N, I), bias, scale, power)
+
+
+def _fresnel_from_base(base, bias, scale, power):
+    """:func:`fresnel_weight` from ``base = 1 + dot(N, I)`` (shared with the renderer's fast path)."""
     bias, scale = jnp.asarray(bias), jnp.asarray(scale)
     # pow overflow (e.g. 1.6**200 in float32): scale*inf is NaN for scale = 0, and reverse mode
     # multiplies the clamp's zero cotangent by the infinite partials (0*inf = NaN). Double where:

@@ -13,10 +13,10 @@ from .cubemap import CubeMap
 from .geometry import Hits
 from .materials import MODELS, make_params
 from .optics import Light
-from .sampling import EDGES, FILTERS, prepare
-from .shading import EXIT_MODES, TIR_POLICIES, shade
+from .sampling import EDGES, FILTERS, Texture, prepare
+from .shading import EXIT_MODES, TIR_POLICIES, has_fast_path, shade, shade_channel
 
-__all__ = ["GeometryPass", "Scene", "render", "trace"]
+__all__ = ["GeometryPass", "Scene", "prepare_texture", "render", "render_planes", "trace"]
 
 
 class Scene(eqx.Module):
@@ -102,23 +102,23 @@ def trace(scene: Scene) -> GeometryPass:
     return GeometryPass(directions, hits)
 
 
-def render(scene: Scene, params=None, geometry_pass: GeometryPass | None = None) -> Float[Array, "H W 3"]:
-    """Render ``scene`` with material ``params`` into an ``(H, W, 3)`` float image.
+def prepare_texture(scene: Scene) -> Texture:
+    """The scene's cube map padded (and mip-mapped) for lookups: pass it to :func:`render` to
+    skip that work when rendering the same environment many times (fits, benchmarks)."""
+    return prepare(scene.envmap, scene.filter, scene.edges)
 
-    Args:
-        scene: the :class:`Scene`.
-        params: the model's parameter pytree (e.g. :class:`diffenv.Fresnel`) or a dict of the same
-            names (``eta``, ``bias``, ``scale``, ``power``, ``w``, ...); ``None`` uses defaults.
-        geometry_pass: a precomputed :func:`trace` of the same scene, to skip the hit search.
 
-    The result is the mean over the camera's samples per pixel. Differentiable (forward and
-    reverse mode) with respect to the parameters, the cube-map texels and the analytic geometry
-    parameters; jit it with ``equinox.filter_jit``. Values are as stored in the cube map.
-    """
+def _inputs(scene, params, geometry_pass, texture):
     params = make_params(scene.model, params)
     gp = trace(scene) if geometry_pass is None else geometry_pass
-    tex = prepare(scene.envmap, scene.filter, scene.edges)
-    col = shade(
+    tex = prepare_texture(scene) if texture is None else texture
+    if tex.filter != scene.filter:
+        raise InputError(f"texture was prepared for filter {tex.filter!r}, the scene uses {scene.filter!r}", field="texture")
+    return params, gp, tex
+
+
+def _shade_general(scene, params, gp, tex):
+    return shade(
         params,
         tex,
         gp.directions,
@@ -131,7 +131,50 @@ def render(scene: Scene, params=None, geometry_pass: GeometryPass | None = None)
         exit_mode=scene.exit,
         lod=scene.lod,
     )
-    return jnp.mean(col, axis=0)
+
+
+def render(scene: Scene, params=None, geometry_pass: GeometryPass | None = None, texture: Texture | None = None) -> Float[Array, "H W 3"]:
+    """Render ``scene`` with material ``params`` into an ``(H, W, 3)`` float image.
+
+    Args:
+        scene: the :class:`Scene`.
+        params: the model's parameter pytree (e.g. :class:`diffenv.Fresnel`) or a dict of the same
+            names (``eta``, ``bias``, ``scale``, ``power``, ``w``, ...); ``None`` uses defaults.
+        geometry_pass: a precomputed :func:`trace` of the same scene, to skip the hit search.
+        texture: a precomputed :func:`prepare_texture` of the same scene, to skip padding the
+            cube map (derivatives then flow to ``texture.table`` instead of the cube map).
+
+    The result is the mean over the camera's samples per pixel. Differentiable (forward and
+    reverse mode) with respect to the parameters, the cube-map texels and the analytic geometry
+    parameters; jit it with ``equinox.filter_jit``. Values are as stored in the cube map.
+    :func:`render_planes` gives the same image as three ``(H, W)`` channel planes, which is
+    faster under XLA (no interleaving of the channels).
+    """
+    params, gp, tex = _inputs(scene, params, geometry_pass, texture)
+    if has_fast_path(params, tex, scene.interfaces, tuple(scene.lights)):
+        # Channel-first with the channel as a broadcast index: XLA computes each output element
+        # once (interleaving three separately computed planes instead costs ~1.5x more).
+        ch = jnp.arange(3, dtype=jnp.int32).reshape((3,) + (1,) * (gp.directions.ndim - 1))
+        col = shade_channel(params, tex, gp.directions, gp.hits, ch, tir=scene.tir)
+        return jnp.moveaxis(jnp.mean(col, axis=1), 0, -1)
+    return jnp.mean(_shade_general(scene, params, gp, tex), axis=0)
+
+
+def render_planes(
+    scene: Scene, params=None, geometry_pass: GeometryPass | None = None, texture: Texture | None = None
+) -> tuple[Float[Array, "H W"], Float[Array, "H W"], Float[Array, "H W"]]:
+    """:func:`render` as three channel planes ``(R, G, B)``, each ``(H, W)``; same arguments.
+
+    Equal to ``render(...)[..., c]`` up to float rounding. For one interface with the nearest or
+    bilinear filter (and no Phong lights) each plane is computed on vector components without
+    ever interleaving channels, which XLA runs several times faster than the ``(H, W, 3)`` image;
+    the fits use it for their residuals.
+    """
+    params, gp, tex = _inputs(scene, params, geometry_pass, texture)
+    if has_fast_path(params, tex, scene.interfaces, tuple(scene.lights)):
+        return tuple(jnp.mean(shade_channel(params, tex, gp.directions, gp.hits, c, tir=scene.tir), axis=0) for c in range(3))
+    img = jnp.mean(_shade_general(scene, params, gp, tex), axis=0)
+    return tuple(img[..., c] for c in range(3))
 
 
 render_jit = eqx.filter_jit(render)

@@ -20,9 +20,9 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._math import safe_norm
-from .cubemap import CubeMap, _face_st, face_st_to_direction
+from .cubemap import CubeMap, _face_st, _face_st_xyz, face_st_to_direction
 
-__all__ = ["FILTERS", "EDGES", "Texture", "mip_chain", "prepare", "lookup", "sample"]
+__all__ = ["FILTERS", "EDGES", "Texture", "mip_chain", "prepare", "lookup", "lookup_channel", "sample"]
 
 FILTERS = ("nearest", "bilinear", "trilinear")
 EDGES = ("clamp", "seamless")
@@ -116,7 +116,9 @@ def prepare(cubemap: CubeMap, filter: str = "bilinear", edges: str = "clamp") ->
     return Texture(table, sizes, offsets, filter)
 
 
-def _bilinear(table, face, s, t, size, offset):
+def _bilinear(table, face, s, t, size, offset, gather=None):
+    """Bilinear tap of padded face ``face`` at ``(s, t)``; ``gather(i)`` reads texels at flat index ``i``
+    (default: every channel of ``table``, giving ``(C, *batch)``)."""
     P = size + 2
     u = s * size - 0.5
     v = t * size - 0.5
@@ -128,17 +130,39 @@ def _bilinear(table, face, s, t, size, offset):
     c0 = fu0.astype(jnp.int32) + 1
     r0 = fv0.astype(jnp.int32) + 1
     base = offset + (face * P + r0) * P + c0
-    g = lambda i: table[:, i]  # noqa: E731 (gathers all channels of the table at once)
+    g = gather or (lambda i: table[:, i])
     top = g(base) * (1 - au) + g(base + 1) * au
     bot = g(base + P) * (1 - au) + g(base + P + 1) * au
     return top * (1 - av) + bot * av
 
 
-def _nearest(table, face, s, t, size, offset):
+def _nearest(table, face, s, t, size, offset, gather=None):
     P = size + 2
     c = jnp.clip(jnp.floor(s * size), 0, size - 1).astype(jnp.int32) + 1
     r = jnp.clip(jnp.floor(t * size), 0, size - 1).astype(jnp.int32) + 1
-    return table[:, offset + (face * P + r) * P + c]
+    g = gather or (lambda i: table[:, i])
+    return g(offset + (face * P + r) * P + c)
+
+
+def lookup_channel(tex: "Texture", x, y, z, channel) -> Array:
+    """One channel of a nearest or bilinear :func:`lookup`, with the direction given as components.
+
+    The renderer's fast path: ``x, y, z`` are arrays of one shape ``(*batch)``; ``channel`` is an
+    int or an int array broadcasting against them (e.g. ``arange(3)[:, None, None]`` for a
+    channel-first image). Returns ``(*broadcast)`` values, equal to ``lookup(tex, d)[..., channel]``
+    (a zero direction gives 0 with zero gradient). Trilinear textures are not supported here.
+    """
+    if tex.filter == "trilinear":
+        raise ValueError("lookup_channel supports the nearest and bilinear filters only")
+    face, s, t = _face_st_xyz(jnp, x, y, z)
+    n = tex.table.shape[1]
+    flat = tex.table.reshape(-1)
+    cbase = jnp.asarray(channel, jnp.int32) * n
+    g = lambda i: flat[cbase + i]  # noqa: E731 (one gather per tap, one channel per element)
+    tap = _nearest if tex.filter == "nearest" else _bilinear
+    out = tap(None, face, s, t, tex.sizes[0], 0, gather=g)
+    nonzero = (x != 0) | (y != 0) | (z != 0)
+    return jnp.where(nonzero, out, 0.0)
 
 
 def footprint_lod(directions: Float[Array, "*batch H W 3"], size: int) -> Float[Array, "*batch H W"]:

@@ -7,13 +7,13 @@ from typing import NamedTuple
 import jax.numpy as jnp
 from jaxtyping import Array
 
-from ._math import safe_div, safe_normalize
+from ._math import safe_div, safe_normalize, safe_sqrt
 from .geometry import Hits
 from .materials import Fresnel, Glass, Glossy, Mirror, Skybox
-from .optics import Light, fresnel_weight, phong, reflect, refract, tir_mask
-from .sampling import Texture, lookup
+from .optics import Light, _fresnel_from_base, fresnel_weight, phong, reflect, refract, tir_mask
+from .sampling import Texture, lookup, lookup_channel
 
-__all__ = ["shade", "trace_through", "Through", "TIR_POLICIES", "EXIT_MODES"]
+__all__ = ["shade", "shade_channel", "has_fast_path", "trace_through", "Through", "TIR_POLICIES", "EXIT_MODES"]
 
 TIR_POLICIES = ("reflect", "black")
 EXIT_MODES = ("transmit", "fresnel")
@@ -205,3 +205,56 @@ def shade(
     else:
         col = refr
     return jnp.where(hit[..., None], col, A)
+
+
+# The fast path. XLA fuses a whole shading program into one loop per output element; with
+# (..., 3) vectors every element recomputes the per-pixel work of its pixel, and interleaving the
+# channels of the result defeats the fusion's sharing (measured 3-5x slower at 512^2, see
+# benchmarks/render_speed.py). Here vectors are kept as separate component arrays and each call
+# computes the colour channel(s) ``channel`` only, so a caller can produce channel planes.
+def has_fast_path(params, tex: Texture, interfaces: int = 1, lights: tuple = ()) -> bool:
+    """Whether :func:`shade_channel` covers this case (one interface, nearest or bilinear, no Phong)."""
+    return interfaces == 1 and tex.filter in ("nearest", "bilinear") and isinstance(params, (Skybox, Mirror, Glass, Fresnel))
+
+
+def shade_channel(params, tex: Texture, directions, hits: Hits, channel, *, tir: str = "reflect"):
+    """Colour channel(s) ``channel`` of :func:`shade`, for the cases of :func:`has_fast_path`.
+
+    Args:
+        params: a Skybox, Mirror, Glass, Fresnel or Dispersion pytree.
+        tex: a nearest or bilinear :class:`~diffenv.sampling.Texture`.
+        directions: ``(*batch, 3)`` unit primary directions; ``hits`` their first hits.
+        channel: an int (returns ``(*batch)``) or an int array broadcasting against ``*batch``
+            (e.g. ``arange(3)[:, None, None, None]`` gives a channel-first ``(3, *batch)``).
+        tir: as in :func:`shade`.
+
+    Equal to ``shade(...)[..., channel]`` up to float rounding (same formulas and guards:
+    facing normal, ``1/eta`` from inside, GLSL refract with the zero vector at TIR, the clamped
+    Fresnel weight with its overflow guard, zero directions sampling to 0).
+    """
+    I = [directions[..., i] for i in range(3)]
+    if isinstance(params, Skybox):
+        return lookup_channel(tex, *I, channel)
+    hit, inside = hits.mask, hits.inside
+    sgn = jnp.where(inside, -1.0, 1.0).astype(directions.dtype)
+    N = [hits.normal[..., i] * sgn for i in range(3)]  # the facing normal (negation is exact)
+    d = N[0] * I[0] + N[1] * I[1] + N[2] * I[2]
+    R = [i - 2.0 * d * n for i, n in zip(I, N)]
+    # One lookup serves the background (misses) and the reflection (hits).
+    A = lookup_channel(tex, *[jnp.where(hit, r, i) for r, i in zip(R, I)], channel)
+    if isinstance(params, Mirror):
+        return A
+    eta = jnp.asarray(params.eta)
+    e = eta if eta.ndim == 0 else eta[jnp.asarray(channel)]
+    e = _eta_for_side(e, inside)
+    k = 1.0 - e * e * (1.0 - d * d)
+    tirm = k < 0
+    # safe_sqrt: finite derivatives at k <= 0; GLSL's zero vector where k < 0.
+    f = e * d + safe_sqrt(k)
+    T = [jnp.where(tirm, 0.0, e * i - f * n) for i, n in zip(I, N)]
+    col = lookup_channel(tex, *T, channel)
+    col = jnp.where(tirm, A if tir == "reflect" else 0.0, col)
+    if isinstance(params, Fresnel):
+        w = _fresnel_from_base(1.0 + d, params.bias, params.scale, params.power)
+        col = w * A + (1.0 - w) * col
+    return jnp.where(hit, col, A)

@@ -61,7 +61,7 @@ def _add_more(sub) -> None:
     """Subcommands defined in other modules (kept out of this file to keep it thin)."""
     import importlib
 
-    for name in ("_cli_fit", "_cli_glsl"):
+    for name in ("_cli_fit", "_cli_glsl", "_cli_bench"):
         try:
             mod = importlib.import_module(f"fitting.{name}")
         except ModuleNotFoundError as e:  # a subcommand module that is not there (yet)

@@ -1,0 +1,213 @@
+"""diffenv against Mitsuba 3: the same glass sphere in the same environment, timed in one process.
+
+    python benchmarks/compare_mitsuba.py [--size 512] [--cube 512] [--repeats 15] [--depth 3]
+
+Renders a unit sphere at the origin, seen from (0, 0.5, 4) with a 40 degree vertical field of
+view, lit by the procedural "studio" cube map, with (a) diffenv's ``dispersion`` model forward
+render (float32, 1 sample per pixel) and (b) Mitsuba 3's ``llvm_ad_rgb`` path tracer (float32,
+1 spp, ``path`` integrator with ``max_depth`` = --depth, a ``dielectric`` BSDF whose index is the
+inverse of diffenv's green eta, an ``envmap`` emitter from ``env.to_equirect``). The two are not
+the same light transport (diffenv is a one-refraction shader, Mitsuba a Monte-Carlo path tracer);
+the comparison is the cost of one noisy-but-usable image of the same scene. The project target
+is diffenv <= 0.5x Mitsuba at 512x512, cube faces 512^2, on 2 CPU cores.
+
+Rows: ``diffenv (cached geometry)`` is ``render(scene, params, trace(scene))`` with the primary
+hits computed once (the fitting loop's case); ``diffenv (traces inside)`` is ``render(scene,
+params)``; ``diffenv (prepared texture)`` appears only if ``diffenv.render`` accepts a prepared
+texture argument; ``mitsuba`` is ``mi.render(scene, seed=i, spp=1)`` forced with ``dr.eval``.
+"compile s" is the first call (JAX trace + XLA compile; Dr.Jit trace + LLVM compile, or a hit in
+its on-disk kernel cache ~/.drjit); "median ms" and "spread ms" (max - min) are over --repeats
+steady-state calls, interleaved across renderers so that background load hits all rows alike.
+
+Installing Mitsuba (the script prints one line and exits 0 when it is missing):
+    pip install mitsuba==3.9.1          # pulls drjit
+    apt-get install -y libllvm19        # Debian/Ubuntu; any libLLVM >= 16 works
+    export DRJIT_LIBLLVM_PATH=/usr/lib/x86_64-linux-gnu/libLLVM-19.so   # or wherever it is
+When DRJIT_LIBLLVM_PATH is unset the script looks for the newest libLLVM >= 16 in the usual
+library folders and uses it.
+
+Orientation: diffenv's ``to_equirect`` uses Mitsuba's lat-long mapping (u = atan2(x, -z) / 2pi,
+v = acos(y) / pi, +Y up), and Mitsuba's ``look_at`` camera matches diffenv's ``Camera.look_at``:
+skybox renders of the two agree to about 1% mean relative difference (checked at 64x64 from four
+viewpoints), so no ``to_world`` rotation is needed on the emitter.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import inspect
+import os
+import platform
+import re
+import statistics
+import sys
+import time
+
+LLVM_HINT = (
+    "apt-get install libllvm19 and set DRJIT_LIBLLVM_PATH=/usr/lib/x86_64-linux-gnu/libLLVM-19.so (or wherever your libLLVM >= 16 is)"
+)
+
+
+def find_libllvm() -> str | None:
+    """The newest libLLVM >= 16 in the usual library folders, or None."""
+    found = {}
+    for d in ("/usr/lib/x86_64-linux-gnu", "/usr/lib/aarch64-linux-gnu", "/usr/lib64", "/usr/lib", "/usr/local/lib"):
+        for pat in ("libLLVM-1[6-9]*.so*", "libLLVM-[2-9][0-9]*.so*", "libLLVM.so.*"):
+            for p in glob.glob(os.path.join(d, pat)):
+                m = re.search(r"libLLVM(?:-|\.so\.)(\d+)", os.path.basename(p))
+                if m and int(m.group(1)) >= 16:
+                    found.setdefault(int(m.group(1)), os.path.realpath(p))
+    return found[max(found)] if found else None
+
+
+def load_mitsuba():
+    """Import Mitsuba with its LLVM variant set; returns (mi, dr) or prints why not and exits 0."""
+    note = f"DRJIT_LIBLLVM_PATH={os.environ['DRJIT_LIBLLVM_PATH']} (from the environment)" if "DRJIT_LIBLLVM_PATH" in os.environ else None
+    if note is None:
+        lib = find_libllvm()
+        if lib:  # must be set before drjit is imported
+            os.environ["DRJIT_LIBLLVM_PATH"] = lib
+            note = f"DRJIT_LIBLLVM_PATH={lib} (auto-located)"
+        else:
+            note = "no libLLVM >= 16 found; leaving Dr.Jit to its own search"
+    print(f"libLLVM: {note}")
+    try:
+        import drjit as dr
+        import mitsuba as mi
+    except ImportError as e:
+        print(f"SKIP: Mitsuba 3 is not importable ({e}); install it with `pip install mitsuba==3.9.1`.")
+        sys.exit(0)
+    try:
+        mi.set_variant("llvm_ad_rgb")
+        ok = dr.has_backend(dr.JitBackend.LLVM)
+    except Exception as e:  # ImportError from jit_init_thread_state when libLLVM is not found
+        ok, note = False, str(e).splitlines()[0]
+    if not ok:
+        print(f"SKIP: Mitsuba's llvm_ad_rgb variant cannot be set ({note}); {LLVM_HINT}.")
+        sys.exit(0)
+    return mi, dr
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=int, default=512, help="image width and height")
+    ap.add_argument("--cube", type=int, default=512, help="cube-map face size")
+    ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument("--depth", type=int, default=3, help="Mitsuba path max_depth")
+    args = ap.parse_args()
+    mi, dr = load_mitsuba()
+
+    import equinox as eqx
+    import jax
+    import numpy as np
+
+    import diffenv
+
+    eye, target, up, fov, n = (0.0, 0.5, 4.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 40.0, args.size
+    env = diffenv.procedural_envmap(args.cube, "studio")
+    cam = diffenv.Camera.look_at(eye, target, up, fov, n, n)
+    sphere = diffenv.Sphere()  # centre (0, 0, 0), radius 1
+    scene = diffenv.Scene(cam, sphere, env, "dispersion", edges="seamless")
+    params = diffenv.Dispersion()
+    eta_green = float(params.eta[1])  # n_outside / n_inside
+
+    # --- diffenv renderers: each is a zero-argument callable returning a JAX array.
+    render = eqx.filter_jit(diffenv.render)
+    gp = jax.block_until_ready(eqx.filter_jit(diffenv.trace)(scene))
+    runs = {
+        "diffenv (cached geometry)": lambda: render(scene, params, gp),
+        "diffenv (traces inside)": lambda: render(scene, params),
+    }
+    # A faster entry point, if another part of the project has added one by now.
+    sig = inspect.signature(diffenv.render).parameters
+    tex_arg = next((k for k in ("texture", "prepared", "tex", "prepared_texture") if k in sig), None)
+    if tex_arg is not None:
+        try:
+            prep = getattr(diffenv, "prepare_scene", None) or getattr(diffenv, "prepare_texture", None)
+            if prep is not None:
+                tex = prep(scene)
+            else:
+                from diffenv.sampling import prepare
+
+                tex = prepare(scene.envmap, scene.filter, scene.edges)
+            runs["diffenv (prepared texture)"] = lambda: render(scene, params, gp, **{tex_arg: tex})
+        except Exception as e:  # an API we did not anticipate: report it, time the rest
+            print(f"note: prepared-texture path found ({tex_arg}=) but not usable here: {e}")
+
+    # --- Mitsuba: the same scene as a dict.
+    t = time.perf_counter()
+    mscene = mi.load_dict(
+        {
+            "type": "scene",
+            "integrator": {"type": "path", "max_depth": args.depth},
+            "sensor": {
+                "type": "perspective",
+                "fov": fov,
+                "fov_axis": "y",
+                "to_world": mi.ScalarTransform4f().look_at(origin=eye, target=target, up=up),
+                "film": {"type": "hdrfilm", "width": n, "height": n, "rfilter": {"type": "box"}, "pixel_format": "rgb"},
+                "sampler": {"type": "independent", "sample_count": 1},
+            },
+            "sphere": {
+                "type": "sphere",
+                "center": [0.0, 0.0, 0.0],
+                "radius": 1.0,
+                "bsdf": {"type": "dielectric", "int_ior": 1.0 / eta_green, "ext_ior": 1.0},
+            },
+            # Same lat-long mapping as Mitsuba's envmap: no to_world rotation needed (see docstring).
+            "env": {"type": "envmap", "bitmap": mi.Bitmap(env.to_equirect(args.cube, 2 * args.cube).astype(np.float32))},
+        }
+    )
+    load_s = time.perf_counter() - t
+    seed = iter(range(1, 1_000_000))
+
+    def mitsuba():
+        img = mi.render(mscene, seed=next(seed), spp=1)
+        dr.eval(img)
+        return img
+
+    runs["mitsuba"] = mitsuba
+
+    def force(x):
+        return jax.block_until_ready(x) if not isinstance(x, mi.TensorXf) else dr.sync_thread()
+
+    # First calls (compile), then interleaved steady-state repeats.
+    compile_s, times, images = {}, {k: [] for k in runs}, {}
+    for k, fn in runs.items():
+        t = time.perf_counter()
+        out = fn()
+        force(out)
+        compile_s[k] = time.perf_counter() - t
+        images[k] = np.asarray(out)
+    for _ in range(args.repeats):
+        for k, fn in runs.items():
+            t = time.perf_counter()
+            force(fn())
+            times[k].append(time.perf_counter() - t)
+
+    ncpu = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    print(
+        f"\njax {jax.__version__} ({jax.devices()[0].platform}, XLA default: one thread per usable CPU), "
+        f"mitsuba {mi.__version__} / drjit {dr.__version__} (llvm_ad_rgb, {dr.thread_count()} threads), "
+        f"{platform.platform()}, {platform.processor() or platform.machine()}, {ncpu} usable of {os.cpu_count()} CPUs"
+    )
+    print(
+        f"{n}x{n}, cube {args.cube}^2, float32, 1 spp; diffenv dispersion eta {[round(float(e), 3) for e in params.eta]}; "
+        f"mitsuba path max_depth {args.depth}, dielectric int_ior {1 / eta_green:.4f} (scene setup incl. to_equirect {load_s:.2f} s)\n"
+    )
+    mts = statistics.median(times["mitsuba"])
+    print("| renderer | compile s | median ms | spread ms | ratio to mitsuba |")
+    print("|---|---|---|---|---|")
+    for k, ts in times.items():
+        m = statistics.median(ts)
+        print(f"| {k} | {compile_s[k]:.2f} | {m * 1e3:.1f} | {(max(ts) - min(ts)) * 1e3:.1f} | {m / mts:.2f} |")
+    means = ", ".join(f"{k} {images[k].mean():.3f}" for k in images)
+    print(f"\nimage means (sanity, not expected equal): {means}")
+    best = min(statistics.median(times[k]) for k in times if k.startswith("diffenv"))
+    verdict = "MET" if best <= 0.5 * mts else "NOT met"
+    print(f"target diffenv <= 0.5x mitsuba: {verdict} (best diffenv row {best / mts:.2f}x)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,78 @@
+"""``diffenv bench``: the command-line layer over :mod:`fitting.bench` (no numerics here)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from ._cli_types import positive_int
+
+__all__ = ["register"]
+
+
+def _cmd_bench(args) -> int:
+    from diffenv import InputError
+    from diffenv._image import write_bytes_atomic
+
+    # Refuse before measuring anything: a sweep takes minutes, a refusal should not.
+    outs = [(flag, Path(p)) for flag, p in (("--plot", args.plot), ("--json", args.json)) if p]
+    for flag, p in outs:
+        if flag == "--plot" and p.suffix.lower() != ".png":
+            raise InputError(f"expected a .png path, got {p.name!r}", field="--plot")
+        if p.exists() and not args.force:
+            raise FileExistsError(f"{p}: exists (use --force to overwrite)")
+    if args.plot:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            raise InputError("plotting needs matplotlib: pip install 'diffenv[plot]'", field="--plot") from None
+    from . import bench
+
+    def progress(i, n, name):
+        if not args.quiet:
+            print(f"\r  [{i + 1}/{n}] {name:<28s}", end="", file=sys.stderr, flush=True)
+
+    render_rows = fit_rows = None
+    out = []
+    if args.what in ("render", "all"):
+        setup = bench.RenderSetup.default(quick=args.quick, size=args.size, repeats=args.repeats)
+        render_rows = bench.render_sweep(setup, progress=progress)
+        out.append(f"## render\n\n{setup.describe()}\n\n{bench.format_table(render_rows)}\n")
+    if args.what in ("fit", "all"):
+        setup = bench.FitSetup.default(quick=args.quick, size=args.size, repeats=args.repeats)
+        fit_rows = bench.fit_sweep(setup, progress=progress)
+        out.append(f"## fit\n\n{setup.describe()}\n\n{bench.format_table(fit_rows)}\n")
+    if not args.quiet:
+        print(file=sys.stderr)
+    print(f"# diffenv bench{' --quick' if args.quick else ''}\n\n{bench.machine_note()}\n")
+    print("\n".join(out))
+    if args.json:
+        data = {"machine": bench.machine_note(), "render": render_rows, "fit": fit_rows}
+        write_bytes_atomic(args.json, (json.dumps(data, indent=1) + "\n").encode(), force=args.force)
+        print(f"wrote {args.json}")
+    if args.plot:
+        write_bytes_atomic(args.plot, bench.plot(render_rows, fit_rows, title=bench.machine_note()), force=args.force)
+        print(f"wrote {args.plot}")
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "bench",
+        help="measure speed against accuracy (render and fit sweeps)",
+        description=(
+            "Vary one rendering or fitting knob at a time from a base configuration, measure compile time, "
+            "steady-state time, memory and error against a float64 reference, and print markdown tables with the "
+            "Pareto front."
+        ),
+    )
+    p.add_argument("--quick", action="store_true", help="tiny sizes and a subset of knobs (under a minute for render)")
+    p.add_argument("--what", choices=["render", "fit", "all"], default="render", help="which sweep (default render)")
+    p.add_argument("--size", type=positive_int, default=None, help="base image width = height (default 256 render / 64 fit; quick 32 / 24)")
+    p.add_argument("--repeats", type=positive_int, default=None, help="steady-state repeats per configuration")
+    p.add_argument("--plot", default=None, metavar="PATH.png", help="write the speed/accuracy plot (needs matplotlib)")
+    p.add_argument("--json", default=None, metavar="PATH", help="write the raw rows as JSON")
+    p.add_argument("--force", action="store_true", help="overwrite existing --plot / --json files")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=_cmd_bench)

@@ -1,0 +1,197 @@
+"""Tests of ``fitting.bench`` (the speed/accuracy sweeps) and ``diffenv bench``.
+
+No timing is asserted anywhere (the CI machine is shared); the tests check the Pareto front on
+hand-made points, the table's columns, that a small render sweep measures finite errors in the
+right order, and the CLI's outputs and refusals.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+import sys
+
+import numpy as np
+import pytest
+
+from fitting import bench
+from fitting.cli import main
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+# -- Pareto front ------------------------------------------------------------------------------
+def test_pareto_front_excludes_a_dominated_point():
+    # (3, 4) is dominated by (2, 3): slower and worse.
+    times = [1.0, 2.0, 3.0, 4.0]
+    errors = [5.0, 3.0, 4.0, 1.0]
+    assert bench.pareto_front(times, errors) == [0, 1, 3]
+
+
+def test_pareto_front_ties_keep_the_first_and_drop_weakly_dominated():
+    times = [2.0, 1.0, 2.0, 1.0, 3.0]
+    errors = [3.0, 5.0, 3.0, 4.0, 3.0]
+    # index 2 duplicates index 0 (first kept); index 1 ties index 3 in time with a larger error;
+    # index 4 ties index 0 in error and is slower.
+    assert bench.pareto_front(times, errors) == [3, 0]
+    # The same set in another order gives the same points (by time), deterministically.
+    order = [4, 2, 1, 0, 3]
+    front = bench.pareto_front([times[i] for i in order], [errors[i] for i in order])
+    assert sorted((times[order[i]], errors[order[i]]) for i in front) == [(1.0, 4.0), (2.0, 3.0)]
+    assert front == [4, 1]  # (1, 4) is order[4]; of the two (2, 3) the first, order[1]
+
+
+def test_pareto_front_single_empty_and_non_finite():
+    assert bench.pareto_front([7.0], [0.5]) == [0]
+    assert bench.pareto_front([], []) == []
+    assert bench.pareto_front([1.0, 2.0, 3.0], [math.nan, None, 1.0]) == [2]
+    with pytest.raises(ValueError):
+        bench.pareto_front([1.0], [1.0, 2.0])
+
+
+# -- table and plot on hand-made rows ------------------------------------------------------------
+def _fake_render_rows():
+    rows = []
+    for i, (name, knob) in enumerate([("base", "base"), ("filter nearest", "filter"), ("preset fast", "preset")]):
+        rows.append(
+            {
+                "name": name, "knob": knob, "compile_s": 1.0 + i, "median_s": 1e-3 * (3 - i), "min_s": 1e-3 * (2.5 - i),
+                "max_s": 1e-3 * (3.5 - i), "ratio": (3 - i) / 3, "peak_mib": None if i == 2 else 1.5, "rmse": 0.01 * (i + 1),
+                "max_err": 0.1 * (i + 1), "front": True,
+            }
+        )
+    return rows
+
+
+def test_format_table_has_the_columns_and_one_line_per_row():
+    text = bench.format_table(_fake_render_rows())
+    lines = text.splitlines()
+    head = [c.strip() for c in lines[0].strip("|").split("|")]
+    assert head == ["config", "knob", "compile s", "median ms", "spread ms", "ratio to base", "peak MiB", "RMSE", "max err", "front"]
+    assert lines[1].startswith("|---")
+    assert len(lines) == 2 + 3
+    assert "| base | base | 1.00 | 3.00 | 2.50..3.50 | 1.00 | 1.5 | 1.00e-02 | 1.00e-01 | * |" in lines
+    assert "| - |" in lines[4]  # unknown peak memory is a dash, not "None"
+
+
+def test_format_table_of_fit_rows():
+    rows = [{"name": "base", "knob": "base", "first_s": 9.0, "median_s": 0.25, "min_s": 0.2, "max_s": 0.3, "ratio": 1.0,
+             "error": 1e-3, "rmse": 2e-2, "steps": 12, "front": False}]
+    lines = bench.format_table(rows).splitlines()
+    assert "param err" in lines[0] and "first s (compile)" in lines[0] and "steady s" in lines[0]
+    assert lines[2] == "| base | base | 9.00 | 0.250 | 0.200..0.300 | 1.00 | 1.00e-03 | 2.00e-02 | 12 |  |"
+
+
+def test_plot_returns_a_png_and_needs_matplotlib(monkeypatch):
+    pytest.importorskip("matplotlib")
+    assert bench.plot(_fake_render_rows()).startswith(PNG_MAGIC)
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib now raises ImportError
+    with pytest.raises(ValueError, match="needs matplotlib"):
+        bench.plot(_fake_render_rows())
+
+
+# -- a small render sweep ----------------------------------------------------------------------
+def test_small_render_sweep_errors_are_finite_and_ordered():
+    """Three configurations of the quick setup (32x32): base, nearest filtering, reference-like.
+
+    Margin: the reference-like point (float64, 16 spp, a 64^2 map box-filtered from the 256^2
+    reference map) differs from the reference only by sampling noise (16 vs 64 samples) and the
+    map's resolution; it measured RMSE 0.023. Nearest filtering at 1 spp on the 32^2 map carries
+    the 1-spp aliasing of the silhouette and refracted checker edges (0.029 on its own, measured
+    with the reference's map) plus the coarser map; it measured 0.049, about twice as much. A
+    factor 0.75 keeps a real gap while leaving room for small renderer changes.
+    """
+    setup = bench.RenderSetup.default(quick=True, repeats=1)
+    by_name = {c.name: c for c in bench.render_configs(setup)}
+    configs = [by_name["base"], by_name["filter nearest"], by_name["reference-like"]]
+    rows = bench.render_sweep(setup, configs)
+    assert [r["name"] for r in rows] == ["base", "filter nearest", "reference-like"]
+    for r in rows:
+        for k in ("compile_s", "median_s", "min_s", "max_s", "rmse", "max_err", "ratio"):
+            assert math.isfinite(r[k]) and r[k] >= 0, (r["name"], k, r[k])
+        assert r["min_s"] <= r["median_s"] <= r["max_s"]
+        assert r["rmse"] <= r["max_err"]
+        assert r["peak_mib"] is None or r["peak_mib"] > 0
+    assert rows[0]["ratio"] == 1.0
+    assert (rows[0]["dtype"], rows[1]["filter"]) == ("float32", "nearest")  # read back from the scene rendered
+    assert (rows[2]["dtype"], rows[2]["spp"], rows[2]["cube"]) == ("float64", 16, 64)
+    ref_like, nearest = rows[2]["rmse"], rows[1]["rmse"]
+    assert ref_like < 0.75 * nearest, f"reference-like RMSE {ref_like:.3g} vs nearest {nearest:.3g}: ratio {ref_like / nearest:.2f} > 0.75"
+    assert rows[2]["front"]  # the most accurate point is on the front by definition
+
+
+def test_render_configs_vary_one_knob_from_the_base():
+    setup = bench.RenderSetup.default()
+    configs = bench.render_configs(setup)
+    base = configs[0]
+    assert base.knob == "base" and (base.size, base.spp, base.cube, base.dtype) == (256, 1, 256, "float32")
+    fields = ("size", "spp", "cube", "filter", "edges", "dtype", "geometry", "interfaces", "cached")
+    for c in configs[1:]:
+        if c.knob in ("preset", "reference-like"):
+            continue
+        changed = [f for f in fields if getattr(c, f) != getattr(base, f)]
+        assert len(changed) == 1, (c.name, changed)
+    assert {c.preset for c in configs if c.knob == "preset"} == {"fast", "balanced", "accurate"}
+    assert {c.knob for c in configs} >= {"resolution", "spp", "cube", "filter", "edges", "dtype", "geometry", "interfaces", "geometry pass"}
+
+
+# -- the CLI -----------------------------------------------------------------------------------
+def _run(argv):
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main(argv)
+    return rc, out.getvalue(), err.getvalue()
+
+
+@pytest.mark.slow
+def test_cli_quick_prints_a_table_and_writes_png_and_json(tmp_path):
+    png, js = tmp_path / "p.png", tmp_path / "rows.json"
+    rc, out, _ = _run(["bench", "--quick", "-q", "--plot", str(png), "--json", str(js)])
+    assert rc == 0
+    assert "| config | knob | compile s | median ms | spread ms | ratio to base | peak MiB | RMSE | max err | front |" in out
+    assert "| base | base |" in out and "| preset accurate | preset |" in out
+    assert png.read_bytes().startswith(PNG_MAGIC)
+    rows = json.loads(js.read_text())["render"]
+    assert all(np.isfinite(r["rmse"]) for r in rows)
+    assert not list(tmp_path.glob(".*.tmp"))  # the atomic writes left no temporary files
+
+
+@pytest.mark.parametrize("flag", ["--plot", "--json"])
+def test_cli_refuses_to_overwrite_without_force(tmp_path, flag):
+    path = tmp_path / ("p.png" if flag == "--plot" else "rows.json")
+    path.write_bytes(b"keep me")
+    rc, out, err = _run(["bench", "--quick", flag, str(path)])
+    assert rc != 0
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("diffenv bench: error:") and "--force" in lines[0], err
+    assert "Traceback" not in err and out == ""
+    assert path.read_bytes() == b"keep me"
+
+
+def test_cli_rejects_a_plot_path_that_is_not_png(tmp_path):
+    rc, _, err = _run(["bench", "--quick", "--plot", str(tmp_path / "p.jpg")])
+    assert rc != 0 and "expected a .png path" in err
+    assert not (tmp_path / "p.jpg").exists()
+
+
+# -- the fitting sweep -------------------------------------------------------------------------
+@pytest.mark.slow
+def test_quick_fit_sweep_recovers_eta_and_reports_both_dtypes():
+    """Base (float64) and float32 fits of the quick setup (one 24x24 view, local solves).
+
+    The target is a 4-spp area average and the fits render 1 spp, so the Fresnel parameters are
+    biased by the silhouette pixels (about 30% at this size, measured); eta is set by the
+    refracted image and lands within 1e-2 of the truth (measured 4e-3 at worst).
+    """
+    setup = bench.FitSetup.default(quick=True)
+    configs = [c for c in bench.fit_configs(setup) if c.knob in ("base", "dtype")]
+    rows = bench.fit_sweep(setup, configs)
+    assert [r["dtype"] for r in rows] == ["float64", "float32"]
+    for r in rows:
+        assert math.isfinite(r["error"]) and math.isfinite(r["first_s"]) and r["median_s"] > 0
+        assert np.max(np.abs(np.asarray(r["params"]["eta"]) - bench.TRUTH["eta"])) < 1e-2, r["params"]
+    import jax
+
+    assert jax.config.jax_enable_x64  # restored after the float32 fit
