@@ -4,7 +4,8 @@ The render sweep varies one knob at a time from a base configuration (a dispersi
 procedural ``"studio"`` cube map) and adds the three presets (:data:`diffenv.PRESETS`). For each
 configuration it measures
 
-* ``compile_s``: the first call of a fresh ``eqx.filter_jit`` function (trace, compile, one run);
+* ``compile_s``: the first call of a fresh ``eqx.filter_jit`` function (trace, compile, one run;
+  not the geometry pass, which cached configurations compute beforehand);
 * the steady state over ``repeats`` further calls: median, min, max and quartiles (seconds), and
   the ratio of the median to the base configuration's;
 * ``peak_mib``: XLA's compiled memory analysis, temporary plus output buffers (MiB; ``None`` where
@@ -153,9 +154,19 @@ class RenderSetup:
         if quick:
             s = size or 32
             return cls(
-                size=s, cube=32, source_cube=64, ref_cube=256, ref_spp=16, repeats=repeats or 2,
-                resolutions=_sizes(s, (0.5, 1)), spps=(1, 4), cubes=(16, 32), filters=("nearest", "bilinear"),
-                subdivisions=(1,), interfaces=(1,), cached=(True,),
+                size=s,
+                cube=32,
+                source_cube=64,
+                ref_cube=256,
+                ref_spp=16,
+                repeats=repeats or 2,
+                resolutions=_sizes(s, (0.5, 1)),
+                spps=(1, 4),
+                cubes=(16, 32),
+                filters=("nearest", "bilinear"),
+                subdivisions=(1,),
+                interfaces=(1,),
+                cached=(True,),
             )
         s = size or 256
         return cls(size=s, repeats=repeats or 7, resolutions=_sizes(s, (0.25, 0.5, 1, 2)))
@@ -163,7 +174,8 @@ class RenderSetup:
     def describe(self) -> str:
         return (
             f"{self.model} sphere in the procedural {self.env!r} map; base {self.size}x{self.size}, 1 spp, cube "
-            f"{self.cube}^2 (presets: {self.source_cube}^2; all box-filtered from the reference map), bilinear, seamless, float32, geometry pass cached; "
+            f"{self.cube}^2 (presets: {self.source_cube}^2; all box-filtered from the reference map), bilinear, seamless, "
+            f"float32, geometry pass cached; "
             f"{self.repeats} steady repeats. Reference: float64, {self.ref_spp} spp at {max(self.resolutions + (self.size,))}^2 "
             f"(box-downsampled to smaller sizes), analytic sphere, {self.ref_cube}^2 procedural map, bilinear seamless, same "
             f"interfaces. Peak = XLA temp + output buffers."
@@ -239,7 +251,8 @@ def _camera(size: int, spp: int = 1, seed: int = 0) -> diffenv.Camera:
 
 def _stats(times: list[float]) -> dict:
     q = statistics.quantiles(times, n=4, method="inclusive") if len(times) > 1 else [times[0]] * 3
-    return {"median_s": statistics.median(times), "min_s": min(times), "max_s": max(times), "q1_s": q[0], "q3_s": q[2], "times_s": list(times)}
+    med = statistics.median(times)
+    return {"median_s": med, "min_s": min(times), "max_s": max(times), "q1_s": q[0], "q3_s": q[2], "times_s": list(times)}
 
 
 def _peak_mib(fn, *args) -> float | None:
@@ -301,8 +314,13 @@ class _RenderWorld:
 
     def scene(self, cfg: RenderConfig):
         s = diffenv.Scene(
-            _camera(cfg.size, cfg.spp), self.geometry(cfg.geometry), self.cubemap(cfg.cube), self.setup.model,
-            filter=cfg.filter, edges=cfg.edges, interfaces=cfg.interfaces,
+            _camera(cfg.size, cfg.spp),
+            self.geometry(cfg.geometry),
+            self.cubemap(cfg.cube),
+            self.setup.model,
+            filter=cfg.filter,
+            edges=cfg.edges,
+            interfaces=cfg.interfaces,
         )
         if cfg.preset is not None:
             s = diffenv.apply_preset(s, cfg.preset)  # sets filter, edges, spp, cube, dtype
@@ -343,7 +361,9 @@ class _RenderWorld:
 
 
 def _time_render(scene, params, cached: bool, repeats: int):
-    # A fresh function object per configuration, so nothing is reused from an earlier compile.
+    # A fresh function object per configuration: its XLA compilation is never reused. (JAX may
+    # reuse jaxprs of inner helpers traced for an earlier configuration, so the first one pays a
+    # little more tracing.)
     if cached:
         gp = _block(eqx.filter_jit(diffenv.trace)(scene))
 
@@ -437,13 +457,14 @@ class FitConfig:
 
     Attributes:
         name, knob: row label and the knob that differs from the base (``"base"``, ``"solver"``,
-            ``"resolution"``, ``"schedule"``, ``"dtype"``).
+            ``"resolution"``, ``"spp"``, ``"schedule"``, ``"dtype"``).
         size: full-resolution view width = height. solver: ``"lm" | "gn" | "dogleg"``.
         spp: samples per pixel of the fitted renders (the target is an area average; more
             samples match its silhouette pixels better).
         dtype: ``"float32"`` (the whole fit with x64 off, like ``diffenv fit --f32``) or ``"float64"``.
         schedule: downsampling factors, coarse to fine, ending in 1; the first level runs the
-            default global strategy, later levels ``strategy="local"`` from the previous result.
+            setup's strategy, later levels ``strategy="local"`` from the previous level's result
+            (each level's target is the full-resolution target box-filtered down).
     """
 
     name: str
@@ -489,8 +510,15 @@ class FitSetup:
         if quick:
             s = size or 24
             return cls(
-                size=s, cube=32, target_spp=4, repeats=repeats or 1, solvers=("lm", "gn"), resolutions=(s,), spps=(1,),
-                schedules=((1,), (2, 1)), strategy="local",
+                size=s,
+                cube=32,
+                target_spp=4,
+                repeats=repeats or 1,
+                solvers=("lm", "gn"),
+                resolutions=(s,),
+                spps=(1,),
+                schedules=((1,), (2, 1)),
+                strategy="local",
                 init=(("eta", (0.7, 0.68, 0.69)), ("bias", 0.15), ("scale", 1.0), ("power", 2.5)),
             )
         s = size or 64
@@ -498,11 +526,11 @@ class FitSetup:
 
     def describe(self) -> str:
         return (
-            f"dispersion sphere, one view, procedural studio map {self.cube}^2, target float64 at {self.target_spp} spp "
-            f"(truth eta {TRUTH['eta']}, bias {TRUTH['bias']}, scale {TRUTH['scale']}, power {TRUTH['power']}); fits at 1 spp "
-            f"from {dict(self.init)} ({self.strategy} strategy); base {self.size}x{self.size}, lm, 1 spp, float64, full resolution "
-            f"only; first fit includes "
-            f"compilation still needed, steady = median of {self.repeats}; error = max relative parameter error."
+            f"dispersion sphere, one view, procedural studio map {self.cube}^2, bilinear seamless; target float64 at "
+            f"{self.target_spp} spp (truth eta {TRUTH['eta']}, bias {TRUTH['bias']}, scale {TRUTH['scale']}, power "
+            f"{TRUTH['power']}); start {dict(self.init)}, {self.strategy} strategy; base {self.size}x{self.size}, lm, 1 spp, "
+            f"float64, full resolution only. First fit includes the compilation it still needed; steady = median of "
+            f"{self.repeats}; error = max relative parameter error against the truth."
         )
 
 
@@ -663,9 +691,16 @@ def format_table(rows: list[dict]) -> str:
         head = ["config", "knob", "compile s", "median ms", "spread ms", "ratio to base", "peak MiB", "RMSE", "max err", "front"]
         body = [
             [
-                r["name"], r["knob"], _g(r["compile_s"], ".2f"), _g(1e3 * r["median_s"], ".2f"),
-                f"{1e3 * r['min_s']:.2f}..{1e3 * r['max_s']:.2f}", _g(r["ratio"], ".2f"), _g(r["peak_mib"], ".1f"),
-                _g(r["rmse"], ".2e"), _g(r["max_err"], ".2e"), "*" if r.get("front") else "",
+                r["name"],
+                r["knob"],
+                _g(r["compile_s"], ".2f"),
+                _g(1e3 * r["median_s"], ".2f"),
+                f"{1e3 * r['min_s']:.2f}..{1e3 * r['max_s']:.2f}",
+                _g(r["ratio"], ".2f"),
+                _g(r["peak_mib"], ".1f"),
+                _g(r["rmse"], ".2e"),
+                _g(r["max_err"], ".2e"),
+                "*" if r.get("front") else "",
             ]
             for r in rows
         ]
@@ -673,8 +708,16 @@ def format_table(rows: list[dict]) -> str:
         head = ["config", "knob", "first s (compile)", "steady s", "spread s", "ratio to base", "param err", "rmse", "steps", "front"]
         body = [
             [
-                r["name"], r["knob"], _g(r["first_s"], ".2f"), _g(r["median_s"], ".3f"), f"{r['min_s']:.3f}..{r['max_s']:.3f}",
-                _g(r["ratio"], ".2f"), _g(r["error"], ".2e"), _g(r["rmse"], ".2e"), str(r["steps"]), "*" if r.get("front") else "",
+                r["name"],
+                r["knob"],
+                _g(r["first_s"], ".2f"),
+                _g(r["median_s"], ".3f"),
+                f"{r['min_s']:.3f}..{r['max_s']:.3f}",
+                _g(r["ratio"], ".2f"),
+                _g(r["error"], ".2e"),
+                _g(r["rmse"], ".2e"),
+                str(r["steps"]),
+                "*" if r.get("front") else "",
             ]
             for r in rows
         ]
@@ -689,17 +732,22 @@ def _panel(ax, rows, ekey, title, ylabel):
     errs = [float("nan") if r[ekey] is None else max(r[ekey], 1e-16) for r in rows]
     knobs = list(dict.fromkeys(r["knob"] for r in rows))
     cmap = __import__("matplotlib").colormaps["tab10"]
-    for k, knob in enumerate(knobs):
+    special = {"base": dict(s=60, color="k", marker="X"), "preset": dict(s=130, color="gold", marker="*", edgecolors="k", linewidths=0.6)}
+    others = [k for k in knobs if k not in special]
+    for knob in knobs:
         idx = [i for i, r in enumerate(rows) if r["knob"] == knob]
-        ax.scatter([times[i] for i in idx], [errs[i] for i in idx], s=28, color=cmap(k % 10), marker="os^Dv"[k // 10 % 5], label=knob, zorder=3)
+        k = others.index(knob) if knob in others else 0
+        style = special.get(knob, dict(s=28, color=cmap(k % 10), marker="os^Dv"[k // 10 % 5]))
+        ax.scatter([times[i] for i in idx], [errs[i] for i in idx], label=knob, zorder=3, **style)
     front = pareto_front(times, errs)
     ax.plot([times[i] for i in front], [errs[i] for i in front], "-", color="k", lw=1.0, zorder=2, label="Pareto front")
-    ax.scatter([times[i] for i in front], [errs[i] for i in front], s=80, facecolors="none", edgecolors="k", zorder=4)
+    ax.scatter([times[i] for i in front], [errs[i] for i in front], s=90, facecolors="none", edgecolors="k", zorder=4)
     on = set(front)
     for i, r in enumerate(rows):
         if r["knob"] in ("preset", "base") or i in on or ekey == "error":
-            bold = "bold" if r["knob"] == "preset" else "normal"
-            ax.annotate(r["name"], (times[i], errs[i]), textcoords="offset points", xytext=(4, 4), fontsize=7, fontweight=bold)
+            # presets above right, the base below right, so that the two rarely overlap
+            dy, weight = {"preset": (5, "bold"), "base": (-10, "normal")}.get(r["knob"], (4, "normal"))
+            ax.annotate(r["name"], (times[i], errs[i]), textcoords="offset points", xytext=(5, dy), fontsize=7, fontweight=weight)
     ax.set_xscale("log")
     ax.set_yscale("log")
     ticker = __import__("matplotlib.ticker").ticker
@@ -731,14 +779,18 @@ def plot(render_rows: list[dict] | None, fit_rows: list[dict] | None = None, tit
         import matplotlib.pyplot as plt
     except ImportError:
         raise InputError("plotting needs matplotlib: pip install 'diffenv[plot]'", field="--plot") from None
-    panels = [(r, k, t, y) for r, k, t, y in (
-        (render_rows, "rmse", "render: image error vs time", "image RMSE vs reference"),
-        (fit_rows, "error", "fit: parameter error vs time", "max relative parameter error"),
-    ) if r]
+    panels = [
+        (r, k, t, y)
+        for r, k, t, y in (
+            (render_rows, "rmse", "render: image error vs time", "image RMSE vs reference"),
+            (fit_rows, "error", "fit: parameter error vs time", "max relative parameter error"),
+        )
+        if r
+    ]
     if not panels:
         raise InputError("nothing to plot (no rows)", field="--plot")
     fig, axes = plt.subplots(1, len(panels), figsize=(6.4 * len(panels), 4.8), dpi=110, squeeze=False)
-    for ax, (rows, ekey, t, ylabel) in zip(axes[0], panels):
+    for ax, (rows, ekey, t, ylabel) in zip(axes[0], panels, strict=True):
         _panel(ax, rows, ekey, t, ylabel)
     if title:
         fig.suptitle(title, fontsize=9)

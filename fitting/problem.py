@@ -28,12 +28,15 @@ class Problem(eqx.Module):
         passes: the cached :func:`diffenv.trace` of each view.
         targets: per view ``(H, W, 3)``.
         weights: per view ``(H, W, 1)``, the mask (1 = fit, 0 = ignore; fractional allowed).
+        textures: per view the prepared cube map (:func:`diffenv.prepare_texture`), shared by
+            views with the same environment; ``None`` prepares them inside every render.
     """
 
     scenes: tuple
     passes: tuple
     targets: tuple
     weights: tuple
+    textures: tuple | None = None
 
     @classmethod
     def build(cls, scenes, targets, masks=None, model: str | None = None) -> "Problem":
@@ -83,7 +86,7 @@ class Problem(eqx.Module):
             tg.append(jnp.asarray(t, dtype))
             wt.append(jnp.asarray(m, dtype))
             ps.append(_trace(s))
-        return cls(tuple(scenes), tuple(ps), tuple(tg), tuple(wt))
+        return cls(tuple(scenes), tuple(ps), tuple(tg), tuple(wt), _textures(scenes))
 
     @property
     def model(self) -> str:
@@ -94,16 +97,33 @@ class Problem(eqx.Module):
         """Number of residual entries that carry weight (masked pixels x 3 channels)."""
         return int(sum(float(np.sum(np.asarray(w) > 0)) * 3 for w in self.weights))
 
+    def _texture(self, i):
+        return None if self.textures is None else self.textures[i]
+
     def renders(self, material) -> tuple:
-        return tuple(diffenv.render(s, material, gp) for s, gp in zip(self.scenes, self.passes))
+        """Per view the ``(H, W, 3)`` image."""
+        return tuple(diffenv.render(s, material, gp, self._texture(i)) for i, (s, gp) in enumerate(zip(self.scenes, self.passes)))
 
     def residuals(self, material) -> tuple:
-        """Per view ``sqrt(weight) * (render - target)``, ``(H, W, 3)`` each."""
-        return tuple(jnp.sqrt(w) * (img - t) for img, t, w in zip(self.renders(material), self.targets, self.weights))
+        """Per view the three channel planes of ``sqrt(weight) * (render - target)``, ``(H, W)`` each.
+
+        Channel planes (:func:`diffenv.render_planes`), not ``(H, W, 3)`` images: XLA runs them
+        several times faster (see ``benchmarks/render_speed.py``).
+        """
+        out = []
+        for i, (s, gp, t, w) in enumerate(zip(self.scenes, self.passes, self.targets, self.weights)):
+            planes = diffenv.render_planes(s, material, gp, self._texture(i))
+            sw = jnp.sqrt(w[..., 0])
+            out.append(tuple(sw * (pl - t[..., c]) for c, pl in enumerate(planes)))
+        return tuple(out)
 
     def channel_sse(self, material) -> jnp.ndarray:
         """Sum of squared residuals per colour channel ``(3,)``."""
-        return sum(jnp.sum(r * r, axis=(0, 1)) for r in self.residuals(material))
+        return sum(jnp.stack([jnp.sum(r * r) for r in view]) for view in self.residuals(material))
+
+    def with_model(self, model: str) -> "Problem":
+        """The same views, targets and prepared textures shaded with another model."""
+        return dataclasses.replace(self, scenes=tuple(with_model(s, model) for s in self.scenes))
 
     def downsample(self, factor: int) -> "Problem":
         """The same problem at ``1/factor`` resolution (box-filtered targets and masks, re-traced)."""
@@ -117,8 +137,20 @@ class Problem(eqx.Module):
             ww = np.asarray(w)[: H * factor, : W * factor].reshape(H, factor, W, factor, 1).min(axis=(1, 3))
             tg.append(jnp.asarray(tt, t.dtype))
             wt.append(jnp.asarray(ww, w.dtype))
-        return Problem(tuple(scenes), tuple(_trace(s) for s in scenes), tuple(tg), tuple(wt))
+        return Problem(tuple(scenes), tuple(_trace(s) for s in scenes), tuple(tg), tuple(wt), self.textures)
+
+
+def _textures(scenes) -> tuple:
+    """One prepared texture per view; views that share an environment (and filter/edges) share it."""
+    cache, out = {}, []
+    for s in scenes:
+        key = (id(s.envmap), s.filter, s.edges)
+        if key not in cache:
+            cache[key] = _prepare(s)
+        out.append(cache[key])
+    return tuple(out)
 
 
 _trace = eqx.filter_jit(diffenv.trace)
+_prepare = eqx.filter_jit(diffenv.prepare_texture)
 del jax

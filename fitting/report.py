@@ -124,17 +124,20 @@ class FitResult:
 def _residual_and_jacobian(problem, space, flat, fixed):
     def resid(f):
         th = space.flat_to_theta(f)
-        return jnp.concatenate([jnp.ravel(r) for r in problem.residuals(space.material(th, fixed))])
+        return jnp.concatenate([jnp.ravel(r) for r in jax.tree.leaves(problem.residuals(space.material(th, fixed)))])
 
     return resid(flat), jax.jacfwd(resid)(flat)
 
 
-def uncertainty(problem: Problem, space: ParamSpace, theta: dict):
+def uncertainty(problem: Problem, space: ParamSpace, theta: dict, normal=None):
     """Standard errors, correlations and identifiability from the Jacobian at ``theta``.
 
     ``cov = s^2 (J^T J)^+`` with ``s^2 = RSS / (n - p)`` and ``J`` the Jacobian of the weighted
     residuals with respect to the natural parameters (their own units); material standard errors
     follow by the delta method (for ordered dispersion: the RGB eta from base and spread).
+    ``normal = (rss, JtJ)`` supplies them (accumulated per view by the fit) instead of forming
+    ``J``. The analysis is on the column-scaled ``J^T J`` (eigen-decomposition: its eigenvalues
+    are the squared singular values of the scaled ``J``).
     Returns ``(stderr_by_material_name, correlation, flags, condition_number, rank, rss)``.
     """
     fixed = space.fixed_arrays()
@@ -145,24 +148,33 @@ def uncertainty(problem: Problem, space: ParamSpace, theta: dict):
         names = [n for n in diffenv.MODELS[space.model].names if n in m and n not in space.fixed]
         return jnp.concatenate([jnp.ravel(m[n]) for n in names]), names
 
-    r, J = _residual_and_jacobian(problem, space, flat0, fixed)
-    r = np.asarray(r)
-    J = np.asarray(J)
+    if normal is None:
+        r, J = _residual_and_jacobian(problem, space, flat0, fixed)
+        r = np.asarray(r)
+        J = np.asarray(J)
+        rss = float(r @ r)
+        JtJ = J.T @ J
+    else:
+        rss, JtJ = float(normal[0]), np.asarray(normal[1], dtype=np.float64)
     n_eff = problem.num_residuals
-    p = J.shape[1]
-    rss = float(r @ r)
+    p = JtJ.shape[0]
     labels = space.labels()
     flags: dict = {}
     if p == 0:
         return {}, np.zeros((0, 0)), flags, 1.0, 0, rss
     dof = max(n_eff - p, 1)
     s2 = rss / dof
-    colnorm = np.linalg.norm(J, axis=0)
+    colnorm = np.sqrt(np.maximum(np.diag(JtJ), 0.0))
     scale_ref = max(colnorm.max(), 1e-300)
     dead = colnorm <= 1e-9 * scale_ref
-    Js = J / np.where(dead, 1.0, colnorm)
-    Js[:, dead] = 0.0
-    _, sv, vt = np.linalg.svd(Js, full_matrices=False)
+    denom = np.where(dead, 1.0, colnorm)
+    Hs = JtJ / np.outer(denom, denom)
+    Hs[dead, :] = 0.0
+    Hs[:, dead] = 0.0
+    lam, V = np.linalg.eigh(0.5 * (Hs + Hs.T))
+    order = np.argsort(lam)[::-1]
+    sv = np.sqrt(np.maximum(lam[order], 0.0))
+    vt = V[:, order].T
     smax = sv.max() if sv.size else 1.0
     live_sv = sv[sv > 0]
     cond = float(smax / live_sv.min()) if live_sv.size else math.inf
@@ -173,7 +185,6 @@ def uncertainty(problem: Problem, space: ParamSpace, theta: dict):
     # Pseudo-inverse on the scaled problem, back to parameter units.
     inv_s2 = np.where(small, 0.0, 1.0 / np.where(small, 1.0, sv) ** 2)
     cov_s = (vt.T * inv_s2) @ vt
-    denom = np.where(dead, 1.0, colnorm)
     cov = s2 * cov_s / np.outer(denom, denom)
     se = np.sqrt(np.maximum(np.diag(cov), 0.0))
     with np.errstate(invalid="ignore", divide="ignore"):

@@ -25,6 +25,7 @@ import time
 
 import equinox as eqx
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
@@ -33,6 +34,7 @@ import diffenv
 from diffenv import InputError
 
 from .params import DEFAULT_INIT, ParamSpace, _check_in_bounds, ordered_eta_theta
+from .normal import NormalLM, check_solver_for_normal, masked, normal_equations, stack_views
 from .problem import Problem, with_model
 from .report import FitResult, uncertainty
 
@@ -154,7 +156,7 @@ def _solve(problem, z0, fixed, space, solver, max_steps, loss, delta):
     def residuals(z, args):
         prob, fx = args
         res = prob.residuals(space.material(space.z_to_theta(z), fx))
-        cost = 0.5 * sum(jnp.sum(r * r) for r in res)
+        cost = 0.5 * sum(jnp.sum(r * r) for r in jax.tree.leaves(res))
         jax.debug.callback(_record, cost, z)
         return res
 
@@ -162,7 +164,7 @@ def _solve(problem, z0, fixed, space, solver, max_steps, loss, delta):
 
         def scalar(z, args):
             res = residuals(z, args)
-            return 0.5 * sum(jnp.sum(_robust(loss, r * r, delta)) for r in res)
+            return 0.5 * sum(jnp.sum(_robust(loss, r * r, delta)) for r in jax.tree.leaves(res))
 
         return optx.minimise(scalar, solver, z0, (problem, fixed), max_steps=max_steps, throw=False)
     return optx.least_squares(residuals, solver, z0, (problem, fixed), max_steps=max_steps, throw=False)
@@ -177,26 +179,87 @@ def _sse_batch(problem, space, theta, fixed, etas):
         m["eta"] = e
         return problem.channel_sse(diffenv.make_params(space.model, m))
 
-    return jax.lax.map(one, etas, batch_size=4)
+    return jax.lax.map(one, etas)
 
 
 @eqx.filter_jit
-def _profile_batch(mirror_imgs, problem_glass, grid):
-    """Cost with the Fresnel weight solved per pixel, for each common eta in ``grid``."""
+def _mirror_planes(problem_mirror):
+    return tuple(
+        diffenv.render_planes(s, diffenv.Mirror(), gp, problem_mirror._texture(i))
+        for i, (s, gp) in enumerate(zip(problem_mirror.scenes, problem_mirror.passes))
+    )
+
+
+@eqx.filter_jit
+def _profile_batch(mirror_planes, problem_glass, grid):
+    """Cost with the Fresnel weight solved per pixel, for each common eta in ``grid``.
+
+    Works on channel planes (tuples of ``(H, W)``), the renderer's fast layout.
+    """
 
     def one(g):
         total = 0.0
-        for A, s, gp, t, w in zip(mirror_imgs, problem_glass.scenes, problem_glass.passes, problem_glass.targets, problem_glass.weights):
-            T = diffenv.render(s, diffenv.Glass(g), gp)
-            d = A - T
-            e = t - T
-            dd = jnp.sum(d * d, axis=-1, keepdims=True)
-            wp = jnp.clip(diffenv.safe_div(jnp.sum(d * e, axis=-1, keepdims=True), dd), 0.0, 1.0)
-            res = e - wp * d
-            total = total + jnp.sum(w * res * res)
+        for i, (A, s, gp, t, w) in enumerate(zip(mirror_planes, problem_glass.scenes, problem_glass.passes, problem_glass.targets, problem_glass.weights)):
+            T = diffenv.render_planes(s, diffenv.Glass(g), gp, problem_glass._texture(i))
+            d = [a - b for a, b in zip(A, T)]
+            e = [t[..., c] - T[c] for c in range(3)]
+            dd = sum(x * x for x in d)
+            wp = jnp.clip(diffenv.safe_div(sum(x * y for x, y in zip(d, e)), dd), 0.0, 1.0)
+            total = total + jnp.sum(w[..., 0] * sum((y - wp * x) ** 2 for x, y in zip(d, e)))
         return total
 
-    return jax.lax.map(one, grid, batch_size=4)
+    return jax.lax.map(one, grid)
+
+
+@eqx.filter_jit
+def _solve_normal(views, z0, fixed, space, mask, max_steps, rtol, atol):
+    """Levenberg-Marquardt on per-view normal equations (``fitting.normal``); ``mask`` freezes entries."""
+    u0, unravel = jax.flatten_util.ravel_pytree(z0)
+
+    def fn(u, args):
+        views_, fx, mask_ = args
+        c, g, H = normal_equations(lambda v: space.material(space.z_to_theta(unravel(v)), fx), u, views_)
+        jax.debug.callback(_record, c, unravel(u))
+        g, H = masked(g, H, mask_)
+        return c, (g, H, c)
+
+    return optx.minimise(fn, NormalLM(rtol=rtol, atol=atol), u0, (views, fixed, mask), has_aux=True, max_steps=max_steps, throw=False)
+
+
+@eqx.filter_jit
+def _normal_at(views, z, fixed, space):
+    u, unravel = jax.flatten_util.ravel_pytree(z)
+    c, g, H = normal_equations(lambda v: space.material(space.z_to_theta(unravel(v)), fixed), u, views)
+    return c, g, H
+
+
+def _normal_in_flat(space, z, H_u):
+    """``J^T J`` in the natural parameters (the report's units) from ``H`` in the solver's ``u``.
+
+    ``J_flat = J_u A^-1`` with ``A = d flat / d u`` (the reparametrisation, invertible), so
+    ``H_flat = A^-T H_u A^-1``.
+    """
+    u, unravel = jax.flatten_util.ravel_pytree(z)
+    A = np.asarray(jax.jacfwd(lambda v: space.theta_to_flat(space.z_to_theta(unravel(v))))(u))
+    Ainv = np.linalg.inv(A)
+    return Ainv.T @ np.asarray(H_u) @ Ainv
+
+
+def _free_mask(space, names) -> jnp.ndarray:
+    """Boolean mask over the solver's flat ``u`` (ravel order) that is True for ``names``."""
+    marks = {n: jnp.full(space.shapes[n], n in names) for n in space.free}
+    return jax.flatten_util.ravel_pytree(marks)[0].astype(bool)
+
+
+def _device_count(devices, n_views) -> int:
+    """Devices to split the views over: ``devices`` if given, else every local device when
+    there are at least two views (one view is not split)."""
+    if devices is not None:
+        n = int(devices)
+        if not 1 <= n <= len(jax.devices()):
+            raise InputError(f"expected 1..{len(jax.devices())} devices, got {devices!r}", field="devices")
+        return n
+    return len(jax.devices()) if n_views > 1 else 1
 
 
 def _interruptible(fn, on_interrupt=None):
@@ -249,19 +312,42 @@ def _num_steps(sol) -> int:
         return 0
 
 
-def _local(problem, space, theta, solver, max_steps, loss, delta, recorder):
+def _local(problem, space, theta, solver, max_steps, loss, delta, recorder, views=None, names=None, rtol=1e-8, atol=1e-10):
+    """One local solve from ``theta``. With ``views`` (the normal-equations path) ``names``
+    restricts the solve to those parameters (the others stay at ``theta``)."""
     if recorder.stopped:  # interrupted between stages
         raise _Stopped("fit interrupted")
     z0 = space.theta_to_z(theta)
     _CURRENT[0] = recorder
     recorder.stage = space
-    sol = _solve(problem, z0, space.fixed_arrays(), space, solver, max_steps, loss, delta)
-    theta = {k: np.asarray(v) for k, v in space.z_to_theta(sol.value).items()}
+    if views is not None:
+        mask = _free_mask(space, space.free if names is None else names)
+        sol = _solve_normal(views, z0, space.fixed_arrays(), space, mask, max_steps, rtol, atol)
+        z = jax.flatten_util.ravel_pytree(z0)[1](sol.value)
+    else:
+        sol = _solve(problem, z0, space.fixed_arrays(), space, solver, max_steps, loss, delta)
+        z = sol.value
+    theta = {k: np.asarray(v) for k, v in space.z_to_theta(z).items()}
     return theta, sol
 
 
-def _global_scan(problem, space, theta, solver, max_steps, recorder, log, eta_range, n_grid):
-    """Stages 1-3 of the module docstring; returns a start for the joint local solve."""
+def _global_scan(problem, space, theta, solver, max_steps, recorder, log, eta_range, n_grid, views=None, scan_size=128):
+    """Stages 1-3 of the module docstring; returns a start for the joint local solve.
+
+    The eta scans run on the problem box-filtered down to about ``scan_size`` pixels (an integer
+    factor): they only have to find the basin, which the joint solve at full resolution refines.
+    """
+    # The Fresnel-only stage runs at full resolution: it then shares the joint solve's compiled
+    # program (measured: one compile less is worth more than the cheaper coarse steps).
+    full = (problem, views)
+    H = max(s.camera.height for s in problem.scenes)
+    W = max(s.camera.width for s in problem.scenes)
+    factor = max(1, min(max(H, W) // max(int(scan_size), 1), min(s.camera.height for s in problem.scenes), min(s.camera.width for s in problem.scenes)))
+    if factor > 1:
+        problem = problem.downsample(factor)
+        log.append(f"scans on the views downsampled {factor}x ({problem.scenes[0].camera.width}x{problem.scenes[0].camera.height})")
+    # The Fresnel-only stage only seeds the eta scan: looser tolerances than the joint solve.
+    tol = (jnp.asarray(1e-5), jnp.asarray(1e-7))
     has_fresnel = space.model in ("fresnel", "dispersion")
     rgb = space.model == "dispersion" or np.shape(theta.get("eta", 0.0)) == (3,)
     grid = np.linspace(eta_range[0], eta_range[1], n_grid)
@@ -270,18 +356,26 @@ def _global_scan(problem, space, theta, solver, max_steps, recorder, log, eta_ra
     fresnel_free = [n for n in ("bias", "scale", "power") if n in space.free]
     # Stage 1: profile scan over a common eta (Fresnel weight solved per pixel).
     if has_fresnel and fresnel_free:
-        glass = Problem(tuple(with_model(s, "glass") for s in problem.scenes), problem.passes, problem.targets, problem.weights)
-        mirror_imgs = tuple(
-            _render_jit(with_model(s, "mirror"), diffenv.Mirror(), gp) for s, gp in zip(problem.scenes, problem.passes)
-        )
+        glass = problem.with_model("glass")
+        mirror_imgs = _mirror_planes(problem.with_model("mirror"))
         prof = np.asarray(_profile_batch(mirror_imgs, glass, jnp.asarray(grid)))
         g0 = float(grid[int(np.argmin(prof))])
         log.append(f"profile scan over eta in [{grid[0]:.3f}, {grid[-1]:.3f}] ({n_grid} values): best common eta {g0:.4f}")
         # Stage 2: Fresnel parameters with eta held there.
-        sub = ParamSpace.build(space.model, free=fresnel_free, fixed={**space.fixed, **_fixed_eta(space, g0, rgb)})
-        sub_theta = {n: theta[n] for n in fresnel_free}
-        sub_theta, sol = _local(problem, sub, sub_theta, solver, max_steps, "l2", 1.0, recorder)
-        theta = {**theta, **sub_theta}
+        if views is not None:
+            # One compiled solve for both stages: the joint space with eta frozen at g0.
+            at_g0 = dict(theta)
+            if space.ordered:
+                at_g0.update(ordered_eta_theta(np.full(3, g0)))
+            elif "eta" in space.free:
+                at_g0["eta"] = np.full(space.shapes["eta"], g0)
+            theta, sol = _local(full[0], space, at_g0, solver, max_steps, "l2", 1.0, recorder, full[1], fresnel_free, *tol)
+            sub_theta = {n: theta[n] for n in fresnel_free}
+        else:
+            sub = ParamSpace.build(space.model, free=fresnel_free, fixed={**space.fixed, **_fixed_eta(space, g0, rgb)})
+            sub_theta = {n: theta[n] for n in fresnel_free}
+            sub_theta, sol = _local(problem, sub, sub_theta, solver, max_steps, "l2", 1.0, recorder)
+            theta = {**theta, **sub_theta}
         log.append("Fresnel parameters at that eta: " + ", ".join(f"{k} {float(v):.4g}" for k, v in sub_theta.items()) + f" ({_num_steps(sol)} steps)")
     # Stage 3: per-channel (or scalar) eta scan with the other parameters fixed, then refine.
     if recorder.stopped:  # interrupted between stages
@@ -294,7 +388,10 @@ def _global_scan(problem, space, theta, solver, max_steps, recorder, log, eta_ra
         best = grid[np.argmin(sse, axis=0)]
     else:
         best = grid[int(np.argmin(sse.sum(axis=-1)))]
+    # The fine grid is padded to the coarse grid's length (repeating its last value) so that
+    # both scans share one compiled function; the padding never wins the argmin (ties go first).
     fine = np.linspace(-1.5 * h, 1.5 * h, 13)
+    fine = np.concatenate([fine, np.full(max(len(grid) - len(fine), 0), fine[-1])])
     etas2 = best[None, :] + fine[:, None] if rgb else best + fine
     sse2 = np.asarray(_sse_batch(problem, scan_space, base, fixed, jnp.asarray(etas2)))
     if rgb:
@@ -314,10 +411,7 @@ def _fixed_eta(space, g, rgb):
     return {"eta": np.full(3, g) if rgb else np.asarray(g)}
 
 
-_render_jit = eqx.filter_jit(diffenv.render)
-
-
-def _fit_one(problem, model, init, free, fixed, solver_name, strategy, max_steps, rtol, atol, loss, delta, ordered, eta_range, n_grid, progress, t0):
+def _fit_one(problem, model, init, free, fixed, solver_name, strategy, max_steps, rtol, atol, loss, delta, ordered, eta_range, n_grid, progress, t0, accumulate=None, devices=None, scan_size=128):
     if free is not None and model in diffenv.MODELS:
         # Fix (fitting tests): parameters neither free nor fixed are held at their start values
         # (``init``, else DEFAULT_INIT). They were left out of the material, which then took the
@@ -333,19 +427,27 @@ def _fit_one(problem, model, init, free, fixed, solver_name, strategy, max_steps
     solver = make_solver(solver_name, rtol, atol)
     if loss != "l2" and solver_name != "bfgs":
         raise InputError(f"loss {loss!r} needs a minimiser: use solver 'bfgs'", field="loss")
+    if accumulate is None:
+        accumulate = solver_name == "lm" and loss == "l2"
+    elif accumulate:
+        check_solver_for_normal(solver_name, loss)
+    ndev = _device_count(devices, len(problem.scenes)) if accumulate else 1
+    views = stack_views(problem, ndev) if accumulate else None
     recorder = _Recorder(space, progress)
     log: list[str] = []
+    if accumulate:
+        log.append(f"normal equations accumulated per view ({len(problem.scenes)} view(s), {len(views.groups)} group(s), {ndev} device(s))")
     stage_state = {"theta": theta}
 
     def run():
         th = theta
         eta_free = "eta" in space.free or space.ordered
         if strategy == "scan" and eta_free:
-            th = _global_scan(problem, space, th, make_solver("lm", rtol, atol), max_steps, recorder, log, eta_range, n_grid)
+            th = _global_scan(problem, space, th, make_solver("lm", rtol, atol), max_steps, recorder, log, eta_range, n_grid, views, scan_size)
             stage_state["theta"] = th
         if space.size == 0:
             return th, None
-        th, sol = _local(problem, space, th, solver, max_steps, loss, delta, recorder)
+        th, sol = _local(problem, space, th, solver, max_steps, loss, delta, recorder, views, None, jnp.asarray(rtol), jnp.asarray(atol))
         log.append(f"joint {solver_name} solve of {list(space.free)}: {_num_steps(sol)} steps, {sol.result == optx.RESULTS.successful and 'converged' or 'stopped'}")
         return th, sol
 
@@ -362,7 +464,16 @@ def _fit_one(problem, model, init, free, fixed, solver_name, strategy, max_steps
         log.append("interrupted: keeping the best parameters evaluated so far")
     else:
         theta, sol = value
-    stderr, corr, flags, cond, rank, rss = uncertainty(problem, space, theta)
+    normal = None
+    if accumulate and space.size:
+        z = space.theta_to_z(theta)
+        if sol is not None and not interrupted:
+            rss, H_u = 2.0 * float(sol.aux[2]), sol.aux[1]
+        else:
+            c, _, H_u = _normal_at(views, z, space.fixed_arrays(), space)
+            rss = 2.0 * float(c)
+        normal = (rss, _normal_in_flat(space, z, H_u))
+    stderr, corr, flags, cond, rank, rss = uncertainty(problem, space, theta, normal=normal)
     n = problem.num_residuals
     if sol is None:
         result_msg = "interrupted" if interrupted else "nothing to fit"
@@ -411,6 +522,9 @@ def fit(
     eta_range: tuple[float, float] = (0.4, 0.99),
     n_grid: int = 60,
     progress=None,
+    accumulate: bool | None = None,
+    devices: int | None = None,
+    scan_size: int = 128,
 ) -> FitResult:
     """Recover material parameters from target images.
 
@@ -429,7 +543,15 @@ def fit(
         ordered: parametrise dispersion as ``eta_r >= eta_g >= eta_b`` (base and spread).
         loss: ``"l2"``; ``"huber"`` or ``"cauchy"`` (robust, with ``solver="bfgs"``) at ``loss_scale``.
         max_steps, rtol, atol: solver controls. eta_range, n_grid: the scan grid.
+        scan_size: the global strategy's scans run on the views box-filtered down by an integer
+            factor to about this many pixels across (the joint solve uses full resolution).
         progress: ``callable(evaluation, cost)`` called after each residual evaluation.
+        accumulate: solve on normal equations accumulated view by view (``fitting.normal``):
+            memory of one view's Jacobian, time linear in the views. ``None`` (default) uses it
+            whenever it applies (``solver="lm"`` with the l2 loss); ``False`` runs optimistix's
+            ``LevenbergMarquardt`` on the full residual vector instead.
+        devices: with ``accumulate``, split the views over this many JAX devices
+            (``jax.shard_map``; default: all local devices when there are two or more views).
 
     Returns:
         :class:`FitResult`. Ctrl-C during the fit returns the best parameters evaluated so far with
@@ -447,6 +569,7 @@ def fit(
     common = dict(
         init=init, free=free, solver_name=solver, strategy=strategy, max_steps=max_steps, rtol=rtol, atol=atol,
         loss=loss, delta=loss_scale, eta_range=eta_range, n_grid=n_grid, progress=progress, t0=t0,
+        accumulate=accumulate, devices=devices, scan_size=scan_size,
     )
     if model != "auto":
         problem = Problem.build(scene_list, targets, masks, model=model)

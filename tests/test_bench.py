@@ -57,9 +57,17 @@ def _fake_render_rows():
     for i, (name, knob) in enumerate([("base", "base"), ("filter nearest", "filter"), ("preset fast", "preset")]):
         rows.append(
             {
-                "name": name, "knob": knob, "compile_s": 1.0 + i, "median_s": 1e-3 * (3 - i), "min_s": 1e-3 * (2.5 - i),
-                "max_s": 1e-3 * (3.5 - i), "ratio": (3 - i) / 3, "peak_mib": None if i == 2 else 1.5, "rmse": 0.01 * (i + 1),
-                "max_err": 0.1 * (i + 1), "front": True,
+                "name": name,
+                "knob": knob,
+                "compile_s": 1.0 + i,
+                "median_s": 1e-3 * (3 - i),
+                "min_s": 1e-3 * (2.5 - i),
+                "max_s": 1e-3 * (3.5 - i),
+                "ratio": (3 - i) / 3,
+                "peak_mib": None if i == 2 else 1.5,
+                "rmse": 0.01 * (i + 1),
+                "max_err": 0.1 * (i + 1),
+                "front": True,
             }
         )
     return rows
@@ -77,8 +85,21 @@ def test_format_table_has_the_columns_and_one_line_per_row():
 
 
 def test_format_table_of_fit_rows():
-    rows = [{"name": "base", "knob": "base", "first_s": 9.0, "median_s": 0.25, "min_s": 0.2, "max_s": 0.3, "ratio": 1.0,
-             "error": 1e-3, "rmse": 2e-2, "steps": 12, "front": False}]
+    rows = [
+        {
+            "name": "base",
+            "knob": "base",
+            "first_s": 9.0,
+            "median_s": 0.25,
+            "min_s": 0.2,
+            "max_s": 0.3,
+            "ratio": 1.0,
+            "error": 1e-3,
+            "rmse": 2e-2,
+            "steps": 12,
+            "front": False,
+        }
+    ]
     lines = bench.format_table(rows).splitlines()
     assert "param err" in lines[0] and "first s (compile)" in lines[0] and "steady s" in lines[0]
     assert lines[2] == "| base | base | 9.00 | 0.250 | 0.200..0.300 | 1.00 | 1.00e-03 | 2.00e-02 | 12 |  |"

@@ -1,0 +1,262 @@
+"""Normal equations accumulated view by view, and Levenberg-Marquardt over them (optimistix).
+
+For a fit over many views the Jacobian of every residual (``64 views x 256^2 pixels x 3
+channels x 6 parameters`` is 600 MB in float64, before the solver's QR copies) need not exist at
+once: Gauss-Newton and Levenberg-Marquardt only need
+
+    cost = 0.5 * sum r^2,    g = J^T r,    H = J^T J        (p x p)
+
+and each view adds its own terms. :func:`normal_equations` computes a view's residual planes
+and forward-mode Jacobian (``p`` tangents), folds them into ``(cost, g, H)`` and moves on:
+memory is one view's Jacobian, time grows linearly with the views. Views that share their
+structure (camera size, model, geometry type, ...) are stacked and scanned (``lax.scan``: the
+compiled program does not grow with the view count); with several JAX devices the stacked views
+are split across them with ``jax.shard_map`` and the terms summed with ``psum``.
+
+:class:`NormalLM` is an optimistix minimiser that takes ``(cost, (g, H))`` from the function it
+minimises: optimistix's own damped-Newton descent and classical trust region (the pieces of
+``optx.LevenbergMarquardt``) on ``H + lambda I``. A boolean mask freezes parameters (their rows
+of ``g`` and ``H`` are zeroed, ``H`` gets 1 on their diagonal), so one compiled solve serves the
+Fresnel-only stage and the joint stage of the global strategy.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+from jax.sharding import PartitionSpec as P
+
+import diffenv
+from diffenv import InputError
+
+__all__ = ["NormalLM", "Views", "normal_equations", "stack_views"]
+
+
+class Views(eqx.Module):
+    """The views of a :class:`~fitting.problem.Problem`, grouped for scanning.
+
+    Attributes:
+        groups: tuple of ``(batched, shared, count)``: per group of same-structure views, the
+            stacked leaves (leading axis ``count``, padded to a multiple of the device count
+            with zero-weight copies) and the leaves shared by every view of the group.
+        devices: number of devices the groups are split over (1: a plain scan).
+    """
+
+    groups: tuple
+    devices: int = eqx.field(static=True, default=1)
+
+
+def _items(problem):
+    return [
+        (s, (gp, problem._texture(i), t, w))
+        for i, (s, gp, t, w) in enumerate(zip(problem.scenes, problem.passes, problem.targets, problem.weights))
+    ]
+
+
+def _signature(item):
+    leaves, treedef = jax.tree.flatten(item)
+    return treedef, tuple((tuple(np.shape(x)), str(jnp.result_type(x))) if eqx.is_array_like(x) else (type(x),) for x in leaves)
+
+
+def stack_views(problem, devices: int = 1) -> Views:
+    """Group the problem's views by structure and stack each group (see :class:`Views`).
+
+    ``devices > 1`` pads each group to a multiple of ``devices`` with copies of its last view
+    whose weights are 0 (they add nothing to the normal equations).
+    """
+    from diffenv.parallel import _split_views
+
+    groups: dict = {}
+    for item in _items(problem):
+        groups.setdefault(_signature(item), []).append(item)
+    out = []
+    for items in groups.values():
+        pad = -len(items) % devices
+        if pad:
+            s, (gp, tex, t, w) = items[-1]
+            items = items + [(s, (gp, tex, t, jnp.zeros_like(w)))] * pad
+        batched, shared = _split_views(items)
+        out.append((batched, shared, len(items)))
+    return Views(tuple(out), devices)
+
+
+def _view_terms(material_fn, u, view):
+    """``(cost, g, H)`` of one view at the flat unconstrained point ``u`` ``(p,)``."""
+    scene, (gp, tex, t, w) = view
+    sw = jnp.sqrt(w[..., 0])
+
+    def res(v):
+        planes = diffenv.render_planes(scene, material_fn(v), gp, tex)
+        return tuple(sw * (pl - t[..., c]) for c, pl in enumerate(planes))
+
+    p = u.shape[0]
+    # p forward-mode tangents at once; the primal is shared (not batched).
+    r, J = jax.vmap(lambda e: jax.jvp(res, (u,), (e,)), out_axes=(None, 0))(jnp.eye(p, dtype=u.dtype))
+    cost = 0.5 * sum(jnp.sum(x * x) for x in r)
+    g = sum(jnp.einsum("phw,hw->p", Jc, rc) for Jc, rc in zip(J, r))
+    H = sum(jnp.einsum("phw,qhw->pq", Jc, Jc) for Jc in J)
+    return cost, g, H
+
+
+def _scan_group(material_fn, u, batched, shared, length):
+    def body(carry, b):
+        view = eqx.combine(b, shared)
+        c, g, H = _view_terms(material_fn, u, view)
+        return (carry[0] + c, carry[1] + g, carry[2] + H), None
+
+    p = u.shape[0]
+    init = (jnp.zeros((), u.dtype), jnp.zeros((p,), u.dtype), jnp.zeros((p, p), u.dtype))
+    # A leaf that is None in `batched` is shared; scan only over the stacked leaves.
+    (c, g, H), _ = jax.lax.scan(body, init, batched, length=length)
+    return c, g, H
+
+
+def normal_equations(material_fn: Callable, u, views: Views):
+    """``(cost, g, H)`` summed over every view: ``0.5*sum r^2``, ``J^T r``, ``J^T J`` in ``u``.
+
+    Args:
+        material_fn: maps the flat unconstrained parameters ``u`` ``(p,)`` to a material pytree.
+        u: ``(p,)`` the point.
+        views: from :func:`stack_views`.
+
+    Residuals are ``sqrt(weight) * (render - target)`` per channel plane (as
+    :meth:`fitting.problem.Problem.residuals`). Forward mode, one view at a time.
+    """
+    total = None
+    for batched, shared, count in views.groups:
+        if views.devices > 1:
+            n = views.devices
+            mesh = diffenv.device_mesh(jax.devices()[:n], "views")
+            leaves, treedef = jax.tree.flatten(batched)
+
+            def local(leaves_, u_):
+                # Each device scans its own count/n views; psum adds the devices' terms.
+                terms_ = _scan_group(material_fn, u_, jax.tree.unflatten(treedef, leaves_), shared, count // n)
+                return jax.lax.psum(terms_, "views")
+
+            specs = [P("views")] * len(leaves)
+            terms = jax.shard_map(local, mesh=mesh, in_specs=(specs, P()), out_specs=P(), check_vma=False)(leaves, u)
+        else:
+            terms = _scan_group(material_fn, u, batched, shared, count)
+        total = terms if total is None else jax.tree.map(jnp.add, total, terms)
+    return total
+
+
+def masked(g, H, mask):
+    """Freeze the parameters where ``mask`` is False: zero their gradient and Hessian rows and
+    columns, and put 1 on their diagonal (so the damped Newton step leaves them where they are)."""
+    m = mask.astype(g.dtype)
+    return g * m, H * jnp.outer(m, m) + jnp.diag(1.0 - m)
+
+
+# --- the minimiser ---------------------------------------------------------------------------
+
+
+class _NormalState(eqx.Module):
+    first_step: jax.Array
+    y_eval: jax.Array
+    search_state: Any
+    f_info: optx.FunctionInfo.EvalGradHessian
+    aux: Any
+    descent_state: Any
+    terminate: jax.Array
+    result: optx.RESULTS
+
+
+def _info(fn, y, args):
+    f, aux = fn(y, args)
+    g, H = aux[0], aux[1]
+    op = lx.MatrixLinearOperator(H, lx.positive_semidefinite_tag)
+    return optx.FunctionInfo.EvalGradHessian(f, g, op), aux
+
+
+def _zeros_like_struct(tree):
+    return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype) if isinstance(s, jax.ShapeDtypeStruct) else s, tree)
+
+
+class NormalLM(optx.AbstractMinimiser):
+    """Levenberg-Marquardt on normal equations supplied by the objective.
+
+    The function minimised returns ``(cost, (g, H, ...))`` with ``g`` the gradient and ``H`` a
+    positive semidefinite Gauss-Newton Hessian ``(p, p)`` at ``y`` (flat ``(p,)``); use with
+    ``optx.minimise(fn, NormalLM(...), y0, args, has_aux=True)``. The step is optimistix's
+    :class:`~optimistix.DampedNewtonDescent` (``(H + lambda I) dy = -g``, ``lambda = 1/step``)
+    with its :class:`~optimistix.ClassicalTrustRegion`, exactly the pieces of
+    ``optx.LevenbergMarquardt``; termination is optimistix's Cauchy test on ``y`` and ``cost``.
+    ``Solution.aux`` holds ``(g, H, ...)`` at the returned point.
+    """
+
+    rtol: float
+    atol: float
+    norm: Callable = optx.max_norm
+    descent: optx.DampedNewtonDescent = optx.DampedNewtonDescent(linear_solver=lx.QR())
+    search: optx.ClassicalTrustRegion = optx.ClassicalTrustRegion()
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        f_info_struct, _ = eqx.filter_eval_shape(_info, fn, y, args)
+        return _NormalState(
+            first_step=jnp.array(True),
+            y_eval=y,
+            search_state=self.search.init(y, f_info_struct),
+            f_info=_zeros_like_struct(f_info_struct),
+            aux=_zeros_like_struct(aux_struct),
+            descent_state=self.descent.init(y, f_info_struct),
+            terminate=jnp.array(False),
+            result=optx.RESULTS.successful,
+        )
+
+    def step(self, fn, y, args, options, state, tags):
+        from optimistix._misc import cauchy_termination, filter_cond
+
+        f_eval_info, aux_eval = _info(fn, state.y_eval, args)
+        step_size, accept, search_result, search_state = self.search.step(
+            state.first_step, y, state.y_eval, state.f_info, f_eval_info, state.search_state
+        )
+
+        def accepted(descent_state):
+            descent_state = self.descent.query(state.y_eval, f_eval_info, descent_state)
+            terminate = cauchy_termination(
+                self.rtol, self.atol, self.norm, state.y_eval, state.y_eval - y, f_eval_info.f, f_eval_info.f - state.f_info.f
+            )
+            terminate = jnp.where(state.first_step, False, terminate)
+            return state.y_eval, f_eval_info, aux_eval, descent_state, terminate
+
+        def rejected(descent_state):
+            return y, state.f_info, state.aux, descent_state, jnp.array(False)
+
+        y, f_info, aux, descent_state, terminate = filter_cond(accept, accepted, rejected, state.descent_state)
+        y_descent, descent_result = self.descent.step(step_size, descent_state)
+        result = optx.RESULTS.where(search_result == optx.RESULTS.successful, descent_result, search_result)
+        new = _NormalState(
+            first_step=jnp.array(False),
+            y_eval=y + y_descent,
+            search_state=search_state,
+            f_info=f_info,
+            aux=aux,
+            descent_state=descent_state,
+            terminate=terminate,
+            result=result,
+        )
+        return y, new, aux
+
+    def terminate(self, fn, y, args, options, state, tags):
+        return state.terminate, state.result
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return y, aux, {}
+
+
+def check_solver_for_normal(solver: str, loss: str) -> None:
+    """The normal-equations path is Levenberg-Marquardt on the l2 loss only."""
+    if solver != "lm" or loss != "l2":
+        raise InputError(
+            f"accumulate=True (per-view normal equations) needs solver 'lm' and loss 'l2', got {solver!r} and {loss!r}",
+            field="accumulate",
+        )
