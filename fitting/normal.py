@@ -43,13 +43,15 @@ class Views(eqx.Module):
     """The views of a :class:`~fitting.problem.Problem`, grouped for scanning.
 
     Attributes:
-        groups: tuple of ``(batched, shared, count)``: per group of same-structure views, the
-            stacked leaves (leading axis ``count``, padded to a multiple of the device count
-            with zero-weight copies) and the leaves shared by every view of the group.
+        groups: tuple of ``(batched, shared)``: per group of same-structure views, the stacked
+            leaves (leading axis ``counts[i]``, padded to a multiple of the device count with
+            zero-weight copies) and the leaves shared by every view of the group.
+        counts: the (padded) number of views in each group (static).
         devices: number of devices the groups are split over (1: a plain scan).
     """
 
     groups: tuple
+    counts: tuple = eqx.field(static=True)
     devices: int = eqx.field(static=True, default=1)
 
 
@@ -83,8 +85,8 @@ def stack_views(problem, devices: int = 1) -> Views:
             s, (gp, tex, t, w) = items[-1]
             items = items + [(s, (gp, tex, t, jnp.zeros_like(w)))] * pad
         batched, shared = _split_views(items)
-        out.append((batched, shared, len(items)))
-    return Views(tuple(out), devices)
+        out.append(((batched, shared), len(items)))
+    return Views(tuple(g for g, _ in out), tuple(n for _, n in out), devices)
 
 
 def _view_terms(material_fn, u, view):
@@ -130,7 +132,7 @@ def normal_equations(material_fn: Callable, u, views: Views):
     :meth:`fitting.problem.Problem.residuals`). Forward mode, one view at a time.
     """
     total = None
-    for batched, shared, count in views.groups:
+    for (batched, shared), count in zip(views.groups, views.counts):
         if views.devices > 1:
             n = views.devices
             mesh = diffenv.device_mesh(jax.devices()[:n], "views")

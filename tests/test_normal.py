@@ -1,0 +1,184 @@
+"""Per-view normal equations, the NormalLM minimiser, and the sharded fit (2 emulated devices)."""
+
+import math
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.flatten_util
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+
+import diffenv
+import fitting
+from fitting.normal import NormalLM, Views, masked, normal_equations, stack_views
+from fitting.params import ParamSpace
+from fitting.problem import Problem
+
+TRUTH = diffenv.Dispersion(jnp.array([0.66, 0.67, 0.68]), 0.1, 0.9, 2.0)
+
+
+def _views(sizes=((20, 16), (20, 16), (12, 10))):
+    env = diffenv.procedural_envmap(16, "checker")
+    scenes, targets = [], []
+    for i, (w, h) in enumerate(sizes):
+        a = 2 * math.pi * i / len(sizes)
+        cam = diffenv.Camera.look_at((3.5 * math.sin(a), 0.4, 3.5 * math.cos(a)), (0, 0, 0), (0, 1, 0), 35, w, h)
+        s = diffenv.Scene(cam, diffenv.Sphere(), env, "dispersion", edges="seamless")
+        scenes.append(s)
+        targets.append(np.asarray(diffenv.render(s, TRUTH)) + 0.01 * np.sin(np.arange(w * h * 3)).reshape(h, w, 3))
+    return scenes, targets
+
+
+def _space_and_point():
+    space = ParamSpace.build("dispersion")
+    theta = space.init_theta(dict(eta=[0.7, 0.69, 0.71], bias=0.12, scale=0.8, power=1.7))
+    return space, space.theta_to_z(theta)
+
+
+def test_normal_equations_equal_jacobian_products():
+    # Independent computation: the full residual vector and its jacfwd (all views at once).
+    scenes, targets = _views()
+    problem = Problem.build(scenes, targets)
+    space, z = _space_and_point()
+    u, unravel = jax.flatten_util.ravel_pytree(z)
+    fixed = space.fixed_arrays()
+
+    def material(v):
+        return space.material(space.z_to_theta(unravel(v)), fixed)
+
+    def resid(v):
+        return jnp.concatenate([jnp.ravel(r) for r in jax.tree.leaves(problem.residuals(material(v)))])
+
+    r = resid(u)
+    J = jax.jacfwd(resid)(u)
+    views = stack_views(problem)
+    assert len(views.groups) == 2  # two image sizes: two stacked groups
+    c, g, H = jax.jit(lambda v, vw: normal_equations(material, v, vw))(u, views)
+    np.testing.assert_allclose(c, 0.5 * r @ r, rtol=1e-12)
+    np.testing.assert_allclose(g, J.T @ r, rtol=1e-10, atol=1e-12 * float(jnp.abs(J.T @ r).max()))
+    np.testing.assert_allclose(H, J.T @ J, rtol=1e-10, atol=1e-12 * float(jnp.abs(J.T @ J).max()))
+
+
+def test_zero_weight_padding_adds_nothing():
+    scenes, targets = _views(((16, 12),) * 3)
+    problem = Problem.build(scenes, targets)
+    space, z = _space_and_point()
+    u, unravel = jax.flatten_util.ravel_pytree(z)
+    fixed = space.fixed_arrays()
+
+    def material(v):
+        return space.material(space.z_to_theta(unravel(v)), fixed)
+
+    plain = normal_equations(material, u, stack_views(problem))
+    padded = stack_views(problem, devices=2)  # 3 views padded to 4 with a zero-weight copy
+    assert padded.counts == (4,)
+    # Evaluate the padded stack on one device (devices=1 scans all four views).
+    one = normal_equations(material, u, Views(padded.groups, padded.counts, devices=1))
+    for a, b in zip(plain, one):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+
+
+def test_masked_freezes_entries():
+    g = jnp.array([1.0, 2.0, 3.0])
+    H = jnp.arange(9.0).reshape(3, 3) + 10 * jnp.eye(3)
+    gm, Hm = masked(g, H, jnp.array([True, False, True]))
+    np.testing.assert_array_equal(gm, [1.0, 0.0, 3.0])
+    np.testing.assert_array_equal(Hm[1], [0.0, 1.0, 0.0])
+    np.testing.assert_array_equal(Hm[:, 1], [0.0, 1.0, 0.0])
+    np.testing.assert_array_equal(Hm[0, 2], H[0, 2])
+
+
+def _rosenbrock_fn(y, args):
+    r = jnp.stack([10.0 * (y[1] - y[0] ** 2), 1.0 - y[0], 0.3 * (y[2] - 2.0)])
+    J = jax.jacfwd(lambda v: jnp.stack([10.0 * (v[1] - v[0] ** 2), 1.0 - v[0], 0.3 * (v[2] - 2.0)]))(y)
+    return 0.5 * r @ r, (J.T @ r, J.T @ J)
+
+
+def test_normal_lm_solves_rosenbrock_like_optimistix_lm():
+    y0 = jnp.array([-1.2, 1.0, 0.0])
+    sol = optx.minimise(_rosenbrock_fn, NormalLM(rtol=1e-10, atol=1e-12), y0, has_aux=True, max_steps=200)
+    np.testing.assert_allclose(sol.value, [1.0, 1.0, 2.0], atol=1e-8)
+    ref = optx.least_squares(
+        lambda y, a: jnp.stack([10.0 * (y[1] - y[0] ** 2), 1.0 - y[0], 0.3 * (y[2] - 2.0)]),
+        optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12),
+        y0,
+        max_steps=200,
+    )
+    np.testing.assert_allclose(sol.value, ref.value, atol=1e-8)
+    # aux holds the normal equations at the solution: the gradient vanishes there.
+    assert float(jnp.abs(sol.aux[0]).max()) < 1e-8
+
+
+def test_fit_accumulated_equals_full_residual_lm():
+    scenes, targets = _views()
+    kw = dict(init=dict(eta=[0.67, 0.67, 0.67], bias=0.1, scale=0.9, power=2.0), strategy="local")
+    a = fitting.fit(scenes, targets, accumulate=True, **kw)
+    b = fitting.fit(scenes, targets, accumulate=False, **kw)
+    assert "normal equations" in a.strategy[0]
+    # Same minimum (the 0.01 perturbation makes it a non-zero-residual problem).
+    np.testing.assert_allclose(np.asarray(a.params.eta), np.asarray(b.params.eta), atol=1e-7)
+    for k in ("bias", "scale", "power"):
+        np.testing.assert_allclose(float(getattr(a.params, k)), float(getattr(b.params, k)), atol=1e-6)
+    np.testing.assert_allclose(a.cost, b.cost, rtol=1e-8)
+    # Standard errors from J^T J accumulated per view equal those from the full Jacobian.
+    for k in ("bias", "scale", "power"):
+        np.testing.assert_allclose(a.stderr[k], b.stderr[k], rtol=1e-4)
+    np.testing.assert_allclose(a.stderr["eta"], b.stderr["eta"], rtol=1e-4)
+
+
+def test_accumulate_needs_lm_and_l2():
+    scenes, targets = _views(((8, 8),))
+    with pytest.raises(diffenv.InputError, match="accumulate.*'lm'"):
+        fitting.fit(scenes, targets, solver="gn", accumulate=True)
+
+
+SHARDED = textwrap.dedent(
+    """
+    import math, jax, numpy as np, jax.numpy as jnp
+    assert len(jax.devices()) == 2, jax.devices()
+    import diffenv, fitting, jax.flatten_util
+    from fitting.normal import normal_equations, stack_views
+    from fitting.params import ParamSpace
+    from fitting.problem import Problem
+    truth = diffenv.Dispersion(jnp.array([0.66, 0.67, 0.68]), 0.1, 0.9, 2.0)
+    env = diffenv.procedural_envmap(16, "checker")
+    scenes, targets = [], []
+    for i in range(3):
+        a = 2 * math.pi * i / 3
+        cam = diffenv.Camera.look_at((3.5 * math.sin(a), 0.4, 3.5 * math.cos(a)), (0, 0, 0), (0, 1, 0), 35, 16, 12)
+        s = diffenv.Scene(cam, diffenv.Sphere(), env, "dispersion", edges="seamless")
+        scenes.append(s)
+        targets.append(np.asarray(diffenv.render(s, truth)) + 0.01 * np.cos(np.arange(16 * 12 * 3)).reshape(12, 16, 3))
+    problem = Problem.build(scenes, targets)
+    space = ParamSpace.build("dispersion")
+    z = space.theta_to_z(space.init_theta(dict(eta=[0.7, 0.69, 0.71], bias=0.12, scale=0.8, power=1.7)))
+    u, unravel = jax.flatten_util.ravel_pytree(z)
+    mat = lambda v: space.material(space.z_to_theta(unravel(v)), space.fixed_arrays())
+    one = jax.jit(lambda v, w: normal_equations(mat, v, w))(u, stack_views(problem, 1))
+    two = jax.jit(lambda v, w: normal_equations(mat, v, w))(u, stack_views(problem, 2))
+    for a, b in zip(one, two):
+        np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-13)
+    kw = dict(init=dict(eta=[0.67, 0.67, 0.67], bias=0.1, scale=0.9, power=2.0), strategy="local")
+    r1 = fitting.fit(scenes, targets, devices=1, **kw)
+    r2 = fitting.fit(scenes, targets, **kw)
+    assert "2 device(s)" in r2.strategy[0], r2.strategy[0]
+    np.testing.assert_allclose(np.asarray(r1.params.eta), np.asarray(r2.params.eta), atol=1e-9)
+    np.testing.assert_allclose(r1.cost, r2.cost, rtol=1e-9)
+    print("SHARDED OK")
+    """
+)
+
+
+def test_sharded_normal_equations_and_fit_equal_one_device():
+    # The psum over devices reorders float additions: equal to ~1e-15 relative; 1e-11 leaves
+    # room for the LM iterates to differ by rounding while a wrong shard (a view lost or
+    # counted twice) would change the terms by O(1/3).
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu", JAX_ENABLE_X64="1")
+    out = subprocess.run([sys.executable, "-c", SHARDED], capture_output=True, text=True, env=env, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "SHARDED OK" in out.stdout
