@@ -143,6 +143,7 @@ def _cmd_fit(args) -> int:
         res = fitting.fit(
             sf.scenes, targets, model=model, init=init, fixed=fixed, masks=masks, solver=args.solver,
             strategy=args.strategy, ordered=args.ordered, max_steps=args.max_steps, progress=progress,
+            preset=args.preset,
         )
     finally:
         signal.signal(signal.SIGTERM, old)
@@ -190,7 +191,8 @@ def register(sub) -> None:
     p.add_argument("--model", choices=["glass", "fresnel", "dispersion", "glossy", "mirror", "auto"], default=None, help="model to fit (default: the scene's)")
     p.add_argument("--init", type=_name_value, action="append", default=[], metavar="NAME=VALUE", help="start value (repeatable), e.g. eta=0.7,0.7,0.7")
     p.add_argument("--fix", type=_name_value, action="append", default=[], metavar="NAME=VALUE", help="hold a parameter fixed (repeatable)")
-    p.add_argument("--solver", choices=["lm", "gn", "dogleg", "bfgs"], default="lm", help="optimistix solver (default lm)")
+    p.add_argument("--solver", choices=["lm", "gn", "dogleg", "bfgs"], default=None, help="optimistix solver (default lm, or the preset's)")
+    p.add_argument("--preset", choices=["fast", "balanced", "accurate"], default=None, help="speed/accuracy preset (filter, edges, spp, cube size, dtype, coarse-to-fine schedule)")
     p.add_argument("--strategy", choices=["scan", "local"], default="scan", help="global eta scan first (default) or local only")
     p.add_argument("--ordered", action="store_true", help="physically ordered dispersion eta_r >= eta_g >= eta_b")
     p.add_argument("--max-steps", type=positive_int, default=200, help="solver step limit (default 200)")

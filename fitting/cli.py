@@ -20,17 +20,30 @@ def _cmd_render(args) -> int:
     out = Path(args.output)
     if out.exists() and not args.force:
         raise FileExistsError(f"{out}: exists (use --force to overwrite)")
-    if args.x64:
+    preset = diffenv.get_preset(args.preset) if args.preset else None
+    if args.x64 or (preset is not None and preset.dtype == "float64"):
         import jax
 
         jax.config.update("jax_enable_x64", True)
     w, h = args.size if args.size else (None, None)
-    sf = diffenv.load_scene(args.scene, spp=args.spp, width=w, height=h, filter=args.filter, edges=args.edges, interfaces=args.interfaces)
+    sf = diffenv.load_scene(args.scene, width=w, height=h, interfaces=args.interfaces)
     if not 0 <= args.camera < len(sf.scenes):
         raise diffenv.InputError(f"camera index {args.camera} out of range (the file has {len(sf.scenes)})", field="--camera")
+    import dataclasses
+
     import equinox as eqx
 
-    img = eqx.filter_jit(diffenv.render)(sf.scenes[args.camera], sf.params)
+    scene = sf.scenes[args.camera]
+    if preset is not None:
+        scene = diffenv.apply_preset(scene, preset)
+    # Explicit options win over the preset.
+    if args.spp:
+        scene = dataclasses.replace(scene, camera=scene.camera.with_spp(args.spp))
+    if args.filter:
+        scene = dataclasses.replace(scene, filter=args.filter)
+    if args.edges:
+        scene = dataclasses.replace(scene, edges=args.edges)
+    img = eqx.filter_jit(diffenv.render)(scene, sf.params)
     write_image(out, np.asarray(img), force=args.force)
     if not args.quiet:
         print(f"wrote {out} ({img.shape[1]}x{img.shape[0]}, model {sf.model})")
@@ -49,6 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--interfaces", type=int, choices=[1, 2], default=None, help="refracting interfaces")
     r.add_argument("--size", type=size_arg, default=None, help="image size WIDTHxHEIGHT (overrides the camera)")
     r.add_argument("--camera", type=int, default=0, help="which camera of a multi-view scene (default 0)")
+    r.add_argument("--preset", choices=["fast", "balanced", "accurate"], default=None, help="speed/accuracy preset (explicit --spp/--filter/--edges win)")
     r.add_argument("--x64", action="store_true", help="render in float64")
     r.add_argument("--force", action="store_true", help="overwrite an existing output")
     r.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")

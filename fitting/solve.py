@@ -502,6 +502,25 @@ def _fit_one(problem, model, init, free, fixed, solver_name, strategy, max_steps
     )
 
 
+def _coarse_to_fine(problem, model, schedule, fixed, ordered, common):
+    """Fit at each downsampling factor of ``schedule`` in turn, each from the previous result."""
+    log, res = [], None
+    for i, factor in enumerate(schedule):
+        kw = dict(common)
+        if res is not None:
+            kw["init"] = {k: v for k, v in res.params_dict.items() if k not in (fixed or {})}
+            kw["strategy"] = "local"
+        level = problem.downsample(factor)
+        res = _fit_one(level, model, fixed=fixed, ordered=ordered, **kw)
+        H, W = level.scenes[0].camera.height, level.scenes[0].camera.width
+        log.append(f"level {i + 1}/{len(schedule)}: {W}x{H} (1/{factor}), {res.steps} steps, rmse {res.rmse:.3g}")
+        if res.interrupted:
+            break
+    res.strategy[:0] = log[:-1]
+    res.strategy.append(log[-1])
+    return res
+
+
 def fit(
     scenes,
     targets,
@@ -511,7 +530,7 @@ def fit(
     fixed: dict | None = None,
     masks=None,
     *,
-    solver: str = "lm",
+    solver: str | None = None,
     strategy: str = "scan",
     ordered: bool = False,
     loss: str = "l2",
@@ -525,6 +544,7 @@ def fit(
     accumulate: bool | None = None,
     devices: int | None = None,
     scan_size: int = 128,
+    preset: str | None = None,
 ) -> FitResult:
     """Recover material parameters from target images.
 
@@ -538,13 +558,17 @@ def fit(
         free: names to fit (default: every parameter of the model not in ``fixed``).
         fixed: ``{name: value}`` held fixed.
         masks: per view ``(H, W)`` or ``(H, W, 1)`` weights (1 fits, 0 ignores).
-        solver: ``"lm"`` (default), ``"gn"``, ``"dogleg"``, or ``"bfgs"`` (minimiser).
+        solver: ``"lm"`` (default, or the preset's), ``"gn"``, ``"dogleg"``, or ``"bfgs"`` (minimiser).
         strategy: ``"scan"`` (global eta scan then a joint solve; the default) or ``"local"``.
         ordered: parametrise dispersion as ``eta_r >= eta_g >= eta_b`` (base and spread).
         loss: ``"l2"``; ``"huber"`` or ``"cauchy"`` (robust, with ``solver="bfgs"``) at ``loss_scale``.
         max_steps, rtol, atol: solver controls. eta_range, n_grid: the scan grid.
         scan_size: the global strategy's scans run on the views box-filtered down by an integer
             factor to about this many pixels across (the joint solve uses full resolution).
+        preset: ``"fast"``, ``"balanced"`` or ``"accurate"`` (:mod:`diffenv.presets`): renders the
+            scenes with the preset's filter, edges, samples per pixel, cube-map size and dtype,
+            and fits coarse to fine by its ``schedule`` (each level starts from the previous
+            one's result; levels after the first solve locally); ``solver`` defaults to its.
         progress: ``callable(evaluation, cost)`` called after each residual evaluation.
         accumulate: solve on normal equations accumulated view by view (``fitting.normal``):
             memory of one view's Jacobian, time linear in the views. ``None`` (default) uses it
@@ -562,9 +586,16 @@ def fit(
         raise InputError(f"expected 'scan' or 'local', got {strategy!r}", field="strategy")
     if loss not in LOSSES:
         raise InputError(f"expected one of {list(LOSSES)}, got {loss!r}", field="loss")
+    scene_list = [scenes] if isinstance(scenes, diffenv.Scene) else list(scenes)
+    schedule = (1,)
+    if preset is not None:
+        p = diffenv.get_preset(preset)
+        scene_list = [diffenv.apply_preset(s, p) for s in scene_list]
+        solver = solver or p.solver
+        schedule = p.schedule
+    solver = solver or "lm"
     if solver not in SOLVERS:
         raise InputError(f"unknown solver {solver!r}; expected one of {list(SOLVERS)}", field="solver")
-    scene_list = [scenes] if isinstance(scenes, diffenv.Scene) else list(scenes)
     model = model or scene_list[0].model
     common = dict(
         init=init, free=free, solver_name=solver, strategy=strategy, max_steps=max_steps, rtol=rtol, atol=atol,
@@ -573,7 +604,9 @@ def fit(
     )
     if model != "auto":
         problem = Problem.build(scene_list, targets, masks, model=model)
-        return _fit_one(problem, model, fixed=fixed, ordered=ordered, **common)
+        if len(schedule) == 1:
+            return _fit_one(problem, model, fixed=fixed, ordered=ordered, **common)
+        return _coarse_to_fine(problem, model, schedule, fixed, ordered, common)
     results, table = {}, {}
     for m in AUTO_MODELS:
         names = diffenv.MODELS[m].names
