@@ -2,9 +2,11 @@
 
     python benchmarks/render_speed.py [--size 512] [--cube 512] [--repeats 7] [--x64]
 
-Prints a markdown table: per model, compile seconds, steady-state median and spread (ms), and
-the ratio to the mirror render; then the 6-parameter forward-mode Jacobian of the dispersion
-image relative to one forward render (the issue-6 target is <= 3x).
+Prints a markdown table: per model, compile seconds, steady-state median and spread (ms) of the
+``(H, W, 3)`` render and of the three channel planes (``render_planes``), and the ratio to the
+mirror render; then the 6-parameter forward-mode Jacobian as the fit computes it (planes plus six
+tangents) and ``jacfwd`` of the image, relative to one forward render (the issue-6 target is
+<= 3x). The geometry pass and the padded cube map are prepared once, outside the timings.
 """
 
 from __future__ import annotations
@@ -56,32 +58,46 @@ def main():
     for name, p in models.items():
         scene = diffenv.Scene(cam, sphere, env, name, edges="seamless")
         gp = eqx.filter_jit(diffenv.trace)(scene)
-        f = eqx.filter_jit(lambda s, p, g: diffenv.render(s, p, g))
-        c, m, spread = timed(f, scene, p, gp)
+        tex = eqx.filter_jit(diffenv.prepare_texture)(scene)
+        hwc = eqx.filter_jit(lambda s, p, g, t: diffenv.render(s, p, g, t))
+        planes = eqx.filter_jit(lambda s, p, g, t: diffenv.render_planes(s, p, g, t))
+        c, m, spread = timed(hwc, scene, p, gp, tex)
+        cp, mp, sp = timed(planes, scene, p, gp, tex)
         base = base or m
-        rows.append((name, c, m, spread, m / base))
+        rows.append((name, c, m, spread, m / base, cp, mp, sp))
     dtype = "float64" if args.x64 else "float32"
-    print(f"\n{args.size}x{args.size}, cube {args.cube}^2, {dtype}, 1 spp, sphere, geometry pass cached, {jax.devices()[0].platform}\n")
-    print("| model | compile s | median ms | spread ms | ratio to mirror |")
-    print("|---|---|---|---|---|")
-    for name, c, m, s, r in rows:
-        print(f"| {name} | {c:.2f} | {m * 1e3:.1f} | {s * 1e3:.1f} | {r:.2f} |")
+    print(f"\n{args.size}x{args.size}, cube {args.cube}^2 seamless bilinear, {dtype}, 1 spp, sphere, geometry pass and padded cube map cached, {jax.devices()[0].platform}\n")
+    print("| model | compile s | (H, W, 3) median ms | spread ms | ratio to mirror | planes compile s | 3 planes median ms | spread ms |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name, c, m, s_, r, cp, mp, sp in rows:
+        print(f"| {name} | {c:.2f} | {m * 1e3:.1f} | {s_ * 1e3:.1f} | {r:.2f} | {cp:.2f} | {mp * 1e3:.1f} | {sp * 1e3:.1f} |")
     scene = diffenv.Scene(cam, sphere, env, "dispersion", edges="seamless")
     gp = eqx.filter_jit(diffenv.trace)(scene)
+    tex = eqx.filter_jit(diffenv.prepare_texture)(scene)
 
-    def image(theta):
+    def planes(theta, g, t):
         p = diffenv.Dispersion(theta[:3], theta[3], theta[4], theta[5])
-        return diffenv.render(scene, p, gp)
+        return diffenv.render_planes(scene, p, g, t)
 
-    theta = jnp.asarray([0.65, 0.66, 0.67, 0.1, 0.9, 2.0])
-    fwd = eqx.filter_jit(image)
-    jac = eqx.filter_jit(jax.jacfwd(image))
-    _, mf, _ = timed(fwd, theta)
-    cj, mj, sj = timed(jac, theta)
-    print("\n| what | compile s | median ms | ratio to forward |")
+    def image(theta, g, t):
+        p = diffenv.Dispersion(theta[:3], theta[3], theta[4], theta[5])
+        return diffenv.render(scene, p, g, t)
+
+    def fit_jacobian(theta, g, t):
+        # What the fit computes per view (fitting.normal): 6 forward tangents of the planes.
+        return jax.vmap(lambda e: jax.jvp(lambda th: planes(th, g, t), (theta,), (e,)), out_axes=(None, 0))(jnp.eye(6, dtype=theta.dtype))
+
+    theta = jnp.asarray([0.65, 0.66, 0.67, 0.1, 0.9, 2.0], dtype=jnp.float64 if args.x64 else jnp.float32)
+    _, mf, _ = timed(jax.jit(planes), theta, gp, tex)
+    _, mi, _ = timed(jax.jit(image), theta, gp, tex)
+    cj, mj, _ = timed(jax.jit(fit_jacobian), theta, gp, tex)
+    ch, mh, _ = timed(jax.jit(jax.jacfwd(image)), theta, gp, tex)
+    print("\n| what | compile s | median ms | ratio to the forward planes |")
     print("|---|---|---|---|")
-    print(f"| forward dispersion | - | {mf * 1e3:.1f} | 1.00 |")
-    print(f"| jacfwd over 6 parameters | {cj:.2f} | {mj * 1e3:.1f} | {mj / mf:.2f} |")
+    print(f"| forward dispersion, 3 planes | - | {mf * 1e3:.1f} | 1.00 |")
+    print(f"| forward dispersion, (H, W, 3) | - | {mi * 1e3:.1f} | {mi / mf:.2f} |")
+    print(f"| fit Jacobian: planes + 6 forward tangents (fitting.normal) | {cj:.2f} | {mj * 1e3:.1f} | {mj / mf:.2f} |")
+    print(f"| jacfwd of the (H, W, 3) image over 6 parameters | {ch:.2f} | {mh * 1e3:.1f} | {mh / mf:.2f} |")
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@ procedural ``"studio"`` cube map) and adds the three presets (:data:`diffenv.PRE
 configuration it measures
 
 * ``compile_s``: the first call of a fresh ``eqx.filter_jit`` function (trace, compile, one run;
-  not the geometry pass, which cached configurations compute beforehand);
+  not the geometry pass and the padded cube map, which cached configurations compute beforehand);
 * the steady state over ``repeats`` further calls: median, min, max and quartiles (seconds), and
   the ratio of the median to the base configuration's;
 * ``peak_mib``: XLA's compiled memory analysis, temporary plus output buffers (MiB; ``None`` where
@@ -365,12 +365,15 @@ def _time_render(scene, params, cached: bool, repeats: int):
     # reuse jaxprs of inner helpers traced for an earlier configuration, so the first one pays a
     # little more tracing.)
     if cached:
+        # Cached: the geometry pass and the prepared (padded) cube map are computed once, as the
+        # fits do; the timed call is the shading only.
         gp = _block(eqx.filter_jit(diffenv.trace)(scene))
+        tex = _block(eqx.filter_jit(diffenv.prepare_texture)(scene))
 
-        def fn(s, p, g):
-            return diffenv.render(s, p, g)
+        def fn(s, p, g, t):
+            return diffenv.render(s, p, g, t)
 
-        args = (scene, params, gp)
+        args = (scene, params, gp, tex)
     else:
 
         def fn(s, p):

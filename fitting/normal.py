@@ -36,7 +36,7 @@ from jax.sharding import PartitionSpec as P
 import diffenv
 from diffenv import InputError
 
-__all__ = ["NormalLM", "Views", "normal_equations", "stack_views"]
+__all__ = ["NormalLM", "Views", "normal_equations", "stack_views", "sum_over_views"]
 
 
 class Views(eqx.Module):
@@ -107,17 +107,43 @@ def _view_terms(material_fn, u, view):
     return cost, g, H
 
 
-def _scan_group(material_fn, u, batched, shared, length):
+def _scan_group(view_fn, batched, shared, length, init):
     def body(carry, b):
-        view = eqx.combine(b, shared)
-        c, g, H = _view_terms(material_fn, u, view)
-        return (carry[0] + c, carry[1] + g, carry[2] + H), None
+        out = view_fn(eqx.combine(b, shared))
+        return jax.tree.map(jnp.add, carry, out), None
 
-    p = u.shape[0]
-    init = (jnp.zeros((), u.dtype), jnp.zeros((p,), u.dtype), jnp.zeros((p, p), u.dtype))
     # A leaf that is None in `batched` is shared; scan only over the stacked leaves.
-    (c, g, H), _ = jax.lax.scan(body, init, batched, length=length)
-    return c, g, H
+    total, _ = jax.lax.scan(body, init, batched, length=length)
+    return total
+
+
+def sum_over_views(view_fn: Callable, views: Views):
+    """``sum_v view_fn(view_v)`` over every view, one view at a time (a scan per group).
+
+    ``view_fn`` takes one view ``(scene, (pass, texture, target, weight))`` and returns a pytree
+    of arrays. With ``views.devices > 1`` each device scans its share of every group
+    (``jax.shard_map`` over the ``"views"`` axis) and ``psum`` adds the shares.
+    """
+    total = None
+    for (batched, shared), count in zip(views.groups, views.counts):
+        first = jax.tree.map(lambda x: x[0], batched)
+        init = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), eqx.filter_eval_shape(view_fn, eqx.combine(first, shared)))
+        if views.devices > 1:
+            n = views.devices
+            mesh = diffenv.device_mesh(jax.devices()[:n], "views")
+            leaves, treedef = jax.tree.flatten(batched)
+
+            def local(leaves_, init_):
+                # Each device scans its own count/n views; psum adds the devices' terms.
+                part = _scan_group(view_fn, jax.tree.unflatten(treedef, leaves_), shared, count // n, init_)
+                return jax.lax.psum(part, "views")
+
+            specs = [P("views")] * len(leaves)
+            terms = jax.shard_map(local, mesh=mesh, in_specs=(specs, P()), out_specs=P(), check_vma=False)(leaves, init)
+        else:
+            terms = _scan_group(view_fn, batched, shared, count, init)
+        total = terms if total is None else jax.tree.map(jnp.add, total, terms)
+    return total
 
 
 def normal_equations(material_fn: Callable, u, views: Views):
@@ -131,24 +157,7 @@ def normal_equations(material_fn: Callable, u, views: Views):
     Residuals are ``sqrt(weight) * (render - target)`` per channel plane (as
     :meth:`fitting.problem.Problem.residuals`). Forward mode, one view at a time.
     """
-    total = None
-    for (batched, shared), count in zip(views.groups, views.counts):
-        if views.devices > 1:
-            n = views.devices
-            mesh = diffenv.device_mesh(jax.devices()[:n], "views")
-            leaves, treedef = jax.tree.flatten(batched)
-
-            def local(leaves_, u_):
-                # Each device scans its own count/n views; psum adds the devices' terms.
-                terms_ = _scan_group(material_fn, u_, jax.tree.unflatten(treedef, leaves_), shared, count // n)
-                return jax.lax.psum(terms_, "views")
-
-            specs = [P("views")] * len(leaves)
-            terms = jax.shard_map(local, mesh=mesh, in_specs=(specs, P()), out_specs=P(), check_vma=False)(leaves, u)
-        else:
-            terms = _scan_group(material_fn, u, batched, shared, count)
-        total = terms if total is None else jax.tree.map(jnp.add, total, terms)
-    return total
+    return sum_over_views(lambda view: _view_terms(material_fn, u, view), views)
 
 
 def masked(g, H, mask):

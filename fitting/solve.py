@@ -34,7 +34,7 @@ import diffenv
 from diffenv import InputError
 
 from .params import DEFAULT_INIT, ParamSpace, _check_in_bounds, ordered_eta_theta
-from .normal import NormalLM, check_solver_for_normal, masked, normal_equations, stack_views
+from .normal import NormalLM, check_solver_for_normal, masked, normal_equations, stack_views, sum_over_views
 from .problem import Problem, with_model
 from .report import FitResult, uncertainty
 
@@ -171,44 +171,52 @@ def _solve(problem, z0, fixed, space, solver, max_steps, loss, delta):
 
 
 @eqx.filter_jit
-def _sse_batch(problem, space, theta, fixed, etas):
-    """Per-channel SSE for each eta in ``etas`` ``(G, 3)`` or ``(G,)``; other parameters from ``theta``."""
+def _sse_batch(views, space, theta, fixed, etas):
+    """Per-channel SSE ``(G, 3)`` for each eta in ``etas`` ``(G, 3)`` or ``(G,)``; other parameters from ``theta``.
 
-    def one(e):
-        m = space.material_dict(theta, fixed)
-        m["eta"] = e
-        return problem.channel_sse(diffenv.make_params(space.model, m))
-
-    return jax.lax.map(one, etas)
-
-
-@eqx.filter_jit
-def _mirror_planes(problem_mirror):
-    return tuple(
-        diffenv.render_planes(s, diffenv.Mirror(), gp, problem_mirror._texture(i))
-        for i, (s, gp) in enumerate(zip(problem_mirror.scenes, problem_mirror.passes))
-    )
-
-
-@eqx.filter_jit
-def _profile_batch(mirror_planes, problem_glass, grid):
-    """Cost with the Fresnel weight solved per pixel, for each common eta in ``grid``.
-
-    Works on channel planes (tuples of ``(H, W)``), the renderer's fast layout.
+    One view at a time (:func:`fitting.normal.sum_over_views`), the grid mapped inside a view.
     """
 
-    def one(g):
-        total = 0.0
-        for i, (A, s, gp, t, w) in enumerate(zip(mirror_planes, problem_glass.scenes, problem_glass.passes, problem_glass.targets, problem_glass.weights)):
-            T = diffenv.render_planes(s, diffenv.Glass(g), gp, problem_glass._texture(i))
+    def view_sse(view):
+        scene, (gp, tex, t, w) = view
+        sw = jnp.sqrt(w[..., 0])
+
+        def one(e):
+            m = space.material_dict(theta, fixed)
+            m["eta"] = e
+            planes = diffenv.render_planes(scene, diffenv.make_params(space.model, m), gp, tex)
+            return jnp.stack([jnp.sum((sw * (pl - t[..., c])) ** 2) for c, pl in enumerate(planes)])
+
+        return jax.lax.map(one, etas)
+
+    return sum_over_views(view_sse, views)
+
+
+@eqx.filter_jit
+def _profile_batch(views, grid):
+    """Cost with the Fresnel weight solved per pixel, for each common eta in ``grid`` ``(G,)``.
+
+    Per view: the mirror planes once, then for each eta the glass planes and the closed-form
+    per-pixel weight ``w = clip(<d, e> / <d, d>, 0, 1)`` with ``d = mirror - glass``,
+    ``e = target - glass`` (the colour is linear in ``w``). Channel planes throughout.
+    """
+
+    def view_cost(view):
+        scene, (gp, tex, t, w) = view
+        A = diffenv.render_planes(dataclasses.replace(scene, model="mirror"), diffenv.Mirror(), gp, tex)
+        glass = dataclasses.replace(scene, model="glass")
+
+        def one(g):
+            T = diffenv.render_planes(glass, diffenv.Glass(g), gp, tex)
             d = [a - b for a, b in zip(A, T)]
             e = [t[..., c] - T[c] for c in range(3)]
             dd = sum(x * x for x in d)
             wp = jnp.clip(diffenv.safe_div(sum(x * y for x, y in zip(d, e)), dd), 0.0, 1.0)
-            total = total + jnp.sum(w[..., 0] * sum((y - wp * x) ** 2 for x, y in zip(d, e)))
-        return total
+            return jnp.sum(w[..., 0] * sum((y - wp * x) ** 2 for x, y in zip(d, e)))
 
-    return jax.lax.map(one, grid)
+        return jax.lax.map(one, grid)
+
+    return sum_over_views(view_cost, views)
 
 
 @eqx.filter_jit
@@ -346,6 +354,7 @@ def _global_scan(problem, space, theta, solver, max_steps, recorder, log, eta_ra
     if factor > 1:
         problem = problem.downsample(factor)
         log.append(f"scans on the views downsampled {factor}x ({problem.scenes[0].camera.width}x{problem.scenes[0].camera.height})")
+    scan_views = stack_views(problem, views.devices if views is not None else 1)
     # The Fresnel-only stage only seeds the eta scan: looser tolerances than the joint solve.
     tol = (jnp.asarray(1e-5), jnp.asarray(1e-7))
     has_fresnel = space.model in ("fresnel", "dispersion")
@@ -356,9 +365,7 @@ def _global_scan(problem, space, theta, solver, max_steps, recorder, log, eta_ra
     fresnel_free = [n for n in ("bias", "scale", "power") if n in space.free]
     # Stage 1: profile scan over a common eta (Fresnel weight solved per pixel).
     if has_fresnel and fresnel_free:
-        glass = problem.with_model("glass")
-        mirror_imgs = _mirror_planes(problem.with_model("mirror"))
-        prof = np.asarray(_profile_batch(mirror_imgs, glass, jnp.asarray(grid)))
+        prof = np.asarray(_profile_batch(scan_views, jnp.asarray(grid)))
         g0 = float(grid[int(np.argmin(prof))])
         log.append(f"profile scan over eta in [{grid[0]:.3f}, {grid[-1]:.3f}] ({n_grid} values): best common eta {g0:.4f}")
         # Stage 2: Fresnel parameters with eta held there.
@@ -383,7 +390,7 @@ def _global_scan(problem, space, theta, solver, max_steps, recorder, log, eta_ra
     base = {k: v for k, v in theta.items() if k not in ("eta", "eta_base", "eta_spread")}
     scan_space = ParamSpace.build(space.model, free=[n for n in space.free if n in base], fixed=space.fixed)
     etas = np.repeat(grid[:, None], 3, axis=1) if rgb else grid
-    sse = np.asarray(_sse_batch(problem, scan_space, base, fixed, jnp.asarray(etas)))
+    sse = np.asarray(_sse_batch(scan_views, scan_space, base, fixed, jnp.asarray(etas)))
     if rgb:
         best = grid[np.argmin(sse, axis=0)]
     else:
@@ -393,7 +400,7 @@ def _global_scan(problem, space, theta, solver, max_steps, recorder, log, eta_ra
     fine = np.linspace(-1.5 * h, 1.5 * h, 13)
     fine = np.concatenate([fine, np.full(max(len(grid) - len(fine), 0), fine[-1])])
     etas2 = best[None, :] + fine[:, None] if rgb else best + fine
-    sse2 = np.asarray(_sse_batch(problem, scan_space, base, fixed, jnp.asarray(etas2)))
+    sse2 = np.asarray(_sse_batch(scan_views, scan_space, base, fixed, jnp.asarray(etas2)))
     if rgb:
         best = etas2[np.argmin(sse2, axis=0), np.arange(3)]
     else:
