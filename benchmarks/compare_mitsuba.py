@@ -13,8 +13,9 @@ is diffenv <= 0.5x Mitsuba at 512x512, cube faces 512^2, on 2 CPU cores.
 
 Rows: ``diffenv (cached geometry)`` is ``render(scene, params, trace(scene))`` with the primary
 hits computed once (the fitting loop's case); ``diffenv (traces inside)`` is ``render(scene,
-params)``; ``diffenv (prepared texture)`` appears only if ``diffenv.render`` accepts a prepared
-texture argument; ``mitsuba`` is ``mi.render(scene, seed=i, spp=1)`` forced with ``dr.eval``.
+params)``; ``diffenv (prepared texture)`` also reuses the padded cube map
+(``diffenv.prepare_texture``), and ``... 3 planes`` returns the image as three ``(H, W)`` channel
+planes (``diffenv.render_planes``); ``mitsuba`` is ``mi.render(scene, seed=i, spp=1)`` forced with ``dr.eval``.
 "compile s" is the first call (JAX trace + XLA compile; Dr.Jit trace + LLVM compile, or a hit in
 its on-disk kernel cache ~/.drjit); "median ms" and "spread ms" (max - min) are over --repeats
 steady-state calls, interleaved across renderers so that background load hits all rows alike.
@@ -36,7 +37,6 @@ from __future__ import annotations
 
 import argparse
 import glob
-import inspect
 import os
 import platform
 import re
@@ -119,21 +119,12 @@ def main():
         "diffenv (cached geometry)": lambda: render(scene, params, gp),
         "diffenv (traces inside)": lambda: render(scene, params),
     }
-    # A faster entry point, if another part of the project has added one by now.
-    sig = inspect.signature(diffenv.render).parameters
-    tex_arg = next((k for k in ("texture", "prepared", "tex", "prepared_texture") if k in sig), None)
-    if tex_arg is not None:
-        try:
-            prep = getattr(diffenv, "prepare_scene", None) or getattr(diffenv, "prepare_texture", None)
-            if prep is not None:
-                tex = prep(scene)
-            else:
-                from diffenv.sampling import prepare
-
-                tex = prepare(scene.envmap, scene.filter, scene.edges)
-            runs["diffenv (prepared texture)"] = lambda: render(scene, params, gp, **{tex_arg: tex})
-        except Exception as e:  # an API we did not anticipate: report it, time the rest
-            print(f"note: prepared-texture path found ({tex_arg}=) but not usable here: {e}")
+    # The prepared cube map (padded once, like Mitsuba's loaded envmap), as an (H, W, 3) image
+    # and as three channel planes (the layout XLA runs fastest; what the fits use).
+    tex = jax.block_until_ready(eqx.filter_jit(diffenv.prepare_texture)(scene))
+    planes = eqx.filter_jit(diffenv.render_planes)
+    runs["diffenv (prepared texture)"] = lambda: render(scene, params, gp, tex)
+    runs["diffenv (prepared texture, 3 planes)"] = lambda: planes(scene, params, gp, tex)
 
     # --- Mitsuba: the same scene as a dict.
     t = time.perf_counter()

@@ -28,13 +28,15 @@ from diffenv.presets import _cast
 
 V, size = int(sys.argv[1]), int(sys.argv[2])
 dtype = jnp.float64 if x64 else jnp.float32
-env = diffenv.procedural_envmap(128, "checker")
+env = _cast(diffenv.procedural_envmap(128, "checker"), dtype)  # one map shared by every view
 truth = diffenv.Dispersion(jnp.array([0.66, 0.67, 0.68]), 0.1, 0.9, 2.0)
 scenes, targets = [], []
+sphere = _cast(diffenv.Sphere(), dtype)
 for v in range(V):
     a = 2 * math.pi * v / max(V, 1)
     cam = diffenv.Camera.look_at((4 * math.sin(a), 0.5, 4 * math.cos(a)), (0, 0, 0), (0, 1, 0), 30, size, size)
-    s = _cast(diffenv.Scene(cam, diffenv.Sphere(), env, "dispersion", edges="seamless"), dtype)
+    cam = _cast(cam, dtype)
+    s = diffenv.Scene(cam, sphere, env, "dispersion", edges="seamless")
     scenes.append(s)
 render = jax.jit(lambda s: diffenv.render(s, truth))
 targets = [np.asarray(render(s)) for s in scenes]

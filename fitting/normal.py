@@ -27,6 +27,7 @@ from typing import Any
 
 import equinox as eqx
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import lineax as lx
 import numpy as np
@@ -89,18 +90,56 @@ def stack_views(problem, devices: int = 1) -> Views:
     return Views(tuple(g for g, _ in out), tuple(n for _, n in out), devices)
 
 
-def _view_terms(material_fn, u, view):
-    """``(cost, g, H)`` of one view at the flat unconstrained point ``u`` ``(p,)``."""
-    scene, (gp, tex, t, w) = view
+def _view_terms(material_fn, u, view, per_channel_eta=False):
+    """``(cost, g, H)`` of one view at the flat unconstrained point ``u`` ``(p,)``.
+
+    ``material_fn`` takes the parameter dict ``z`` (``u`` is ``ravel_pytree(z)``, keys sorted).
+    With ``per_channel_eta`` (dispersion with a free RGB ``eta``: channel ``c`` depends only on
+    ``eta[c]``) the Jacobian is formed by groups: one tangent per channel through that channel's
+    refraction only, and the other parameters' tangents with ``eta`` held constant (their
+    tangents then skip the refraction lookups entirely). The dense form pushes all ``p``
+    tangents through everything (about twice the cost for dispersion).
+    """
+    scene, (gp, tex, t, w), unravel = view
     sw = jnp.sqrt(w[..., 0])
 
-    def res(v):
-        planes = diffenv.render_planes(scene, material_fn(v), gp, tex)
+    def res_z(z):
+        planes = diffenv.render_planes(scene, material_fn(z), gp, tex)
         return tuple(sw * (pl - t[..., c]) for c, pl in enumerate(planes))
 
     p = u.shape[0]
-    # p forward-mode tangents at once; the primal is shared (not batched).
-    r, J = jax.vmap(lambda e: jax.jvp(res, (u,), (e,)), out_axes=(None, 0))(jnp.eye(p, dtype=u.dtype))
+    z0 = unravel(u)
+    if not per_channel_eta:
+        # p forward-mode tangents at once; the primal is shared (not batched).
+        r, J = jax.vmap(lambda e: jax.jvp(lambda v: res_z(unravel(v)), (u,), (e,)), out_axes=(None, 0))(jnp.eye(p, dtype=u.dtype))
+    else:
+        names = sorted(z0)
+        sizes = [int(np.prod(np.shape(z0[n]))) for n in names]
+        start = dict(zip(names, np.cumsum([0] + sizes[:-1]).tolist()))
+        others = [n for n in names if n != "eta"]
+        r = res_z(z0)
+        # Tangents of the parameters other than eta, eta held constant.
+        if others:
+            basis = jnp.eye(sum(sizes[names.index(m)] for m in others), dtype=u.dtype)
+
+            def push(e):
+                i, zt = 0, {}
+                for n in others:
+                    k = sizes[names.index(n)]
+                    zt[n] = e[i : i + k].reshape(np.shape(z0[n]))
+                    i += k
+                return jax.jvp(lambda zo: res_z({**z0, **zo}), ({n: z0[n] for n in others},), (zt,))[1]
+
+            Jo = jax.vmap(push)(basis)  # per plane (q, H, W)
+            idx_o = np.concatenate([np.arange(start[n], start[n] + sizes[names.index(n)]) for n in others])
+        J = []
+        for c in range(3):
+            # Channel c's eta alone: the other channels' planes are not asked for (dead code).
+            Jc_eta = jax.jvp(lambda x: res_z({**z0, "eta": z0["eta"].at[c].set(x)})[c], (z0["eta"][c],), (jnp.ones((), u.dtype),))[1]
+            Jc = jnp.zeros((p,) + r[c].shape, u.dtype).at[start["eta"] + c].set(Jc_eta)
+            if others:
+                Jc = Jc.at[idx_o].set(Jo[c])
+            J.append(Jc)
     cost = 0.5 * sum(jnp.sum(x * x) for x in r)
     g = sum(jnp.einsum("phw,hw->p", Jc, rc) for Jc, rc in zip(J, r))
     H = sum(jnp.einsum("phw,qhw->pq", Jc, Jc) for Jc in J)
@@ -146,18 +185,22 @@ def sum_over_views(view_fn: Callable, views: Views):
     return total
 
 
-def normal_equations(material_fn: Callable, u, views: Views):
-    """``(cost, g, H)`` summed over every view: ``0.5*sum r^2``, ``J^T r``, ``J^T J`` in ``u``.
+def normal_equations(material_fn: Callable, z, views: Views, per_channel_eta: bool = False):
+    """``(cost, g, H)`` summed over every view: ``0.5*sum r^2``, ``J^T r``, ``J^T J``.
 
     Args:
-        material_fn: maps the flat unconstrained parameters ``u`` ``(p,)`` to a material pytree.
-        u: ``(p,)`` the point.
+        material_fn: maps the parameter dict ``z`` to a material pytree.
+        z: the point, a dict of arrays; ``g`` and ``H`` are in the order of
+            ``jax.flatten_util.ravel_pytree(z)`` (keys sorted, entries raveled).
         views: from :func:`stack_views`.
+        per_channel_eta: use the block structure of a free RGB ``eta`` (see :func:`_view_terms`);
+            only valid when channel ``c`` depends on ``eta[c]`` alone (dispersion, not ordered).
 
     Residuals are ``sqrt(weight) * (render - target)`` per channel plane (as
     :meth:`fitting.problem.Problem.residuals`). Forward mode, one view at a time.
     """
-    return sum_over_views(lambda view: _view_terms(material_fn, u, view), views)
+    u, unravel = jax.flatten_util.ravel_pytree(z)
+    return sum_over_views(lambda view: _view_terms(material_fn, u, (*view, unravel), per_channel_eta), views)
 
 
 def masked(g, H, mask):

@@ -226,7 +226,7 @@ def _solve_normal(views, z0, fixed, space, mask, max_steps, rtol, atol):
 
     def fn(u, args):
         views_, fx, mask_ = args
-        c, g, H = normal_equations(lambda v: space.material(space.z_to_theta(unravel(v)), fx), u, views_)
+        c, g, H = normal_equations(lambda z: space.material(space.z_to_theta(z), fx), unravel(u), views_, _per_channel_eta(space))
         jax.debug.callback(_record, c, unravel(u))
         g, H = masked(g, H, mask_)
         return c, (g, H, c)
@@ -236,9 +236,12 @@ def _solve_normal(views, z0, fixed, space, mask, max_steps, rtol, atol):
 
 @eqx.filter_jit
 def _normal_at(views, z, fixed, space):
-    u, unravel = jax.flatten_util.ravel_pytree(z)
-    c, g, H = normal_equations(lambda v: space.material(space.z_to_theta(unravel(v)), fixed), u, views)
-    return c, g, H
+    return normal_equations(lambda z_: space.material(space.z_to_theta(z_), fixed), z, views, _per_channel_eta(space))
+
+
+def _per_channel_eta(space) -> bool:
+    """Dispersion with a free RGB eta: channel c depends on eta[c] only (the Jacobian's blocks)."""
+    return space.model == "dispersion" and not space.ordered and space.shapes.get("eta") == (3,)
 
 
 def _normal_in_flat(space, z, H_u):
@@ -354,7 +357,8 @@ def _global_scan(problem, space, theta, solver, max_steps, recorder, log, eta_ra
     if factor > 1:
         problem = problem.downsample(factor)
         log.append(f"scans on the views downsampled {factor}x ({problem.scenes[0].camera.width}x{problem.scenes[0].camera.height})")
-    scan_views = stack_views(problem, views.devices if views is not None else 1)
+    # At factor 1 the fit's own stacked views serve (its per-view passes may have been dropped).
+    scan_views = views if (factor == 1 and views is not None) else stack_views(problem, views.devices if views is not None else 1)
     # The Fresnel-only stage only seeds the eta scan: looser tolerances than the joint solve.
     tol = (jnp.asarray(1e-5), jnp.asarray(1e-7))
     has_fresnel = space.model in ("fresnel", "dispersion")
@@ -440,6 +444,10 @@ def _fit_one(problem, model, init, free, fixed, solver_name, strategy, max_steps
         check_solver_for_normal(solver_name, loss)
     ndev = _device_count(devices, len(problem.scenes)) if accumulate else 1
     views = stack_views(problem, ndev) if accumulate else None
+    if accumulate:
+        # The stacked views hold their own copy of every geometry pass; drop the per-view ones
+        # (nothing below needs them) so that a many-view fit does not keep both.
+        problem = dataclasses.replace(problem, passes=None)
     recorder = _Recorder(space, progress)
     log: list[str] = []
     if accumulate:
@@ -543,8 +551,8 @@ def fit(
     loss: str = "l2",
     loss_scale: float = 0.05,
     max_steps: int = 200,
-    rtol: float = 1e-8,
-    atol: float = 1e-10,
+    rtol: float | None = None,
+    atol: float | None = None,
     eta_range: tuple[float, float] = (0.4, 0.99),
     n_grid: int = 60,
     progress=None,
@@ -569,7 +577,9 @@ def fit(
         strategy: ``"scan"`` (global eta scan then a joint solve; the default) or ``"local"``.
         ordered: parametrise dispersion as ``eta_r >= eta_g >= eta_b`` (base and spread).
         loss: ``"l2"``; ``"huber"`` or ``"cauchy"`` (robust, with ``solver="bfgs"``) at ``loss_scale``.
-        max_steps, rtol, atol: solver controls. eta_range, n_grid: the scan grid.
+        max_steps, rtol, atol: solver controls; the tolerances default to 1e-8 and 1e-10 in
+            float64 and 1e-5 and 1e-7 in float32 (where 1e-8 is below the rounding of the cost,
+            so a solve would never meet it and ran to ``max_steps``). eta_range, n_grid: the scan grid.
         scan_size: the global strategy's scans run on the views box-filtered down by an integer
             factor to about this many pixels across (the joint solve uses full resolution).
         preset: ``"fast"``, ``"balanced"`` or ``"accurate"`` (:mod:`diffenv.presets`): renders the
@@ -595,12 +605,17 @@ def fit(
         raise InputError(f"expected one of {list(LOSSES)}, got {loss!r}", field="loss")
     scene_list = [scenes] if isinstance(scenes, diffenv.Scene) else list(scenes)
     schedule = (1,)
+    wide = jnp.result_type(float) == jnp.float64
     if preset is not None:
         p = diffenv.get_preset(preset)
         scene_list = [diffenv.apply_preset(s, p) for s in scene_list]
         solver = solver or p.solver
         schedule = p.schedule
     solver = solver or "lm"
+    # The scenes' float type sets the attainable accuracy (a float32 preset under x64 included).
+    wide = wide and all(s.camera.basis.dtype == jnp.float64 for s in scene_list)
+    rtol = (1e-8 if wide else 1e-5) if rtol is None else rtol
+    atol = (1e-10 if wide else 1e-7) if atol is None else atol
     if solver not in SOLVERS:
         raise InputError(f"unknown solver {solver!r}; expected one of {list(SOLVERS)}", field="solver")
     model = model or scene_list[0].model
@@ -610,10 +625,10 @@ def fit(
         accumulate=accumulate, devices=devices, scan_size=scan_size,
     )
     if model != "auto":
-        problem = Problem.build(scene_list, targets, masks, model=model)
         if len(schedule) == 1:
-            return _fit_one(problem, model, fixed=fixed, ordered=ordered, **common)
-        return _coarse_to_fine(problem, model, schedule, fixed, ordered, common)
+            # No reference kept here: _fit_one may drop the per-view passes once it has stacked them.
+            return _fit_one(Problem.build(scene_list, targets, masks, model=model), model, fixed=fixed, ordered=ordered, **common)
+        return _coarse_to_fine(Problem.build(scene_list, targets, masks, model=model), model, schedule, fixed, ordered, common)
     results, table = {}, {}
     for m in AUTO_MODELS:
         names = diffenv.MODELS[m].names

@@ -48,20 +48,21 @@ def test_normal_equations_equal_jacobian_products():
     u, unravel = jax.flatten_util.ravel_pytree(z)
     fixed = space.fixed_arrays()
 
-    def material(v):
-        return space.material(space.z_to_theta(unravel(v)), fixed)
+    def material(zz):
+        return space.material(space.z_to_theta(zz), fixed)
 
     def resid(v):
-        return jnp.concatenate([jnp.ravel(r) for r in jax.tree.leaves(problem.residuals(material(v)))])
+        return jnp.concatenate([jnp.ravel(r) for r in jax.tree.leaves(problem.residuals(material(unravel(v))))])
 
     r = resid(u)
     J = jax.jacfwd(resid)(u)
     views = stack_views(problem)
     assert len(views.groups) == 2  # two image sizes: two stacked groups
-    c, g, H = jax.jit(lambda v, vw: normal_equations(material, v, vw))(u, views)
-    np.testing.assert_allclose(c, 0.5 * r @ r, rtol=1e-12)
-    np.testing.assert_allclose(g, J.T @ r, rtol=1e-10, atol=1e-12 * float(jnp.abs(J.T @ r).max()))
-    np.testing.assert_allclose(H, J.T @ J, rtol=1e-10, atol=1e-12 * float(jnp.abs(J.T @ J).max()))
+    for per_channel in (False, True):
+        c, g, H = jax.jit(lambda zz, vw: normal_equations(material, zz, vw, per_channel))(z, views)
+        np.testing.assert_allclose(c, 0.5 * r @ r, rtol=1e-12)
+        np.testing.assert_allclose(g, J.T @ r, rtol=1e-10, atol=1e-12 * float(jnp.abs(J.T @ r).max()))
+        np.testing.assert_allclose(H, J.T @ J, rtol=1e-10, atol=1e-12 * float(jnp.abs(J.T @ J).max()))
 
 
 def test_zero_weight_padding_adds_nothing():
@@ -71,14 +72,14 @@ def test_zero_weight_padding_adds_nothing():
     u, unravel = jax.flatten_util.ravel_pytree(z)
     fixed = space.fixed_arrays()
 
-    def material(v):
-        return space.material(space.z_to_theta(unravel(v)), fixed)
+    def material(zz):
+        return space.material(space.z_to_theta(zz), fixed)
 
-    plain = normal_equations(material, u, stack_views(problem))
+    plain = normal_equations(material, z, stack_views(problem))
     padded = stack_views(problem, devices=2)  # 3 views padded to 4 with a zero-weight copy
     assert padded.counts == (4,)
     # Evaluate the padded stack on one device (devices=1 scans all four views).
-    one = normal_equations(material, u, Views(padded.groups, padded.counts, devices=1))
+    one = normal_equations(material, z, Views(padded.groups, padded.counts, devices=1))
     for a, b in zip(plain, one):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
 
@@ -158,9 +159,9 @@ SHARDED = textwrap.dedent(
     space = ParamSpace.build("dispersion")
     z = space.theta_to_z(space.init_theta(dict(eta=[0.7, 0.69, 0.71], bias=0.12, scale=0.8, power=1.7)))
     u, unravel = jax.flatten_util.ravel_pytree(z)
-    mat = lambda v: space.material(space.z_to_theta(unravel(v)), space.fixed_arrays())
-    one = jax.jit(lambda v, w: normal_equations(mat, v, w))(u, stack_views(problem, 1))
-    two = jax.jit(lambda v, w: normal_equations(mat, v, w))(u, stack_views(problem, 2))
+    mat = lambda zz: space.material(space.z_to_theta(zz), space.fixed_arrays())
+    one = jax.jit(lambda v, w: normal_equations(mat, v, w, True))(z, stack_views(problem, 1))
+    two = jax.jit(lambda v, w: normal_equations(mat, v, w, True))(z, stack_views(problem, 2))
     for a, b in zip(one, two):
         np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-13)
     kw = dict(init=dict(eta=[0.67, 0.67, 0.67], bias=0.1, scale=0.9, power=2.0), strategy="local")
