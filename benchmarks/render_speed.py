@@ -16,6 +16,7 @@ import statistics
 import time
 
 import jax
+import jax.flatten_util
 
 
 def main():
@@ -87,17 +88,33 @@ def main():
         # What the fit computes per view (fitting.normal): 6 forward tangents of the planes.
         return jax.vmap(lambda e: jax.jvp(lambda th: planes(th, g, t), (theta,), (e,)), out_axes=(None, 0))(jnp.eye(6, dtype=theta.dtype))
 
-    theta = jnp.asarray([0.65, 0.66, 0.67, 0.1, 0.9, 2.0], dtype=jnp.float64 if args.x64 else jnp.float32)
+    from fitting.normal import _view_terms
+
+    dt = jnp.float64 if args.x64 else jnp.float32
+    z = {"eta": jnp.asarray([0.65, 0.66, 0.67], dt), "bias": jnp.asarray(0.1, dt), "scale": jnp.asarray(0.9, dt), "power": jnp.asarray(2.0, dt)}
+    u, unravel = jax.flatten_util.ravel_pytree(z)
+    target = jnp.zeros((args.size, args.size, 3), dt)
+    weight = jnp.ones((args.size, args.size, 1), dt)
+
+    def fit_terms(u, g, t, blocks):
+        # One view's (cost, J^T r, J^T J) exactly as fitting.normal computes it per view.
+        return _view_terms(lambda zz: diffenv.Dispersion(**zz), u, (scene, (g, t, target, weight), unravel), blocks)
+
+    theta = jnp.asarray([0.65, 0.66, 0.67, 0.1, 0.9, 2.0], dtype=dt)
     _, mf, _ = timed(jax.jit(planes), theta, gp, tex)
     _, mi, _ = timed(jax.jit(image), theta, gp, tex)
     cj, mj, _ = timed(jax.jit(fit_jacobian), theta, gp, tex)
     ch, mh, _ = timed(jax.jit(jax.jacfwd(image)), theta, gp, tex)
+    cb, mb, _ = timed(jax.jit(lambda u, g, t: fit_terms(u, g, t, True)), u, gp, tex)
+    cd, md, _ = timed(jax.jit(lambda u, g, t: fit_terms(u, g, t, False)), u, gp, tex)
     print("\n| what | compile s | median ms | ratio to the forward planes |")
     print("|---|---|---|---|")
     print(f"| forward dispersion, 3 planes | - | {mf * 1e3:.1f} | 1.00 |")
     print(f"| forward dispersion, (H, W, 3) | - | {mi * 1e3:.1f} | {mi / mf:.2f} |")
     print(f"| fit Jacobian: planes + 6 forward tangents (fitting.normal) | {cj:.2f} | {mj * 1e3:.1f} | {mj / mf:.2f} |")
     print(f"| jacfwd of the (H, W, 3) image over 6 parameters | {ch:.2f} | {mh * 1e3:.1f} | {mh / mf:.2f} |")
+    print(f"| fit's per-view normal equations, Jacobian in blocks (per-channel eta; the default) | {cb:.2f} | {mb * 1e3:.1f} | {mb / mf:.2f} |")
+    print(f"| fit's per-view normal equations, dense Jacobian (6 tangents) | {cd:.2f} | {md * 1e3:.1f} | {md / mf:.2f} |")
 
 
 if __name__ == "__main__":

@@ -66,13 +66,17 @@ class Preset(eqx.Module):
             raise InputError(f"schedule must be positive integer factors ending in 1, got {self.schedule!r}", field=f"{where}.schedule")
 
 
-# Chosen from the measured front (README, "Speed and accuracy"): `fast` is the cheapest point
-# whose error stays below the 8-bit quantisation step (1/255) on the bench scene; `balanced`
-# buys seam-free edges and a coarse-to-fine fit; `accurate` is the float64 reference-like end.
+# Chosen from the measured front (README "Speed and accuracy"; `diffenv bench` on 2 cores, dispersion
+# sphere at 256^2): `fast` is the base point (1 spp, clamp edges, faces capped at 256^2, float32);
+# `balanced` keeps the full-resolution cube map with seamless edges (about 1.4x the time for a
+# third less image error: the cheapest step along the front); `accurate` adds 4 spp and float64
+# (about 8x; 4 spp is also what cut the fit's parameter error most, 4x, when the target is a
+# pixel-area average as a photograph is). The fit sweep found coarse-to-fine schedules off the
+# front (same error, 1.2-1.35x the time): every preset fits at full resolution, with lm.
 PRESETS: dict[str, Preset] = {
     "fast": Preset("fast", filter="bilinear", edges="clamp", spp=1, cube_size=256, dtype="float32", schedule=(1,), solver="lm"),
-    "balanced": Preset("balanced", filter="bilinear", edges="seamless", spp=1, cube_size=None, dtype="float32", schedule=(2, 1), solver="lm"),
-    "accurate": Preset("accurate", filter="bilinear", edges="seamless", spp=4, cube_size=None, dtype="float64", schedule=(2, 1), solver="lm"),
+    "balanced": Preset("balanced", filter="bilinear", edges="seamless", spp=1, cube_size=None, dtype="float32", schedule=(1,), solver="lm"),
+    "accurate": Preset("accurate", filter="bilinear", edges="seamless", spp=4, cube_size=None, dtype="float64", schedule=(1,), solver="lm"),
 }
 
 

@@ -423,6 +423,8 @@ def _fixed_eta(space, g, rgb):
 
 
 def _fit_one(problem, model, init, free, fixed, solver_name, strategy, max_steps, rtol, atol, loss, delta, ordered, eta_range, n_grid, progress, t0, accumulate=None, devices=None, scan_size=128):
+    if callable(problem):  # a builder (see fit)
+        problem = problem()
     if free is not None and model in diffenv.MODELS:
         # Fix (fitting tests): parameters neither free nor fixed are held at their start values
         # (``init``, else DEFAULT_INIT). They were left out of the material, which then took the
@@ -626,8 +628,10 @@ def fit(
     )
     if model != "auto":
         if len(schedule) == 1:
-            # No reference kept here: _fit_one may drop the per-view passes once it has stacked them.
-            return _fit_one(Problem.build(scene_list, targets, masks, model=model), model, fixed=fixed, ordered=ordered, **common)
+            # A builder, not a Problem: no frame above _fit_one then holds the per-view passes,
+            # which _fit_one drops once it has stacked them (a many-view fit keeps one copy).
+            build = lambda: Problem.build(scene_list, targets, masks, model=model)  # noqa: E731
+            return _fit_one(build, model, fixed=fixed, ordered=ordered, **common)
         return _coarse_to_fine(Problem.build(scene_list, targets, masks, model=model), model, schedule, fixed, ordered, common)
     results, table = {}, {}
     for m in AUTO_MODELS:
