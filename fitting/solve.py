@@ -35,7 +35,7 @@ from diffenv import InputError
 
 from .params import DEFAULT_INIT, ParamSpace, _check_in_bounds, ordered_eta_theta
 from .normal import NormalLM, check_solver_for_normal, masked, normal_equations, stack_views, sum_over_views
-from .problem import Problem, with_model
+from .problem import Problem
 from .report import FitResult, uncertainty
 
 __all__ = ["SOLVERS", "fit", "make_solver"]
@@ -446,9 +446,10 @@ def _fit_one(problem, model, init, free, fixed, solver_name, strategy, max_steps
         check_solver_for_normal(solver_name, loss)
     ndev = _device_count(devices, len(problem.scenes)) if accumulate else 1
     views = stack_views(problem, ndev) if accumulate else None
-    if accumulate:
+    if accumulate and space.size:
         # The stacked views hold their own copy of every geometry pass; drop the per-view ones
-        # (nothing below needs them) so that a many-view fit does not keep both.
+        # (nothing below needs them) so that a many-view fit does not keep both. (With nothing
+        # to fit, the report's residual evaluation still uses them.)
         problem = dataclasses.replace(problem, passes=None)
     recorder = _Recorder(space, progress)
     log: list[str] = []

@@ -35,21 +35,19 @@ def _views(sizes=((20, 16), (20, 16), (12, 10))):
 
 
 def _space_and_point():
+    """The dispersion space, a point ``z`` in it, and ``z -> material``."""
     space = ParamSpace.build("dispersion")
     theta = space.init_theta(dict(eta=[0.7, 0.69, 0.71], bias=0.12, scale=0.8, power=1.7))
-    return space, space.theta_to_z(theta)
+    fixed = space.fixed_arrays()
+    return space, space.theta_to_z(theta), lambda zz: space.material(space.z_to_theta(zz), fixed)
 
 
 def test_normal_equations_equal_jacobian_products():
     # Independent computation: the full residual vector and its jacfwd (all views at once).
     scenes, targets = _views()
     problem = Problem.build(scenes, targets)
-    space, z = _space_and_point()
+    space, z, material = _space_and_point()
     u, unravel = jax.flatten_util.ravel_pytree(z)
-    fixed = space.fixed_arrays()
-
-    def material(zz):
-        return space.material(space.z_to_theta(zz), fixed)
 
     def resid(v):
         return jnp.concatenate([jnp.ravel(r) for r in jax.tree.leaves(problem.residuals(material(unravel(v))))])
@@ -68,13 +66,7 @@ def test_normal_equations_equal_jacobian_products():
 def test_zero_weight_padding_adds_nothing():
     scenes, targets = _views(((16, 12),) * 3)
     problem = Problem.build(scenes, targets)
-    space, z = _space_and_point()
-    u, unravel = jax.flatten_util.ravel_pytree(z)
-    fixed = space.fixed_arrays()
-
-    def material(zz):
-        return space.material(space.z_to_theta(zz), fixed)
-
+    space, z, material = _space_and_point()
     plain = normal_equations(material, z, stack_views(problem))
     padded = stack_views(problem, devices=2)  # 3 views padded to 4 with a zero-weight copy
     assert padded.counts == (4,)
