@@ -68,9 +68,9 @@ class Preset(eqx.Module):
 
 # Chosen from the measured front (README "Speed and accuracy"; `diffenv bench` on 2 cores, dispersion
 # sphere at 256^2): `fast` is the base point (1 spp, clamp edges, faces capped at 256^2, float32);
-# `balanced` keeps the full-resolution cube map with seamless edges (about 1.4x the time for a
+# `balanced` keeps the full-resolution cube map with seamless edges (1.1-1.4x the time for a
 # third less image error: the cheapest step along the front); `accurate` adds 4 spp and float64
-# (about 8x; 4 spp is also what cut the fit's parameter error most, 4x, when the target is a
+# (7-8x; 4 spp is also what cut the fit's parameter error most, 4x, when the target is a
 # pixel-area average as a photograph is). The fit sweep found coarse-to-fine schedules off the
 # front (same error, 1.2-1.35x the time): every preset fits at full resolution, with lm.
 PRESETS: dict[str, Preset] = {
