@@ -24,18 +24,18 @@ jax.config.update("jax_enable_x64", x64)
 import jax.numpy as jnp
 import numpy as np
 import diffenv, fitting
-from diffenv.presets import _cast
+from diffenv.presets import cast_floats
 
 V, size = int(sys.argv[1]), int(sys.argv[2])
 dtype = jnp.float64 if x64 else jnp.float32
-env = _cast(diffenv.procedural_envmap(128, "checker"), dtype)  # one map shared by every view
+env = cast_floats(diffenv.procedural_envmap(128, "checker"), dtype)  # one map shared by every view
 truth = diffenv.Dispersion(jnp.array([0.66, 0.67, 0.68]), 0.1, 0.9, 2.0)
 scenes, targets = [], []
-sphere = _cast(diffenv.Sphere(), dtype)
+sphere = cast_floats(diffenv.Sphere(), dtype)
 for v in range(V):
     a = 2 * math.pi * v / max(V, 1)
     cam = diffenv.Camera.look_at((4 * math.sin(a), 0.5, 4 * math.cos(a)), (0, 0, 0), (0, 1, 0), 30, size, size)
-    cam = _cast(cam, dtype)
+    cam = cast_floats(cam, dtype)
     s = diffenv.Scene(cam, sphere, env, "dispersion", edges="seamless")
     scenes.append(s)
 render = jax.jit(lambda s: diffenv.render(s, truth))

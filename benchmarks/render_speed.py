@@ -111,7 +111,7 @@ def main():
     print("|---|---|---|---|")
     print(f"| forward dispersion, 3 planes | - | {mf * 1e3:.1f} | 1.00 |")
     print(f"| forward dispersion, (H, W, 3) | - | {mi * 1e3:.1f} | {mi / mf:.2f} |")
-    print(f"| fit Jacobian: planes + 6 forward tangents (fitting.normal) | {cj:.2f} | {mj * 1e3:.1f} | {mj / mf:.2f} |")
+    print(f"| planes + 6 forward tangents (no accumulation) | {cj:.2f} | {mj * 1e3:.1f} | {mj / mf:.2f} |")
     print(f"| jacfwd of the (H, W, 3) image over 6 parameters | {ch:.2f} | {mh * 1e3:.1f} | {mh / mf:.2f} |")
     print(f"| fit's per-view normal equations, Jacobian in blocks (per-channel eta; the default) | {cb:.2f} | {mb * 1e3:.1f} | {mb / mf:.2f} |")
     print(f"| fit's per-view normal equations, dense Jacobian (6 tangents) | {cd:.2f} | {md * 1e3:.1f} | {md / mf:.2f} |")

@@ -22,7 +22,7 @@ from ._errors import InputError
 from .cubemap import CubeMap
 from .sampling import EDGES, FILTERS, mip_chain
 
-__all__ = ["PRESETS", "Preset", "apply_preset", "get_preset"]
+__all__ = ["PRESETS", "Preset", "apply_preset", "cast_floats", "downsample_cubemap", "get_preset"]
 
 
 class Preset(eqx.Module):
@@ -89,7 +89,10 @@ def get_preset(preset: str | Preset) -> Preset:
     return PRESETS[preset]
 
 
-def _cast(tree, dtype):
+def cast_floats(tree, dtype):
+    """Every floating array leaf of ``tree`` as ``dtype`` (integer leaves, e.g. mesh faces, unchanged)."""
+    dtype = jnp.dtype(dtype)
+
     def leaf(x):
         if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.floating):
             return x.astype(dtype)
@@ -122,4 +125,4 @@ def apply_preset(scene, preset: str | Preset):
         raise InputError(f"preset {p.name!r} renders in float64: enable jax_enable_x64 first (CLI: --x64)", field="preset")
     env = scene.envmap if p.cube_size is None else downsample_cubemap(scene.envmap, p.cube_size)
     out = dataclasses.replace(scene, filter=p.filter, edges=p.edges, camera=scene.camera.with_spp(p.spp), envmap=env)
-    return _cast(out, jnp.dtype(p.dtype))
+    return cast_floats(out, p.dtype)

@@ -43,7 +43,7 @@ import numpy as np
 
 import diffenv
 from diffenv import InputError
-from diffenv.presets import downsample_cubemap
+from diffenv.presets import cast_floats, downsample_cubemap
 
 __all__ = [
     "FitConfig",
@@ -189,29 +189,21 @@ def _sizes(s: int, factors) -> tuple:
 def render_configs(setup: RenderSetup) -> list[RenderConfig]:
     """The base configuration first, then one knob at a time, the presets, and a reference-like point."""
     base = RenderConfig("base", "base", setup.size, cube=setup.cube)
-    out = [base]
+    out = [base] + _one_at_a_time(
+        base,
+        [
+            ("resolution", "size", setup.resolutions, "{0}x{0}"),
+            ("spp", "spp", setup.spps, "spp {}"),
+            ("cube", "cube", setup.cubes, "cube {}"),
+            ("filter", "filter", setup.filters, "filter {}"),
+            ("edges", "edges", setup.edges, "edges {}"),
+            ("dtype", "dtype", setup.dtypes, "{}"),
+        ],
+    )
 
     def add(knob, name, **over):
         out.append(dataclasses.replace(base, name=name, knob=knob, **over))
 
-    for v in setup.resolutions:
-        if v != base.size:
-            add("resolution", f"{v}x{v}", size=v)
-    for v in setup.spps:
-        if v != base.spp:
-            add("spp", f"spp {v}", spp=v)
-    for v in setup.cubes:
-        if v != base.cube:
-            add("cube", f"cube {v}", cube=v)
-    for v in setup.filters:
-        if v != base.filter:
-            add("filter", f"filter {v}", filter=v)
-    for v in setup.edges:
-        if v != base.edges:
-            add("edges", f"edges {v}", edges=v)
-    for v in setup.dtypes:
-        if v != base.dtype:
-            add("dtype", v, dtype=v)
     for k in setup.subdivisions:
         add("geometry", f"icosphere {20 * 4**k} tri", geometry=k)
     for v in setup.interfaces:
@@ -227,18 +219,6 @@ def render_configs(setup: RenderSetup) -> list[RenderConfig]:
 
 
 # -- helpers -----------------------------------------------------------------------------------
-def _cast(tree, dtype):
-    """Every floating array leaf of ``tree`` as ``dtype`` (integers, e.g. mesh faces, unchanged)."""
-    dtype = jnp.dtype(dtype)
-
-    def leaf(x):
-        if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.floating):
-            return x.astype(dtype)
-        return x
-
-    return jax.tree.map(leaf, tree)
-
-
 def _box(img: np.ndarray, size: int) -> np.ndarray:
     """Box-downsample a square ``(N, N, C)`` image to ``(size, size, C)`` (``size`` divides ``N``)."""
     f = img.shape[0] // size
@@ -324,8 +304,8 @@ class _RenderWorld:
         )
         if cfg.preset is not None:
             s = diffenv.apply_preset(s, cfg.preset)  # sets filter, edges, spp, cube, dtype
-            return s, _cast(self.params, s.envmap.faces.dtype)
-        return _cast(s, cfg.dtype), _cast(self.params, cfg.dtype)
+            return s, cast_floats(self.params, s.envmap.faces.dtype)
+        return cast_floats(s, cfg.dtype), cast_floats(self.params, cfg.dtype)
 
     def references(self, needed: set[tuple[int, int]]):
         """Render the references for each ``(interfaces, size)`` in ``needed`` (float64 numpy)."""
@@ -540,22 +520,28 @@ class FitSetup:
 def fit_configs(setup: FitSetup) -> list[FitConfig]:
     """The base fit first, then one knob at a time."""
     base = FitConfig("base", "base", setup.size)
-    out = [base]
-    for v in setup.solvers:
-        if v != base.solver:
-            out.append(dataclasses.replace(base, name=f"solver {v}", knob="solver", solver=v))
-    for v in setup.resolutions:
-        if v != base.size:
-            out.append(dataclasses.replace(base, name=f"{v}x{v}", knob="resolution", size=v))
-    for v in setup.spps:
-        if v != base.spp:
-            out.append(dataclasses.replace(base, name=f"spp {v}", knob="spp", spp=v))
-    for v in setup.schedules:
-        if tuple(v) != base.schedule:
-            out.append(dataclasses.replace(base, name="schedule " + ",".join(map(str, v)), knob="schedule", schedule=tuple(v)))
-    for v in setup.dtypes:
-        if v != base.dtype:
-            out.append(dataclasses.replace(base, name=v, knob="dtype", dtype=v))
+    schedules = [tuple(v) for v in setup.schedules]
+    return [base] + _one_at_a_time(
+        base,
+        [
+            ("solver", "solver", setup.solvers, "solver {}"),
+            ("resolution", "size", setup.resolutions, "{0}x{0}"),
+            ("spp", "spp", setup.spps, "spp {}"),
+            ("schedule", "schedule", schedules, None),
+            ("dtype", "dtype", setup.dtypes, "{}"),
+        ],
+    )
+
+
+def _one_at_a_time(base, knobs) -> list:
+    """Copies of ``base`` with one field changed: ``(knob, field, values, name format)`` per knob,
+    skipping the base's own value (a ``None`` format joins tuple values with commas)."""
+    out = []
+    for knob, field, values, fmt in knobs:
+        for v in values:
+            if v != getattr(base, field):
+                name = f"{knob} " + ",".join(map(str, v)) if fmt is None else fmt.format(v)
+                out.append(dataclasses.replace(base, name=name, knob=knob, **{field: v}))
     return out
 
 
@@ -612,7 +598,7 @@ def fit_sweep(setup: FitSetup | None = None, configs: list[FitConfig] | None = N
         for f in cfg.schedule:
             n = cfg.size // f
             s = diffenv.Scene(_camera(n, cfg.spp), diffenv.Sphere(), env, "dispersion", edges="seamless")
-            levels.append((_cast(s, cfg.dtype), _box(target, n)))
+            levels.append((cast_floats(s, cfg.dtype), _box(target, n)))
         old = jax.config.jax_enable_x64
         jax.config.update("jax_enable_x64", cfg.dtype == "float64")
         try:

@@ -117,14 +117,6 @@ class Problem(eqx.Module):
             out.append(tuple(sw * (pl - t[..., c]) for c, pl in enumerate(planes)))
         return tuple(out)
 
-    def channel_sse(self, material) -> jnp.ndarray:
-        """Sum of squared residuals per colour channel ``(3,)``."""
-        return sum(jnp.stack([jnp.sum(r * r) for r in view]) for view in self.residuals(material))
-
-    def with_model(self, model: str) -> "Problem":
-        """The same views, targets and prepared textures shaded with another model."""
-        return dataclasses.replace(self, scenes=tuple(with_model(s, model) for s in self.scenes))
-
     def downsample(self, factor: int) -> "Problem":
         """The same problem at ``1/factor`` resolution (box-filtered targets and masks, re-traced)."""
         if factor == 1:

@@ -57,8 +57,8 @@ def test_shade_channel_equals_shade(model, filt, edges, tir):
     np.testing.assert_allclose(jnp.moveaxis(both, 0, -1), ref, rtol=0, atol=1e-12)
 
 
-def test_hits_build_signature_used_above():
-    # Guards the helper: the random hits must include both inside and outside hits and TIR rays.
+def test_random_hits_cover_inside_outside_and_tir():
+    # Guards the helper above: the random hits must include inside and outside hits and TIR rays.
     d, hits = _random_hits(jax.random.PRNGKey(3))
     assert bool(jnp.any(hits.inside)) and bool(jnp.any(~hits.inside))
     N = jnp.where(hits.inside[:, None], -hits.normal, hits.normal)

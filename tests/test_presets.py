@@ -77,6 +77,15 @@ def test_render_cli_preset_and_explicit_option_wins(tmp_path, capsys):
     assert main(["render", scene, "-o", str(out), "--preset", "fast", "--size", "16x12", "--filter", "nearest", "-q"]) == 0
     img = np.load(out)
     assert img.shape == (12, 16, 3) and img.dtype == np.float32
+    # The same image from the library: the preset, then the explicit filter on top of it.
+    import dataclasses
+
+    sf = diffenv.load_scene(scene, width=16, height=12)
+    s = diffenv.apply_preset(sf.scenes[0], "fast")
+    want = diffenv.render(dataclasses.replace(s, filter="nearest"), sf.params)
+    np.testing.assert_allclose(img, want, rtol=0, atol=1e-6)  # float32 rendering of one program
+    # ...and not the preset's own bilinear image (the override did something).
+    assert np.abs(img - np.asarray(diffenv.render(s, sf.params))).max() > 1e-3
     with pytest.raises(SystemExit) as e:
         main(["render", scene, "-o", str(tmp_path / "b.npy"), "--preset", "slow"])
     assert e.value.code != 0
