@@ -19,7 +19,7 @@ import equinox as eqx
 import numpy as np
 
 import diffenv
-from diffenv._image import write_image
+from diffenv.images import write_image
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,10 +1,10 @@
 """diffenv: a differentiable environment-map renderer (cube maps, GLSL optics, JAX)."""
 
 from ._errors import InputError as InputError
-from ._math import safe_div as safe_div
-from ._math import safe_normalize as safe_normalize
-from ._math import safe_pow as safe_pow
-from ._math import safe_sqrt as safe_sqrt
+from .safemath import safe_div as safe_div
+from .safemath import safe_normalize as safe_normalize
+from .safemath import safe_pow as safe_pow
+from .safemath import safe_sqrt as safe_sqrt
 from .camera import Camera as Camera
 from .cubemap import FACE_NAMES as FACE_NAMES
 from .cubemap import CubeMap as CubeMap

@@ -387,7 +387,7 @@ def fragment_program(model: str, params=None, *, version: str = "glsl300es", lig
 # The ray-casting program (the viewer's): analytic shapes over a full-screen triangle
 # ------------------------------------------------------------------------------------------------
 def _orthonormal_basis(n):
-    """diffenv._math.orthonormal_basis in numpy (Duff et al. 2017)."""
+    """diffenv.safemath.orthonormal_basis in numpy (Duff et al. 2017)."""
     x, y, z = (float(c) for c in n)
     sign = 1.0 if z >= 0 else -1.0
     a = -1.0 / (sign + z)

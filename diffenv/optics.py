@@ -12,9 +12,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ._math import dot, safe_normalize, safe_pow, safe_sqrt
+from .safemath import dot, safe_normalize, safe_pow, safe_sqrt
 
-__all__ = ["Light", "fresnel_weight", "phong", "reflect", "refract", "tir_mask"]
+__all__ = ["Light", "fresnel_from_base", "fresnel_weight", "phong", "reflect", "refract", "tir_mask"]
 
 
 def reflect(I: Float[ArrayLike, "*batch 3"], N: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 3"]:
@@ -95,10 +95,10 @@ def fresnel_weight(
     ``scale > 0``, 0 for ``scale < 0``, ``clamp(bias)`` for ``scale = 0``), whose derivatives in
     ``scale``, ``power`` and the directions are 0.
     """
-    return _fresnel_from_base(1.0 + dot(N, I), bias, scale, power)
+    return fresnel_from_base(1.0 + dot(N, I), bias, scale, power)
 
 
-def _fresnel_from_base(base, bias, scale, power):
+def fresnel_from_base(base, bias, scale, power):
     """:func:`fresnel_weight` from ``base = 1 + dot(N, I)`` (shared with the renderer's fast path)."""
     bias, scale = jnp.asarray(bias), jnp.asarray(scale)
     # pow overflow (e.g. 1.6**200 in float32): scale*inf is NaN for scale = 0, and reverse mode

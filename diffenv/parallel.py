@@ -22,7 +22,7 @@ from ._errors import InputError
 from .materials import make_params
 from .render import GeometryPass, Scene, render, trace
 
-__all__ = ["device_mesh", "render_tiled", "render_views"]
+__all__ = ["device_mesh", "render_tiled", "render_views", "split_views"]
 
 
 def device_mesh(devices: Sequence[jax.Device] | None = None, axis: str = "views") -> Mesh:
@@ -87,7 +87,7 @@ def _difference(a, b, path: str) -> str | None:
     return None
 
 
-def _split_views(items: list):
+def split_views(items: list):
     """Stack per-view ``(scene, pass)`` pairs leaf by leaf; leaves that are the same object in every view stay shared.
 
     Returns ``(batched, shared)``: two pytrees of the items' structure with ``None`` where the
@@ -201,7 +201,7 @@ def render_views(
     pad = -V % n
     items = [(s, None if passes is None else passes[i]) for i, s in enumerate(scenes)]
     items += [items[-1]] * pad  # repeat the last view; its outputs are dropped below
-    batched, shared = _split_views(items)
+    batched, shared = split_views(items)
     views = NamedSharding(mesh, P("views"))
     index = jax.device_put(jnp.arange(len(items)), views)
     batched = _place(batched, views)

@@ -11,7 +11,7 @@ flow through the padding.
 from __future__ import annotations
 
 import functools
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import equinox as eqx
 import jax
@@ -19,8 +19,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._math import safe_norm
-from .cubemap import CubeMap, _face_st, _face_st_xyz, face_st_to_direction
+from .safemath import safe_norm
+from .faces import face_st, face_st_to_direction, face_st_xyz
+
+if TYPE_CHECKING:  # annotation only: cubemap imports sampling, not the other way round
+    from .cubemap import CubeMap
 
 __all__ = ["FILTERS", "EDGES", "Texture", "mip_chain", "prepare", "lookup", "lookup_channel", "sample"]
 
@@ -57,7 +60,7 @@ def _seam_table(size: int) -> tuple[np.ndarray, np.ndarray]:
     def across(f, r, c):
         # Texel centre of (r, c) past the edge of face f, re-projected onto the face it lies on.
         d = face_st_to_direction(np.array(f), np.array((c + 0.5) / S), np.array((r + 0.5) / S))
-        g, s, t = _face_st(np, d[None])
+        g, s, t = face_st(np, d[None])
         g, s, t = int(g[0]), float(s[0]), float(t[0])
         return own(g, min(max(int(np.floor(t * S)), 0), S - 1), min(max(int(np.floor(s * S)), 0), S - 1))
 
@@ -168,7 +171,7 @@ def lookup_channel(tex: "Texture", x, y, z, channel) -> Array:
     """
     if tex.filter == "trilinear":
         raise ValueError("lookup_channel supports the nearest and bilinear filters only")
-    face, s, t = _face_st_xyz(jnp, x, y, z)
+    face, s, t = face_st_xyz(jnp, x, y, z)
     n = tex.table.shape[1]
     flat = tex.table.reshape(-1)
     cbase = jnp.asarray(channel, jnp.int32) * n
@@ -194,7 +197,7 @@ def footprint_lod(directions: Float[Array, "*batch H W 3"], size: int) -> Float[
         return jnp.concatenate([fwd, last], axis=axis)
 
     def st(x):
-        _, s, t = _face_st(jnp, x)
+        _, s, t = face_st(jnp, x)
         return jnp.stack([s, t], axis=-1)
 
     _, dx = jax.jvp(st, (d,), (diff(-2),))
@@ -212,7 +215,7 @@ def lookup(
     """Look up a prepared :class:`Texture`; ``channel`` restricts the gather to one channel ``(*batch, 1)``."""
     d = jnp.asarray(directions)
     table = tex.table if channel is None else tex.table[channel : channel + 1]
-    face, s, t = _face_st(jnp, d)
+    face, s, t = face_st(jnp, d)
     if tex.filter == "nearest":
         out = _nearest(table, face, s, t, tex.sizes[0], 0)
     elif tex.filter == "bilinear":

@@ -7,10 +7,10 @@ from typing import NamedTuple
 import jax.numpy as jnp
 from jaxtyping import Array
 
-from ._math import safe_div, safe_normalize, safe_sqrt
+from .safemath import safe_div, safe_normalize, safe_sqrt
 from .geometry import Hits
 from .materials import Fresnel, Glass, Glossy, Mirror, Skybox
-from .optics import Light, _fresnel_from_base, fresnel_weight, phong, reflect, refract, tir_mask
+from .optics import Light, fresnel_from_base, fresnel_weight, phong, reflect, refract, tir_mask
 from .sampling import Texture, lookup, lookup_channel
 
 __all__ = ["shade", "shade_channel", "has_fast_path", "trace_through", "Through", "TIR_POLICIES", "EXIT_MODES"]
@@ -255,6 +255,6 @@ def shade_channel(params, tex: Texture, directions, hits: Hits, channel, *, tir:
     col = lookup_channel(tex, *T, channel)
     col = jnp.where(tirm, A if tir == "reflect" else 0.0, col)
     if isinstance(params, Fresnel):
-        w = _fresnel_from_base(1.0 + d, params.bias, params.scale, params.power)
+        w = fresnel_from_base(1.0 + d, params.bias, params.scale, params.power)
         col = w * A + (1.0 - w) * col
     return jnp.where(hit, col, A)

@@ -9,7 +9,7 @@ import equinox as eqx
 import numpy as np
 
 import diffenv
-from diffenv._image import write_image
+from diffenv.images import write_image
 
 OUT = Path(__file__).resolve().parent / "models.png"
 

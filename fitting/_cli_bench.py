@@ -13,7 +13,7 @@ __all__ = ["register"]
 
 def _cmd_bench(args) -> int:
     from diffenv import InputError
-    from diffenv._image import write_bytes_atomic
+    from diffenv.images import write_bytes_atomic
 
     # Refuse before measuring anything: a sweep takes minutes, a refusal should not.
     outs = [(flag, Path(p)) for flag, p in (("--plot", args.plot), ("--json", args.json)) if p]

@@ -40,7 +40,7 @@ def load_folder(folder: Path):
 
     import diffenv
     from diffenv import InputError
-    from diffenv._image import read_image
+    from diffenv.images import read_image
 
     folder = Path(folder)
     if not folder.is_dir():
@@ -112,7 +112,7 @@ def _cmd_fit(args) -> int:
     import diffenv
     import fitting
     from diffenv import InputError
-    from diffenv._image import write_image
+    from diffenv.images import write_image
 
     folder = Path(args.folder)
     out = Path(args.out) if args.out else folder / "fit"

@@ -210,7 +210,7 @@ def _x64():
 
 
 def _write(path, data: bytes, force: bool) -> None:
-    from diffenv._image import write_bytes_atomic
+    from diffenv.images import write_bytes_atomic
 
     write_bytes_atomic(path, data, force=force)
     # write_bytes_atomic's temporary file is created 0600 (mkstemp); give the output the usual mode.

@@ -752,7 +752,7 @@ def _panel(ax, rows, ekey, title, ylabel):
 
 
 def plot(render_rows: list[dict] | None, fit_rows: list[dict] | None = None, title: str = "") -> bytes:
-    """The speed/accuracy figure as PNG bytes (write them with ``diffenv._image.write_bytes_atomic``).
+    """The speed/accuracy figure as PNG bytes (write them with ``diffenv.images.write_bytes_atomic``).
 
     Left: image RMSE against the steady median render time, log-log, every configuration coloured
     by its knob, the Pareto front marked and connected, presets and the base annotated. Right

@@ -15,7 +15,7 @@ def _cmd_render(args) -> int:
     import numpy as np
 
     import diffenv
-    from diffenv._image import write_image
+    from diffenv.images import write_image
 
     out = Path(args.output)
     if out.exists() and not args.force:

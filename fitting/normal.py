@@ -74,7 +74,7 @@ def stack_views(problem, devices: int = 1) -> Views:
     ``devices > 1`` pads each group to a multiple of ``devices`` with copies of its last view
     whose weights are 0 (they add nothing to the normal equations).
     """
-    from diffenv.parallel import _split_views
+    from diffenv.parallel import split_views
 
     groups: dict = {}
     for item in _items(problem):
@@ -85,7 +85,7 @@ def stack_views(problem, devices: int = 1) -> Views:
         if pad:
             s, (gp, tex, t, w) = items[-1]
             items = items + [(s, (gp, tex, t, jnp.zeros_like(w)))] * pad
-        batched, shared = _split_views(items)
+        batched, shared = split_views(items)
         out.append(((batched, shared), len(items)))
     return Views(tuple(g for g, _ in out), tuple(n for _, n in out), devices)
 

@@ -87,7 +87,7 @@ def ordered_eta_theta(eta) -> dict:
     return {"eta_base": float(eta[1]), "eta_spread": max(spread, 1e-3)}
 
 
-def _check_in_bounds(name, value, what, closed=False):
+def check_in_bounds(name, value, what, closed=False):
     lo, hi = BOUNDS[name]
     v = np.asarray(value, dtype=np.float64)
     # Fix (fitting tests): a *fixed* value never goes through the z <-> theta map, so it only needs
@@ -134,7 +134,7 @@ class ParamSpace:
                 raise InputError(f"model {model!r} has no parameter {k!r}; it uses {list(names) or 'none'}", field="fix" if k in fixed else "free")
         chosen = [n for n in (free if free is not None else names) if n not in fixed]
         for k, v in fixed.items():
-            _check_in_bounds(k, v, "fix", closed=True)
+            check_in_bounds(k, v, "fix", closed=True)
         shapes = {}
         for n in chosen:
             if n == "eta":
@@ -225,12 +225,12 @@ class ParamSpace:
         for n in self.free:
             if n in ("eta_base", "eta_spread"):
                 eta = np.broadcast_to(np.asarray(init.get("eta", DEFAULT_INIT["eta"]), dtype=float), (3,))
-                _check_in_bounds("eta", eta, "init")
+                check_in_bounds("eta", eta, "init")
                 if not (eta[0] >= eta[1] >= eta[2]):
                     raise InputError(f"ordered dispersion needs eta_r >= eta_g >= eta_b, got {eta.tolist()}", field="init.eta")
                 theta.update(ordered_eta_theta(eta))
                 continue
             v = np.broadcast_to(np.asarray(init.get(n, DEFAULT_INIT[n]), dtype=float), self.shapes[n])
-            _check_in_bounds(n, v, "init")
+            check_in_bounds(n, v, "init")
             theta[n] = np.array(v)
         return theta

@@ -33,7 +33,7 @@ import optimistix as optx
 import diffenv
 from diffenv import InputError
 
-from .params import DEFAULT_INIT, ParamSpace, _check_in_bounds, ordered_eta_theta
+from .params import DEFAULT_INIT, ParamSpace, check_in_bounds, ordered_eta_theta
 from .normal import NormalLM, check_solver_for_normal, masked, normal_equations, stack_views, sum_over_views
 from .problem import Problem
 from .report import FitResult, uncertainty
@@ -433,7 +433,7 @@ def _fit_one(problem, model, init, free, fixed, solver_name, strategy, max_steps
         held = [n for n in diffenv.MODELS[model].names if n not in free and n not in fixed]
         for n in held:
             v = (init or {}).get(n, DEFAULT_INIT[n])
-            _check_in_bounds(n, v, "init")
+            check_in_bounds(n, v, "init")
             fixed[n] = v
     space = ParamSpace.build(model, free=free, fixed=fixed, ordered=ordered)
     theta = space.init_theta(init)

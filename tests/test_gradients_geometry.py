@@ -188,7 +188,7 @@ def torus_rays(rng, n, min_cos=0.3):
     out_o, out_d = [], []
     c, R, r = np.zeros(3), 1.0, 0.4
     axis = np.asarray(TORUS.axis)
-    u, v = (np.asarray(x) for x in de._math.orthonormal_basis(jnp.asarray(axis)))
+    u, v = (np.asarray(x) for x in de.safemath.orthonormal_basis(jnp.asarray(axis)))
     for _ in range(40):
         phi = rng.uniform(0, 2 * np.pi, n)
         theta = rng.uniform(0, 2 * np.pi, n)

@@ -28,7 +28,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import diffenv as de
-from diffenv._math import dot
+from diffenv.safemath import dot
 
 HYP = settings(max_examples=12, deadline=None, derandomize=True)
 

@@ -404,7 +404,7 @@ def test_torus_rays_from_inside_find_the_exit():
     tor = diffenv.Torus((0.3, -0.1, 0.2), (0.2, 1.0, 0.1), 1.0, 0.4)
     rng = np.random.default_rng(4)
     n = 2000
-    u, v = (np.asarray(x) for x in diffenv._math.orthonormal_basis(tor.axis))
+    u, v = (np.asarray(x) for x in diffenv.safemath.orthonormal_basis(tor.axis))
     phi, a = rng.uniform(0, 2 * np.pi, (2, n))
     rr = 0.4 * np.sqrt(rng.uniform(0, 0.98, n))
     radial = np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * v

@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 import trimesh  # noqa: E402
 
 import diffenv  # noqa: E402
-from diffenv._image import write_image  # noqa: E402
+from diffenv.images import write_image  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 ENV = {"procedural": "studio", "size": 64}

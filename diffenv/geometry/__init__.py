@@ -1,6 +1,6 @@
 """Geometry: analytic shapes and triangle meshes; ``intersect`` returns :class:`Hits`."""
 
-from ._hits import Hits as Hits
+from .hits import Hits as Hits
 from .mesh import Mesh as Mesh
 from .mesh import embree_available as embree_available
 from .plane import Plane as Plane

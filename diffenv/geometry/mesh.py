@@ -18,8 +18,8 @@ import trimesh
 from jaxtyping import Array, Float, Int
 
 from .._errors import InputError
-from .._math import cross, dot, safe_div, safe_normalize
-from ._hits import Hits
+from ..safemath import cross, dot, safe_div, safe_normalize
+from .hits import Hits
 
 __all__ = ["Mesh", "embree_available"]
 

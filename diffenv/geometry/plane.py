@@ -8,9 +8,9 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._errors import InputError
-from .._math import dot, orthonormal_basis, safe_div
-from ._hits import Hits
-from .sphere import _concrete_vec3
+from ..safemath import dot, orthonormal_basis, safe_div
+from .hits import Hits
+from .checks import concrete_vec3
 
 __all__ = ["Plane"]
 
@@ -18,7 +18,7 @@ __all__ = ["Plane"]
 class Plane(eqx.Module):
     """The plane through ``point`` with unit ``normal``; ``extent`` is the half-width of a square.
 
-    The square's edges follow the frame :func:`diffenv._math.orthonormal_basis` builds from the
+    The square's edges follow the frame :func:`diffenv.safemath.orthonormal_basis` builds from the
     normal (for ``normal = +y`` they are the world z and x axes). ``extent=None`` (or ``inf``) is
     an infinite plane. The plane is two-sided; ``Hits.inside`` is true on its back side. It is
     not a closed object, so two-interface refraction does not apply to it.
@@ -38,7 +38,7 @@ class Plane(eqx.Module):
         self.extent = float("inf") if extent is None else float(extent)
 
     def __check_init__(self):
-        _concrete_vec3(self.point, "plane.point")
+        concrete_vec3(self.point, "plane.point")
         if not self.extent > 0:
             raise InputError(f"must be positive (or null for an infinite plane), got {self.extent}", field="plane.extent")
 

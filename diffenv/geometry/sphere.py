@@ -8,28 +8,11 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from .._errors import InputError
-from .._math import dot, safe_div, safe_sqrt
-from ._hits import Hits
+from ..safemath import dot, safe_div, safe_sqrt
+from .checks import concrete_positive, concrete_vec3
+from .hits import Hits
 
 __all__ = ["Sphere"]
-
-
-def _concrete_positive(x, field):
-    try:
-        v = np.asarray(x)
-    except Exception:  # a tracer inside jit: values are checked when the object is built outside jit
-        return
-    if v.shape != () or not np.isfinite(v) or v <= 0:
-        raise InputError(f"must be a positive finite number, got {v.tolist() if v.size < 5 else v.shape}", field=field)
-
-
-def _concrete_vec3(x, field):
-    try:
-        v = np.asarray(x)
-    except Exception:
-        return
-    if v.shape != (3,) or not np.all(np.isfinite(v)):
-        raise InputError(f"expected 3 finite numbers, got {v.tolist() if v.size < 7 else v.shape}", field=field)
 
 
 class Sphere(eqx.Module):
@@ -47,8 +30,8 @@ class Sphere(eqx.Module):
         self.radius = jnp.asarray(radius, dtype=float)
 
     def __check_init__(self):
-        _concrete_vec3(self.center, "sphere.center")
-        _concrete_positive(self.radius, "sphere.radius")
+        concrete_vec3(self.center, "sphere.center")
+        concrete_positive(self.radius, "sphere.radius")
 
     @property
     def scale(self):

@@ -9,9 +9,9 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._errors import InputError
-from .._math import dot, orthonormal_basis, safe_div, safe_normalize, safe_sqrt
-from ._hits import Hits
-from .sphere import _concrete_positive, _concrete_vec3
+from ..safemath import dot, orthonormal_basis, safe_div, safe_normalize, safe_sqrt
+from .hits import Hits
+from .checks import concrete_positive, concrete_vec3
 
 __all__ = ["Torus"]
 
@@ -72,9 +72,9 @@ class Torus(eqx.Module):
         self.minor = jnp.asarray(minor, dtype=float)
 
     def __check_init__(self):
-        _concrete_vec3(self.center, "torus.center")
-        _concrete_positive(self.major, "torus.major")
-        _concrete_positive(self.minor, "torus.minor")
+        concrete_vec3(self.center, "torus.center")
+        concrete_positive(self.major, "torus.major")
+        concrete_positive(self.minor, "torus.minor")
         try:
             if float(self.minor) >= float(self.major):
                 raise InputError(f"must be smaller than major ({float(self.major)}), got {float(self.minor)}", field="torus.minor")
