@@ -44,6 +44,7 @@ from .render import Scene as Scene
 from .render import prepare_texture as prepare_texture
 from .render import render as render
 from .render import render_planes as render_planes
+from .render import geometry_pass as geometry_pass
 from .render import trace as trace
 from .sampling import sample as sample
 from .scene import SceneFile as SceneFile

@@ -20,7 +20,8 @@ from jaxtyping import Array, Float
 
 from ._errors import InputError
 from .materials import make_params
-from .render import GeometryPass, Scene, render, trace
+from .render import GeometryPass, Scene, render
+from .render import geometry_pass as primary_pass  # the function; `geometry_pass` is an argument name here
 
 __all__ = ["device_mesh", "render_tiled", "render_views", "split_views"]
 
@@ -124,7 +125,7 @@ def _place(tree, sharding):
 
 def _check_pass(gp, camera, field):
     if not isinstance(gp, GeometryPass):
-        raise InputError(f"expected a GeometryPass (from diffenv.trace), got {type(gp).__name__}", field=field)
+        raise InputError(f"expected a GeometryPass (from diffenv.geometry_pass), got {type(gp).__name__}", field=field)
     want = (camera.spp, camera.height, camera.width)
     if tuple(gp.directions.shape[:3]) != want:
         raise InputError(f"expected (spp, H, W) = {want} from the camera, got {tuple(gp.directions.shape[:3])}", field=field)
@@ -160,7 +161,7 @@ def render_views(
             replicated to every device once, not stacked; other leaves are stacked to ``(V, ...)``.
         params: one material pytree (or dict, or ``None`` for defaults) shared by all views,
             replicated to every device.
-        passes: optional ``V`` :class:`~diffenv.GeometryPass` (``diffenv.trace`` of each scene),
+        passes: optional ``V`` :class:`~diffenv.GeometryPass` (``diffenv.geometry_pass`` of each scene),
             arrays ``(spp, H, W, ...)``; ``None`` traces inside the sharded program.
         devices: the devices to use (default ``jax.devices()``).
 
@@ -241,7 +242,7 @@ def _constrain_rows(gp: GeometryPass, shape, sharding) -> GeometryPass:
 def _render_rows(scene, params, gp, pad, row_sharding, out_sharding):
     cam = scene.camera
     if gp is None:
-        gp = _pad_rows(trace(scene), (cam.spp, cam.height, cam.width), pad)
+        gp = _pad_rows(primary_pass(scene), (cam.spp, cam.height, cam.width), pad)
     padded = (cam.spp, cam.height + len(pad), cam.width)
     gp = _constrain_rows(gp, padded, row_sharding)
     return jax.lax.with_sharding_constraint(render(scene, params, gp), out_sharding)
@@ -259,7 +260,7 @@ def render_tiled(
     Args:
         scene: the :class:`~diffenv.Scene`; it is replicated to every device.
         params: the material pytree (or dict, or ``None``), replicated.
-        geometry_pass: optional ``diffenv.trace(scene)``, arrays ``(spp, H, W, ...)``; its H axis
+        geometry_pass: optional ``diffenv.geometry_pass(scene)``, arrays ``(spp, H, W, ...)``; its H axis
             is sharded. ``None`` traces inside the sharded program.
         devices: the devices to use (default ``jax.devices()``).
 

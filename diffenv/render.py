@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import warnings
+
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -16,7 +17,7 @@ from .optics import Light
 from .sampling import EDGES, FILTERS, Texture, prepare
 from .shading import EXIT_MODES, TIR_POLICIES, has_fast_path, shade, shade_channel
 
-__all__ = ["GeometryPass", "Scene", "prepare_texture", "render", "render_planes", "trace"]
+__all__ = ["GeometryPass", "Scene", "geometry_pass", "prepare_texture", "render", "render_planes", "trace"]
 
 
 class Scene(eqx.Module):
@@ -91,8 +92,12 @@ class GeometryPass(eqx.Module):
     hits: Hits
 
 
-def trace(scene: Scene) -> GeometryPass:
-    """Primary rays and first hits ``(spp, H, W)`` for ``scene`` (compute once, reuse across parameters)."""
+def geometry_pass(scene: Scene) -> GeometryPass:
+    """Primary rays and first hits ``(spp, H, W)`` for ``scene`` (compute once, reuse across parameters).
+
+    Pass the result to :func:`render` as ``geometry_pass`` to skip the hit search when the same
+    scene is shaded with many parameter sets (the fits do this).
+    """
     origins, directions = scene.camera.rays()
     if scene.geometry is None:
         z = jnp.zeros(directions.shape[:-1], bool)
@@ -108,29 +113,49 @@ def prepare_texture(scene: Scene) -> Texture:
     return prepare(scene.envmap, scene.filter, scene.edges)
 
 
-def _inputs(scene, params, geometry_pass, texture):
+def trace(scene: Scene) -> GeometryPass:
+    """Deprecated alias of :func:`geometry_pass` (the name collided with JAX's "tracing"); removed in 0.3."""
+    warnings.warn("diffenv.trace is deprecated; use diffenv.geometry_pass", DeprecationWarning, stacklevel=2)
+    return geometry_pass(scene)
+
+
+def _shade(scene: Scene, params, given_pass, texture, planes: bool):
+    """The one implementation behind :func:`render` and :func:`render_planes`.
+
+    Returns ``(H, W, 3)`` or, with ``planes``, three ``(H, W)`` planes. Where the component-wise
+    fast path applies (one interface, nearest or bilinear, no Phong lights) every channel is
+    computed without interleaving; otherwise the general ``(..., 3)`` shading runs.
+    """
     params = make_params(scene.model, params)
-    gp = trace(scene) if geometry_pass is None else geometry_pass
+    gp = geometry_pass(scene) if given_pass is None else given_pass
     tex = prepare_texture(scene) if texture is None else texture
     if tex.filter != scene.filter:
         raise InputError(f"texture was prepared for filter {tex.filter!r}, the scene uses {scene.filter!r}", field="texture")
-    return params, gp, tex
-
-
-def _shade_general(scene, params, gp, tex):
-    return shade(
-        params,
-        tex,
-        gp.directions,
-        gp.hits,
-        tir=scene.tir,
-        lights=tuple(scene.lights),
-        interfaces=scene.interfaces,
-        geometry=scene.geometry,
-        max_bounces=scene.max_bounces,
-        exit_mode=scene.exit,
-        lod=scene.lod,
-    )
+    if not has_fast_path(params, tex, scene.interfaces, tuple(scene.lights)):
+        img = jnp.mean(
+            shade(
+                params,
+                tex,
+                gp.directions,
+                gp.hits,
+                tir=scene.tir,
+                lights=tuple(scene.lights),
+                interfaces=scene.interfaces,
+                geometry=scene.geometry,
+                max_bounces=scene.max_bounces,
+                exit_mode=scene.exit,
+                lod=scene.lod,
+            ),
+            axis=0,
+        )
+        return tuple(img[..., c] for c in range(3)) if planes else img
+    if planes:
+        return tuple(jnp.mean(shade_channel(params, tex, gp.directions, gp.hits, c, tir=scene.tir), axis=0) for c in range(3))
+    # Channel-first with the channel as a broadcast index: XLA computes each output element
+    # once (interleaving three separately computed planes instead costs ~1.5x more).
+    ch = jnp.arange(3, dtype=jnp.int32).reshape((3,) + (1,) * (gp.directions.ndim - 1))
+    col = shade_channel(params, tex, gp.directions, gp.hits, ch, tir=scene.tir)
+    return jnp.moveaxis(jnp.mean(col, axis=1), 0, -1)
 
 
 def render(scene: Scene, params=None, geometry_pass: GeometryPass | None = None, texture: Texture | None = None) -> Float[Array, "H W 3"]:
@@ -140,7 +165,8 @@ def render(scene: Scene, params=None, geometry_pass: GeometryPass | None = None,
         scene: the :class:`Scene`.
         params: the model's parameter pytree (e.g. :class:`diffenv.Fresnel`) or a dict of the same
             names (``eta``, ``bias``, ``scale``, ``power``, ``w``, ...); ``None`` uses defaults.
-        geometry_pass: a precomputed :func:`trace` of the same scene, to skip the hit search.
+        geometry_pass: a precomputed :func:`diffenv.geometry_pass` of the same scene, to skip the
+            hit search.
         texture: a precomputed :func:`prepare_texture` of the same scene, to skip padding the
             cube map (derivatives then flow to ``texture.table`` instead of the cube map).
 
@@ -150,14 +176,7 @@ def render(scene: Scene, params=None, geometry_pass: GeometryPass | None = None,
     :func:`render_planes` gives the same image as three ``(H, W)`` channel planes, which is
     faster under XLA (no interleaving of the channels).
     """
-    params, gp, tex = _inputs(scene, params, geometry_pass, texture)
-    if has_fast_path(params, tex, scene.interfaces, tuple(scene.lights)):
-        # Channel-first with the channel as a broadcast index: XLA computes each output element
-        # once (interleaving three separately computed planes instead costs ~1.5x more).
-        ch = jnp.arange(3, dtype=jnp.int32).reshape((3,) + (1,) * (gp.directions.ndim - 1))
-        col = shade_channel(params, tex, gp.directions, gp.hits, ch, tir=scene.tir)
-        return jnp.moveaxis(jnp.mean(col, axis=1), 0, -1)
-    return jnp.mean(_shade_general(scene, params, gp, tex), axis=0)
+    return _shade(scene, params, geometry_pass, texture, planes=False)
 
 
 def render_planes(
@@ -170,13 +189,4 @@ def render_planes(
     ever interleaving channels, which XLA runs several times faster than the ``(H, W, 3)`` image;
     the fits use it for their residuals.
     """
-    params, gp, tex = _inputs(scene, params, geometry_pass, texture)
-    if has_fast_path(params, tex, scene.interfaces, tuple(scene.lights)):
-        return tuple(jnp.mean(shade_channel(params, tex, gp.directions, gp.hits, c, tir=scene.tir), axis=0) for c in range(3))
-    img = jnp.mean(_shade_general(scene, params, gp, tex), axis=0)
-    return tuple(img[..., c] for c in range(3))
-
-
-render_jit = eqx.filter_jit(render)
-trace_jit = eqx.filter_jit(trace)
-del jax
+    return _shade(scene, params, geometry_pass, texture, planes=True)
