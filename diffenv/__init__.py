@@ -1,6 +1,6 @@
 """diffenv: a differentiable environment-map renderer (cube maps, GLSL optics, JAX)."""
 
-from ._errors import InputError as InputError
+from .errors import InputError as InputError
 from .safemath import safe_div as safe_div
 from .safemath import safe_normalize as safe_normalize
 from .safemath import safe_pow as safe_pow

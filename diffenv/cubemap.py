@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from ._errors import InputError
+from .errors import InputError
 from .faces import FACE_NAMES, LECTURE_NAMES, cube_face_st, face_st_to_direction
 from .images import read_image
 from .sampling import sample
@@ -130,7 +130,7 @@ class CubeMap(eqx.Module):
 
         Horizontal layout: row 0 ``. +Y . .``, row 1 ``-X +Z +X -Z``, row 2 ``. -Y . .``.
         Vertical layout: the same first three rows (3 wide) and ``-Z`` rotated by 180 degrees
-        below ``-Y``. This is the layout in which all faces are unflipped under the DESIGN table.
+        below ``-Y``. This is the layout in which all faces are unflipped under the face table (docs/conventions.md §2.8).
         """
         path = None
         if isinstance(image, (str, os.PathLike)):

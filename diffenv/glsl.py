@@ -28,7 +28,7 @@ import math
 
 import numpy as np
 
-from ._errors import InputError
+from .errors import InputError
 from .geometry import Mesh, Plane, Sphere, Torus
 from .materials import MODELS, Fresnel, make_params, params_to_dict
 

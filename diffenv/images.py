@@ -9,7 +9,7 @@ from pathlib import Path
 import imageio.v3 as iio
 import numpy as np
 
-from ._errors import InputError
+from .errors import InputError
 
 __all__ = ["linear_to_srgb", "read_image", "srgb_to_linear", "write_image", "write_bytes_atomic"]
 

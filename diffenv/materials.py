@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._errors import InputError
+from .errors import InputError
 
 __all__ = ["MODELS", "Dispersion", "Fresnel", "Glass", "Glossy", "Mirror", "Skybox", "make_params", "params_to_dict"]
 

@@ -1,7 +1,7 @@
 """GLSL optics: reflect, refract, the lecture's empirical Fresnel weight, and Phong.
 
 All functions broadcast over leading dimensions; vectors are on the last axis (size 3).
-Forward values are exactly the GLSL formulas (see DESIGN.md section 3); derivatives are finite
+Forward values are exactly the GLSL formulas (docs/conventions.md §3); derivatives are finite
 everywhere and equal to the analytic ones wherever those exist.
 """
 

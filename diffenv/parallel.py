@@ -18,7 +18,7 @@ from jax.sharding import AxisType, Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 from jaxtyping import Array, Float
 
-from ._errors import InputError
+from .errors import InputError
 from .materials import make_params
 from .render import GeometryPass, Scene, render
 from .render import geometry_pass as primary_pass  # the function; `geometry_pass` is an argument name here

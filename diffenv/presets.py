@@ -18,7 +18,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ._errors import InputError
+from .errors import InputError
 from .cubemap import CubeMap
 from .sampling import EDGES, FILTERS, mip_chain
 

@@ -8,7 +8,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._errors import InputError
+from .errors import InputError
 from .camera import Camera
 from .cubemap import CubeMap
 from .geometry import Hits

@@ -139,7 +139,7 @@ def _bilinear(table, face, s, t, size, offset, gather=None):
     P = size + 2
     u = s * size - 0.5
     v = t * size - 0.5
-    # Texel centres per DESIGN: weights from floor(u); u is in [-0.5, S - 0.5] so floor is in [-1, S-1].
+    # Texel centres (conventions.md §2.5): weights from floor(u); u is in [-0.5, S - 0.5] so floor is in [-1, S-1].
     fu0 = jnp.clip(jnp.floor(u), -1, size - 1)
     fv0 = jnp.clip(jnp.floor(v), -1, size - 1)
     au = jnp.clip(u - fu0, 0.0, 1.0)

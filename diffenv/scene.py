@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._errors import InputError
+from .errors import InputError
 from .camera import Camera
 from .cubemap import CubeMap
 from .environments import ENVIRONMENTS, procedural_envmap

@@ -1,4 +1,4 @@
-"""The shading models of DESIGN.md section 4, evaluated per ray from a geometry pass."""
+"""The shading models (docs/conventions.md §4), evaluated per ray from a geometry pass."""
 
 from __future__ import annotations
 
@@ -75,7 +75,7 @@ def trace_through(
         geometry: a closed object (``Sphere``, ``Torus``, watertight ``Mesh``).
         origin: ``(*batch, 3)`` entry points on the surface.
         direction: ``(*batch, 3)`` unit directions of the refracted rays inside the object.
-        eta: the entry ratio n_outside / n_inside (DESIGN.md: n_incident / n_transmitted, glass
+        eta: the entry ratio n_outside / n_inside (conventions.md §3.3: n_incident / n_transmitted, glass
             about 1/1.5); the exit refracts with ``1/eta``. Scalar or ``(*batch)``.
         params: the material (only a :class:`~diffenv.Fresnel` with ``exit_mode="fresnel"`` is used).
         tir: ``"reflect"`` or ``"black"``: what a ray still trapped after ``max_bounces`` gives.

@@ -1,4 +1,4 @@
-"""Independent numpy float64 references written from DESIGN.md (not from the diffenv code).
+"""Independent numpy float64 references written from docs/conventions.md (not from the diffenv code).
 
 Used by the optics, cube-map, sampling, camera, geometry and render tests. Everything here is
 plain numpy with explicit per-case branches, so a test compares two separate implementations
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-# -- optics (DESIGN section 3) -------------------------------------------------------------
+# -- optics (conventions.md §3) -------------------------------------------------------------
 
 
 def reflect(I, N):
@@ -48,11 +48,11 @@ def phong(position, N, V, lights, ambient, diffuse, specular, shininess):
     return col
 
 
-# -- cube-map face table (DESIGN section 2) ---------------------------------------------------
+# -- cube-map face table (conventions.md §2) ---------------------------------------------------
 
 
 def face_st(d):
-    """Scalar face selection for one direction, branch by branch from the DESIGN table."""
+    """Scalar face selection for one direction, branch by branch from the conventions.md table."""
     rx, ry, rz = (float(x) for x in d)
     ax, ay, az = abs(rx), abs(ry), abs(rz)
     if ax >= ay and ax >= az:
@@ -69,7 +69,7 @@ def face_st(d):
 def face_point(face, s, t):
     """Point on the unit cube of face ``face`` at (s, t) (s, t may lie outside [0, 1])."""
     sc, tc = 2 * s - 1, 2 * t - 1
-    # Solve the DESIGN table for (rx, ry, rz) with |ma| = 1.
+    # Solve the conventions.md face table for (rx, ry, rz) with |ma| = 1.
     return {
         0: (1.0, -tc, -sc),
         1: (-1.0, -tc, sc),

@@ -1,4 +1,4 @@
-"""The cube-map face table (DESIGN section 2) and the CubeMap loaders / exporters."""
+"""The cube-map face table (docs/conventions.md §2) and the CubeMap loaders / exporters."""
 
 import struct
 import zlib
@@ -32,7 +32,7 @@ def test_axis_directions_select_their_face_at_its_centre(d, face):
     assert _st(d) == (face, 0.5, 0.5)
 
 
-# One direction inside each quadrant of each face, worked out by hand from the DESIGN table.
+# One direction inside each quadrant of each face, worked out by hand from the face table of docs/conventions.md.
 # The component that becomes sc has magnitude 1 and the one that becomes tc magnitude 0.5, with
 # |ma| = 2, so s is 0.25 or 0.75 and t is 0.375 or 0.625: a swapped s/t or a wrong sign shows.
 QUADRANTS = [
@@ -328,7 +328,7 @@ def test_to_cross_rejects_unknown_layout():
 
 
 def _latlong_of(fn, H, W):
-    # DESIGN mapping: columns at u = (col + 0.5)/W, rows at v = row/(H - 1).
+    # conventions.md §2.9 mapping: columns at u = (col + 0.5)/W, rows at v = row/(H - 1).
     phi = 2 * np.pi * (np.arange(W) + 0.5) / W
     theta = np.pi * np.arange(H) / (H - 1)
     th, ph = np.meshgrid(theta, phi, indexing="ij")

@@ -43,7 +43,7 @@ def refract_fn(I, N, eta):
 
 
 def refract_rgb_fn(eta_rgb, I, N):
-    # Chromatic dispersion: one refraction per channel eta (DESIGN.md 3).
+    # Chromatic dispersion: one refraction per channel eta (conventions.md §3.5).
     return jax.vmap(lambda e: de.refract(I, N, e))(eta_rgb)
 
 

@@ -207,7 +207,8 @@ def derivs_finite(f, args, basis, name, seed=0):
 
 
 # -- every model, FD-checked -------------------------------------------------------------------
-@pytest.mark.parametrize("model", list(PARAMS))
+# dispersion compiles the three per-channel refractions: ~15 s on 2 cores, so it runs with -m slow.
+@pytest.mark.parametrize("model", [pytest.param(m, marks=pytest.mark.slow) if m == "dispersion" else m for m in PARAMS])
 def test_render_grads_match_fd(model):
     """Each model: each parameter on its own (eta, each RGB eta, bias, scale, power, w, the Phong
     terms; mirror: sphere centre and radius) plus random directions over parameters, texels,

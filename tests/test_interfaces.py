@@ -36,7 +36,7 @@ def trace_through(geometry, origin, direction, eta, *, params=None, tir="reflect
 
 # -- numpy references ----------------------------------------------------------------------------
 def np_face_st(d):
-    """DESIGN.md section 2 face table, written out independently of diffenv."""
+    """The face table of docs/conventions.md §2.3, written out independently of diffenv."""
     x, y, z = d[..., 0], d[..., 1], d[..., 2]
     ax, ay, az = np.abs(x), np.abs(y), np.abs(z)
     is_x = (ax >= ay) & (ax >= az)
@@ -261,6 +261,7 @@ def test_sphere_render_matches_numpy_reference_fresnel(exit_mode):
     assert err < 1e-9
 
 
+@pytest.mark.slow
 def test_exit_fresnel_multiplies_the_transmitted_part_by_one_minus_w():
     p = diffenv.Fresnel(eta=0.7, bias=0.05, scale=0.8, power=1.5)
     sc_t = _sphere_scene("fresnel", exit="transmit")
@@ -371,6 +372,7 @@ def test_torus_bounce_limit_and_tir_counts():
     assert trapped_prev < 10
 
 
+@pytest.mark.slow
 def test_torus_tir_policy_on_trapped_rays():
     eta = 1 / 1.5
     h, th = _primary_through(_torus_scene(), eta, max_bounces=0)
@@ -400,6 +402,7 @@ def test_torus_interfaces2_renders_finite_and_exits_on_surface():
         assert float(jnp.where(m, diffenv.optics.dot(th.direction, n_exit), 1.0).min()) > 0
 
 
+@pytest.mark.slow
 def test_torus_rays_from_inside_find_the_exit():
     tor = diffenv.Torus((0.3, -0.1, 0.2), (0.2, 1.0, 0.1), 1.0, 0.4)
     rng = np.random.default_rng(4)
@@ -511,7 +514,7 @@ def test_sphere_eta_gradients_with_fresnel_exit_match_finite_differences():
     _fd_check(_sphere_objective("fresnel", exit="fresnel"), 0.7, 1e-6, 1e-6, "sphere fresnel exit=fresnel")
 
 
-@pytest.mark.parametrize("geometry", ["tetrahedron", pytest.param("torus", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("geometry", [pytest.param("tetrahedron", marks=pytest.mark.slow), pytest.param("torus", marks=pytest.mark.slow)])
 def test_eta_gradient_is_finite_with_misses_and_internal_tir(geometry):
     # Misses, entry refraction, internal TIR (trapped rays with tir="black" and bounced ones):
     # forward and reverse derivatives stay finite and agree.
@@ -575,6 +578,7 @@ def test_smooth_mesh_eta_gradients_match_finite_differences():
     _fd_check(lambda e: jnp.sum(Wt * render(sc, {"eta": e}, gp)), 1 / 1.5, 1e-6, 1e-5, "smooth mesh")
 
 
+@pytest.mark.slow
 def test_mesh_interfaces2_under_jit_vmap_and_transforms():
     # The Embree search runs in jax.pure_callback: vmap (sequential callbacks), reverse mode under
     # vmap, and jit (render is jitted) must all go through it. Smooth normals: FD applies.

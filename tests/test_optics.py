@@ -1,4 +1,4 @@
-"""GLSL optics (DESIGN section 3) against an independent numpy float64 implementation."""
+"""GLSL optics (docs/conventions.md §3) against an independent numpy float64 implementation."""
 
 import _reference as ref
 import jax.numpy as jnp

@@ -2,7 +2,7 @@
 
 The reference (``_reference.py`` plus the loop below) traces each pixel on its own: camera ray,
 closed-form sphere hit (or numpy.roots for the torus), outward normal, GLSL reflect / refract,
-and a bilinear cube lookup written from the DESIGN rules. Every render here uses one 33x33
+and a bilinear cube lookup written from docs/conventions.md. Every render here uses one 33x33
 camera shape (odd, so the middle pixel looks straight at the target) to share compilations.
 """
 

@@ -17,7 +17,7 @@ import numpy as np
 import trimesh
 from jaxtyping import Array, Float, Int
 
-from .._errors import InputError
+from ..errors import InputError
 from ..safemath import cross, dot, safe_div, safe_normalize
 from .hits import Hits
 

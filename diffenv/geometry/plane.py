@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .._errors import InputError
+from ..errors import InputError
 from ..safemath import dot, orthonormal_basis, safe_div
 from .hits import Hits
 from .checks import concrete_vec3

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .._errors import InputError
+from ..errors import InputError
 from ..safemath import dot, safe_div, safe_sqrt
 from .checks import concrete_positive, concrete_vec3
 from .hits import Hits
