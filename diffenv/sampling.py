@@ -25,7 +25,7 @@ from .faces import face_st, face_st_to_direction, face_st_xyz
 if TYPE_CHECKING:  # annotation only: cubemap imports sampling, not the other way round
     from .cubemap import CubeMap
 
-__all__ = ["FILTERS", "EDGES", "Texture", "mip_chain", "prepare", "lookup", "lookup_channel", "sample"]
+__all__ = ["FILTERS", "EDGES", "Texture", "mip_chain", "pad_faces", "prepare", "lookup", "lookup_channel", "sample"]
 
 FILTERS = ("nearest", "bilinear", "trilinear")
 EDGES = ("clamp", "seamless")
@@ -93,7 +93,13 @@ def _seam_border(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.nonzero(border.reshape(-1))[0], idx.reshape(-1, 3)[border.reshape(-1)], wts.reshape(-1, 3)[border.reshape(-1)]
 
 
-def _pad(faces: Array, edges: str) -> Array:
+def pad_faces(faces: Float[Array, "6 S S C"], edges: str) -> Float[Array, "6 S+2 S+2 C"]:
+    """Each face with a one-texel border, so that every bilinear tap reads inside the array.
+
+    ``edges="clamp"`` repeats each face's own edge texel (clamp-to-edge); ``"seamless"`` takes the
+    border from the neighbouring face, and each corner is the mean of the three texels that meet
+    there (conventions.md §2.7). Differentiable in ``faces``.
+    """
     clamp = jnp.pad(faces, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="edge")
     if edges == "clamp":
         return clamp
@@ -126,7 +132,7 @@ def prepare(cubemap: CubeMap, filter: str = "bilinear", edges: str = "clamp") ->
     if edges not in EDGES:
         raise ValueError(f"edges must be one of {EDGES}, got {edges!r}")
     levels = mip_chain(cubemap.faces) if filter == "trilinear" else [cubemap.faces]
-    padded = [_pad(lv, edges) for lv in levels]
+    padded = [pad_faces(lv, edges) for lv in levels]
     sizes = tuple(int(lv.shape[1]) for lv in levels)
     offsets = tuple(int(x) for x in np.cumsum([0] + [6 * (s + 2) ** 2 for s in sizes[:-1]]))
     table = jnp.concatenate([p.reshape(-1, p.shape[-1]).T for p in padded], axis=1)

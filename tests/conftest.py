@@ -1,5 +1,6 @@
-"""Test configuration: float64 everywhere (finite-difference checks need it), shared paths."""
+"""Test configuration: float64 everywhere (finite-difference checks need it), test data paths."""
 
+import os
 from pathlib import Path
 
 import jax
@@ -7,26 +8,45 @@ import pytest
 
 jax.config.update("jax_enable_x64", True)
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+# Small synthetic data that ships with the tests (made by tests/data/make_test_data.py; see its README).
+DATA = Path(__file__).resolve().parent / "data"
+# Large real third-party data, outside the repository (a clone does not have it). The environment
+# variable DIFFENV_SHARED_DATA names another folder for it; point it at a missing folder to check
+# that the "shared" test variants skip cleanly.
+SHARED = Path(os.environ.get("DIFFENV_SHARED_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data")
 SKYBOX = SHARED / "skybox_yokohama"
 MESHES = SHARED / "meshes"
 
 
-@pytest.fixture
-def skybox_dir():
-    """The real Yokohama skybox (256 px PNG faces) when the shared data is present; skip otherwise."""
-    d = SKYBOX / "256"
-    if not (d / "posx.png").is_file():
-        pytest.skip("shared skybox data not present")
-    return d
+SHARED_SKYBOX = SKYBOX / "256"
+SHARED_TEAPOT = MESHES / "utah_teapot_solid.stl"
+# Which data sets the data-driven tests run on: the shipped ones always; the real ones only where
+# present. Absent real data is not collected at all (rather than skipped), so that a clone's
+# default run skips only on missing optional tools; the run's header says what was left out.
+DATA_SETS = {
+    "skybox_dir": {"shipped": DATA / "skybox", "shared": SHARED_SKYBOX},
+    "teapot_path": {"shipped": DATA / "teapot_like.ply", "shared": SHARED_TEAPOT},
+}
+_PRESENT = {"skybox_dir": (SHARED_SKYBOX / "posx.png").is_file(), "teapot_path": SHARED_TEAPOT.is_file()}
 
 
-@pytest.fixture
-def teapot_path():
-    p = MESHES / "utah_teapot_solid.stl"
-    if not p.is_file():
-        pytest.skip("shared mesh data not present")
-    return p
+def pytest_report_header(config):
+    missing = [str(v["shared"]) for k, v in DATA_SETS.items() if not _PRESENT[k]]
+    return f"shared real data: {'absent (' + ', '.join(missing) + '): those variants are not collected' if missing else 'present'}"
+
+
+def pytest_generate_tests(metafunc):
+    """Parametrise ``skybox_dir`` (a folder of six PNG faces posx ... negz) and ``teapot_path`` (a
+    closed, watertight, non-convex teapot mesh, +Z up).
+
+    "shipped": the 32 px synthetic skybox and the 800-triangle teapot-like PLY in tests/data
+    (always present). "shared": the real Yokohama skybox (256 px faces) and the Utah teapot STL
+    (9438 triangles) from the shared data, where present.
+    """
+    for name, sets in DATA_SETS.items():
+        if name in metafunc.fixturenames:
+            ids = ["shipped"] + (["shared"] if _PRESENT[name] else [])
+            metafunc.parametrize(name, [sets[i] for i in ids], ids=ids)
 
 
 # Tests measured at 14 s or more each on the 2-core CI machine (almost all of it XLA compile

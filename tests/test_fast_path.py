@@ -100,7 +100,7 @@ def test_render_planes_equal_render(model, kw):
 def test_prepared_texture_gives_the_same_image_and_gradient():
     scene = _scene("dispersion", edges="seamless")
     tex = diffenv.prepare_texture(scene)
-    gp = diffenv.trace(scene)
+    gp = diffenv.geometry_pass(scene)
     p = MODELS["dispersion"]
     np.testing.assert_array_equal(diffenv.render(scene, p, gp, tex), diffenv.render(scene, p, gp))
 
@@ -122,7 +122,7 @@ def test_render_planes_eta_derivative_matches_central_differences():
     # Forward and reverse mode through the fast path against central FD (float64, h = 1e-6:
     # truncation ~h^2 * f''' and rounding ~1e-16/h, both far below the 1e-6 tolerance).
     scene = _scene("dispersion", edges="seamless")
-    gp = diffenv.trace(scene)
+    gp = diffenv.geometry_pass(scene)
 
     def f(e):
         planes = diffenv.render_planes(scene, diffenv.Dispersion(jnp.array([e, 0.67, 0.7]), 0.05, 1.2, 3.0), gp)

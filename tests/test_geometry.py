@@ -347,10 +347,19 @@ def test_mesh_from_missing_file_names_the_path(tmp_path):
 
 @pytest.mark.skipif(not embree_available(), reason="embreex not installed")
 def test_teapot_primary_rays_at_256_through_embree(teapot_path):
+    # Runs on the shipped 800-triangle teapot-like mesh and on the real 9438-triangle Utah teapot when
+    # the shared data is there. Both are closed and non-convex (grooves at the lid, spout and handle
+    # beside the body: 0.86 and 0.79 of their convex hulls' volume), so first hits are not trivial.
+    tm = trimesh.load(teapot_path, force="mesh")
+    assert tm.is_watertight and tm.volume < 0.9 * tm.convex_hull.volume
     mesh = Mesh.from_file(teapot_path, backend="embree")
-    assert mesh.watertight and mesh.faces.shape[0] > 9000
-    # Up axis +z: look at the middle of the bounding box from the front.
-    cam = Camera.look_at([0.0, -30.0, 4.3], [0.6, 0.0, 4.3], [0.0, 0.0, 1.0], 40.0, 256, 256)
+    assert mesh.watertight and mesh.faces.shape[0] == len(tm.faces)  # no triangle dropped on the way
+    # Up axis +z: look at the middle of the bounding box from the front (-y), from 2.7 bounding radii
+    # (about 30 units for both meshes), so that the 40 degree view holds the whole teapot (hits: 19 % and
+    # 18 % of the pixels).
+    lo, hi = np.asarray(mesh.vertices).min(0), np.asarray(mesh.vertices).max(0)
+    centre, radius = (lo + hi) / 2, np.linalg.norm(hi - lo) / 2
+    cam = Camera.look_at(centre - [0.0, 2.7 * radius, 0.0], centre, [0.0, 0.0, 1.0], 40.0, 256, 256)
     o, d = cam.rays()
     h = _hits(mesh, o, d)
     assert h["mask"].shape == (1, 256, 256)
@@ -358,14 +367,12 @@ def test_teapot_primary_rays_at_256_through_embree(teapot_path):
     assert 0.1 < frac < 0.9
     m = h["mask"]
     assert np.all(np.isfinite(h["t"][m])) and np.all(h["prim"][m] >= 0)
-    # Hit points lie inside the mesh's bounding box (README: x[-8.16,9.41] y[-5.37,5.56] z[0,8.57]).
+    # Hit points lie inside the mesh's bounding box.
     p = h["position"][m]
-    lo, hi = np.asarray(mesh.vertices).min(0) - 1e-6, np.asarray(mesh.vertices).max(0) + 1e-6
-    assert np.all((p >= lo) & (p <= hi))
+    assert np.all((p >= lo - 1e-6) & (p <= hi + 1e-6))
     # Compare a subsample with trimesh's own query.
     from trimesh.ray.ray_pyembree import RayMeshIntersector
 
     sel = np.s_[0, ::16, ::16]
-    tm = trimesh.load(teapot_path, force="mesh")
     idx = RayMeshIntersector(tm).intersects_first(np.asarray(o)[sel].reshape(-1, 3), np.asarray(d)[sel].reshape(-1, 3))
     np.testing.assert_array_equal(h["mask"][sel].ravel(), idx >= 0)

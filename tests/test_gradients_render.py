@@ -371,7 +371,7 @@ def test_render_trilinear_footprint_lod_is_constant_in_derivatives(monkeypatch):
     with each lookup's lod frozen at its value at the base point, not the FD of the render
     itself (which also sees the lod move)."""
     scene = de.Scene(CAMERA, SPHERE, ENV, model="glass", filter="trilinear", lights=LIGHTS)
-    gp = de.trace(scene)
+    gp = de.geometry_pass(scene)
     eta0, h = 0.667, 1e-6
     _, jv = jax.jvp(lambda e: de.render(scene, de.Glass(e), gp), (jnp.asarray(eta0),), (jnp.asarray(1.0),))
     assert_finite(jv, "footprint-lod derivative")

@@ -21,7 +21,7 @@ from diffenv.shading import trace_through as _trace_through
 
 # Jitted entry points: op-by-op dispatch of the torus root search is many times slower.
 render = eqx.filter_jit(diffenv.render)
-trace = eqx.filter_jit(diffenv.trace)
+geometry_pass = eqx.filter_jit(diffenv.geometry_pass)
 
 
 @eqx.filter_jit
@@ -266,7 +266,7 @@ def test_exit_fresnel_multiplies_the_transmitted_part_by_one_minus_w():
     p = diffenv.Fresnel(eta=0.7, bias=0.05, scale=0.8, power=1.5)
     sc_t = _sphere_scene("fresnel", exit="transmit")
     sc_f = _sphere_scene("fresnel", exit="fresnel")
-    gp = trace(sc_t)
+    gp = geometry_pass(sc_t)
     h = jax.tree_util.tree_map(lambda x: x[0], gp.hits)
     I = gp.directions[0]
     T = refract(I, h.normal, p.eta)
@@ -347,7 +347,7 @@ def _torus_scene(model="glass", W=32, H=32, **kw):
 
 
 def _primary_through(scene, eta, **kw):
-    gp = trace(scene)
+    gp = geometry_pass(scene)
     h = jax.tree_util.tree_map(lambda x: x[0], gp.hits)
     T = refract(gp.directions[0], h.normal, eta)
     return h, trace_through(scene.geometry, h.position, T, eta, **kw)
@@ -499,7 +499,7 @@ def _sphere_objective(model, **kw):
     env = smooth_envmap(32)
     W = jnp.asarray(np.random.default_rng(5).uniform(0.5, 1.5, (24, 24, 3)))
     sc = _sphere_scene(model, env=env, **kw)
-    gp = trace(sc)  # the geometry pass does not depend on eta
+    gp = geometry_pass(sc)  # the geometry pass does not depend on eta
     p = {} if model == "glass" else {"bias": 0.05, "scale": 0.8, "power": 1.5}
     return lambda eta: jnp.sum(W * render(sc, {"eta": eta, **p}, gp))
 
@@ -529,7 +529,7 @@ def test_eta_gradient_is_finite_with_misses_and_internal_tir(geometry):
         sc = _torus_scene("fresnel", W=16, H=16, max_bounces=1, tir="black")
     _, th = _primary_through(sc, 1 / 1.5, max_bounces=1)
     assert bool(jnp.any(th.bounces > 0)), "the scene must show internal TIR"
-    assert bool(jnp.any(~jax.tree_util.tree_map(lambda x: x[0], trace(sc).hits).mask)), "and misses"
+    assert bool(jnp.any(~jax.tree_util.tree_map(lambda x: x[0], geometry_pass(sc).hits).mask)), "and misses"
     f = lambda eta: jnp.sum(render(sc, {"eta": eta}))
     g = jax.grad(f)(1 / 1.5)
     _, t = jax.jvp(f, (1 / 1.5,), (1.0,))
@@ -555,7 +555,7 @@ def test_mesh_eta_gradients_match_finite_differences_away_from_edges(backend):
     # between leaving and internal TIR). Keep the pixels whose path (last triangle, bounce count,
     # trapped or not) is the same over [eta0 - 10h, eta0 + 10h] (the finite-difference stencil).
     sc = _mesh_scene(False, backend)
-    gp = trace(sc)
+    gp = geometry_pass(sc)
     hits = jax.tree_util.tree_map(lambda x: x[0], gp.hits)
     prims = []
     for e in (eta0 - 10 * h, eta0 - h, eta0, eta0 + h, eta0 + 10 * h):
@@ -573,7 +573,7 @@ def test_mesh_eta_gradients_match_finite_differences_away_from_edges(backend):
 def test_smooth_mesh_eta_gradients_match_finite_differences():
     # Smooth normals: the image is continuous in eta, so the whole aggregate is differentiable.
     sc = _mesh_scene(True)
-    gp = trace(sc)
+    gp = geometry_pass(sc)
     Wt = jnp.asarray(np.random.default_rng(6).uniform(0.5, 1.5, (24, 24, 3)))
     _fd_check(lambda e: jnp.sum(Wt * render(sc, {"eta": e}, gp)), 1 / 1.5, 1e-6, 1e-5, "smooth mesh")
 

@@ -90,7 +90,7 @@ s = scene(EYES[1], "mirror", h=21, filter="trilinear")
 out = render_tiled(s)
 res["tiled21"] = dict(where(out), diff=diff(out, ref(s, None)))
 # 20 rows split evenly; a precomputed pass (reuses the per-view reference render above).
-out = render_tiled(scenes[1], p, diffenv.trace(scenes[1]))
+out = render_tiled(scenes[1], p, diffenv.geometry_pass(scenes[1]))
 res["tiled20_pass"] = dict(where(out), diff=diff(out, refs[1]))
 print("RESULT " + json.dumps(res))
 """
@@ -225,7 +225,7 @@ def test_render_views_mismatched_geometry_and_passes_are_named(env):
     with pytest.raises(diffenv.InputError, match=r"view 1 differs from view 0: static field scene\.model"):
         render_views([a, _scene(env, EYES[1], "mirror")])
     # Passes are checked before anything runs: their shapes (eval_shape) are enough here.
-    pa, small = jax.eval_shape(diffenv.trace, a), jax.eval_shape(diffenv.trace, _scene(env, EYES[1], w=8))
+    pa, small = jax.eval_shape(diffenv.geometry_pass, a), jax.eval_shape(diffenv.geometry_pass, _scene(env, EYES[1], w=8))
     with pytest.raises(diffenv.InputError, match="one pass per scene"):
         render_views([a, b], None, [pa])
     with pytest.raises(diffenv.InputError, match=r"passes\[1\]: expected \(spp, H, W\) = \(1, 10, 12\)"):

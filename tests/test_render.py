@@ -8,6 +8,8 @@ camera shape (odd, so the middle pixel looks straight at the target) to share co
 
 import _reference as ref
 import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -217,7 +219,7 @@ def test_misses_show_the_environment_for_every_model(cam, env):
 
 def test_geometry_pass_reuse_gives_the_same_image(cam, env):
     scene = _scene(cam, env, "fresnel")
-    gp = eqx.filter_jit(diffenv.trace)(scene)
+    gp = eqx.filter_jit(diffenv.geometry_pass)(scene)
     assert gp.hits.mask.shape == (1, H, W)
     a = np.asarray(render(scene, {"eta": 0.7}))
     b = np.asarray(render(scene, {"eta": 0.7}, gp))
@@ -354,7 +356,7 @@ def test_torus_render_hit_mask_and_mirror_colours_match_reference(env, eye):
     eye = np.asarray(eye)
     cam = Camera.look_at(eye, TARGET, UP, FOV, W, H)
     scene = Scene(cam, Torus(**TORUS), env, "mirror", edges="seamless")
-    gp = eqx.filter_jit(diffenv.trace)(scene)
+    gp = eqx.filter_jit(diffenv.geometry_pass)(scene)
     mask = np.asarray(gp.hits.mask[0])
     img = np.asarray(render(scene, None, gp))
     want_mask, want_col, ok = _torus_ref(eye, np.asarray(env.faces))
@@ -387,3 +389,13 @@ def test_scene_rejects_bad_options(cam, env):
         Scene(cam, None, env, "mirror")
     with pytest.raises(diffenv.InputError, match="scene.interfaces"):
         Scene(cam, diffenv.Plane(), env, "glass", interfaces=2)
+
+
+def test_trace_is_a_deprecated_alias_of_geometry_pass():
+    env = diffenv.procedural_envmap(8)
+    cam = Camera.look_at(eye=(0, 0, 3), target=(0, 0, 0), width=6, height=5)
+    scene = diffenv.Scene(cam, diffenv.Sphere((0, 0, 0), 1.0), env, "mirror")
+    with pytest.warns(DeprecationWarning, match="geometry_pass"):
+        old = diffenv.trace(scene)
+    new = diffenv.geometry_pass(scene)
+    assert all(bool(jnp.array_equal(a, b)) for a, b in zip(jax.tree.leaves(old), jax.tree.leaves(new), strict=True))

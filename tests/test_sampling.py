@@ -8,8 +8,8 @@ import pytest
 
 import diffenv
 from diffenv import CubeMap, cube_face_st
-from diffenv.cubemap import face_st_to_direction
-from diffenv.sampling import _pad, lookup, mip_chain, prepare
+from diffenv.faces import face_st_to_direction
+from diffenv.sampling import lookup, mip_chain, pad_faces, prepare
 
 # One compile per input shape is much cheaper than op-by-op dispatch of the eager path. (Pass
 # lod as an array: filter_jit treats Python floats as static, one compile per value.)
@@ -266,7 +266,7 @@ def _corner_texels(faces, f, corner_r, corner_c):
 
 def test_seamless_corner_padding_is_average_of_the_three_texels(rand_cm):
     faces = np.asarray(rand_cm.faces)
-    padded = np.asarray(_pad(rand_cm.faces, "seamless"))
+    padded = np.asarray(pad_faces(rand_cm.faces, "seamless"))
     P = S + 2
     for f in range(6):
         for pr, pc, rr, cc in [(0, 0, 0, 0), (0, P - 1, 0, S - 1), (P - 1, 0, S - 1, 0), (P - 1, P - 1, S - 1, S - 1)]:
@@ -278,7 +278,7 @@ def test_seamless_corner_padding_is_average_of_the_three_texels(rand_cm):
 
 def test_seamless_padding_edges_hold_the_neighbouring_faces_texels(rand_cm):
     # +Z's right border column is +X's left column (same rows: both have tc = -ry).
-    padded = np.asarray(_pad(rand_cm.faces, "seamless"))
+    padded = np.asarray(pad_faces(rand_cm.faces, "seamless"))
     faces = np.asarray(rand_cm.faces)
     np.testing.assert_array_equal(padded[4, 1:-1, -1], faces[0, :, 0])
     # +Z's top border row is +Y's bottom row (both have sc = +rx).
@@ -295,17 +295,30 @@ def _edge_mean_abs_diff(cm, delta=0.5):
 
 
 def test_real_skybox_is_seamless_under_the_face_table(skybox_dir):
+    # Runs on the shipped 32 px synthetic skybox (one continuous function of direction) and on the real
+    # 256 px Yokohama faces when the shared data is there. Both load unflipped under the face table.
     cm = CubeMap.from_folder(skybox_dir)
-    assert cm.size == 256
+    assert cm.size >= 32
     faces = np.asarray(cm.faces)
-    # Samples half a texel either side of every edge (the two edge texels' centres). The data
-    # README's ~0.004 is for the 2048 px faces; these 256 px faces are 8x coarser, so neighbouring
-    # texels differ more: measured 0.015 across edges, vs 0.019/0.026 between neighbouring texels
-    # (columns/rows) inside the faces. A correct seam is no rougher than the interior.
+    # The step across each edge: samples half a texel either side, i.e. the two edge texels' centres.
     across = _edge_mean_abs_diff(cm)
-    interior = min(np.abs(np.diff(faces, axis=1)).mean(), np.abs(np.diff(faces, axis=2)).mean())
-    assert across < 0.025
-    assert across < interior
-    # Control: with +Z and -Z swapped the seams are clearly wrong (measured 0.066, 4x worse).
+    # Like for like inside the faces: the step from each edge texel to its inward neighbour, on the
+    # same 24 sides (the 12 edges seen from both faces). For a continuous image the two pairs of texels
+    # are about as far apart in angle (the across pair slightly less: (1 + (1 - 2/size)^2) / 2, i.e.
+    # 0.94 at 32 px, 0.99 at 256 px), so the ratio is about 1; measured 0.93 (shipped) and 0.86 (real).
+    # A wrongly oriented face puts unrelated texels side by side: flipping any one shipped face upside
+    # down gives 2.5 (-Y) to 13 (+-X, +-Z), the real faces 2.3-2.6, except the nearly uniform night
+    # ground of the real -Y face (1.07). 1.2 leaves room for texture that is not smooth at one texel.
+    inner = np.mean(
+        [
+            np.abs(faces[:, :, -1] - faces[:, :, -2]).mean(),  # s = 1 side (last column)
+            np.abs(faces[:, :, 0] - faces[:, :, 1]).mean(),  # s = 0 side
+            np.abs(faces[:, -1] - faces[:, -2]).mean(),  # t = 1 side (last row)
+            np.abs(faces[:, 0] - faces[:, 1]).mean(),  # t = 0 side
+        ]
+    )
+    assert across < 1.2 * inner
+    # Control: with +Z and -Z swapped the seams are clearly wrong (measured 7.3x worse on the shipped
+    # faces, 4.4x on the real ones).
     swapped = CubeMap(cm.faces[jnp.array([0, 1, 2, 3, 5, 4])])
     assert _edge_mean_abs_diff(swapped) > 3 * across
