@@ -1,0 +1,28 @@
+@@HEADER@@
+// diffenv export: the lecture's @@MODEL@@ fragment program (@@DIALECT@@).
+uniform vec3 eye;               // world-space eye position
+uniform samplerCube env;
+@@DECLS@@
+in vec3 position;
+in vec3 normal;
+layout(location = 0) out vec4 frag_color;
+
+@@OPTICS@@
+
+@@REFRACTION_LOOKUP@@
+
+void main() {
+    vec3 n = normalize(normal);
+    vec3 eye_to_point = normalize(position - eye);
+    // diffenv: a back face is a ray arriving from inside: the facing normal (and 1/eta).
+    bool inside = !gl_FrontFacing;
+    if (inside) n = -n;
+    vec3 reflected = reflect(eye_to_point, n);
+    vec3 reflection = texture(env, reflected).rgb;
+    vec3 eta = inside ? 1.0 / eta_ratio : eta_ratio;
+    // Chromatic dispersion: channel c is channel c of the lookup along refract(I, N, eta[c]).
+    vec3 refraction = vec3(refraction_lookup(eye_to_point, n, eta.r, reflection).r,
+                           refraction_lookup(eye_to_point, n, eta.g, reflection).g,
+                           refraction_lookup(eye_to_point, n, eta.b, reflection).b);
+    frag_color = vec4(refraction, 1.0);
+}
