@@ -4,7 +4,9 @@ A small dispersion sphere (32x32 view, 32^2-face "studio" map) is rendered with 
 trial adds fresh Gaussian pixel noise (``--sigma``, default 0.01) and fits it with the default
 strategy. For each parameter the table gives the fraction of trials whose interval
 ``fit +- 2 stderr`` contains the truth (goal 90-98%; a Gaussian estimator gives 95.4%), the mean
-reported stderr, the empirical standard deviation of the estimates and their ratio.
+reported stderr, the empirical standard deviation of the estimates and their ratio. Each fit is
+timed with the harness (``diffenv_cli.harness.timing``): the first (with compilation) apart from
+the median of the others.
 
 Run from the repository root::
 
@@ -16,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import time
 
 import jax
 
@@ -27,6 +28,8 @@ import numpy as np  # noqa: E402
 
 import diffenv  # noqa: E402
 import fitting  # noqa: E402
+from diffenv_cli.harness.tables import markdown_table  # noqa: E402
+from diffenv_cli.harness.timing import Timing, timed  # noqa: E402
 
 TRUTHS = {
     "dispersion": {"eta": [0.6613, 0.6718, 0.6839], "bias": 0.1, "scale": 0.9, "power": 2.0},
@@ -68,30 +71,31 @@ def main(argv=None):
     est, se, flagged, times = [], [], 0, []
     for _ in range(args.trials):
         img = clean + rng.normal(0.0, args.sigma, clean.shape)
-        t0 = time.perf_counter()
-        res = fitting.fit(scene, img, init=INITS[args.model])
-        times.append(time.perf_counter() - t0)
+        res, seconds = timed(fitting.fit, scene, img, init=INITS[args.model])
+        times.append(seconds)
         flagged += bool(res.flags)
         est.append(flat({k: res.params_dict[k] for k in truth})[1])
         se.append(flat({k: res.stderr[k] for k in truth})[1])
     est, se = np.array(est), np.array(se)
     inside = np.abs(est - t) <= args.k * se
+    timing = Timing.of_series(times)
     print()
     print(
         f"{args.model} sphere, {args.size}x{args.size} view, {args.face}^2 '{args.env}' map, sigma {args.sigma}, "
         f"{args.trials} trials (seed {args.seed}), {args.k:g}-sigma intervals; fits with flags: {flagged}; "
-        f"fit time median {np.median(times[1:]) if len(times) > 1 else times[0]:.3f} s (first, with compile, {times[0]:.2f} s)"
+        f"fit time median {timing.median_s if timing.times_s else timing.first_s:.3f} s (first, with compile, {timing.first_s:.2f} s)"
     )
     print()
-    print(f"| parameter | truth | coverage of +-{args.k:g} se | mean reported se | empirical sd | sd / se | mean bias / se |")
-    print("|---|---|---|---|---|---|---|")
+    body = []
     for j, lab in enumerate(labels):
         cov = inside[:, j].mean()
         mse_ = se[:, j].mean()
         sd = est[:, j].std(ddof=1) if len(est) > 1 else math.nan
         bias = (est[:, j].mean() - t[j]) / mse_
         hits = f"{100 * cov:.0f}% ({int(inside[:, j].sum())}/{len(est)})"
-        print(f"| {lab} | {t[j]:g} | {hits} | {mse_:.3g} | {sd:.3g} | {sd / mse_:.2f} | {bias:+.2f} |")
+        body.append([lab, f"{t[j]:g}", hits, f"{mse_:.3g}", f"{sd:.3g}", f"{sd / mse_:.2f}", f"{bias:+.2f}"])
+    head = ["parameter", "truth", f"coverage of +-{args.k:g} se", "mean reported se", "empirical sd", "sd / se", "mean bias / se"]
+    print(markdown_table(head, body))
     # binomial standard error of a 95% coverage over n trials
     print(f"\n(binomial sd of a 95.4% coverage over {len(est)} trials: {100 * math.sqrt(0.954 * 0.046 / len(est)):.1f} points)")
 

@@ -11,14 +11,15 @@ the same light transport (diffenv is a one-refraction shader, Mitsuba a Monte-Ca
 the comparison is the cost of one noisy-but-usable image of the same scene. The project target
 is diffenv <= 0.5x Mitsuba at 512x512, cube faces 512^2, on 2 CPU cores.
 
-Rows: ``diffenv (cached geometry)`` is ``render(scene, params, trace(scene))`` with the primary
+Rows: ``diffenv (cached geometry)`` is ``render(scene, params, geometry_pass(scene))`` with the primary
 hits computed once (the fitting loop's case); ``diffenv (traces inside)`` is ``render(scene,
 params)``; ``diffenv (prepared texture)`` also reuses the padded cube map
 (``diffenv.prepare_texture``), and ``... 3 planes`` returns the image as three ``(H, W)`` channel
 planes (``diffenv.render_planes``); ``mitsuba`` is ``mi.render(scene, seed=i, spp=1)`` forced with ``dr.eval``.
 "compile s" is the first call (JAX trace + XLA compile; Dr.Jit trace + LLVM compile, or a hit in
 its on-disk kernel cache ~/.drjit); "median ms" and "spread ms" (max - min) are over --repeats
-steady-state calls, interleaved across renderers so that background load hits all rows alike.
+steady-state calls, interleaved across renderers so that background load hits all rows alike
+(the harness's timing loop, ``diffenv_cli.harness.timing.time_calls``).
 
 Installing Mitsuba (the script prints one line and exits 0 when it is missing):
     pip install mitsuba==3.9.1          # pulls drjit
@@ -40,9 +41,7 @@ import glob
 import os
 import platform
 import re
-import statistics
 import sys
-import time
 
 LLVM_HINT = (
     "apt-get install libllvm19 and set DRJIT_LIBLLVM_PATH=/usr/lib/x86_64-linux-gnu/libLLVM-19.so (or wherever your libLLVM >= 16 is)"
@@ -103,6 +102,8 @@ def main():
     import numpy as np
 
     import diffenv
+    from diffenv_cli.harness.tables import markdown_table
+    from diffenv_cli.harness.timing import time_calls, timed
 
     eye, target, up, fov, n = (0.0, 0.5, 4.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 40.0, args.size
     env = diffenv.procedural_envmap(args.cube, "studio")
@@ -114,7 +115,7 @@ def main():
 
     # --- diffenv renderers: each is a zero-argument callable returning a JAX array.
     render = eqx.filter_jit(diffenv.render)
-    gp = jax.block_until_ready(eqx.filter_jit(diffenv.trace)(scene))
+    gp = jax.block_until_ready(eqx.filter_jit(diffenv.geometry_pass)(scene))
     runs = {
         "diffenv (cached geometry)": lambda: render(scene, params, gp),
         "diffenv (traces inside)": lambda: render(scene, params),
@@ -127,30 +128,31 @@ def main():
     runs["diffenv (prepared texture, 3 planes)"] = lambda: planes(scene, params, gp, tex)
 
     # --- Mitsuba: the same scene as a dict.
-    t = time.perf_counter()
-    mscene = mi.load_dict(
-        {
-            "type": "scene",
-            "integrator": {"type": "path", "max_depth": args.depth},
-            "sensor": {
-                "type": "perspective",
-                "fov": fov,
-                "fov_axis": "y",
-                "to_world": mi.ScalarTransform4f().look_at(origin=eye, target=target, up=up),
-                "film": {"type": "hdrfilm", "width": n, "height": n, "rfilter": {"type": "box"}, "pixel_format": "rgb"},
-                "sampler": {"type": "independent", "sample_count": 1},
-            },
-            "sphere": {
-                "type": "sphere",
-                "center": [0.0, 0.0, 0.0],
-                "radius": 1.0,
-                "bsdf": {"type": "dielectric", "int_ior": 1.0 / eta_green, "ext_ior": 1.0},
-            },
-            # Same lat-long mapping as Mitsuba's envmap: no to_world rotation needed (see docstring).
-            "env": {"type": "envmap", "bitmap": mi.Bitmap(env.to_equirect(args.cube, 2 * args.cube).astype(np.float32))},
-        }
-    )
-    load_s = time.perf_counter() - t
+    def load_scene():  # built inside the timing: to_equirect is part of the setup cost
+        return mi.load_dict(
+            {
+                "type": "scene",
+                "integrator": {"type": "path", "max_depth": args.depth},
+                "sensor": {
+                    "type": "perspective",
+                    "fov": fov,
+                    "fov_axis": "y",
+                    "to_world": mi.ScalarTransform4f().look_at(origin=eye, target=target, up=up),
+                    "film": {"type": "hdrfilm", "width": n, "height": n, "rfilter": {"type": "box"}, "pixel_format": "rgb"},
+                    "sampler": {"type": "independent", "sample_count": 1},
+                },
+                "sphere": {
+                    "type": "sphere",
+                    "center": [0.0, 0.0, 0.0],
+                    "radius": 1.0,
+                    "bsdf": {"type": "dielectric", "int_ior": 1.0 / eta_green, "ext_ior": 1.0},
+                },
+                # Same lat-long mapping as Mitsuba's envmap: no to_world rotation needed (see docstring).
+                "env": {"type": "envmap", "bitmap": mi.Bitmap(env.to_equirect(args.cube, 2 * args.cube).astype(np.float32))},
+            }
+        )
+
+    mscene, load_s = timed(load_scene, sync=lambda _: None)  # nothing to wait for: the load is synchronous
     seed = iter(range(1, 1_000_000))
 
     def mitsuba():
@@ -164,18 +166,8 @@ def main():
         return jax.block_until_ready(x) if not isinstance(x, mi.TensorXf) else dr.sync_thread()
 
     # First calls (compile), then interleaved steady-state repeats.
-    compile_s, times, images = {}, {k: [] for k in runs}, {}
-    for k, fn in runs.items():
-        t = time.perf_counter()
-        out = fn()
-        force(out)
-        compile_s[k] = time.perf_counter() - t
-        images[k] = np.asarray(out)
-    for _ in range(args.repeats):
-        for k, fn in runs.items():
-            t = time.perf_counter()
-            force(fn())
-            times[k].append(time.perf_counter() - t)
+    timings = time_calls(runs, args.repeats, sync=force)
+    images = {k: np.asarray(t.result) for k, t in timings.items()}
 
     ncpu = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     print(
@@ -187,15 +179,14 @@ def main():
         f"{n}x{n}, cube {args.cube}^2, float32, 1 spp; diffenv dispersion eta {[round(float(e), 3) for e in params.eta]}; "
         f"mitsuba path max_depth {args.depth}, dielectric int_ior {1 / eta_green:.4f} (scene setup incl. to_equirect {load_s:.2f} s)\n"
     )
-    mts = statistics.median(times["mitsuba"])
-    print("| renderer | compile s | median ms | spread ms | ratio to mitsuba |")
-    print("|---|---|---|---|---|")
-    for k, ts in times.items():
-        m = statistics.median(ts)
-        print(f"| {k} | {compile_s[k]:.2f} | {m * 1e3:.1f} | {(max(ts) - min(ts)) * 1e3:.1f} | {m / mts:.2f} |")
+    mts = timings["mitsuba"].median_s
+    body = [
+        [k, f"{t.first_s:.2f}", f"{t.median_s * 1e3:.1f}", f"{t.spread_s * 1e3:.1f}", f"{t.median_s / mts:.2f}"] for k, t in timings.items()
+    ]
+    print(markdown_table(["renderer", "compile s", "median ms", "spread ms", "ratio to mitsuba"], body))
     means = ", ".join(f"{k} {images[k].mean():.3f}" for k in images)
     print(f"\nimage means (sanity, not expected equal): {means}")
-    best = min(statistics.median(times[k]) for k in times if k.startswith("diffenv"))
+    best = min(t.median_s for k, t in timings.items() if k.startswith("diffenv"))
     verdict = "MET" if best <= 0.5 * mts else "NOT met"
     print(f"target diffenv <= 0.5x mitsuba: {verdict} (best diffenv row {best / mts:.2f}x)")
 

@@ -6,7 +6,8 @@ scale 0.9, power 2. ``--n`` random starts are drawn uniformly from the plausible
 (fitting.PLAUSIBLE: eta [0.5, 0.95] per channel, bias [0, 0.5], scale [0, 2], power [0.5, 8]);
 the same starts serve both strategies. A fit succeeds when every parameter is within ``--tol``
 (default 1e-3) of the truth. Times: the first fit of each (map, strategy) includes jit
-compilation and is reported on its own; the steady state is the median of the others.
+compilation and is reported on its own; the steady state is the median of the others (each fit
+timed with the harness, ``diffenv_cli.harness.timing``).
 
 Run from the repository root::
 
@@ -20,8 +21,6 @@ eta (0.6613, 0.6718, 0.6839) instead, so the scan cannot land on the answer by c
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import jax
 
@@ -32,6 +31,8 @@ import numpy as np  # noqa: E402
 
 import diffenv  # noqa: E402
 import fitting  # noqa: E402
+from diffenv_cli.harness.tables import markdown_table  # noqa: E402
+from diffenv_cli.harness.timing import Timing, timed  # noqa: E402
 from fitting import PLAUSIBLE  # noqa: E402
 
 TRUTH = {"eta": [0.66, 0.67, 0.68], "bias": 0.1, "scale": 0.9, "power": 2.0}
@@ -69,9 +70,8 @@ def max_errors(result, truth) -> dict:
 def run(env_kind, strategy, starts, scene, img, truth, tol, verbose):
     times, ok, fails = [], 0, []
     for i, s in enumerate(starts):
-        t = time.perf_counter()
-        res = fitting.fit(scene, img, init=s, strategy=strategy)
-        times.append(time.perf_counter() - t)
+        res, seconds = timed(fitting.fit, scene, img, init=s, strategy=strategy)
+        times.append(seconds)
         err = max_errors(res, truth)
         good = all(e <= tol for e in err.values())
         ok += good
@@ -84,7 +84,7 @@ def run(env_kind, strategy, starts, scene, img, truth, tol, verbose):
                 f"eta {np.round(res.params_dict['eta'], 4).tolist()} ({times[-1]:.2f} s)",
                 flush=True,
             )
-    return ok, times, fails
+    return ok, Timing.of_series(times), fails
 
 
 def main(argv=None):
@@ -105,10 +105,9 @@ def main(argv=None):
     for env_kind in args.envs.split(","):
         scene, img = make_problem(env_kind, args.face, args.size, truth)
         for strategy in args.strategies.split(","):
-            ok, times, fails = run(env_kind, strategy, starts, scene, img, truth, args.tol, args.verbose)
-            steady = statistics.median(times[1:]) if len(times) > 1 else float("nan")
+            ok, timing, fails = run(env_kind, strategy, starts, scene, img, truth, args.tol, args.verbose)
             basins = sorted({tuple(round(float(e), 2) for e in f["eta"]) for f in fails})
-            rows.append((env_kind, strategy, ok, len(starts), times[0], steady, basins))
+            rows.append((env_kind, strategy, ok, len(starts), timing.first_s, timing.median_s, basins))
     print()
     print(
         f"dispersion sphere, one {args.size}x{args.size} view, {args.face}^2-face procedural maps, truth eta {truth['eta']}, "
@@ -117,11 +116,12 @@ def main(argv=None):
         f"strategy includes jit compilation; later maps of the same size reuse it."
     )
     print()
-    print("| map | strategy | success | first fit (compile) s | steady median s | wrong basins (eta, rounded) |")
-    print("|---|---|---|---|---|---|")
+    body = []
     for env_kind, strategy, ok, n, first, steady, basins in rows:
         b = ", ".join(str(list(x)) for x in basins[:4]) + (" ..." if len(basins) > 4 else "") if basins else "-"
-        print(f"| {env_kind} | {strategy} | {ok}/{n} ({100 * ok / n:.0f}%) | {first:.2f} | {steady:.3f} | {b} |")
+        body.append([env_kind, strategy, f"{ok}/{n} ({100 * ok / n:.0f}%)", f"{first:.2f}", f"{steady:.3f}", b])
+    head = ["map", "strategy", "success", "first fit (compile) s", "steady median s", "wrong basins (eta, rounded)"]
+    print(markdown_table(head, body))
 
 
 if __name__ == "__main__":

@@ -12,7 +12,6 @@ behind it upside down and the rim shows a compressed ring of the surroundings. B
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
 import equinox as eqx
@@ -20,6 +19,7 @@ import numpy as np
 
 import diffenv
 from diffenv.images import write_image
+from diffenv_cli.harness.timing import timed
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -43,17 +43,13 @@ def main(argv=None):
     ap.add_argument("--eta", type=float, default=0.667, help="n_outside / n_inside (default 0.667, air to glass)")
     ap.add_argument("--spp", type=int, default=4, help="samples per pixel (default 4)")
     a = ap.parse_args(argv)
-    t = time.perf_counter()
-    one, two = render_pair(a.size, a.eta, a.spp)
+    (one, two), seconds = timed(render_pair, a.size, a.eta, a.spp)  # compilation included: one call each
     gutter = np.full((a.size, 4, 3), 0.5)
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     write_image(out, np.concatenate([one, gutter, two], axis=1), force=True)
     diff = float(np.abs(one - two).mean())
-    print(
-        f"wrote {out} ({out.stat().st_size / 1024:.0f} KiB) in {time.perf_counter() - t:.1f} s; "
-        f"mean |interfaces=1 - interfaces=2| = {diff:.3f}"
-    )
+    print(f"wrote {out} ({out.stat().st_size / 1024:.0f} KiB) in {seconds:.1f} s; mean |interfaces=1 - interfaces=2| = {diff:.3f}")
 
 
 if __name__ == "__main__":

@@ -4,7 +4,8 @@
     .venv/bin/python benchmarks/mesh_bench.py --quick       # smaller, for a smoke test
 
 Sections (each prints a markdown table; times are medians of interleaved repetitions, so that a
-machine shared with other work slows every method alike):
+machine shared with other work slows every method alike: the harness's timing loop,
+``diffenv_cli.harness.timing.time_calls``):
 
 1. Primary hits of the 9.4k-triangle Utah teapot (``../shared/data/meshes``, else a trimesh torus
    of similar size) at ``--size`` (512x512 = 262,144 rays): trimesh ``intersects_first`` (triangle
@@ -24,10 +25,7 @@ import argparse
 import hashlib
 import os
 import platform
-import resource
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import equinox as eqx
@@ -37,34 +35,26 @@ import numpy as np
 import trimesh
 
 import diffenv
-from diffenv.geometry import mesh as mesh_mod
+from diffenv.safemath import cross, dot, safe_div
+from diffenv_cli.harness.tables import markdown_table
+from diffenv_cli.harness.timing import peak_rss_mib, time_call, time_calls
 
 TEAPOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "meshes" / "utah_teapot_solid.stl"
 
 
-def rss_mib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
-
-
-def block(x):
-    return jax.block_until_ready(x)
-
-
 def interleaved(fns: dict, reps: int) -> dict:
-    """Median wall time (s) per function, running the functions round-robin ``reps`` times."""
-    times = {k: [] for k in fns}
-    for _ in range(reps):
-        for k, f in fns.items():
-            t = time.perf_counter()
-            block(f())
-            times[k].append(time.perf_counter() - t)
-    return {k: statistics.median(v) for k, v in times.items()}
+    """Median wall time (s) per function over ``reps`` round-robin rounds (after one call each)."""
+    return {k: t.median_s for k, t in time_calls(fns, reps).items()}
 
 
 def first_call(f):
-    t = time.perf_counter()
-    block(f())
-    return time.perf_counter() - t
+    """Wall time (s) of one call of ``f`` (its compilation or build, when it is the first)."""
+    return time_call(f, repeats=0).first_s
+
+
+def embree_threads() -> int:
+    """Threads of one Embree query: ``$DIFFENV_EMBREE_THREADS``, else the CPU count, at most 8 (diffenv's rule)."""
+    return max(1, int(os.environ.get("DIFFENV_EMBREE_THREADS") or min(os.cpu_count() or 1, 8)))
 
 
 # -- the search as it was before (HEAD of diffenv/geometry/mesh.py), for a before/after row -------
@@ -101,8 +91,6 @@ class LegacyMesh(diffenv.Mesh):
 
     def _search_jax(self, o, d, t_min, ray_chunk=2048, tri_chunk=1024):
         # The previous brute force: (2048, 1024, 3) array-of-structures tiles.
-        from diffenv.geometry.mesh import _moller_trumbore
-
         tri = self.vertices[self.faces]
         F = tri.shape[0]
         nt = -(-F // tri_chunk)
@@ -133,6 +121,22 @@ class LegacyMesh(diffenv.Mesh):
         return jax.lax.map(per_rays, (oo, dd)).reshape(-1)[:R]
 
 
+def _moller_trumbore(o, d, v0, v1, v2):
+    """The previous revision's ray/triangle test: ``(ok, t, u, v)``; degenerate triangles never hit."""
+    e1 = v1 - v0
+    e2 = v2 - v0
+    p = cross(d, e2)
+    det = dot(e1, p)
+    inv = safe_div(1.0, det)
+    s = o - v0
+    u = dot(s, p) * inv
+    q = cross(s, e1)
+    v = dot(d, q) * inv
+    t = dot(e2, q) * inv
+    ok = (det != 0) & (u >= 0) & (v >= 0) & (u + v <= 1)
+    return ok, t, u, v
+
+
 # -- scenes ------------------------------------------------------------------------------------
 def teapot() -> tuple[trimesh.Trimesh, str]:
     if TEAPOT.is_file():
@@ -153,12 +157,6 @@ def camera_for(tm: trimesh.Trimesh, size: int) -> diffenv.Camera:
 
 def fmt_ms(s):
     return f"{1e3 * s:.1f}"
-
-
-def table(rows, header):
-    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    out += ["| " + " | ".join(str(x) for x in r) + " |" for r in rows]
-    return "\n".join(out)
 
 
 def bench_primary(tm, label, size, reps, legacy=True):
@@ -182,16 +180,20 @@ def bench_primary(tm, label, size, reps, legacy=True):
         lmesh = LegacyMesh(mesh.vertices, mesh.faces, mesh.vertex_normals, mesh.smooth, mesh.watertight, "embree")
         compiles["diffenv before (trimesh search, f64)"] = first_call(lambda: f(lmesh, o, d))
         fns["diffenv before (trimesh search, f64)"] = lambda: f(lmesh, o, d)
-    nthreads = mesh_mod._embree_threads()
+    nthreads = embree_threads()
 
     def with_threads(n):
+        # diffenv reads $DIFFENV_EMBREE_THREADS at every query (not at trace time).
         def run():
-            old = mesh_mod._EMBREE_THREADS
-            mesh_mod._EMBREE_THREADS = n
+            old = os.environ.get("DIFFENV_EMBREE_THREADS")
+            os.environ["DIFFENV_EMBREE_THREADS"] = str(n)
             try:
-                return block(f(mesh, o, d))
+                return jax.block_until_ready(f(mesh, o, d))
             finally:
-                mesh_mod._EMBREE_THREADS = old
+                if old is None:
+                    del os.environ["DIFFENV_EMBREE_THREADS"]
+                else:
+                    os.environ["DIFFENV_EMBREE_THREADS"] = old
 
         return run
 
@@ -249,7 +251,7 @@ def bench_jax_backend(tm, size, reps, legacy=False):
 def bench_big(size, reps, sections):
     tm = trimesh.creation.torus(major_radius=1.0, minor_radius=0.4, major_sections=sections[0], minor_sections=sections[1])
     hdr, rows, _ = bench_primary(tm, "100k mesh (trimesh torus)", size, reps, legacy=False)
-    rss_before = rss_mib()
+    rss_before = peak_rss_mib()
     mesh = diffenv.Mesh.from_trimesh(tm, backend="embree")
     cam = camera_for(tm, size)
     scene = diffenv.Scene(cam, mesh, diffenv.procedural_envmap(128), model="fresnel", interfaces=2)
@@ -259,7 +261,7 @@ def bench_big(size, reps, sections):
     med = interleaved({"render": lambda: r(scene, p)}, max(3, reps // 2))["render"]
     img = np.asarray(r(scene, p))
     rows.append([f"diffenv full render, fresnel interfaces=2 (max_bounces {scene.max_bounces})", fmt_ms(med), f"{c:.2f}", "-"])
-    return hdr, rows, dict(rss_before=rss_before, rss_after=rss_mib(), finite=bool(np.all(np.isfinite(img))))
+    return hdr, rows, dict(rss_before=rss_before, rss_after=peak_rss_mib(), finite=bool(np.all(np.isfinite(img))))
 
 
 def main(argv=None):
@@ -285,17 +287,17 @@ def main(argv=None):
     header = ["method", "median ms", "compile/build s", "vs intersects_first"]
     tm, label = teapot()
     hdr, rows, _ = bench_primary(tm, label, a.size, a.reps)
-    print(f"## {hdr}\n\n{table(rows, header)}\n")
+    print(f"## {hdr}\n\n{markdown_table(header, rows)}\n")
     hdr, rows = bench_jax_backend(tm, a.jax_size, a.reps, legacy=a.legacy_jax)
-    print(f"## {hdr}\n\n{table(rows, header)}\n")
+    print(f"## {hdr}\n\n{markdown_table(header, rows)}\n")
     if not a.skip_big:
         hdr, rows, info = bench_big(a.size, a.reps, a.big_sections)
-        print(f"## {hdr}\n\n{table(rows, header)}\n")
+        print(f"## {hdr}\n\n{markdown_table(header, rows)}\n")
         print(
             f"peak RSS: {info['rss_after']:.0f} MiB (before the 100k render: {info['rss_before']:.0f} MiB); "
             f"image finite: {info['finite']}\n"
         )
-    print(f"load average at the end {os.getloadavg()[0]:.2f}; peak RSS {rss_mib():.0f} MiB")
+    print(f"load average at the end {os.getloadavg()[0]:.2f}; peak RSS {peak_rss_mib():.0f} MiB")
 
 
 if __name__ == "__main__":

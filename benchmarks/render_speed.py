@@ -6,17 +6,19 @@ Prints a markdown table: per model, compile seconds, steady-state median and spr
 ``(H, W, 3)`` render and of the three channel planes (``render_planes``), and the ratio to the
 mirror render; then the 6-parameter forward-mode Jacobian as the fit computes it (planes plus six
 tangents) and ``jacfwd`` of the image, relative to one forward render (the issue-6 target is
-<= 3x). The geometry pass and the padded cube map are prepared once, outside the timings.
+<= 3x). The geometry pass and the padded cube map are prepared once, outside the timings; the
+timings come from the harness's one timing loop (``diffenv_cli.harness.timing.time_call``).
 """
 
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import jax
 import jax.flatten_util
+
+from diffenv_cli.harness.tables import markdown_table
+from diffenv_cli.harness.timing import time_call
 
 
 def main():
@@ -44,21 +46,14 @@ def main():
     }
 
     def timed(fn, *a):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*a))
-        compile_s = time.perf_counter() - t
-        ts = []
-        for _ in range(args.repeats):
-            t = time.perf_counter()
-            jax.block_until_ready(fn(*a))
-            ts.append(time.perf_counter() - t)
-        return compile_s, statistics.median(ts), max(ts) - min(ts)
+        t = time_call(fn, *a, repeats=args.repeats)
+        return t.first_s, t.median_s, t.spread_s
 
     rows = []
     base = None
     for name, p in models.items():
         scene = diffenv.Scene(cam, sphere, env, name, edges="seamless")
-        gp = eqx.filter_jit(diffenv.trace)(scene)
+        gp = eqx.filter_jit(diffenv.geometry_pass)(scene)
         tex = eqx.filter_jit(diffenv.prepare_texture)(scene)
         hwc = eqx.filter_jit(lambda s, p, g, t: diffenv.render(s, p, g, t))
         planes = eqx.filter_jit(lambda s, p, g, t: diffenv.render_planes(s, p, g, t))
@@ -67,13 +62,27 @@ def main():
         base = base or m
         rows.append((name, c, m, spread, m / base, cp, mp, sp))
     dtype = "float64" if args.x64 else "float32"
-    print(f"\n{args.size}x{args.size}, cube {args.cube}^2 seamless bilinear, {dtype}, 1 spp, sphere, geometry pass and padded cube map cached, {jax.devices()[0].platform}\n")
-    print("| model | compile s | (H, W, 3) median ms | spread ms | ratio to mirror | planes compile s | 3 planes median ms | spread ms |")
-    print("|---|---|---|---|---|---|---|---|")
-    for name, c, m, s_, r, cp, mp, sp in rows:
-        print(f"| {name} | {c:.2f} | {m * 1e3:.1f} | {s_ * 1e3:.1f} | {r:.2f} | {cp:.2f} | {mp * 1e3:.1f} | {sp * 1e3:.1f} |")
+    print(
+        f"\n{args.size}x{args.size}, cube {args.cube}^2 seamless bilinear, {dtype}, 1 spp, sphere, "
+        f"geometry pass and padded cube map cached, {jax.devices()[0].platform}\n"
+    )
+    head = [
+        "model",
+        "compile s",
+        "(H, W, 3) median ms",
+        "spread ms",
+        "ratio to mirror",
+        "planes compile s",
+        "3 planes median ms",
+        "spread ms",
+    ]
+    body = [
+        [name, f"{c:.2f}", f"{m * 1e3:.1f}", f"{s_ * 1e3:.1f}", f"{r:.2f}", f"{cp:.2f}", f"{mp * 1e3:.1f}", f"{sp * 1e3:.1f}"]
+        for name, c, m, s_, r, cp, mp, sp in rows
+    ]
+    print(markdown_table(head, body))
     scene = diffenv.Scene(cam, sphere, env, "dispersion", edges="seamless")
-    gp = eqx.filter_jit(diffenv.trace)(scene)
+    gp = eqx.filter_jit(diffenv.geometry_pass)(scene)
     tex = eqx.filter_jit(diffenv.prepare_texture)(scene)
 
     def planes(theta, g, t):
@@ -88,17 +97,22 @@ def main():
         # What the fit computes per view (fitting.normal): 6 forward tangents of the planes.
         return jax.vmap(lambda e: jax.jvp(lambda th: planes(th, g, t), (theta,), (e,)), out_axes=(None, 0))(jnp.eye(6, dtype=theta.dtype))
 
-    from fitting.normal import _view_terms
+    from fitting.normal import view_terms
 
     dt = jnp.float64 if args.x64 else jnp.float32
-    z = {"eta": jnp.asarray([0.65, 0.66, 0.67], dt), "bias": jnp.asarray(0.1, dt), "scale": jnp.asarray(0.9, dt), "power": jnp.asarray(2.0, dt)}
+    z = {
+        "eta": jnp.asarray([0.65, 0.66, 0.67], dt),
+        "bias": jnp.asarray(0.1, dt),
+        "scale": jnp.asarray(0.9, dt),
+        "power": jnp.asarray(2.0, dt),
+    }
     u, unravel = jax.flatten_util.ravel_pytree(z)
     target = jnp.zeros((args.size, args.size, 3), dt)
     weight = jnp.ones((args.size, args.size, 1), dt)
 
     def fit_terms(u, g, t, blocks):
         # One view's (cost, J^T r, J^T J) exactly as fitting.normal computes it per view.
-        return _view_terms(lambda zz: diffenv.Dispersion(**zz), u, (scene, (g, t, target, weight), unravel), blocks)
+        return view_terms(lambda zz: diffenv.Dispersion(**zz), u, (scene, (g, t, target, weight), unravel), blocks)
 
     theta = jnp.asarray([0.65, 0.66, 0.67, 0.1, 0.9, 2.0], dtype=dt)
     _, mf, _ = timed(jax.jit(planes), theta, gp, tex)
@@ -107,14 +121,19 @@ def main():
     ch, mh, _ = timed(jax.jit(jax.jacfwd(image)), theta, gp, tex)
     cb, mb, _ = timed(jax.jit(lambda u, g, t: fit_terms(u, g, t, True)), u, gp, tex)
     cd, md, _ = timed(jax.jit(lambda u, g, t: fit_terms(u, g, t, False)), u, gp, tex)
-    print("\n| what | compile s | median ms | ratio to the forward planes |")
-    print("|---|---|---|---|")
-    print(f"| forward dispersion, 3 planes | - | {mf * 1e3:.1f} | 1.00 |")
-    print(f"| forward dispersion, (H, W, 3) | - | {mi * 1e3:.1f} | {mi / mf:.2f} |")
-    print(f"| planes + 6 forward tangents (no accumulation) | {cj:.2f} | {mj * 1e3:.1f} | {mj / mf:.2f} |")
-    print(f"| jacfwd of the (H, W, 3) image over 6 parameters | {ch:.2f} | {mh * 1e3:.1f} | {mh / mf:.2f} |")
-    print(f"| fit's per-view normal equations, Jacobian in blocks (per-channel eta; the default) | {cb:.2f} | {mb * 1e3:.1f} | {mb / mf:.2f} |")
-    print(f"| fit's per-view normal equations, dense Jacobian (6 tangents) | {cd:.2f} | {md * 1e3:.1f} | {md / mf:.2f} |")
+    body = [
+        ["forward dispersion, 3 planes", "-", f"{mf * 1e3:.1f}", "1.00"],
+        ["forward dispersion, (H, W, 3)", "-", f"{mi * 1e3:.1f}", f"{mi / mf:.2f}"],
+    ]
+    for what, c, m in [
+        ("planes + 6 forward tangents (no accumulation)", cj, mj),
+        ("jacfwd of the (H, W, 3) image over 6 parameters", ch, mh),
+        ("fit's per-view normal equations, Jacobian in blocks (per-channel eta; the default)", cb, mb),
+        ("fit's per-view normal equations, dense Jacobian (6 tangents)", cd, md),
+    ]:
+        body.append([what, f"{c:.2f}", f"{m * 1e3:.1f}", f"{m / mf:.2f}"])
+    print()
+    print(markdown_table(["what", "compile s", "median ms", "ratio to the forward planes"], body))
 
 
 if __name__ == "__main__":

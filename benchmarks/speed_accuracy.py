@@ -5,7 +5,7 @@
     .venv/bin/python benchmarks/speed_accuracy.py --plot           # also write docs/speed_accuracy.png
     .venv/bin/python benchmarks/speed_accuracy.py --quick          # the smoke test of `diffenv bench --quick`
 
-A thin wrapper over ``diffenv bench`` (fitting/_cli_bench.py, numerics in fitting/bench.py) with
+A thin wrapper over ``diffenv bench`` (diffenv_cli/bench.py, numerics in diffenv_cli/harness/) with
 full-size defaults: the render sweep at 256x256 with a 256^2 cube map, one knob at a time
 (resolution 64..512, spp 1/4/16, cube 64..512, filter, edges, float32/float64, icospheres of 80 to
 5120 triangles, one or two interfaces, cached or per-call geometry pass) and the three presets,
@@ -24,7 +24,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fitting.cli import main as cli_main  # noqa: E402
+from diffenv_cli.main import main as cli_main  # noqa: E402
 
 DEFAULT_PLOT = Path(__file__).resolve().parents[1] / "docs" / "speed_accuracy.png"
 

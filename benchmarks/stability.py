@@ -39,6 +39,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import diffenv as de  # noqa: E402
+from diffenv_cli.harness.tables import markdown_table  # noqa: E402
 
 MODELS = ("glass", "fresnel", "dispersion", "mirror", "glossy")
 DTYPES = ("float32", "float64")
@@ -470,20 +471,16 @@ def sweep(n=1_000_000, models=MODELS, dtypes=DTYPES, fd_samples=64, image=9, see
 
 
 def markdown(rows) -> str:
-    head = (
-        "| stage | model / mode | dtype | configs | param sets | NaN/Inf value | NaN/Inf JVP | NaN/Inf VJP "
-        "| FD checked | FD entries excluded (kinks) | max rel. err AD vs FD |"
-    )
-    out = [head, "|" + "|".join(["---"] * (head.count("|") - 1)) + "|"]
+    head = ["stage", "model / mode", "dtype", "configs", "param sets", "NaN/Inf value", "NaN/Inf JVP", "NaN/Inf VJP"]
+    head += ["FD checked", "FD entries excluded (kinks)", "max rel. err AD vs FD"]
+    body = []
     for r in sorted(rows, key=lambda r: (STAGES.index(r["stage"]), r["name"], r["dtype"])):
         fd = "-" if r["fd_max_rel_err"] is None else f"{r['fd_max_rel_err']:.1e}"
         excl = "-" if r["fd_max_rel_err"] is None else f"{r['fd_excluded']} / {r['fd_entries']}"
         checked = "-" if r["fd_max_rel_err"] is None else str(r["fd_checked"])
-        out.append(
-            f"| {r['stage']} | {r['name']} | {r['dtype']} | {r['configs']:,} | {r['sets']:,} | {r['nonfinite_value']} "
-            f"| {r['nonfinite_jvp']} | {r['nonfinite_vjp']} | {checked} | {excl} | {fd} |"
-        )
-    return "\n".join(out)
+        body.append([r["stage"], r["name"], r["dtype"], f"{r['configs']:,}", f"{r['sets']:,}", r["nonfinite_value"]])
+        body[-1] += [r["nonfinite_jvp"], r["nonfinite_vjp"], checked, excl, fd]
+    return markdown_table(head, body)
 
 
 def main(argv=None):

@@ -1,4 +1,4 @@
-"""Tests of ``fitting.bench`` (the speed/accuracy sweeps) and ``diffenv bench``.
+"""Tests of the benchmark harness (``diffenv_cli.harness``: timing, tables, sweeps) and ``diffenv bench``.
 
 No timing is asserted anywhere (the CI machine is shared); the tests check the Pareto front on
 hand-made points, the table's columns, that a small render sweep measures finite errors in the
@@ -11,15 +11,73 @@ import contextlib
 import io
 import json
 import math
+import subprocess
 import sys
 
 import numpy as np
 import pytest
 
-from fitting import bench
-from fitting.cli import main
+from diffenv_cli import harness
+from diffenv_cli.main import main
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+# -- the timing loop ---------------------------------------------------------------------------
+def test_time_calls_runs_the_first_calls_then_round_robin():
+    calls = []
+    fns = {"a": lambda: calls.append("a") or 1, "b": lambda: calls.append("b") or 2}
+    synced = []
+    t = harness.time_calls(fns, 3, sync=synced.append)
+    assert calls == ["a", "b"] + ["a", "b"] * 3  # first calls, then interleaved rounds
+    assert synced == [1, 2] + [1, 2] * 3  # every call synchronised with its own output
+    assert list(t) == ["a", "b"]
+    assert (t["a"].result, t["b"].result) == (1, 2)
+    for v in t.values():
+        assert v.first_s >= 0 and len(v.times_s) == 3
+        assert v.min_s <= v.q1_s <= v.median_s <= v.q3_s <= v.max_s
+    with pytest.raises(ValueError):
+        harness.time_calls(fns, -1)
+
+
+def test_time_call_passes_arguments_and_keeps_the_first_result():
+    seen = []
+    t = harness.time_call(lambda x, y=0: seen.append((x, y)) or x + y, 2, y=3, repeats=2)
+    assert seen == [(2, 3)] * 3 and t.result == 5 and len(t.times_s) == 2
+
+
+def test_timing_statistics_series_and_empty():
+    t = harness.Timing(9.0, (3.0, 1.0, 2.0, 4.0))
+    assert (t.median_s, t.min_s, t.max_s, t.spread_s) == (2.5, 1.0, 4.0, 3.0)
+    assert (t.q1_s, t.q3_s) == (1.75, 3.25)  # inclusive quartiles
+    assert t.stats() == {"median_s": 2.5, "min_s": 1.0, "max_s": 4.0, "q1_s": 1.75, "q3_s": 3.25, "times_s": [3.0, 1.0, 2.0, 4.0]}
+    one = harness.Timing(1.0, (0.5,))
+    assert (one.q1_s, one.median_s, one.q3_s, one.spread_s) == (0.5, 0.5, 0.5, 0.0)
+    assert all(math.isnan(v) for k, v in harness.Timing(1.0).stats().items() if k != "times_s")
+    s = harness.Timing.of_series([5.0, 1.0, 2.0], result="r")
+    assert (s.first_s, s.times_s, s.result) == (5.0, (1.0, 2.0), "r")
+    with pytest.raises(ValueError):
+        harness.Timing.of_series([])
+
+
+def test_markdown_table():
+    assert harness.markdown_table(["a", "b"], [[1, "x"], [2.5, ""]]) == "| a | b |\n|---|---|\n| 1 | x |\n| 2.5 |  |"
+    assert harness.markdown_table(["a"], []) == "| a |\n|---|"
+
+
+def test_the_harness_exports_are_not_shadowed_by_its_modules():
+    import importlib
+    import types
+
+    for mod in ("timing", "tables", "sweep", "renders", "fits", "figure"):
+        importlib.import_module(f"diffenv_cli.harness.{mod}")  # binds the module on the package
+    assert [n for n in harness.__all__ if isinstance(getattr(harness, n), types.ModuleType)] == []
+
+
+def test_the_render_half_of_the_harness_does_not_import_fitting():
+    code = "import sys, diffenv_cli.harness.renders, diffenv_cli.harness.figure; assert 'fitting' not in sys.modules, 'fitting'"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
 
 
 # -- Pareto front ------------------------------------------------------------------------------
@@ -27,7 +85,7 @@ def test_pareto_front_excludes_a_dominated_point():
     # (3, 4) is dominated by (2, 3): slower and worse.
     times = [1.0, 2.0, 3.0, 4.0]
     errors = [5.0, 3.0, 4.0, 1.0]
-    assert bench.pareto_front(times, errors) == [0, 1, 3]
+    assert harness.pareto_front(times, errors) == [0, 1, 3]
 
 
 def test_pareto_front_ties_keep_the_first_and_drop_weakly_dominated():
@@ -35,20 +93,20 @@ def test_pareto_front_ties_keep_the_first_and_drop_weakly_dominated():
     errors = [3.0, 5.0, 3.0, 4.0, 3.0]
     # index 2 duplicates index 0 (first kept); index 1 ties index 3 in time with a larger error;
     # index 4 ties index 0 in error and is slower.
-    assert bench.pareto_front(times, errors) == [3, 0]
+    assert harness.pareto_front(times, errors) == [3, 0]
     # The same set in another order gives the same points (by time), deterministically.
     order = [4, 2, 1, 0, 3]
-    front = bench.pareto_front([times[i] for i in order], [errors[i] for i in order])
+    front = harness.pareto_front([times[i] for i in order], [errors[i] for i in order])
     assert sorted((times[order[i]], errors[order[i]]) for i in front) == [(1.0, 4.0), (2.0, 3.0)]
     assert front == [4, 1]  # (1, 4) is order[4]; of the two (2, 3) the first, order[1]
 
 
 def test_pareto_front_single_empty_and_non_finite():
-    assert bench.pareto_front([7.0], [0.5]) == [0]
-    assert bench.pareto_front([], []) == []
-    assert bench.pareto_front([1.0, 2.0, 3.0], [math.nan, None, 1.0]) == [2]
+    assert harness.pareto_front([7.0], [0.5]) == [0]
+    assert harness.pareto_front([], []) == []
+    assert harness.pareto_front([1.0, 2.0, 3.0], [math.nan, None, 1.0]) == [2]
     with pytest.raises(ValueError):
-        bench.pareto_front([1.0], [1.0, 2.0])
+        harness.pareto_front([1.0], [1.0, 2.0])
 
 
 # -- table and plot on hand-made rows ------------------------------------------------------------
@@ -74,7 +132,7 @@ def _fake_render_rows():
 
 
 def test_format_table_has_the_columns_and_one_line_per_row():
-    text = bench.format_table(_fake_render_rows())
+    text = harness.format_table(_fake_render_rows())
     lines = text.splitlines()
     head = [c.strip() for c in lines[0].strip("|").split("|")]
     assert head == ["config", "knob", "compile s", "median ms", "spread ms", "ratio to base", "peak MiB", "RMSE", "max err", "front"]
@@ -100,17 +158,17 @@ def test_format_table_of_fit_rows():
             "front": False,
         }
     ]
-    lines = bench.format_table(rows).splitlines()
+    lines = harness.format_table(rows).splitlines()
     assert "param err" in lines[0] and "first s (compile)" in lines[0] and "steady s" in lines[0]
     assert lines[2] == "| base | base | 9.00 | 0.250 | 0.200..0.300 | 1.00 | 1.00e-03 | 2.00e-02 | 12 |  |"
 
 
 def test_plot_returns_a_png_and_needs_matplotlib(monkeypatch):
     pytest.importorskip("matplotlib")
-    assert bench.plot(_fake_render_rows()).startswith(PNG_MAGIC)
+    assert harness.plot(_fake_render_rows()).startswith(PNG_MAGIC)
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib now raises ImportError
     with pytest.raises(ValueError, match="needs matplotlib"):
-        bench.plot(_fake_render_rows())
+        harness.plot(_fake_render_rows())
 
 
 # -- a small render sweep ----------------------------------------------------------------------
@@ -124,10 +182,10 @@ def test_small_render_sweep_errors_are_finite_and_ordered():
     with the reference's map) plus the coarser map; it measured 0.049, about twice as much. A
     factor 0.75 keeps a real gap while leaving room for small renderer changes.
     """
-    setup = bench.RenderSetup.default(quick=True, repeats=1)
-    by_name = {c.name: c for c in bench.render_configs(setup)}
+    setup = harness.RenderSetup.default(quick=True, repeats=1)
+    by_name = {c.name: c for c in harness.render_configs(setup)}
     configs = [by_name["base"], by_name["filter nearest"], by_name["reference-like"]]
-    rows = bench.render_sweep(setup, configs)
+    rows = harness.render_sweep(setup, configs)
     assert [r["name"] for r in rows] == ["base", "filter nearest", "reference-like"]
     for r in rows:
         for k in ("compile_s", "median_s", "min_s", "max_s", "rmse", "max_err", "ratio"):
@@ -144,8 +202,8 @@ def test_small_render_sweep_errors_are_finite_and_ordered():
 
 
 def test_render_configs_vary_one_knob_from_the_base():
-    setup = bench.RenderSetup.default()
-    configs = bench.render_configs(setup)
+    setup = harness.RenderSetup.default()
+    configs = harness.render_configs(setup)
     base = configs[0]
     assert base.knob == "base" and (base.size, base.spp, base.cube, base.dtype) == (256, 1, 256, "float32")
     fields = ("size", "spp", "cube", "filter", "edges", "dtype", "geometry", "interfaces", "cached")
@@ -206,13 +264,13 @@ def test_quick_fit_sweep_recovers_eta_and_reports_both_dtypes():
     biased by the silhouette pixels (about 30% at this size, measured); eta is set by the
     refracted image and lands within 1e-2 of the truth (measured 4e-3 at worst).
     """
-    setup = bench.FitSetup.default(quick=True)
-    configs = [c for c in bench.fit_configs(setup) if c.knob in ("base", "dtype")]
-    rows = bench.fit_sweep(setup, configs)
+    setup = harness.FitSetup.default(quick=True)
+    configs = [c for c in harness.fit_configs(setup) if c.knob in ("base", "dtype")]
+    rows = harness.fit_sweep(setup, configs)
     assert [r["dtype"] for r in rows] == ["float64", "float32"]
     for r in rows:
         assert math.isfinite(r["error"]) and math.isfinite(r["first_s"]) and r["median_s"] > 0
-        assert np.max(np.abs(np.asarray(r["params"]["eta"]) - bench.TRUTH["eta"])) < 1e-2, r["params"]
+        assert np.max(np.abs(np.asarray(r["params"]["eta"]) - harness.TRUTH["eta"])) < 1e-2, r["params"]
     import jax
 
     assert jax.config.jax_enable_x64  # restored after the float32 fit

@@ -1,4 +1,5 @@
-"""The ``diffenv render`` command line: outputs, --force, --size, --spp, and one-line errors."""
+"""The ``diffenv`` command line: its parser (fast start, every subcommand present) and ``diffenv render``
+(outputs, --force, --size, --spp, and one-line errors)."""
 
 import json
 import subprocess
@@ -11,7 +12,8 @@ import numpy as np
 import pytest
 
 import diffenv
-from fitting.cli import main
+import diffenv_cli.main
+from diffenv_cli.main import main
 
 SCENE = {
     "model": "fresnel",
@@ -151,3 +153,39 @@ def test_console_script_renders_and_reports_errors(scene_path, tmp_path):
     assert "nope.json" in line
     # The existing output was not touched by the failed run.
     assert iio.imread(out).shape == (24, 32, 3)
+
+
+# -- the parser ----------------------------------------------------------------------------------
+HELP_WITHOUT_LIBRARIES = """
+import contextlib, io, sys
+import diffenv_cli.main as m
+for argv in (["--help"], ["render", "--help"], ["fit", "--help"], ["bench", "--help"]):
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            m.main(argv)
+    except SystemExit as e:
+        assert e.code == 0, (argv, e.code)
+heavy = sorted(k for k in sys.modules if k.split(".")[0] in ("jax", "jaxlib", "numpy", "equinox", "diffenv", "fitting"))
+assert not heavy, heavy
+"""
+
+
+def test_help_imports_neither_jax_nor_the_libraries():
+    r = subprocess.run([sys.executable, "-c", HELP_WITHOUT_LIBRARIES], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+
+
+def test_python_dash_m_runs_the_cli():
+    r = subprocess.run([sys.executable, "-m", "diffenv_cli", "--help"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("usage: diffenv") and all(c in r.stdout for c in ("render", "fit", "export-glsl", "view", "bench"))
+
+
+def test_parser_has_every_subcommand():
+    assert "{render,fit,export-glsl,view,bench}" in diffenv_cli.main.build_parser().format_usage()
+
+
+def test_a_missing_subcommand_module_is_an_error_not_a_skip(monkeypatch):
+    monkeypatch.setattr(diffenv_cli.main, "SUBCOMMANDS", diffenv_cli.main.SUBCOMMANDS + ("diffenv_cli.no_such_command",))
+    with pytest.raises(ModuleNotFoundError, match="no_such_command"):
+        diffenv_cli.main.build_parser()

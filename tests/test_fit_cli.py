@@ -1,4 +1,4 @@
-"""Tests of ``diffenv fit FOLDER`` (fitting/_cli_fit.py through fitting.cli.main).
+"""Tests of ``diffenv fit FOLDER`` (diffenv_cli/fit.py through diffenv_cli.main.main).
 
 The folders are built in ``tmp_path``: a 32x32 view of a dispersion sphere in a 32^2-face
 procedural cube map, rendered in float64 with diffenv and stored as float32 ``.npy`` (the same
@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 import diffenv
-from fitting.cli import main
+from diffenv_cli.main import main
 
 REPO = Path(__file__).resolve().parents[1]
 DIFFENV_EXE = Path(sys.executable).parent / "diffenv"

@@ -26,17 +26,17 @@ from scipy.ndimage import binary_erosion
 import diffenv
 from diffenv.glsl import (
     VERSIONS,
-    _f,
     compile_check_html,
     export_glsl,
+    float_literal,
     fragment_program,
     raycast_program,
     vertex_program,
     viewer_html,
     viewer_params,
 )
-from fitting import _cli_glsl
-from fitting.cli import main
+from diffenv_cli import browser
+from diffenv_cli.main import main
 
 S = 64  # snapshot size
 TOL = 1.0  # in 1/255 units
@@ -69,7 +69,7 @@ ALTS = {
 LIGHTS = (diffenv.Light((1.0, 1.0, 0.6)), diffenv.Light((2.0, 2.0, 3.0), (0.5, 0.5, 0.4), "point"))
 PARITY_MODELS = ("mirror", "glass", "fresnel", "dispersion", "glossy")
 render = eqx.filter_jit(diffenv.render)
-trace = eqx.filter_jit(diffenv.trace)
+geometry_pass = eqx.filter_jit(diffenv.geometry_pass)
 
 
 def errors(img_u8, ref):
@@ -78,7 +78,7 @@ def errors(img_u8, ref):
 
 
 def interior(scene, iterations=2):
-    hit = np.asarray(trace(scene).hits.mask[0])
+    hit = np.asarray(geometry_pass(scene).hits.mask[0])
     return binary_erosion(hit, iterations=iterations), binary_erosion(~hit, iterations=iterations)
 
 
@@ -90,11 +90,11 @@ def p99(err, mask):
 @pytest.fixture(scope="session")
 def chromium():
     """Skip (with the reason) when Chromium or its WebGL2 is missing; other failures are errors."""
-    if _cli_glsl.find_chromium() is None:
+    if browser.find_chromium() is None:
         pytest.skip("chromium not installed (apt-get install chromium): GLSL parity tests skipped")
     try:
-        _cli_glsl.run_page(compile_check_html({}), timeout=60)
-    except _cli_glsl.ChromiumError as e:
+        browser.run_page(compile_check_html({}), timeout=60)
+    except browser.ChromiumError as e:
         if "WebGL2 is not available" in str(e):
             pytest.skip(f"this Chromium has no WebGL2 ({e})")
         raise
@@ -105,13 +105,13 @@ def chromium():
 # export: files and values (no browser)
 # ------------------------------------------------------------------------------------------------
 def test_float_literals():
-    assert _f(2) == "2.0"
-    assert _f(0.5) == "0.5"
-    assert _f(-1e-7) == "-1.0e-7"
-    assert _f(1.5e12) == "1.5e12"
-    assert _f(0.123456789123) == "0.123456789"
+    assert float_literal(2) == "2.0"
+    assert float_literal(0.5) == "0.5"
+    assert float_literal(-1e-7) == "-1.0e-7"
+    assert float_literal(1.5e12) == "1.5e12"
+    assert float_literal(0.123456789123) == "0.123456789"
     with pytest.raises(diffenv.InputError):
-        _f(float("nan"))
+        float_literal(float("nan"))
 
 
 def test_export_writes_shaders_with_the_values():
@@ -313,7 +313,7 @@ def test_webgl2_compiles_exported_programs(chromium):
         v, f = progs[k]
         progs[k + "+uniforms"] = (v, f.replace("#version 300 es\n", "#version 300 es\n#define DIFFENV_UNIFORMS\n", 1))
     progs["broken"] = (vertex_program(), "#version 300 es\nvoid main() { nope; }\n")
-    res = _cli_glsl.run_page(compile_check_html(progs))["programs"]
+    res = browser.run_page(compile_check_html(progs))["programs"]
     assert res.pop("broken")["ok"] is False  # the check itself can fail
     bad = {k: v["log"] for k, v in res.items() if not v["ok"]}
     assert not bad
@@ -324,7 +324,7 @@ def sphere_snapshots(chromium):
     """One page, one Chromium launch: all parity models on one sphere scene."""
     sc = scene_for("fresnel", lights=LIGHTS)
     page = viewer_html(sc, FRESNEL, alternatives=ALTS, snapshot=list(PARITY_MODELS))
-    return sc, _cli_glsl.snapshot_images(page)
+    return sc, browser.snapshot_images(page)
 
 
 @pytest.mark.parametrize("model", PARITY_MODELS)
@@ -343,7 +343,7 @@ def test_parity_sphere(sphere_snapshots, model):
 def test_control_flipped_face_fails(chromium):
     """The same page with face +Y uploaded upside down must fail the comparison (so the test can fail)."""
     sc = scene_for("mirror")
-    imgs = _cli_glsl.snapshot_images(viewer_html(sc, None, snapshot=["mirror"], flip_face=2))
+    imgs = browser.snapshot_images(viewer_html(sc, None, snapshot=["mirror"], flip_face=2))
     err = errors(imgs["mirror"], render(sc, None))
     hit, _ = interior(sc)
     assert p99(err, hit) > 10 * TOL
@@ -378,7 +378,7 @@ def test_parity_more(chromium, case):
         geo = diffenv.Mesh.from_trimesh(trimesh.creation.icosphere(3, 1.0), smooth=True)
     cam = camera(eye=kw.pop("eye")) if "eye" in kw else None
     sc = scene_for(model, geometry=geo, cam=cam, **kw)
-    img = _cli_glsl.snapshot_images(viewer_html(sc, params, snapshot=True))[model]
+    img = browser.snapshot_images(viewer_html(sc, params, snapshot=True))[model]
     err = errors(img, render(sc, params))
     hit, _ = interior(sc)
     assert p99(err, hit) <= TOL, f"p99 {p99(err, hit):.3f}/255"

@@ -8,7 +8,7 @@ import pytest
 import diffenv
 import fitting
 from diffenv.presets import Preset, downsample_cubemap
-from fitting.cli import main
+from diffenv_cli.main import main
 
 
 def _scene(size=64):

@@ -39,4 +39,3 @@ __all__ = [
     "viewer_params",
 ]
 
-_f = float_literal  # its name before diffenv.glsl became a package (tests/test_glsl.py imports it)

@@ -1,149 +1,17 @@
 """``diffenv export-glsl`` and ``diffenv view``: the command-line layer over :mod:`diffenv.glsl`.
 
-Also the headless-Chromium runner that the ``--snapshot`` option and the GLSL parity tests use:
-:func:`run_page` opens a page made by :func:`diffenv.glsl.viewer_html` (or
-:func:`~diffenv.glsl.compile_check_html`) in a fresh headless Chromium with SwiftShader's WebGL2,
-dumps the DOM (``--dump-dom``) and returns the JSON the page wrote into
-``<pre id="diffenv-result">`` (``canvas.toDataURL()`` per model in snapshot mode).
+Both read RESULT_OR_SCENE with :func:`load_target` (a scene file, or a fit's ``result.json`` on
+its scene); ``view --snapshot`` renders the page in headless Chromium (:mod:`diffenv_cli.browser`).
 """
 
 from __future__ import annotations
 
-import base64
-import html
-import json
 import os
-import re
-import shutil
-import subprocess
-import tempfile
 from pathlib import Path
 
-__all__ = ["ChromiumError", "decode_png_data_url", "find_chromium", "load_target", "register", "run_page", "screenshot", "snapshot_images"]
+from .argtypes import size_arg
 
-CHROMIUM_NAMES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable", "chrome")
-_RESULT = re.compile(r'<pre id="diffenv-result">(.*?)</pre>', re.S)
-
-
-class ChromiumError(RuntimeError):
-    """Chromium is missing, failed, or the page reported an error."""
-
-
-def find_chromium() -> str | None:
-    """The Chromium executable: ``$DIFFENV_CHROMIUM`` if set, else the first of CHROMIUM_NAMES on PATH."""
-    env = os.environ.get("DIFFENV_CHROMIUM")
-    if env:
-        return env if (Path(env).is_file() or shutil.which(env)) else None
-    for name in CHROMIUM_NAMES:
-        p = shutil.which(name)
-        if p:
-            return p
-    return None
-
-
-def _chromium_args(exe, user_dir):
-    return [
-        exe,
-        "--headless",
-        "--no-sandbox",
-        "--disable-gpu",
-        "--use-angle=swiftshader",
-        "--enable-unsafe-swiftshader",
-        "--disable-background-networking",
-        "--no-first-run",
-        "--disable-component-update",
-        "--disable-sync",
-        "--disable-extensions",
-        "--disable-dev-shm-usage",
-        "--force-color-profile=srgb",
-        "--force-device-scale-factor=1",
-        "--allow-file-access-from-files",
-        f"--user-data-dir={user_dir}",
-    ]
-
-
-def run_page(page_html: str, *, timeout: float = 120.0, budget_ms: int = 60000) -> dict:
-    """Open ``page_html`` in a fresh headless Chromium and return the JSON the page reported.
-
-    The virtual-time budget lets the page's asynchronous image decoding and rendering finish
-    before the DOM is dumped (virtual time runs ahead when nothing is pending, so it costs no
-    wall time).
-
-    Raises:
-        ChromiumError: no Chromium, it failed or timed out, or the page reported an error.
-    """
-    exe = find_chromium()
-    if exe is None:
-        raise ChromiumError(
-            f"Chromium not found (looked for {', '.join(CHROMIUM_NAMES)} on PATH, and $DIFFENV_CHROMIUM); "
-            "install it, e.g. apt-get install chromium"
-        )
-    with tempfile.TemporaryDirectory(prefix="diffenv-chromium-") as tmp:
-        page = Path(tmp) / "page.html"
-        page.write_text(page_html, encoding="utf-8")
-        args = _chromium_args(exe, Path(tmp) / "profile") + [f"--virtual-time-budget={int(budget_ms)}", "--dump-dom", page.as_uri()]
-        try:
-            proc = subprocess.run(args, capture_output=True, timeout=timeout, stdin=subprocess.DEVNULL)
-        except subprocess.TimeoutExpired:
-            raise ChromiumError(f"Chromium did not finish within {timeout:g} s") from None
-        except OSError as e:
-            raise ChromiumError(f"cannot run {exe} ({e})") from None
-    out = proc.stdout.decode("utf-8", "replace")
-    m = _RESULT.search(out)
-    if m is None:
-        err = proc.stderr.decode("utf-8", "replace").strip().splitlines()
-        raise ChromiumError(f"Chromium exited with {proc.returncode} and no page result" + (f" ({err[-1][:300]})" if err else ""))
-    text = html.unescape(m.group(1))
-    if text.strip() == "pending":
-        raise ChromiumError("the page did not finish rendering (is WebGL2 available in this Chromium?)")
-    try:
-        res = json.loads(text)
-    except json.JSONDecodeError:
-        raise ChromiumError(f"unreadable page result: {text[:200]!r}") from None
-    if res.get("status") != "ok":
-        raise ChromiumError(f"the page reported: {res.get('error', res)}")
-    return res
-
-
-def decode_png_data_url(url: str):
-    """A ``data:image/png;base64,...`` URL as a ``uint8 (H, W, C)`` array."""
-    import imageio.v3 as iio
-
-    head, _, data = url.partition(",")
-    if not head.startswith("data:image/png;base64"):
-        raise ChromiumError(f"not a PNG data URL: {head[:40]!r}")
-    return iio.imread(base64.b64decode(data), extension=".png")
-
-
-def snapshot_images(page_html: str, *, timeout: float = 120.0) -> dict:
-    """Run a snapshot page (``viewer_html(..., snapshot=[...])``): ``{model: uint8 (H, W, 3)}``."""
-    res = run_page(page_html, timeout=timeout)
-    return {m: decode_png_data_url(u)[..., :3] for m, u in res.get("images", {}).items()}
-
-
-def screenshot(page_html: str, out_png: str | os.PathLike, *, window=(1000, 700), timeout: float = 120.0) -> None:
-    """A screenshot of the whole (interactive) page, panel included, as PNG (for documentation)."""
-    exe = find_chromium()
-    if exe is None:
-        raise ChromiumError("Chromium not found; install it, e.g. apt-get install chromium")
-    with tempfile.TemporaryDirectory(prefix="diffenv-chromium-") as tmp:
-        page = Path(tmp) / "page.html"
-        page.write_text(page_html, encoding="utf-8")
-        shot = Path(tmp) / "shot.png"
-        args = _chromium_args(exe, Path(tmp) / "profile") + [
-            "--hide-scrollbars",
-            f"--window-size={int(window[0])},{int(window[1])}",
-            "--virtual-time-budget=60000",
-            f"--screenshot={shot}",
-            page.as_uri(),
-        ]
-        try:
-            proc = subprocess.run(args, capture_output=True, timeout=timeout, stdin=subprocess.DEVNULL)
-        except subprocess.TimeoutExpired:
-            raise ChromiumError(f"Chromium did not finish within {timeout:g} s") from None
-        if not shot.is_file():
-            raise ChromiumError(f"Chromium exited with {proc.returncode} and wrote no screenshot")
-        shutil.copyfile(shot, out_png)
+__all__ = ["load_target", "register"]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -158,9 +26,7 @@ def load_target(path, scene_path=None, *, camera: int = 0, size=None, interfaces
     writes FOLDER/fit/result.json by default).
     """
     import diffenv
-    from diffenv import InputError
-    from diffenv.render import Scene
-
+    from diffenv import InputError, Scene
     from diffenv.scene import read_json
 
     path = Path(path)
@@ -245,6 +111,8 @@ def _cmd_view(args) -> int:
     from diffenv import InputError
     from diffenv.glsl import viewer_html
 
+    from .browser import ChromiumError, snapshot_images
+
     if args.output is None and args.snapshot is None:
         raise InputError("give -o PAGE.html, --snapshot OUT.png, or both", field="view")
     for p in (args.output, args.snapshot):
@@ -282,8 +150,7 @@ def _resized(scene, w, h):
 
 
 def register(sub) -> None:
-    from ._cli_types import size_arg as _size
-
+    """Add the ``export-glsl`` and ``view`` subcommands to ``sub`` (an ``argparse`` subparsers object)."""
     e = sub.add_parser(
         "export-glsl",
         help="write the lecture's GLSL programs with a scene's or fit's values",
@@ -310,7 +177,7 @@ def register(sub) -> None:
     v.add_argument(
         "--snapshot", default=None, metavar="OUT.png", help="render at the scene camera in headless Chromium; write an 8-bit PNG"
     )
-    v.add_argument("--size", type=_size, default=None, help="snapshot size WIDTHxHEIGHT (default: the camera's)")
+    v.add_argument("--size", type=size_arg, default=None, help="snapshot size WIDTHxHEIGHT (default: the camera's)")
     v.add_argument("--scene", default=None, help="the scene of a result.json (default: scene.json beside it or one folder up)")
     v.add_argument("--camera", type=int, default=0, help="which camera of a multi-view scene (default 0)")
     v.add_argument("--interfaces", type=int, choices=[1, 2], default=None, help="refracting interfaces (overrides the scene)")

@@ -9,24 +9,11 @@ import sys
 import tempfile
 from pathlib import Path
 
-from ._cli_types import positive_int
+from .argtypes import name_value, positive_int
 
-__all__ = ["register", "load_folder"]
+__all__ = ["TARGET_NAMES", "load_folder", "register"]
 
 TARGET_NAMES = ("target.png", "target.exr", "target.hdr", "target.npy", "target.jpg")
-
-
-def _name_value(text: str) -> tuple[str, object]:
-    import argparse
-
-    if "=" not in text:
-        raise argparse.ArgumentTypeError(f"expected NAME=VALUE (e.g. eta=0.66,0.67,0.68), got {text!r}")
-    name, value = text.split("=", 1)
-    try:
-        vals = [float(v) for v in value.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected numbers after '{name}=', got {value!r}") from None
-    return name.strip(), vals[0] if len(vals) == 1 else vals
 
 
 def load_folder(folder: Path):
@@ -56,7 +43,7 @@ def load_folder(folder: Path):
             raise InputError(f"no target image: give cameras[i].image in scene.json or add one of {list(TARGET_NAMES)}", path=folder)
         images = [found[0]]
     targets, masks = [], []
-    for i, (img, msk, sc) in enumerate(zip(images, sf.masks, sf.scenes)):
+    for i, (img, msk, sc) in enumerate(zip(images, sf.masks, sf.scenes, strict=True)):
         if img is None:
             raise InputError("missing field 'image' (each camera needs its target image)", path=scene_path, field=f"cameras[{i}].image")
         t = read_image(img)
@@ -141,8 +128,17 @@ def _cmd_fit(args) -> int:
     old = signal.signal(signal.SIGTERM, on_term)
     try:
         res = fitting.fit(
-            sf.scenes, targets, model=model, init=init, fixed=fixed, masks=masks, solver=args.solver,
-            strategy=args.strategy, ordered=args.ordered, max_steps=args.max_steps, progress=progress,
+            sf.scenes,
+            targets,
+            model=model,
+            init=init,
+            fixed=fixed,
+            masks=masks,
+            solver=args.solver,
+            strategy=args.strategy,
+            ordered=args.ordered,
+            max_steps=args.max_steps,
+            progress=progress,
             preset=args.preset,
         )
     finally:
@@ -161,7 +157,7 @@ def _cmd_fit(args) -> int:
 
         problem = fitting.Problem.build(sf.scenes, targets, masks, model=res.model)
         renders = eqx.filter_jit(lambda pr, p: pr.renders(p))(problem, res.params)
-        for i, (img, t) in enumerate(zip(renders, targets)):
+        for i, (img, t) in enumerate(zip(renders, targets, strict=True)):
             img = np.asarray(img)
             write_image(tmp / f"fit_view{i}.png", img)
             write_image(tmp / f"residual_view{i}.png", 0.5 + (img - t))
@@ -182,17 +178,30 @@ def _cmd_fit(args) -> int:
 
 
 def register(sub) -> None:
+    """Add the ``fit`` subcommand to ``sub`` (an ``argparse`` subparsers object)."""
     p = sub.add_parser(
         "fit",
         help="fit material parameters to the images in a folder",
         description="Fit a scene's material parameters to target images. FOLDER holds scene.json and the target images.",
     )
     p.add_argument("folder", help="folder with scene.json and target image(s)")
-    p.add_argument("--model", choices=["glass", "fresnel", "dispersion", "glossy", "mirror", "auto"], default=None, help="model to fit (default: the scene's)")
-    p.add_argument("--init", type=_name_value, action="append", default=[], metavar="NAME=VALUE", help="start value (repeatable), e.g. eta=0.7,0.7,0.7")
-    p.add_argument("--fix", type=_name_value, action="append", default=[], metavar="NAME=VALUE", help="hold a parameter fixed (repeatable)")
+    p.add_argument(
+        "--model",
+        choices=["glass", "fresnel", "dispersion", "glossy", "mirror", "auto"],
+        default=None,
+        help="model to fit (default: the scene's)",
+    )
+    p.add_argument(
+        "--init", type=name_value, action="append", default=[], metavar="NAME=VALUE", help="start value (repeatable), e.g. eta=0.7,0.7,0.7"
+    )
+    p.add_argument("--fix", type=name_value, action="append", default=[], metavar="NAME=VALUE", help="hold a parameter fixed (repeatable)")
     p.add_argument("--solver", choices=["lm", "gn", "dogleg", "bfgs"], default=None, help="optimistix solver (default lm, or the preset's)")
-    p.add_argument("--preset", choices=["fast", "balanced", "accurate"], default=None, help="speed/accuracy preset (filter, edges, spp, cube size, dtype, coarse-to-fine schedule)")
+    p.add_argument(
+        "--preset",
+        choices=["fast", "balanced", "accurate"],
+        default=None,
+        help="speed/accuracy preset (filter, edges, spp, cube size, dtype, coarse-to-fine schedule)",
+    )
     p.add_argument("--strategy", choices=["scan", "local"], default="scan", help="global eta scan first (default) or local only")
     p.add_argument("--ordered", action="store_true", help="physically ordered dispersion eta_r >= eta_g >= eta_b")
     p.add_argument("--max-steps", type=positive_int, default=200, help="solver step limit (default 200)")

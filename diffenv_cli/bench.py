@@ -1,4 +1,4 @@
-"""``diffenv bench``: the command-line layer over :mod:`fitting.bench` (no numerics here)."""
+"""``diffenv bench``: the command-line layer over :mod:`diffenv_cli.harness` (no numerics here)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import json
 import sys
 from pathlib import Path
 
-from ._cli_types import positive_int
+from .argtypes import positive_int
 
 __all__ = ["register"]
 
@@ -27,7 +27,7 @@ def _cmd_bench(args) -> int:
             import matplotlib  # noqa: F401
         except ImportError:
             raise InputError("plotting needs matplotlib: pip install 'diffenv[plot]'", field="--plot") from None
-    from . import bench
+    from . import harness
 
     def progress(i, n, name):
         if not args.quiet:
@@ -36,28 +36,29 @@ def _cmd_bench(args) -> int:
     render_rows = fit_rows = None
     out = []
     if args.what in ("render", "all"):
-        setup = bench.RenderSetup.default(quick=args.quick, size=args.size, repeats=args.repeats)
-        render_rows = bench.render_sweep(setup, progress=progress)
-        out.append(f"## render\n\n{setup.describe()}\n\n{bench.format_table(render_rows)}\n")
+        setup = harness.RenderSetup.default(quick=args.quick, size=args.size, repeats=args.repeats)
+        render_rows = harness.render_sweep(setup, progress=progress)
+        out.append(f"## render\n\n{setup.describe()}\n\n{harness.format_table(render_rows)}\n")
     if args.what in ("fit", "all"):
-        setup = bench.FitSetup.default(quick=args.quick, size=args.size, repeats=args.repeats)
-        fit_rows = bench.fit_sweep(setup, progress=progress)
-        out.append(f"## fit\n\n{setup.describe()}\n\n{bench.format_table(fit_rows)}\n")
+        setup = harness.FitSetup.default(quick=args.quick, size=args.size, repeats=args.repeats)
+        fit_rows = harness.fit_sweep(setup, progress=progress)
+        out.append(f"## fit\n\n{setup.describe()}\n\n{harness.format_table(fit_rows)}\n")
     if not args.quiet:
         print(file=sys.stderr)
-    print(f"# diffenv bench{' --quick' if args.quick else ''}\n\n{bench.machine_note()}\n")
+    print(f"# diffenv bench{' --quick' if args.quick else ''}\n\n{harness.machine_note()}\n")
     print("\n".join(out))
     if args.json:
-        data = {"machine": bench.machine_note(), "render": render_rows, "fit": fit_rows}
+        data = {"machine": harness.machine_note(), "render": render_rows, "fit": fit_rows}
         write_bytes_atomic(args.json, (json.dumps(data, indent=1) + "\n").encode(), force=args.force)
         print(f"wrote {args.json}")
     if args.plot:
-        write_bytes_atomic(args.plot, bench.plot(render_rows, fit_rows, title=bench.machine_note()), force=args.force)
+        write_bytes_atomic(args.plot, harness.plot(render_rows, fit_rows, title=harness.machine_note()), force=args.force)
         print(f"wrote {args.plot}")
     return 0
 
 
 def register(sub) -> None:
+    """Add the ``bench`` subcommand to ``sub`` (an ``argparse`` subparsers object)."""
     p = sub.add_parser(
         "bench",
         help="measure speed against accuracy (render and fit sweeps)",

@@ -1,17 +1,17 @@
-"""The ``diffenv`` command line: a thin layer over the library (no numerics here)."""
+"""``diffenv render SCENE -o IMAGE``: the command-line layer over :func:`diffenv.render` (no numerics here)."""
 
 from __future__ import annotations
 
-import argparse
-import sys
+import dataclasses
 from pathlib import Path
 
-from ._cli_types import positive_int, size_arg
+from .argtypes import positive_int, size_arg
 
-__all__ = ["main"]
+__all__ = ["register"]
 
 
 def _cmd_render(args) -> int:
+    import equinox as eqx
     import numpy as np
 
     import diffenv
@@ -29,10 +29,6 @@ def _cmd_render(args) -> int:
     sf = diffenv.load_scene(args.scene, width=w, height=h, interfaces=args.interfaces)
     if not 0 <= args.camera < len(sf.scenes):
         raise diffenv.InputError(f"camera index {args.camera} out of range (the file has {len(sf.scenes)})", field="--camera")
-    import dataclasses
-
-    import equinox as eqx
-
     scene = sf.scenes[args.camera]
     if preset is not None:
         scene = diffenv.apply_preset(scene, preset)
@@ -50,10 +46,11 @@ def _cmd_render(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="diffenv", description="Differentiable environment-map rendering and material fitting.")
-    sub = p.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("render", help="render a scene file to an image", description="Render a scene file to PNG (8-bit), EXR/HDR or NPY (float).")
+def register(sub) -> None:
+    """Add the ``render`` subcommand to ``sub`` (an ``argparse`` subparsers object)."""
+    r = sub.add_parser(
+        "render", help="render a scene file to an image", description="Render a scene file to PNG (8-bit), EXR/HDR or NPY (float)."
+    )
     r.add_argument("scene", help="scene JSON file")
     r.add_argument("-o", "--output", required=True, help="output image (.png, .jpg, .npy, .exr, .hdr)")
     r.add_argument("--spp", type=positive_int, default=None, help="samples per pixel (overrides the scene)")
@@ -62,44 +59,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--interfaces", type=int, choices=[1, 2], default=None, help="refracting interfaces")
     r.add_argument("--size", type=size_arg, default=None, help="image size WIDTHxHEIGHT (overrides the camera)")
     r.add_argument("--camera", type=int, default=0, help="which camera of a multi-view scene (default 0)")
-    r.add_argument("--preset", choices=["fast", "balanced", "accurate"], default=None, help="speed/accuracy preset (explicit --spp/--filter/--edges win)")
+    r.add_argument(
+        "--preset",
+        choices=["fast", "balanced", "accurate"],
+        default=None,
+        help="speed/accuracy preset (explicit --spp/--filter/--edges win)",
+    )
     r.add_argument("--x64", action="store_true", help="render in float64")
     r.add_argument("--force", action="store_true", help="overwrite an existing output")
     r.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
     r.set_defaults(func=_cmd_render)
-    _add_more(sub)
-    return p
-
-
-def _add_more(sub) -> None:
-    """Subcommands defined in other modules (kept out of this file to keep it thin)."""
-    import importlib
-
-    for name in ("_cli_fit", "_cli_glsl", "_cli_bench"):
-        try:
-            mod = importlib.import_module(f"fitting.{name}")
-        except ModuleNotFoundError as e:  # a subcommand module that is not there (yet)
-            if e.name != f"fitting.{name}":
-                raise
-            continue
-        mod.register(sub)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Entry point. Exits non-zero with a one-line message (no traceback) on bad input."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    from diffenv import InputError
-
-    try:
-        return int(args.func(args) or 0)
-    except (InputError, FileExistsError, FileNotFoundError, NotADirectoryError, PermissionError) as e:
-        print(f"diffenv {args.command}: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"diffenv {args.command}: interrupted", file=sys.stderr)
-        return 130
-
-
-if __name__ == "__main__":
-    sys.exit(main())
