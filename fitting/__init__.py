@@ -1,7 +1,21 @@
 """fitting: recover material parameters (eta, Fresnel bias/scale/power, ...) from images with optimistix.
 
-The public names are imported on first use, so that ``diffenv --help`` (whose CLI lives in this
-package) does not pay for importing JAX.
+The public names are imported on first use, so that ``import fitting`` (and the command line
+built on it) does not pay for importing JAX.
+
+Modules:
+
+* :mod:`fitting.solve`: :func:`fit`, the entry point; it resolves a :class:`fitting.options.FitOptions`.
+* :mod:`fitting.options`: the frozen options of one fit, the solver, loss and strategy names.
+* :mod:`fitting.single`: one model fitted, at one resolution or coarse to fine.
+* :mod:`fitting.scan`: the global eta scan (why and how: its docstring).
+* :mod:`fitting.local`: local solves (optimistix, or Levenberg-Marquardt on normal equations).
+* :mod:`fitting.normal`: normal equations accumulated view by view, and their minimiser.
+* :mod:`fitting.selection`: ``model="auto"`` (the lowest BIC).
+* :mod:`fitting.progress`: the cost recorder, Ctrl-C, the quiet stop.
+* :mod:`fitting.problem`: :class:`Problem` (targets, masks, geometry passes, residuals).
+* :mod:`fitting.params`: :class:`ParamSpace`, :data:`BOUNDS`, :data:`PLAUSIBLE`.
+* :mod:`fitting.report`: :class:`FitResult` and the uncertainty analysis.
 """
 
 import importlib
@@ -12,7 +26,7 @@ _EXPORTS = {
     "ParamSpace": ".params",
     "Problem": ".problem",
     "FitResult": ".report",
-    "SOLVERS": ".solve",
+    "SOLVERS": ".options",
     "fit": ".solve",
 }
 

@@ -1,4 +1,4 @@
-"""Normal equations accumulated view by view, and Levenberg-Marquardt over them (optimistix).
+"""Normal equations accumulated view by view, and Levenberg-Marquardt over them (an optimistix minimiser).
 
 For a fit over many views the Jacobian of every residual (``64 views x 256^2 pixels x 3
 channels x 6 parameters`` is 600 MB in float64, before the solver's QR copies) need not exist at
@@ -17,13 +17,16 @@ are split across them with ``jax.shard_map`` and the terms summed with ``psum``.
 minimises: optimistix's own damped-Newton descent and classical trust region (the pieces of
 ``optx.LevenbergMarquardt``) on ``H + lambda I``. A boolean mask freezes parameters (their rows
 of ``g`` and ``H`` are zeroed, ``H`` gets 1 on their diagonal), so one compiled solve serves the
-Fresnel-only stage and the joint stage of the global strategy.
+Fresnel-only stage and the joint stage of the global strategy. Its step uses only optimistix's
+public API, plus two small documented equivalents of optimistix internals
+(:func:`cauchy_converged`, :func:`filter_cond`), so that a change inside optimistix shows at import
+or in the tests rather than at a solver's first step.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
 import equinox as eqx
 import jax
@@ -33,11 +36,25 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 from jax.sharding import PartitionSpec as P
+from jaxtyping import Array, ArrayLike, Bool, Float, PyTree
 
 import diffenv
 from diffenv import InputError
 
-__all__ = ["NormalLM", "Views", "normal_equations", "stack_views", "sum_over_views"]
+from .problem import Problem
+
+__all__ = [
+    "NormalLM",
+    "Views",
+    "cauchy_converged",
+    "check_solver_for_normal",
+    "filter_cond",
+    "masked",
+    "normal_equations",
+    "stack_views",
+    "sum_over_views",
+    "view_terms",
+]
 
 
 class Views(eqx.Module):
@@ -58,8 +75,8 @@ class Views(eqx.Module):
 
 def _items(problem):
     return [
-        (s, (gp, problem._texture(i), t, w))
-        for i, (s, gp, t, w) in enumerate(zip(problem.scenes, problem.passes, problem.targets, problem.weights))
+        (s, (gp, problem.texture(i), t, w))
+        for i, (s, gp, t, w) in enumerate(zip(problem.scenes, problem.passes, problem.targets, problem.weights, strict=True))
     ]
 
 
@@ -68,7 +85,7 @@ def _signature(item):
     return treedef, tuple((tuple(np.shape(x)), str(jnp.result_type(x))) if eqx.is_array_like(x) else (type(x),) for x in leaves)
 
 
-def stack_views(problem, devices: int = 1) -> Views:
+def stack_views(problem: Problem, devices: int = 1) -> Views:
     """Group the problem's views by structure and stack each group (see :class:`Views`).
 
     ``devices > 1`` pads each group to a multiple of ``devices`` with copies of its last view
@@ -90,9 +107,13 @@ def stack_views(problem, devices: int = 1) -> Views:
     return Views(tuple(g for g, _ in out), tuple(n for _, n in out), devices)
 
 
-def _view_terms(material_fn, u, view, per_channel_eta=False):
+def view_terms(
+    material_fn: Callable[[dict], Any], u: Float[Array, " p"], view: tuple, per_channel_eta: bool = False
+) -> tuple[Float[Array, ""], Float[Array, " p"], Float[Array, "p p"]]:
     """``(cost, g, H)`` of one view at the flat unconstrained point ``u`` ``(p,)``.
 
+    ``view`` is ``(scene, (pass, texture, target, weight), unravel)``: a view as
+    :func:`sum_over_views` passes it, plus the ``unravel`` of ``jax.flatten_util.ravel_pytree(z)``.
     ``material_fn`` takes the parameter dict ``z`` (``u`` is ``ravel_pytree(z)``, keys sorted).
     With ``per_channel_eta`` (dispersion with a free RGB ``eta``: channel ``c`` depends only on
     ``eta[c]``) the Jacobian is formed by groups: one tangent per channel through that channel's
@@ -115,7 +136,7 @@ def _view_terms(material_fn, u, view, per_channel_eta=False):
     else:
         names = sorted(z0)
         sizes = [int(np.prod(np.shape(z0[n]))) for n in names]
-        start = dict(zip(names, np.cumsum([0] + sizes[:-1]).tolist()))
+        start = dict(zip(names, np.cumsum([0] + sizes[:-1]).tolist(), strict=True))
         others = [n for n in names if n != "eta"]
         r = res_z(z0)
         # Tangents of the parameters other than eta, eta held constant.
@@ -141,7 +162,7 @@ def _view_terms(material_fn, u, view, per_channel_eta=False):
                 Jc = Jc.at[idx_o].set(Jo[c])
             J.append(Jc)
     cost = 0.5 * sum(jnp.sum(x * x) for x in r)
-    g = sum(jnp.einsum("phw,hw->p", Jc, rc) for Jc, rc in zip(J, r))
+    g = sum(jnp.einsum("phw,hw->p", Jc, rc) for Jc, rc in zip(J, r, strict=True))
     H = sum(jnp.einsum("phw,qhw->pq", Jc, Jc) for Jc in J)
     return cost, g, H
 
@@ -156,7 +177,7 @@ def _scan_group(view_fn, batched, shared, length, init):
     return total
 
 
-def sum_over_views(view_fn: Callable, views: Views):
+def sum_over_views(view_fn: Callable[[tuple], PyTree], views: Views) -> PyTree:
     """``sum_v view_fn(view_v)`` over every view, one view at a time (a scan per group).
 
     ``view_fn`` takes one view ``(scene, (pass, texture, target, weight))`` and returns a pytree
@@ -164,7 +185,7 @@ def sum_over_views(view_fn: Callable, views: Views):
     (``jax.shard_map`` over the ``"views"`` axis) and ``psum`` adds the shares.
     """
     total = None
-    for (batched, shared), count in zip(views.groups, views.counts):
+    for (batched, shared), count in zip(views.groups, views.counts, strict=True):
         first = jax.tree.map(lambda x: x[0], batched)
         init = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), eqx.filter_eval_shape(view_fn, eqx.combine(first, shared)))
         if views.devices > 1:
@@ -185,7 +206,9 @@ def sum_over_views(view_fn: Callable, views: Views):
     return total
 
 
-def normal_equations(material_fn: Callable, z, views: Views, per_channel_eta: bool = False):
+def normal_equations(
+    material_fn: Callable[[dict], Any], z: dict, views: Views, per_channel_eta: bool = False
+) -> tuple[Float[Array, ""], Float[Array, " p"], Float[Array, "p p"]]:
     """``(cost, g, H)`` summed over every view: ``0.5*sum r^2``, ``J^T r``, ``J^T J``.
 
     Args:
@@ -193,17 +216,17 @@ def normal_equations(material_fn: Callable, z, views: Views, per_channel_eta: bo
         z: the point, a dict of arrays; ``g`` and ``H`` are in the order of
             ``jax.flatten_util.ravel_pytree(z)`` (keys sorted, entries raveled).
         views: from :func:`stack_views`.
-        per_channel_eta: use the block structure of a free RGB ``eta`` (see :func:`_view_terms`);
+        per_channel_eta: use the block structure of a free RGB ``eta`` (see :func:`view_terms`);
             only valid when channel ``c`` depends on ``eta[c]`` alone (dispersion, not ordered).
 
     Residuals are ``sqrt(weight) * (render - target)`` per channel plane (as
     :meth:`fitting.problem.Problem.residuals`). Forward mode, one view at a time.
     """
     u, unravel = jax.flatten_util.ravel_pytree(z)
-    return sum_over_views(lambda view: _view_terms(material_fn, u, (*view, unravel), per_channel_eta), views)
+    return sum_over_views(lambda view: view_terms(material_fn, u, (*view, unravel), per_channel_eta), views)
 
 
-def masked(g, H, mask):
+def masked(g: Float[Array, " p"], H: Float[Array, "p p"], mask: Bool[ArrayLike, " p"]) -> tuple[Float[Array, " p"], Float[Array, "p p"]]:
     """Freeze the parameters where ``mask`` is False: zero their gradient and Hessian rows and
     columns, and put 1 on their diagonal (so the damped Newton step leaves them where they are)."""
     m = mask.astype(g.dtype)
@@ -211,6 +234,55 @@ def masked(g, H, mask):
 
 
 # --- the minimiser ---------------------------------------------------------------------------
+
+_T = TypeVar("_T")
+
+
+def cauchy_converged(
+    rtol: float | Array, atol: float | Array, norm: Callable[[PyTree], Array], y: PyTree, y_diff: PyTree, f: PyTree, f_diff: PyTree
+) -> Bool[Array, ""]:
+    """Optimistix's Cauchy termination test: the last step is small both in ``y`` and in ``f``.
+
+    True when ``norm(|y_diff| / (atol + rtol |y|)) < 1`` and ``norm(|f_diff| / (atol + rtol |f|)) < 1``
+    (elementwise over the pytrees, then ``norm``, e.g. :func:`optimistix.max_norm`), as
+    optimistix's own solvers decide (its private ``_misc.cauchy_termination``, which this
+    reproduces so as not to depend on a private name; ``tests/test_normal.py`` compares the two).
+    With ``atol = 0`` a zero ``y`` or ``f`` gives ``0/0``: NaN, never below 1, so not converged.
+    """
+
+    def small(diff, ref):
+        scaled = jax.tree.map(lambda d, r: jnp.abs(d) / (atol + rtol * jnp.abs(r)), diff, ref)
+        return norm(scaled) < 1
+
+    return small(y_diff, y) & small(f_diff, f)
+
+
+def filter_cond(pred: Bool[ArrayLike, ""], true_fun: Callable[..., _T], false_fun: Callable[..., _T], *operands: Any) -> _T:
+    """``lax.cond`` over pytrees that also hold non-array leaves (functions, strings, ...).
+
+    The array leaves of ``operands`` go through the ``cond``; the other leaves are closed over.
+    Both branches must return the same structure with equal non-array leaves (the non-array
+    part of the output is taken from the branches' tracing, not from the ``cond``). Equivalent
+    to optimistix's private ``_misc.filter_cond`` (``tests/test_normal.py`` compares the two).
+
+    Raises ``ValueError`` when the branches' non-array outputs differ.
+    """
+    dynamic, static = eqx.partition(operands, eqx.is_array)
+    statics = []
+
+    def branch(fun):
+        def run(dyn):
+            out_dynamic, out_static = eqx.partition(fun(*eqx.combine(dyn, static)), eqx.is_array)
+            statics.append(out_static)
+            return out_dynamic
+
+        return run
+
+    out_dynamic = jax.lax.cond(pred, branch(true_fun), branch(false_fun), dynamic)
+    # lax.cond traces both branches (one only when it runs eagerly under jax.disable_jit).
+    if len(statics) == 2 and not eqx.tree_equal(statics[0], statics[1]):
+        raise ValueError("filter_cond: the branches return different non-array values")
+    return eqx.combine(out_dynamic, statics[0])
 
 
 class _NormalState(eqx.Module):
@@ -243,7 +315,8 @@ class NormalLM(optx.AbstractMinimiser):
     ``optx.minimise(fn, NormalLM(...), y0, args, has_aux=True)``. The step is optimistix's
     :class:`~optimistix.DampedNewtonDescent` (``(H + lambda I) dy = -g``, ``lambda = 1/step``)
     with its :class:`~optimistix.ClassicalTrustRegion`, exactly the pieces of
-    ``optx.LevenbergMarquardt``; termination is optimistix's Cauchy test on ``y`` and ``cost``.
+    ``optx.LevenbergMarquardt``; termination is optimistix's Cauchy test on ``y`` and ``cost``
+    (:func:`cauchy_converged`), never at the first step.
     ``Solution.aux`` holds ``(g, H, ...)`` at the returned point.
     """
 
@@ -267,8 +340,6 @@ class NormalLM(optx.AbstractMinimiser):
         )
 
     def step(self, fn, y, args, options, state, tags):
-        from optimistix._misc import cauchy_termination, filter_cond
-
         f_eval_info, aux_eval = _info(fn, state.y_eval, args)
         step_size, accept, search_result, search_state = self.search.step(
             state.first_step, y, state.y_eval, state.f_info, f_eval_info, state.search_state
@@ -276,7 +347,7 @@ class NormalLM(optx.AbstractMinimiser):
 
         def accepted(descent_state):
             descent_state = self.descent.query(state.y_eval, f_eval_info, descent_state)
-            terminate = cauchy_termination(
+            terminate = cauchy_converged(
                 self.rtol, self.atol, self.norm, state.y_eval, state.y_eval - y, f_eval_info.f, f_eval_info.f - state.f_info.f
             )
             terminate = jnp.where(state.first_step, False, terminate)

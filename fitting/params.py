@@ -30,11 +30,12 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, ArrayLike, Float
 
 import diffenv
 from diffenv import InputError
 
-__all__ = ["BOUNDS", "PLAUSIBLE", "ParamSpace", "DEFAULT_INIT"]
+__all__ = ["BOUNDS", "DEFAULT_INIT", "PLAUSIBLE", "ParamSpace", "check_in_bounds", "ordered_eta_theta"]
 
 BOUNDS = {
     "eta": (0.0, np.inf),
@@ -53,10 +54,20 @@ BOUNDS = {
 # The box random starts are drawn from (and the default eta scan range).
 PLAUSIBLE = {"eta": (0.5, 0.95), "bias": (0.0, 0.5), "scale": (0.0, 2.0), "power": (0.5, 8.0)}
 
-DEFAULT_INIT = {"eta": 0.72, "bias": 0.1, "scale": 1.0, "power": 2.0, "w": 0.5, "ambient": 0.05, "diffuse": 0.5, "specular": 0.3, "shininess": 16.0}
+DEFAULT_INIT = {
+    "eta": 0.72,
+    "bias": 0.1,
+    "scale": 1.0,
+    "power": 2.0,
+    "w": 0.5,
+    "ambient": 0.05,
+    "diffuse": 0.5,
+    "specular": 0.3,
+    "shininess": 16.0,
+}
 
 
-def _to_theta(name, z):
+def _to_theta(name: str, z: Float[ArrayLike, "*s"]) -> Float[Array, "*s"]:
     lo, hi = BOUNDS[name]
     if lo == 0.0 and hi == np.inf:
         return jnp.exp(z)
@@ -65,7 +76,7 @@ def _to_theta(name, z):
     return lo + (hi - lo) * jax.nn.sigmoid(z)
 
 
-def _to_z(name, theta):
+def _to_z(name: str, theta: Float[ArrayLike, "*s"]) -> Float[np.ndarray, "*s"]:
     lo, hi = BOUNDS[name]
     theta = np.asarray(theta, dtype=np.float64)
     if lo == 0.0 and hi == np.inf:
@@ -76,7 +87,7 @@ def _to_z(name, theta):
     return np.log(u) - np.log1p(-u)
 
 
-def ordered_eta_theta(eta) -> dict:
+def ordered_eta_theta(eta: Float[ArrayLike, "*c"]) -> dict[str, float]:
     """Ordered-dispersion natural parameters ``{eta_base, eta_spread}`` closest to an RGB eta.
 
     ``eta_base = eta_g`` and ``eta_spread = log(eta_r / eta_b) / 2``, floored at 1e-3 so the
@@ -87,7 +98,11 @@ def ordered_eta_theta(eta) -> dict:
     return {"eta_base": float(eta[1]), "eta_spread": max(spread, 1e-3)}
 
 
-def check_in_bounds(name, value, what, closed=False):
+def check_in_bounds(name: str, value: Float[ArrayLike, "*s"], what: str, closed: bool = False) -> None:
+    """Raise :class:`InputError` (field ``{what}.{name}``) unless ``value`` lies in ``BOUNDS[name]``.
+
+    Every entry must be finite and inside the open range, or the closed range with ``closed``.
+    """
     lo, hi = BOUNDS[name]
     v = np.asarray(value, dtype=np.float64)
     # Fix (fitting tests): a *fixed* value never goes through the z <-> theta map, so it only needs
@@ -131,7 +146,9 @@ class ParamSpace:
         fixed = dict(fixed or {})
         for k in list(fixed) + list(free or []):
             if k not in names:
-                raise InputError(f"model {model!r} has no parameter {k!r}; it uses {list(names) or 'none'}", field="fix" if k in fixed else "free")
+                raise InputError(
+                    f"model {model!r} has no parameter {k!r}; it uses {list(names) or 'none'}", field="fix" if k in fixed else "free"
+                )
         chosen = [n for n in (free if free is not None else names) if n not in fixed]
         for k, v in fixed.items():
             check_in_bounds(k, v, "fix", closed=True)
@@ -164,7 +181,8 @@ class ParamSpace:
     def __eq__(self, other):
         return isinstance(other, ParamSpace) and self._key() == other._key()
 
-    def fixed_arrays(self) -> dict:
+    def fixed_arrays(self) -> dict[str, Array]:
+        """The fixed values as arrays of the default float type (dynamic arguments of jitted code)."""
         return {k: jnp.asarray(v, dtype=float) for k, v in self.fixed.items()}
 
     @property
@@ -180,10 +198,12 @@ class ParamSpace:
         return out
 
     # -- conversions ---------------------------------------------------------------------------
-    def theta_to_flat(self, theta: dict) -> jnp.ndarray:
+    def theta_to_flat(self, theta: dict) -> Float[Array, " p"]:
+        """The natural parameters as one flat vector ``(size,)``, in ``free`` order (see :meth:`labels`)."""
         return jnp.concatenate([jnp.ravel(jnp.asarray(theta[n], dtype=float)) for n in self.free]) if self.free else jnp.zeros((0,))
 
-    def flat_to_theta(self, flat) -> dict:
+    def flat_to_theta(self, flat: Float[ArrayLike, " p"]) -> dict:
+        """The inverse of :meth:`theta_to_flat`: ``{name: array of shapes[name]}``."""
         out, i = {}, 0
         for n in self.free:
             k = int(np.prod(self.shapes[n]))
@@ -192,9 +212,11 @@ class ParamSpace:
         return out
 
     def z_to_theta(self, z: dict) -> dict:
+        """Natural parameters from the unconstrained ``z`` (the maps of the module docstring; jittable)."""
         return {n: _to_theta(n, z[n]) for n in self.free}
 
     def theta_to_z(self, theta: dict) -> dict:
+        """The unconstrained ``z`` of natural parameters strictly inside their ranges (NaN or inf outside)."""
         return {n: jnp.asarray(_to_z(n, theta[n]), dtype=float).reshape(self.shapes[n]) for n in self.free}
 
     def material_dict(self, theta: dict, fixed: dict | None = None) -> dict:
@@ -213,6 +235,7 @@ class ParamSpace:
         return m
 
     def material(self, theta: dict, fixed: dict | None = None):
+        """The material pytree (:func:`diffenv.make_params`) of :meth:`material_dict`."""
         return diffenv.make_params(self.model, self.material_dict(theta, fixed))
 
     def init_theta(self, init: dict | None) -> dict:

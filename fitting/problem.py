@@ -1,18 +1,23 @@
-"""Residuals over one or many views: the geometry pass is computed once per view."""
+"""Problem: targets, masks and cached geometry passes over one or many views, and their residuals."""
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, ArrayLike, Float
 
 import diffenv
 from diffenv import InputError
 
-__all__ = ["Problem", "with_model"]
+__all__ = ["Image", "Mask", "Problem", "with_model"]
+
+# A target image; a mask of per-pixel weights (one weight, or one per channel, which are averaged).
+Image = Float[ArrayLike, "H W 3"]
+Mask = Float[ArrayLike, "H W"] | Float[ArrayLike, "H W 1"] | Float[ArrayLike, "H W 3"]
 
 
 def with_model(scene: diffenv.Scene, model: str) -> diffenv.Scene:
@@ -25,8 +30,9 @@ class Problem(eqx.Module):
 
     Attributes:
         scenes: one :class:`diffenv.Scene` per view (all with the same model).
-        passes: the cached :func:`diffenv.trace` of each view.
-        targets: per view ``(H, W, 3)``.
+        passes: the cached :func:`diffenv.geometry_pass` of each view (``None`` once a fit on
+            normal equations has stacked its own copy of them).
+        targets: per view ``(H, W, 3)``, in the default float type.
         weights: per view ``(H, W, 1)``, the mask (1 = fit, 0 = ignore; fractional allowed).
         textures: per view the prepared cube map (:func:`diffenv.prepare_texture`), shared by
             views with the same environment; ``None`` prepares them inside every render.
@@ -39,11 +45,20 @@ class Problem(eqx.Module):
     textures: tuple | None = None
 
     @classmethod
-    def build(cls, scenes, targets, masks=None, model: str | None = None) -> "Problem":
-        """Validate shapes and trace each view once.
+    def build(
+        cls,
+        scenes: diffenv.Scene | Sequence[diffenv.Scene],
+        targets: Image | Sequence[Image],
+        masks: Mask | Sequence[Mask | None] | None = None,
+        model: str | None = None,
+    ) -> "Problem":
+        """Validate shapes and compute each view's geometry pass once.
 
-        Raises :class:`InputError` when a target or mask does not match its camera, or a target
-        holds NaN/Inf.
+        One scene serves every target. ``masks``: one per target (``None``: every pixel weighs 1);
+        a 3-channel mask is averaged over its channels. ``model`` re-shades every scene with it.
+
+        Raises :class:`InputError` when the counts differ, a target or mask does not match its
+        camera, a target holds NaN/Inf, or a mask weight is negative or not finite.
         """
         if isinstance(scenes, diffenv.Scene):
             scenes = [scenes]
@@ -64,7 +79,7 @@ class Problem(eqx.Module):
             scenes = [with_model(s, model) for s in scenes]
         dtype = jnp.result_type(float)
         tg, wt, ps = [], [], []
-        for i, (s, t, m) in enumerate(zip(scenes, targets, masks)):
+        for i, (s, t, m) in enumerate(zip(scenes, targets, masks, strict=True)):
             t = np.asarray(t, dtype=np.float64)
             H, W = s.camera.height, s.camera.width
             if t.shape != (H, W, 3):
@@ -85,7 +100,7 @@ class Problem(eqx.Module):
             m = m.mean(axis=-1, keepdims=True)
             tg.append(jnp.asarray(t, dtype))
             wt.append(jnp.asarray(m, dtype))
-            ps.append(_trace(s))
+            ps.append(_geometry_pass(s))
         return cls(tuple(scenes), tuple(ps), tuple(tg), tuple(wt), _textures(scenes))
 
     @property
@@ -97,39 +112,47 @@ class Problem(eqx.Module):
         """Number of residual entries that carry weight (masked pixels x 3 channels)."""
         return int(sum(float(np.sum(np.asarray(w) > 0)) * 3 for w in self.weights))
 
-    def _texture(self, i):
+    def texture(self, i: int):
+        """View ``i``'s prepared cube map, or ``None`` (prepared inside every render)."""
         return None if self.textures is None else self.textures[i]
 
-    def renders(self, material) -> tuple:
+    def renders(self, material) -> tuple[Float[Array, "H W 3"], ...]:
         """Per view the ``(H, W, 3)`` image."""
-        return tuple(diffenv.render(s, material, gp, self._texture(i)) for i, (s, gp) in enumerate(zip(self.scenes, self.passes)))
+        return tuple(
+            diffenv.render(s, material, gp, self.texture(i)) for i, (s, gp) in enumerate(zip(self.scenes, self.passes, strict=True))
+        )
 
-    def residuals(self, material) -> tuple:
+    def residuals(self, material) -> tuple[tuple[Float[Array, "H W"], Float[Array, "H W"], Float[Array, "H W"]], ...]:
         """Per view the three channel planes of ``sqrt(weight) * (render - target)``, ``(H, W)`` each.
 
         Channel planes (:func:`diffenv.render_planes`), not ``(H, W, 3)`` images: XLA runs them
         several times faster (see ``benchmarks/render_speed.py``).
         """
         out = []
-        for i, (s, gp, t, w) in enumerate(zip(self.scenes, self.passes, self.targets, self.weights)):
-            planes = diffenv.render_planes(s, material, gp, self._texture(i))
+        for i, (s, gp, t, w) in enumerate(zip(self.scenes, self.passes, self.targets, self.weights, strict=True)):
+            planes = diffenv.render_planes(s, material, gp, self.texture(i))
             sw = jnp.sqrt(w[..., 0])
             out.append(tuple(sw * (pl - t[..., c]) for c, pl in enumerate(planes)))
         return tuple(out)
 
     def downsample(self, factor: int) -> "Problem":
-        """The same problem at ``1/factor`` resolution (box-filtered targets and masks, re-traced)."""
+        """The same problem at ``1/factor`` resolution (box-filtered targets and masks, new passes).
+
+        Each camera becomes ``(H // factor, W // factor)`` (a remainder of rows or columns is
+        dropped); a coarse pixel's weight is the minimum of its fine pixels' (a pixel touching the
+        masked region is masked). ``factor == 1`` returns ``self``.
+        """
         if factor == 1:
             return self
         scenes, tg, wt = [], [], []
-        for s, t, w in zip(self.scenes, self.targets, self.weights):
+        for s, t, w in zip(self.scenes, self.targets, self.weights, strict=True):
             H, W = s.camera.height // factor, s.camera.width // factor
             scenes.append(dataclasses.replace(s, camera=s.camera.with_size(W, H)))
             tt = np.asarray(t)[: H * factor, : W * factor].reshape(H, factor, W, factor, 3).mean(axis=(1, 3))
             ww = np.asarray(w)[: H * factor, : W * factor].reshape(H, factor, W, factor, 1).min(axis=(1, 3))
             tg.append(jnp.asarray(tt, t.dtype))
             wt.append(jnp.asarray(ww, w.dtype))
-        return Problem(tuple(scenes), tuple(_trace(s) for s in scenes), tuple(tg), tuple(wt), self.textures)
+        return Problem(tuple(scenes), tuple(_geometry_pass(s) for s in scenes), tuple(tg), tuple(wt), self.textures)
 
 
 def _textures(scenes) -> tuple:
@@ -143,6 +166,5 @@ def _textures(scenes) -> tuple:
     return tuple(out)
 
 
-_trace = eqx.filter_jit(diffenv.trace)
+_geometry_pass = eqx.filter_jit(diffenv.geometry_pass)
 _prepare = eqx.filter_jit(diffenv.prepare_texture)
-del jax

@@ -9,6 +9,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import ArrayLike, Float
 
 import diffenv
 
@@ -49,7 +50,7 @@ class FitResult:
     model: str
     params: object
     stderr: dict
-    correlation: np.ndarray
+    correlation: Float[np.ndarray, "p p"]
     labels: list
     cost: float
     rmse: float
@@ -69,6 +70,7 @@ class FitResult:
 
     @property
     def params_dict(self) -> dict:
+        """The fitted parameters by material name (:func:`diffenv.materials.params_to_dict`)."""
         return diffenv.materials.params_to_dict(self.params)
 
     def to_json(self) -> dict:
@@ -128,7 +130,9 @@ def _residual_and_jacobian(problem, space, flat, fixed):
     return resid(flat), jax.jacfwd(resid)(flat)
 
 
-def uncertainty(problem: Problem, space: ParamSpace, theta: dict, normal=None):
+def uncertainty(
+    problem: Problem, space: ParamSpace, theta: dict, normal: tuple[float, Float[ArrayLike, "p p"]] | None = None
+) -> tuple[dict, Float[np.ndarray, "p p"], dict, float, int, float]:
     """Standard errors, correlations and identifiability from the Jacobian at ``theta``.
 
     ``cov = s^2 (J^T J)^+`` with ``s^2 = RSS / (n - p)`` and ``J`` the Jacobian of the weighted
@@ -137,7 +141,10 @@ def uncertainty(problem: Problem, space: ParamSpace, theta: dict, normal=None):
     ``normal = (rss, JtJ)`` supplies them (accumulated per view by the fit) instead of forming
     ``J``. The analysis is on the column-scaled ``J^T J`` (eigen-decomposition: its eigenvalues
     are the squared singular values of the scaled ``J``).
-    Returns ``(stderr_by_material_name, correlation, flags, condition_number, rank, rss)``.
+    Returns ``(stderr_by_material_name, correlation, flags, condition_number, rank, rss)``; with
+    nothing free (``p = 0``) the stderr and flags are empty, the correlation ``(0, 0)``, the
+    condition number 1 and the rank 0. A parameter the images do not determine has an infinite
+    standard error and a flag saying why.
     """
     fixed = space.fixed_arrays()
     flat0 = space.theta_to_flat(theta)

@@ -15,6 +15,7 @@ Tolerances:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -390,6 +391,21 @@ def test_bad_options_raise(fresnel_target, kw):
         fitting.fit(scene("fresnel"), fresnel_target, **kw)
 
 
+def test_fit_options_are_frozen_and_validated():
+    from fitting.options import FitOptions
+
+    o = FitOptions(model="fresnel", init={"eta": 0.8})
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        o.solver = "gn"
+    assert o.replace(strategy="local").strategy == "local" and o.strategy == "scan"
+    for kw, field in [({"solver": "newton"}, "solver"), ({"strategy": "global"}, "strategy"), ({"loss": "l1"}, "loss")]:
+        with pytest.raises(InputError) as err:
+            FitOptions(model="fresnel", **kw)
+        assert err.value.field == field
+        with pytest.raises(InputError):
+            o.replace(**kw)
+
+
 def test_local_vs_scan_strategy(fresnel_target):
     loc = fitting.fit(scene("fresnel"), fresnel_target, init=NEAR, strategy="local")
     scan = fitting.fit(scene("fresnel"), fresnel_target, init=NEAR, strategy="scan")
@@ -546,6 +562,32 @@ def test_fit_result_solution_history_and_json(disp_target):
 
 
 # -- interruption (Ctrl-C) -------------------------------------------------------------------------
+def test_quiet_stop_filter_is_installed_only_while_recording():
+    """The filter that hides jax's traceback for our own stop request exists only during a fit."""
+    import logging
+
+    from fitting.params import ParamSpace as Space
+    from fitting.progress import Recorder, Stopped, record, recording
+
+    logger = logging.getLogger("jax._src.debugging")
+    before = list(logger.filters)
+    rec = Recorder(Space.build("glass"), None)
+
+    def log_record(exc):
+        return logging.LogRecord("jax._src.debugging", logging.ERROR, __file__, 1, "callback failed", None, (type(exc), exc, None))
+
+    record(1.0, {})  # no fit in progress: nothing records
+    with recording(rec):
+        added = [f for f in logger.filters if f not in before]
+        assert len(added) == 1
+        assert not added[0].filter(log_record(Stopped("fit interrupted")))
+        assert added[0].filter(log_record(ValueError("a real failure")))
+        record(2.0, {"eta": np.zeros(())})
+    record(3.0, {})
+    assert logger.filters == before
+    assert rec.history == [2.0]
+
+
 def test_interrupt_returns_best_so_far_and_stops_the_worker(fresnel_target):
     """Ctrl-C during the fit (simulated with interrupt_main at the first residual evaluation).
 

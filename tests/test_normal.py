@@ -6,6 +6,7 @@ import subprocess
 import sys
 import textwrap
 
+import equinox as eqx
 import jax
 import jax.flatten_util
 import jax.numpy as jnp
@@ -15,7 +16,7 @@ import pytest
 
 import diffenv
 import fitting
-from fitting.normal import NormalLM, Views, masked, normal_equations, stack_views
+from fitting.normal import NormalLM, Views, cauchy_converged, filter_cond, masked, normal_equations, stack_views
 from fitting.params import ParamSpace
 from fitting.problem import Problem
 
@@ -105,6 +106,91 @@ def test_normal_lm_solves_rosenbrock_like_optimistix_lm():
     np.testing.assert_allclose(sol.value, ref.value, atol=1e-8)
     # aux holds the normal equations at the solution: the gradient vanishes there.
     assert float(jnp.abs(sol.aux[0]).max()) < 1e-8
+
+
+def _optimistix_private(name):
+    """optimistix's private ``_misc.<name>``, only to compare the local equivalents with it.
+
+    Skips when a release moved or removed it (the local equivalents keep working; the
+    comparison then has nothing to compare with).
+    """
+    misc = pytest.importorskip("optimistix._misc")
+    if not hasattr(misc, name):
+        pytest.skip(f"optimistix {optx.__version__} has no _misc.{name}")
+    return getattr(misc, name)
+
+
+CAUCHY_CASES = [
+    # (rtol, atol, y, y_diff, f, f_diff): converged, not converged in y, not in f, a boundary
+    # (norm exactly 1: not < 1), zeros with atol 0 (0/0 = NaN: not converged), a pytree y.
+    (1e-8, 1e-10, jnp.array([1.0, -2.0, 3.0]), jnp.array([1e-10, 0.0, -2e-9]), jnp.array(5.0), jnp.array(-1e-9)),
+    (1e-8, 1e-10, jnp.array([1.0, -2.0, 3.0]), jnp.array([1e-6, 0.0, 0.0]), jnp.array(5.0), jnp.array(0.0)),
+    (1e-8, 1e-10, jnp.array([1.0, -2.0, 3.0]), jnp.array([0.0, 0.0, 0.0]), jnp.array(5.0), jnp.array(1e-6)),
+    (0.5, 0.0, jnp.array([2.0]), jnp.array([1.0]), jnp.array(4.0), jnp.array(0.0)),
+    (1e-3, 0.0, jnp.array([0.0, 0.0]), jnp.array([0.0, 0.0]), jnp.array(0.0), jnp.array(0.0)),
+    (
+        1e-5,
+        1e-7,
+        {"a": jnp.array([1.0, 2.0]), "b": jnp.array(-3.0)},
+        {"a": jnp.array([1e-6, 0.0]), "b": jnp.array(2e-5)},
+        jnp.array(1.0),
+        jnp.array(1e-8),
+    ),
+    (
+        1e-5,
+        1e-7,
+        {"a": jnp.array([1.0, 2.0]), "b": jnp.array(-3.0)},
+        {"a": jnp.array([1e-6, 0.0]), "b": jnp.array(4e-5)},
+        jnp.array(1.0),
+        jnp.array(1e-8),
+    ),
+]
+
+
+@pytest.mark.parametrize("case", range(len(CAUCHY_CASES)))
+def test_cauchy_converged_agrees_with_optimistix(case):
+    reference = _optimistix_private("cauchy_termination")
+    rtol, atol, y, y_diff, f, f_diff = CAUCHY_CASES[case]
+    expected = [True, False, False, False, False, True, False][case]
+    for norm in (optx.max_norm, optx.rms_norm):
+        ours = cauchy_converged(rtol, atol, norm, y, y_diff, f, f_diff)
+        theirs = reference(rtol, atol, norm, y, y_diff, f, f_diff)
+        assert bool(ours) == bool(theirs), (case, norm)
+        assert ours.shape == () and ours.dtype == jnp.bool_
+    assert bool(cauchy_converged(rtol, atol, optx.max_norm, y, y_diff, f, f_diff)) is expected
+
+
+def test_filter_cond_agrees_with_optimistix():
+    reference = _optimistix_private("filter_cond")
+    # Operands and outputs with non-array leaves (a function, a string, None) beside arrays.
+    operands = ({"x": jnp.array([1.0, 2.0]), "name": "state", "fn": jnp.sin}, jnp.array(3.0))
+
+    def true_fun(state, s):
+        return {"x": state["x"] * s, "name": state["name"], "fn": state["fn"]}, s + 1.0, None
+
+    def false_fun(state, s):
+        return {"x": state["x"] - s, "name": state["name"], "fn": state["fn"]}, s - 1.0, None
+
+    for impl in (filter_cond, reference):
+        assert impl.__name__ == "filter_cond"
+    for pred in (True, False):
+        # filter_jit: the non-array leaves (and the implementation) are static.
+        run = eqx.filter_jit(lambda p, ops, impl: impl(p, true_fun, false_fun, *ops))
+        ours = run(jnp.asarray(pred), operands, filter_cond)
+        theirs = run(jnp.asarray(pred), operands, reference)
+        eager = filter_cond(jnp.asarray(pred), true_fun, false_fun, *operands)
+        with jax.disable_jit():  # lax.cond then runs only the branch taken
+            unjitted = filter_cond(jnp.asarray(pred), true_fun, false_fun, *operands)
+        for got in (ours, eager, unjitted):
+            assert got[0]["name"] == "state" and got[0]["fn"] is jnp.sin and got[2] is None
+            np.testing.assert_array_equal(got[0]["x"], theirs[0]["x"])
+            np.testing.assert_array_equal(got[1], theirs[1])
+        np.testing.assert_array_equal(ours[0]["x"], [3.0, 6.0] if pred else [-2.0, -1.0])
+
+
+def test_filter_cond_rejects_branches_with_different_static_outputs():
+    with pytest.raises(ValueError, match="non-array"):
+        filter_cond(jnp.asarray(True), lambda x: (x, "a"), lambda x: (x, "b"), jnp.array(1.0))
 
 
 def test_fit_accumulated_equals_full_residual_lm():

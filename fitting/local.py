@@ -1,0 +1,178 @@
+"""Local solves: optimistix from a start point, on the residual vector or on per-view normal equations.
+
+Two paths, chosen by :func:`fitting.fit`'s ``accumulate``:
+
+* the full residual vector (:meth:`fitting.problem.Problem.residuals`) to an optimistix least
+  squares solver (``lm``, ``gn``, ``dogleg``), or its robust scalar cost to a minimiser (``bfgs``);
+* the normal equations accumulated view by view (:mod:`fitting.normal`) to :class:`NormalLM`,
+  with a boolean mask freezing parameters, so that one compiled solve serves every stage of the
+  global strategy.
+
+The solver works on the unconstrained point ``z`` of :class:`fitting.params.ParamSpace` (a dict
+of arrays; the normal-equations path on its ravelled ``u``). Every residual evaluation reports its
+cost to :func:`fitting.progress.record`.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.flatten_util
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, ArrayLike, Bool, Float
+
+import diffenv
+from diffenv import InputError
+
+from .normal import NormalLM, Views, masked, normal_equations
+from .options import SOLVERS
+from .params import ParamSpace
+from .problem import Problem
+from .progress import Recorder, record
+
+__all__ = ["free_mask", "local_solve", "make_solver", "normal_at", "normal_in_flat", "num_steps", "per_channel_eta", "robust"]
+
+
+def make_solver(name: str, rtol: float, atol: float):
+    """The optimistix solver for a name: ``lm`` Levenberg-Marquardt (default), ``gn``
+    Gauss-Newton, ``dogleg``, or ``bfgs`` (a minimiser, for robust losses)."""
+    if name == "lm":
+        return optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+    if name == "gn":
+        return optx.GaussNewton(rtol=rtol, atol=atol)
+    if name == "dogleg":
+        return optx.Dogleg(rtol=rtol, atol=atol)
+    if name == "bfgs":
+        return optx.BFGS(rtol=rtol, atol=atol)
+    raise InputError(f"unknown solver {name!r}; expected one of {list(SOLVERS)}", field="solver")
+
+
+def robust(loss: str, r2: Float[ArrayLike, "*batch"], delta: float) -> Float[Array, "*batch"]:
+    """``rho(r^2)``, the robust loss of squared residuals ``r2 >= 0`` at scale ``delta > 0``.
+
+    * ``"l2"``: ``r^2``;
+    * ``"huber"``: ``r^2`` for ``|r| <= delta``, else ``2 delta |r| - delta^2`` (continuous with
+      a continuous first derivative at ``|r| = delta``);
+    * ``"cauchy"``: ``delta^2 log(1 + r^2 / delta^2)``.
+
+    ``|r|`` is :func:`diffenv.safe_sqrt` of ``r2``: at a zero residual (every masked pixel) the
+    derivative stays finite in float32 too (``sqrt(r2 + tiny)`` is plain ``sqrt`` there, since the
+    tiny offset rounds away, and its derivative at 0 is infinite: NaN through ``0 * inf``).
+    """
+    r2 = jnp.asarray(r2)
+    if loss == "l2":
+        return r2
+    if loss == "huber":
+        a = diffenv.safe_sqrt(r2)
+        return jnp.where(a <= delta, r2, 2 * delta * a - delta * delta)
+    return delta * delta * jnp.log1p(r2 / (delta * delta))
+
+
+@eqx.filter_jit
+def _solve(problem, z0, fixed, space, solver, max_steps, loss, delta):
+    def residuals(z, args):
+        prob, fx = args
+        res = prob.residuals(space.material(space.z_to_theta(z), fx))
+        cost = 0.5 * sum(jnp.sum(r * r) for r in jax.tree.leaves(res))
+        jax.debug.callback(record, cost, z)
+        return res
+
+    if isinstance(solver, optx.AbstractMinimiser):
+
+        def scalar(z, args):
+            res = residuals(z, args)
+            return 0.5 * sum(jnp.sum(robust(loss, r * r, delta)) for r in jax.tree.leaves(res))
+
+        return optx.minimise(scalar, solver, z0, (problem, fixed), max_steps=max_steps, throw=False)
+    return optx.least_squares(residuals, solver, z0, (problem, fixed), max_steps=max_steps, throw=False)
+
+
+@eqx.filter_jit
+def _solve_normal(views, z0, fixed, space, mask, max_steps, rtol, atol):
+    """Levenberg-Marquardt on per-view normal equations (``fitting.normal``); ``mask`` freezes entries."""
+    u0, unravel = jax.flatten_util.ravel_pytree(z0)
+
+    def fn(u, args):
+        views_, fx, mask_ = args
+        c, g, H = normal_equations(lambda z: space.material(space.z_to_theta(z), fx), unravel(u), views_, per_channel_eta(space))
+        jax.debug.callback(record, c, unravel(u))
+        g, H = masked(g, H, mask_)
+        return c, (g, H, c)
+
+    return optx.minimise(fn, NormalLM(rtol=rtol, atol=atol), u0, (views, fixed, mask), has_aux=True, max_steps=max_steps, throw=False)
+
+
+@eqx.filter_jit
+def normal_at(views: Views, z: dict, fixed: dict, space: ParamSpace) -> tuple[Float[Array, ""], Float[Array, " p"], Float[Array, "p p"]]:
+    """``(cost, g, H)`` at ``z`` in the solver's ravelled ``u`` (see :func:`fitting.normal.normal_equations`)."""
+    return normal_equations(lambda z_: space.material(space.z_to_theta(z_), fixed), z, views, per_channel_eta(space))
+
+
+def per_channel_eta(space: ParamSpace) -> bool:
+    """Dispersion with a free RGB eta: channel c depends on eta[c] only (the Jacobian's blocks)."""
+    return space.model == "dispersion" and not space.ordered and space.shapes.get("eta") == (3,)
+
+
+def normal_in_flat(space: ParamSpace, z: dict, H_u: Float[ArrayLike, "p p"]) -> Float[np.ndarray, "p p"]:
+    """``J^T J`` in the natural parameters (the report's units) from ``H`` in the solver's ``u``.
+
+    ``J_flat = J_u A^-1`` with ``A = d flat / d u`` (the reparametrisation, invertible), so
+    ``H_flat = A^-T H_u A^-1``.
+    """
+    u, unravel = jax.flatten_util.ravel_pytree(z)
+    A = np.asarray(jax.jacfwd(lambda v: space.theta_to_flat(space.z_to_theta(unravel(v))))(u))
+    Ainv = np.linalg.inv(A)
+    return Ainv.T @ np.asarray(H_u) @ Ainv
+
+
+def free_mask(space: ParamSpace, names) -> Bool[Array, " p"]:
+    """Boolean mask over the solver's flat ``u`` (ravel order) that is True for ``names``."""
+    marks = {n: jnp.full(space.shapes[n], n in names) for n in space.free}
+    return jax.flatten_util.ravel_pytree(marks)[0].astype(bool)
+
+
+def num_steps(sol) -> int:
+    """The solver steps of an optimistix ``Solution`` (0 when it has no step count)."""
+    try:
+        return int(sol.stats["num_steps"])
+    except Exception:
+        return 0
+
+
+def local_solve(
+    problem: Problem,
+    space: ParamSpace,
+    theta: dict,
+    solver,
+    max_steps: int,
+    loss: str,
+    delta: float,
+    recorder: Recorder,
+    views: Views | None = None,
+    names=None,
+    rtol=1e-8,
+    atol=1e-10,
+) -> tuple[dict, optx.Solution]:
+    """One local solve from the natural parameters ``theta``; returns ``(theta, solution)``.
+
+    Without ``views``: ``solver`` on the problem's residuals (``loss`` and ``delta`` apply to a
+    minimiser). With ``views`` (the normal-equations path): :class:`NormalLM` at ``rtol``,
+    ``atol`` (arrays, so that different tolerances share one compiled solve), and ``names``
+    restricts the solve to those parameters (the others stay at ``theta``).
+
+    Raises :class:`fitting.progress.Stopped` if the fit was interrupted before it started.
+    """
+    recorder.check()  # interrupted between stages
+    z0 = space.theta_to_z(theta)
+    recorder.stage = space
+    if views is not None:
+        mask = free_mask(space, space.free if names is None else names)
+        sol = _solve_normal(views, z0, space.fixed_arrays(), space, mask, max_steps, rtol, atol)
+        z = jax.flatten_util.ravel_pytree(z0)[1](sol.value)
+    else:
+        sol = _solve(problem, z0, space.fixed_arrays(), space, solver, max_steps, loss, delta)
+        z = sol.value
+    theta = {k: np.asarray(v) for k, v in space.z_to_theta(z).items()}
+    return theta, sol

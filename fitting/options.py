@@ -1,0 +1,100 @@
+"""FitOptions: the resolved settings of one fit (model, parameters, solver, strategy, loss, scan grid).
+
+:func:`fitting.fit` resolves its keyword arguments (a preset's solver, the float type's default
+tolerances) into one frozen :class:`FitOptions`; the stages of a fit read it, and the variants a
+fit runs (a coarse-to-fine level from the previous result, one candidate of ``model="auto"``)
+are ``dataclasses.replace`` copies of it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from diffenv import InputError
+
+__all__ = ["LOSSES", "SOLVERS", "STRATEGIES", "FitOptions", "check_loss", "check_solver", "check_strategy", "default_tolerances"]
+
+SOLVERS = ("lm", "gn", "dogleg", "bfgs")
+LOSSES = ("l2", "huber", "cauchy")
+STRATEGIES = ("scan", "local")
+
+
+def check_strategy(strategy: str) -> None:
+    """Raise :class:`InputError` (field ``strategy``) unless it is one of :data:`STRATEGIES`."""
+    if strategy not in STRATEGIES:
+        raise InputError(f"expected 'scan' or 'local', got {strategy!r}", field="strategy")
+
+
+def check_loss(loss: str) -> None:
+    """Raise :class:`InputError` (field ``loss``) unless it is one of :data:`LOSSES`."""
+    if loss not in LOSSES:
+        raise InputError(f"expected one of {list(LOSSES)}, got {loss!r}", field="loss")
+
+
+def check_solver(solver: str) -> None:
+    """Raise :class:`InputError` (field ``solver``) unless it is one of :data:`SOLVERS`."""
+    if solver not in SOLVERS:
+        raise InputError(f"unknown solver {solver!r}; expected one of {list(SOLVERS)}", field="solver")
+
+
+def default_tolerances(wide: bool) -> tuple[float, float]:
+    """``(rtol, atol)`` for a float64 (``wide``) or float32 fit.
+
+    In float32 1e-8 lies below the rounding of the cost, so a solve would never meet it and
+    would run to ``max_steps``.
+    """
+    return (1e-8, 1e-10) if wide else (1e-5, 1e-7)
+
+
+@dataclasses.dataclass(frozen=True)
+class FitOptions:
+    """Everything one fit of one model needs besides the data (see :func:`fitting.fit` for each).
+
+    Attributes:
+        model: the shading model, a name of ``diffenv.MODELS`` (or ``"auto"``, which only
+            :func:`fitting.selection.select_model` takes: it fits each candidate model instead).
+        init: start values by material name (``None``: the defaults of ``fitting.params``).
+        free: names to fit (``None``: every parameter of the model not in ``fixed``).
+        fixed: ``{name: value}`` held fixed (``None``: none).
+        ordered: ordered dispersion (``eta_r >= eta_g >= eta_b``).
+        solver: one of :data:`SOLVERS`.
+        strategy: one of :data:`STRATEGIES`.
+        loss: one of :data:`LOSSES`; loss_scale: the robust loss's scale ``delta``.
+        max_steps, rtol, atol: solver controls (resolved: no ``None``).
+        eta_range, n_grid: the global strategy's eta grid; scan_size: its scans' resolution.
+        progress: ``callable(evaluation, cost)`` after each residual evaluation, or ``None``.
+        accumulate: per-view normal equations (``None``: whenever they apply).
+        devices: devices to split the views over with ``accumulate`` (``None``: all, for 2+ views).
+
+    Raises :class:`InputError` on construction for an unknown strategy, loss or solver.
+    """
+
+    model: str
+    init: dict | None = None
+    free: Sequence[str] | None = None
+    fixed: dict | None = None
+    ordered: bool = False
+    solver: str = "lm"
+    strategy: str = "scan"
+    loss: str = "l2"
+    loss_scale: float = 0.05
+    max_steps: int = 200
+    rtol: float = 1e-8
+    atol: float = 1e-10
+    eta_range: tuple[float, float] = (0.4, 0.99)
+    n_grid: int = 60
+    scan_size: int = 128
+    progress: Callable[[int, float], Any] | None = None
+    accumulate: bool | None = None
+    devices: int | None = None
+
+    def __post_init__(self):
+        check_strategy(self.strategy)
+        check_loss(self.loss)
+        check_solver(self.solver)
+
+    def replace(self, **changes) -> "FitOptions":
+        """A copy with ``changes`` (validated again)."""
+        return dataclasses.replace(self, **changes)

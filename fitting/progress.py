@@ -1,0 +1,194 @@
+"""Progress and interruption of a running fit: the cost recorder, Ctrl-C handling, and the quiet stop.
+
+Jitted solves report every residual evaluation through ``jax.debug.callback(record, cost, z)``.
+:func:`record` is one fixed module-level function (so a compiled solve is reused across fits) that
+forwards to the :class:`Recorder` of the fit in progress, set by :func:`recording`.
+
+Ctrl-C: :func:`interruptible` runs the solve in a worker thread so that the main thread can take
+the ``KeyboardInterrupt`` while XLA computes; it then marks the recorder stopped, and the next
+residual evaluation raises :class:`Stopped` inside the callback, which aborts the XLA computation
+and ends the worker. jax logs a failed callback with a traceback; while a fit runs,
+:func:`recording` installs a logging filter that drops that log record when the failure is our
+own stop request (and only then).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import threading
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import jax
+import numpy as np
+
+from .params import ParamSpace, ordered_eta_theta
+
+__all__ = ["Recorder", "Stopped", "interruptible", "record", "recording"]
+
+# The logger jax reports a failed jax.debug.callback on (a name, not an import of jax's internals).
+_JAX_CALLBACK_LOGGER = "jax._src.debugging"
+
+
+class Stopped(Exception):
+    """Raised inside the residual callback after an interrupt, to end the worker's computation."""
+
+
+class Recorder:
+    """Collects the cost of every residual evaluation (through :func:`record`).
+
+    Attributes:
+        space: the parameter space of the fit (the final, joint solve).
+        progress: ``callable(evaluation, cost)`` called after each evaluation, or ``None``.
+        history: the cost of every evaluation, in order.
+        best: ``(cost, z)``: the lowest finite cost and its unconstrained point (``(inf, None)``
+            before the first finite evaluation).
+        stage: the space the solve now running works in (stages of the global strategy solve
+            over different spaces); ``best_stage`` the space of ``best``'s point.
+        stopped: set on interrupt; the next evaluation then raises :class:`Stopped`.
+    """
+
+    def __init__(self, space: ParamSpace, progress: Callable[[int, float], Any] | None):
+        self.space = space
+        self.progress = progress
+        self.history: list[float] = []
+        self.best: tuple[float, Any] = (math.inf, None)
+        # Fix (fitting tests): remember which space each best point belongs to, so an interrupt
+        # during an earlier stage (e.g. the Fresnel sub-solve at a fixed eta) can still return
+        # the best parameters evaluated, instead of falling back to the start values.
+        self.stage = space
+        self.best_stage: ParamSpace | None = None
+        # Fix (fitting tests): set on interrupt; the next evaluation then raises inside the
+        # callback, which aborts the XLA computation so the worker thread ends (a worker left
+        # running in XLA aborted the process at exit, and kept recording into later fits).
+        self.stopped = False
+        self.lock = threading.Lock()
+
+    def __call__(self, cost, z) -> None:
+        if self.stopped:
+            raise Stopped("fit interrupted")
+        cost = float(cost)
+        with self.lock:
+            self.history.append(cost)
+            if math.isfinite(cost) and cost < self.best[0]:
+                self.best = (cost, jax.tree_util.tree_map(np.asarray, z))
+                self.best_stage = self.stage
+        if self.progress is not None:
+            self.progress(len(self.history), cost)
+
+    def check(self) -> None:
+        """Raise :class:`Stopped` if the fit was interrupted (called between stages)."""
+        if self.stopped:
+            raise Stopped("fit interrupted")
+
+    def best_theta(self, space: ParamSpace) -> dict | None:
+        """The best point evaluated so far as natural parameters of ``space``.
+
+        ``None`` when nothing finite was evaluated yet, or when the best point's stage lacks a
+        parameter of ``space`` (a stage that never moved it).
+        """
+        cost, z = self.best
+        stage = self.best_stage
+        if z is None or stage is None:
+            return None
+        if stage is space:
+            return {k: np.asarray(v) for k, v in space.z_to_theta(z).items()}
+        m = {k: np.asarray(v) for k, v in stage.material_dict(stage.z_to_theta(z)).items()}
+        th = {}
+        for n in space.free:
+            if n in ("eta_base", "eta_spread"):
+                continue
+            if n not in m:
+                return None
+            th[n] = np.array(np.broadcast_to(m[n], space.shapes[n]))
+        if space.ordered:
+            if "eta" not in m:
+                return None
+            th.update(ordered_eta_theta(m["eta"]))
+        return th
+
+
+class _QuietStop(logging.Filter):
+    """Drop jax's "jax.debug.callback failed" traceback when the failure is our own stop request."""
+
+    def filter(self, record):
+        return not (record.exc_info and isinstance(record.exc_info[1], Stopped))
+
+
+# The recorder of the fit in progress (a list: one mutable slot shared with the worker thread).
+_CURRENT: list = [None]
+
+
+def record(cost, z) -> None:
+    """The ``jax.debug.callback`` target of every jitted solve: forwards to the current recorder.
+
+    Does nothing outside :func:`recording` (a solve run on its own, e.g. in a test).
+    """
+    rec = _CURRENT[0]
+    if rec is not None:
+        rec(cost, z)
+
+
+@contextlib.contextmanager
+def recording(recorder: Recorder) -> Iterator[Recorder]:
+    """Make ``recorder`` the target of :func:`record`, and silence its stop tracebacks, for the block.
+
+    On exit the slot is cleared only if it still holds ``recorder`` (a later fit may have taken it
+    over while an abandoned worker was finishing), and the logging filter is removed.
+    """
+    quiet = _QuietStop()
+    logger = logging.getLogger(_JAX_CALLBACK_LOGGER)
+    logger.addFilter(quiet)
+    _CURRENT[0] = recorder
+    try:
+        yield recorder
+    finally:
+        if _CURRENT[0] is recorder:
+            _CURRENT[0] = None
+        logger.removeFilter(quiet)
+
+
+def interruptible(fn: Callable[[], Any], on_interrupt: Callable[[], None] | None = None) -> tuple[Any, bool]:
+    """Run ``fn`` in a worker thread so Ctrl-C reaches Python while XLA computes.
+
+    Returns ``(value, interrupted)``; ``value`` is ``None`` when interrupted. On interrupt
+    ``on_interrupt()`` is called (it makes the worker's computation stop at its next residual
+    evaluation) and the worker is waited for; a second Ctrl-C stops waiting and leaves it to
+    finish in the background. An exception raised by ``fn`` is re-raised in the caller's thread.
+    """
+    box = {}
+    # Fix (fitting tests): wait on an Event, not Thread.join: on Python 3.11 a KeyboardInterrupt
+    # inside Thread.join can leave the thread marked as stopped while it still runs, so a join
+    # loop after the interrupt returned at once.
+    done = threading.Event()
+
+    def work():
+        try:
+            box["value"] = fn()
+        except BaseException as e:  # re-raised in the caller's thread
+            box["error"] = e
+        finally:
+            done.set()
+
+    t = threading.Thread(target=work, daemon=True)
+    t.start()
+    try:
+        while not done.wait(0.05):
+            pass
+    except KeyboardInterrupt:
+        # Fix (fitting tests): stop the worker and wait for it instead of abandoning it inside XLA
+        # (a daemon thread still in XLA at interpreter exit aborted the process: "FATAL: exception
+        # not rethrown", exit status -6).
+        if on_interrupt is not None:
+            on_interrupt()
+        try:
+            while not done.wait(0.05):
+                pass
+        except KeyboardInterrupt:
+            pass
+        return None, True
+    if "error" in box:
+        raise box["error"]
+    return box["value"], False
