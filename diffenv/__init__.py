@@ -1,16 +1,12 @@
 """diffenv: a differentiable environment-map renderer (cube maps, GLSL optics, JAX)."""
 
-from .errors import InputError as InputError
-from .safemath import safe_div as safe_div
-from .safemath import safe_normalize as safe_normalize
-from .safemath import safe_pow as safe_pow
-from .safemath import safe_sqrt as safe_sqrt
 from .camera import Camera as Camera
 from .cubemap import FACE_NAMES as FACE_NAMES
 from .cubemap import CubeMap as CubeMap
 from .cubemap import cube_face_st as cube_face_st
 from .environments import procedural_envmap as procedural_envmap
 from .environments import ramp_envmap as ramp_envmap
+from .errors import InputError as InputError
 from .geometry import Hits as Hits
 from .geometry import Mesh as Mesh
 from .geometry import Plane as Plane
@@ -41,11 +37,15 @@ from .presets import apply_preset as apply_preset
 from .presets import get_preset as get_preset
 from .render import GeometryPass as GeometryPass
 from .render import Scene as Scene
+from .render import geometry_pass as geometry_pass
 from .render import prepare_texture as prepare_texture
 from .render import render as render
 from .render import render_planes as render_planes
-from .render import geometry_pass as geometry_pass
 from .render import trace as trace
+from .safemath import safe_div as safe_div
+from .safemath import safe_normalize as safe_normalize
+from .safemath import safe_pow as safe_pow
+from .safemath import safe_sqrt as safe_sqrt
 from .sampling import sample as sample
 from .scene import SceneFile as SceneFile
 from .scene import load_scene as load_scene

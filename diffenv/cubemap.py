@@ -11,10 +11,9 @@ import re
 from pathlib import Path
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import Array, ArrayLike, Float
 
 from .errors import InputError
 from .faces import FACE_NAMES, LECTURE_NAMES, cube_face_st, face_st_to_direction
@@ -91,12 +90,12 @@ class CubeMap(eqx.Module):
         if len(paths) != 6:
             raise InputError(f"expected 6 face files, got {len(paths)}", field="faces")
         imgs = [read_image(p, linear=linear) for p in paths]
-        for p, img in zip(paths, imgs):
+        for p, img in zip(paths, imgs, strict=True):
             if img.shape[0] != img.shape[1]:
                 raise InputError(f"cube-map face must be square, got {img.shape[1]}x{img.shape[0]}", path=p)
         sizes = {img.shape[0] for img in imgs}
         if len(sizes) != 1:
-            desc = ", ".join(f"{Path(p).name}: {img.shape[0]}" for p, img in zip(paths, imgs))
+            desc = ", ".join(f"{Path(p).name}: {img.shape[0]}" for p, img in zip(paths, imgs, strict=True))
             raise InputError(f"faces have different sizes ({desc})", path=Path(paths[0]).parent)
         return cls.from_faces(np.stack(imgs), dtype=dtype)
 

@@ -37,9 +37,7 @@ def _refract_k(I, N, eta):
     return d, 1.0 - eta * eta * (1.0 - d * d)
 
 
-def refract(
-    I: Float[ArrayLike, "*batch 3"], N: Float[ArrayLike, "*batch 3"], eta: Float[ArrayLike, "*batch"]
-) -> Float[Array, "*batch 3"]:
+def refract(I: Float[ArrayLike, "*batch 3"], N: Float[ArrayLike, "*batch 3"], eta: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch 3"]:
     """GLSL ``refract``.
 
     ``k = 1 - eta^2 (1 - dot(N, I)^2)``; if ``k < 0`` (total internal reflection) the result is

@@ -18,8 +18,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .errors import InputError
 from .cubemap import CubeMap
+from .errors import InputError
 from .sampling import EDGES, FILTERS, mip_chain
 
 __all__ = ["PRESETS", "Preset", "apply_preset", "cast_floats", "downsample_cubemap", "get_preset"]

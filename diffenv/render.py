@@ -8,9 +8,9 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .errors import InputError
 from .camera import Camera
 from .cubemap import CubeMap
+from .errors import InputError
 from .geometry import Hits
 from .materials import MODELS, make_params
 from .optics import Light

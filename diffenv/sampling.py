@@ -19,8 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .safemath import safe_norm
 from .faces import face_st, face_st_to_direction, face_st_xyz
+from .safemath import safe_norm
 
 if TYPE_CHECKING:  # annotation only: cubemap imports sampling, not the other way round
     from .cubemap import CubeMap

@@ -30,10 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
 from .camera import Camera
 from .cubemap import CubeMap
 from .environments import ENVIRONMENTS, procedural_envmap
+from .errors import InputError
 from .geometry import Mesh, Plane, Sphere, Torus
 from .materials import make_params
 from .optics import Light
@@ -177,14 +177,23 @@ def _geometry(r: _Reader):
     if kind == "torus":
         r.check_keys({"type", "center", "axis", "major", "minor"})
         return _with_field(
-            lambda: Torus(r.get("center", "vec3", [0.0, 0.0, 0.0]), r.get("axis", "vec3", [0.0, 1.0, 0.0]), r.get("major", "number"), r.get("minor", "number")),
+            lambda: Torus(
+                r.get("center", "vec3", [0.0, 0.0, 0.0]),
+                r.get("axis", "vec3", [0.0, 1.0, 0.0]),
+                r.get("major", "number"),
+                r.get("minor", "number"),
+            ),
             r.path,
             "geometry",
         )
     if kind == "plane":
         r.check_keys({"type", "point", "normal", "extent"})
         return _with_field(
-            lambda: Plane(r.get("point", "vec3", [0.0, 0.0, 0.0]), r.get("normal", "vec3", [0.0, 1.0, 0.0]), r.get("extent", "number", None)), r.path, "geometry"
+            lambda: Plane(
+                r.get("point", "vec3", [0.0, 0.0, 0.0]), r.get("normal", "vec3", [0.0, 1.0, 0.0]), r.get("extent", "number", None)
+            ),
+            r.path,
+            "geometry",
         )
     if kind == "mesh":
         r.check_keys({"type", "path", "smooth", "backend", "scale", "translate"})

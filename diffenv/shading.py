@@ -7,10 +7,10 @@ from typing import NamedTuple
 import jax.numpy as jnp
 from jaxtyping import Array
 
-from .safemath import safe_div, safe_normalize, safe_sqrt
 from .geometry import Hits
 from .materials import Fresnel, Glass, Glossy, Mirror, Skybox
 from .optics import Light, fresnel_from_base, fresnel_weight, phong, reflect, refract, tir_mask
+from .safemath import safe_div, safe_normalize, safe_sqrt
 from .sampling import Texture, lookup, lookup_channel
 
 __all__ = ["shade", "shade_channel", "has_fast_path", "trace_through", "Through", "TIR_POLICIES", "EXIT_MODES"]
@@ -239,9 +239,9 @@ def shade_channel(params, tex: Texture, directions, hits: Hits, channel, *, tir:
     sgn = jnp.where(inside, -1.0, 1.0).astype(directions.dtype)
     N = [hits.normal[..., i] * sgn for i in range(3)]  # the facing normal (negation is exact)
     d = N[0] * I[0] + N[1] * I[1] + N[2] * I[2]
-    R = [i - 2.0 * d * n for i, n in zip(I, N)]
+    R = [i - 2.0 * d * n for i, n in zip(I, N, strict=True)]
     # One lookup serves the background (misses) and the reflection (hits).
-    A = lookup_channel(tex, *[jnp.where(hit, r, i) for r, i in zip(R, I)], channel)
+    A = lookup_channel(tex, *[jnp.where(hit, r, i) for r, i in zip(R, I, strict=True)], channel)
     if isinstance(params, Mirror):
         return A
     eta = jnp.asarray(params.eta)
@@ -251,7 +251,7 @@ def shade_channel(params, tex: Texture, directions, hits: Hits, channel, *, tir:
     tirm = k < 0
     # safe_sqrt: finite derivatives at k <= 0; GLSL's zero vector where k < 0.
     f = e * d + safe_sqrt(k)
-    T = [jnp.where(tirm, 0.0, e * i - f * n) for i, n in zip(I, N)]
+    T = [jnp.where(tirm, 0.0, e * i - f * n) for i, n in zip(I, N, strict=True)]
     col = lookup_channel(tex, *T, channel)
     col = jnp.where(tirm, A if tir == "reflect" else 0.0, col)
     if isinstance(params, Fresnel):

@@ -156,7 +156,7 @@ def view_terms(
         J = []
         for c in range(3):
             # Channel c's eta alone: the other channels' planes are not asked for (dead code).
-            Jc_eta = jax.jvp(lambda x: res_z({**z0, "eta": z0["eta"].at[c].set(x)})[c], (z0["eta"][c],), (jnp.ones((), u.dtype),))[1]
+            Jc_eta = jax.jvp(lambda x, c=c: res_z({**z0, "eta": z0["eta"].at[c].set(x)})[c], (z0["eta"][c],), (jnp.ones((), u.dtype),))[1]
             Jc = jnp.zeros((p,) + r[c].shape, u.dtype).at[start["eta"] + c].set(Jc_eta)
             if others:
                 Jc = Jc.at[idx_o].set(Jo[c])
@@ -193,7 +193,7 @@ def sum_over_views(view_fn: Callable[[tuple], PyTree], views: Views) -> PyTree:
             mesh = diffenv.device_mesh(jax.devices()[:n], "views")
             leaves, treedef = jax.tree.flatten(batched)
 
-            def local(leaves_, init_):
+            def local(leaves_, init_, treedef=treedef, shared=shared, count=count, n=n):
                 # Each device scans its own count/n views; psum adds the devices' terms.
                 part = _scan_group(view_fn, jax.tree.unflatten(treedef, leaves_), shared, count // n, init_)
                 return jax.lax.psum(part, "views")

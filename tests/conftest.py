@@ -4,7 +4,6 @@ import os
 from pathlib import Path
 
 import jax
-import pytest
 
 jax.config.update("jax_enable_x64", True)
 
@@ -47,27 +46,3 @@ def pytest_generate_tests(metafunc):
         if name in metafunc.fixturenames:
             ids = ["shipped"] + (["shared"] if _PRESENT[name] else [])
             metafunc.parametrize(name, [sets[i] for i in ids], ids=ids)
-
-
-# Tests measured at 14 s or more each on the 2-core CI machine (almost all of it XLA compile
-# time). They run with `-m slow`; the default run keeps the suite within CI's time budget.
-HEAVY = {
-    "tests/test_fitting_interfaces.py::test_fit_recovers_fresnel_parameters_through_two_interfaces",
-    "tests/test_gradients_render.py::test_render_variant_grads_match_fd[fresnel-2-interfaces]",
-    "tests/test_fit_cli.py::test_subprocess_exit_code_and_no_traceback",
-    "tests/test_fitting.py::test_two_views_fit_jointly",
-    "tests/test_gradients_render.py::test_render_grads_match_fd[dispersion]",
-    "tests/test_fit_cli.py::test_model_option",
-    "tests/test_interfaces.py::test_eta_gradient_is_finite_with_misses_and_internal_tir[tetrahedron]",
-    "tests/test_interfaces.py::test_torus_tir_policy_on_trapped_rays",
-    "tests/test_interfaces.py::test_mesh_interfaces2_under_jit_vmap_and_transforms",
-    "tests/test_gradients_render.py::test_render_variant_grads_match_fd[glass-trilinear-lod]",
-    "tests/test_interfaces.py::test_exit_fresnel_multiplies_the_transmitted_part_by_one_minus_w",
-    "tests/test_interfaces.py::test_torus_rays_from_inside_find_the_exit",
-}
-
-
-def pytest_collection_modifyitems(config, items):
-    for item in items:
-        if item.nodeid in HEAVY:
-            item.add_marker(pytest.mark.slow)

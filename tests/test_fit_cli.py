@@ -129,6 +129,7 @@ def test_out_fix_init_solver(folder, tmp_path):
     assert any("dogleg" in s for s in data["strategy"])
 
 
+@pytest.mark.slow
 def test_model_option(folder, tmp_path):
     out = tmp_path / "fresnel_fit"
     assert main(["fit", str(folder), "-q", "--out", str(out), "--model", "fresnel", "--solver", "gn"]) == 0
@@ -191,6 +192,7 @@ def test_bad_input_one_line_error_nothing_written(folder, capsys, case):
     assert not (folder / "fit").exists()
 
 
+@pytest.mark.slow
 def test_subprocess_exit_code_and_no_traceback(folder):
     # A local solve from a near start keeps the fresh process's compile short; the global
     # strategy is exercised in-process above.

@@ -292,6 +292,7 @@ def test_correlation_symmetric_unit_diagonal(disp_noisy):
 
 
 # -- views and masks -----------------------------------------------------------------------------
+@pytest.mark.slow
 def test_two_views_fit_jointly():
     imgs = [target("dispersion", DISP_TRUTH, CAM_A), target("dispersion", DISP_TRUTH, CAM_B)]
     scenes = [scene("dispersion", CAM_A), scene("dispersion", CAM_B)]

@@ -15,6 +15,7 @@ def two_interface_scene():
     return diffenv.Scene(cam, diffenv.Sphere(), env, "fresnel", edges="seamless", interfaces=2)
 
 
+@pytest.mark.slow
 def test_fit_recovers_fresnel_parameters_through_two_interfaces(two_interface_scene):
     truth = diffenv.Fresnel(0.7, 0.05, 1.1, 2.5)
     target = np.asarray(eqx.filter_jit(diffenv.render)(two_interface_scene, truth))

@@ -148,11 +148,7 @@ def test_no_import_cycles():
 )
 def test_layers(pkg, forbidden):
     bad = [
-        (m, target, line)
-        for m in MODULES
-        if m.split(".")[0] == pkg
-        for target, _, line in _imports(m)
-        if target.split(".")[0] in forbidden
+        (m, target, line) for m in MODULES if m.split(".")[0] == pkg for target, _, line in _imports(m) if target.split(".")[0] in forbidden
     ]
     assert not bad, f"{pkg} must not import {forbidden}: {bad}"
 

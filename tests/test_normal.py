@@ -58,7 +58,7 @@ def test_normal_equations_equal_jacobian_products():
     views = stack_views(problem)
     assert len(views.groups) == 2  # two image sizes: two stacked groups
     for per_channel in (False, True):
-        c, g, H = jax.jit(lambda zz, vw: normal_equations(material, zz, vw, per_channel))(z, views)
+        c, g, H = jax.jit(lambda zz, vw, pc=per_channel: normal_equations(material, zz, vw, pc))(z, views)
         np.testing.assert_allclose(c, 0.5 * r @ r, rtol=1e-12)
         np.testing.assert_allclose(g, J.T @ r, rtol=1e-10, atol=1e-12 * float(jnp.abs(J.T @ r).max()))
         np.testing.assert_allclose(H, J.T @ J, rtol=1e-10, atol=1e-12 * float(jnp.abs(J.T @ J).max()))
@@ -73,7 +73,7 @@ def test_zero_weight_padding_adds_nothing():
     assert padded.counts == (4,)
     # Evaluate the padded stack on one device (devices=1 scans all four views).
     one = normal_equations(material, z, Views(padded.groups, padded.counts, devices=1))
-    for a, b in zip(plain, one):
+    for a, b in zip(plain, one, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
 
 

@@ -65,7 +65,9 @@ def _write(name, scene, truth_params, *, noise=0.0, quantise=False, seed=0, extr
 
 def _teapot_like() -> bytes:
     """A closed, teapot-like body of revolution (pot and lid knob), made with trimesh."""
-    prof = np.array([[0.0, -0.55], [0.55, -0.55], [0.8, -0.3], [0.85, 0.0], [0.75, 0.3], [0.45, 0.45], [0.15, 0.5], [0.12, 0.62], [0.0, 0.66]])
+    prof = np.array(
+        [[0.0, -0.55], [0.55, -0.55], [0.8, -0.3], [0.85, 0.0], [0.75, 0.3], [0.45, 0.45], [0.15, 0.5], [0.12, 0.62], [0.0, 0.66]]
+    )
     body = trimesh.creation.revolve(prof, sections=48)
     body.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0]))  # revolve axis z -> y
     body.merge_vertices()
@@ -81,7 +83,15 @@ def main():
     two_views = [_cam([0, 0.5, 4.0]), _cam([2.8, 0.8, 2.8])]
     base = {"model": "dispersion", "geometry": sphere, "envmap": ENV, "render": {"filter": "bilinear", "edges": "seamless"}}
     _write("sphere_dispersion", {**base, "cameras": [dict(c) for c in two_views]}, disp, note="noise-free float32")
-    _write("sphere_dispersion_noisy", {**base, "cameras": [dict(c) for c in two_views]}, disp, noise=0.01, quantise=True, seed=1, note="Gaussian noise sigma 0.01, then 8-bit PNG")
+    _write(
+        "sphere_dispersion_noisy",
+        {**base, "cameras": [dict(c) for c in two_views]},
+        disp,
+        noise=0.01,
+        quantise=True,
+        seed=1,
+        note="Gaussian noise sigma 0.01, then 8-bit PNG",
+    )
     torus = {"type": "torus", "center": [0, 0, 0], "axis": [0, 1, 0.4], "major": 1.0, "minor": 0.4}
     _write(
         "torus_fresnel",
@@ -101,7 +111,13 @@ def main():
         {"w": 0.4, "ambient": [0.05, 0.05, 0.05], "diffuse": [0.6, 0.3, 0.2], "specular": [0.4, 0.4, 0.4], "shininess": 24.0},
         note="noise-free float32",
     )
-    _write("sphere_mirror", {"model": "mirror", "geometry": sphere, "envmap": ENV, "cameras": [_cam([0, 0.5, 4.0])]}, {}, quantise=True, note="a mirror: nothing to fit")
+    _write(
+        "sphere_mirror",
+        {"model": "mirror", "geometry": sphere, "envmap": ENV, "cameras": [_cam([0, 0.5, 4.0])]},
+        {},
+        quantise=True,
+        note="a mirror: nothing to fit",
+    )
     _write(
         "teapot_glass",
         {

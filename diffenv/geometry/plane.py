@@ -9,8 +9,8 @@ from jaxtyping import Array, Float
 
 from ..errors import InputError
 from ..safemath import dot, orthonormal_basis, safe_div
-from .hits import Hits
 from .checks import concrete_vec3
+from .hits import Hits
 
 __all__ = ["Plane"]
 

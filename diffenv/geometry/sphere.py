@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ..errors import InputError
 from ..safemath import dot, safe_div, safe_sqrt
 from .checks import concrete_positive, concrete_vec3
 from .hits import Hits

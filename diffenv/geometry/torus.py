@@ -10,8 +10,8 @@ from jaxtyping import Array, Float
 
 from ..errors import InputError
 from ..safemath import dot, orthonormal_basis, safe_div, safe_normalize, safe_sqrt
-from .hits import Hits
 from .checks import concrete_positive, concrete_vec3
+from .hits import Hits
 
 __all__ = ["Torus"]
 

@@ -38,4 +38,3 @@ __all__ = [
     "viewer_html",
     "viewer_params",
 ]
-
