@@ -245,8 +245,8 @@ def cauchy_converged(
 
     True when ``norm(|y_diff| / (atol + rtol |y|)) < 1`` and ``norm(|f_diff| / (atol + rtol |f|)) < 1``
     (elementwise over the pytrees, then ``norm``, e.g. :func:`optimistix.max_norm`), as
-    optimistix's own solvers decide (its private ``_misc.cauchy_termination``, which this
-    reproduces so as not to depend on a private name; ``tests/test_normal.py`` compares the two).
+    optimistix's own solvers decide (reproduced here so as not to depend on a private optimistix
+    name; ``tests/test_normal.py`` checks the rule on hand-worked cases).
     With ``atol = 0`` a zero ``y`` or ``f`` gives ``0/0``: NaN, never below 1, so not converged.
     """
 
@@ -262,8 +262,8 @@ def filter_cond(pred: Bool[ArrayLike, ""], true_fun: Callable[..., _T], false_fu
 
     The array leaves of ``operands`` go through the ``cond``; the other leaves are closed over.
     Both branches must return the same structure with equal non-array leaves (the non-array
-    part of the output is taken from the branches' tracing, not from the ``cond``). Equivalent
-    to optimistix's private ``_misc.filter_cond`` (``tests/test_normal.py`` compares the two).
+    part of the output is taken from the branches' tracing, not from the ``cond``). The same
+    behaviour as optimistix's internal helper of that name, without depending on a private name.
 
     Raises ``ValueError`` when the branches' non-array outputs differ.
     """

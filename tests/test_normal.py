@@ -108,18 +108,6 @@ def test_normal_lm_solves_rosenbrock_like_optimistix_lm():
     assert float(jnp.abs(sol.aux[0]).max()) < 1e-8
 
 
-def _optimistix_private(name):
-    """optimistix's private ``_misc.<name>``, only to compare the local equivalents with it.
-
-    Skips when a release moved or removed it (the local equivalents keep working; the
-    comparison then has nothing to compare with).
-    """
-    misc = pytest.importorskip("optimistix._misc")
-    if not hasattr(misc, name):
-        pytest.skip(f"optimistix {optx.__version__} has no _misc.{name}")
-    return getattr(misc, name)
-
-
 CAUCHY_CASES = [
     # (rtol, atol, y, y_diff, f, f_diff): converged, not converged in y, not in f, a boundary
     # (norm exactly 1: not < 1), zeros with atol 0 (0/0 = NaN: not converged), a pytree y.
@@ -147,21 +135,28 @@ CAUCHY_CASES = [
 ]
 
 
+# Worked out by hand from the rule norm(|diff| / (atol + rtol |ref|)) < 1 for y and for f:
+# 1: max(1e-10/1.0e-8, 0, 2e-9/3e-8) = 0.067 and 1e-9/5e-8 = 0.02: converged. 2: 1e-6/1e-8 = 100 in y.
+# 3: 1e-6/5e-8 = 20 in f. 4: 1/(0.5*2) = 1, not < 1. 5: 0/0 = NaN, never < 1. 6: y: 1e-6/1.01e-5,
+# 2e-5/3.01e-5 = 0.66 (rms 0.39); f: 1e-8/1.01e-5: converged. 7: 4e-5/3.01e-5 = 1.33 (rms 0.77 with
+# the other leaves: (0.099^2 + 0 + 1.33^2)/3 = 0.59): not converged for max_norm, converged for rms.
+CAUCHY_EXPECTED = {
+    "max": [True, False, False, False, False, True, False],
+    "rms": [True, False, False, False, False, True, True],
+}
+
+
 @pytest.mark.parametrize("case", range(len(CAUCHY_CASES)))
-def test_cauchy_converged_agrees_with_optimistix(case):
-    reference = _optimistix_private("cauchy_termination")
+def test_cauchy_converged_follows_the_documented_rule(case):
     rtol, atol, y, y_diff, f, f_diff = CAUCHY_CASES[case]
-    expected = [True, False, False, False, False, True, False][case]
-    for norm in (optx.max_norm, optx.rms_norm):
+    for name, norm in (("max", optx.max_norm), ("rms", optx.rms_norm)):
         ours = cauchy_converged(rtol, atol, norm, y, y_diff, f, f_diff)
-        theirs = reference(rtol, atol, norm, y, y_diff, f, f_diff)
-        assert bool(ours) == bool(theirs), (case, norm)
         assert ours.shape == () and ours.dtype == jnp.bool_
-    assert bool(cauchy_converged(rtol, atol, optx.max_norm, y, y_diff, f, f_diff)) is expected
+        assert bool(ours) is CAUCHY_EXPECTED[name][case], (case, name)
+        assert bool(jax.jit(cauchy_converged, static_argnums=2)(rtol, atol, norm, y, y_diff, f, f_diff)) is bool(ours)
 
 
-def test_filter_cond_agrees_with_optimistix():
-    reference = _optimistix_private("filter_cond")
+def test_filter_cond_takes_the_branch_and_keeps_non_array_leaves():
     # Operands and outputs with non-array leaves (a function, a string, None) beside arrays.
     operands = ({"x": jnp.array([1.0, 2.0]), "name": "state", "fn": jnp.sin}, jnp.array(3.0))
 
@@ -171,21 +166,16 @@ def test_filter_cond_agrees_with_optimistix():
     def false_fun(state, s):
         return {"x": state["x"] - s, "name": state["name"], "fn": state["fn"]}, s - 1.0, None
 
-    for impl in (filter_cond, reference):
-        assert impl.__name__ == "filter_cond"
     for pred in (True, False):
-        # filter_jit: the non-array leaves (and the implementation) are static.
-        run = eqx.filter_jit(lambda p, ops, impl: impl(p, true_fun, false_fun, *ops))
-        ours = run(jnp.asarray(pred), operands, filter_cond)
-        theirs = run(jnp.asarray(pred), operands, reference)
+        # filter_jit: the non-array leaves are static.
+        jitted = eqx.filter_jit(lambda p, ops: filter_cond(p, true_fun, false_fun, *ops))(jnp.asarray(pred), operands)
         eager = filter_cond(jnp.asarray(pred), true_fun, false_fun, *operands)
         with jax.disable_jit():  # lax.cond then runs only the branch taken
             unjitted = filter_cond(jnp.asarray(pred), true_fun, false_fun, *operands)
-        for got in (ours, eager, unjitted):
+        for got in (jitted, eager, unjitted):
             assert got[0]["name"] == "state" and got[0]["fn"] is jnp.sin and got[2] is None
-            np.testing.assert_array_equal(got[0]["x"], theirs[0]["x"])
-            np.testing.assert_array_equal(got[1], theirs[1])
-        np.testing.assert_array_equal(ours[0]["x"], [3.0, 6.0] if pred else [-2.0, -1.0])
+            np.testing.assert_array_equal(got[0]["x"], [3.0, 6.0] if pred else [-2.0, -1.0])
+            np.testing.assert_array_equal(got[1], 4.0 if pred else 2.0)
 
 
 def test_filter_cond_rejects_branches_with_different_static_outputs():
