@@ -1,9 +1,15 @@
-"""Image files through imageio: read to float arrays, write atomically, sRGB transfer."""
+"""Image files through imageio: read to float arrays, write atomically, sRGB transfer.
+
+Every file the package and the command line write goes through :func:`write_bytes_atomic`
+(a temporary file and a rename: never a half-written output), and :func:`check_output_path`
+makes the same checks up front, before the work whose result is to be written.
+"""
 
 from __future__ import annotations
 
 import os
 import tempfile
+import warnings
 from pathlib import Path
 
 import imageio.v3 as iio
@@ -11,9 +17,20 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["linear_to_srgb", "read_image", "srgb_to_linear", "write_image", "write_bytes_atomic"]
+__all__ = [
+    "WRITE_SUFFIXES",
+    "check_image_path",
+    "check_output_path",
+    "linear_to_srgb",
+    "read_image",
+    "srgb_to_linear",
+    "write_bytes_atomic",
+    "write_image",
+]
 
 HDR_SUFFIXES = (".exr", ".hdr", ".pfm")
+# What write_image writes: 8-bit through Pillow, float32 .npy, float32 HDR through an imageio plugin.
+WRITE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".npy") + HDR_SUFFIXES
 
 
 def srgb_to_linear(x: np.ndarray) -> np.ndarray:
@@ -49,19 +66,30 @@ def _read_png16_colour(path: Path) -> np.ndarray | None:
     return np.vstack([np.asarray(r, np.uint16) for r in rows]).reshape(h, w, info["planes"])
 
 
-def read_image(path: str | os.PathLike, *, linear: bool = False, channels: int = 3) -> np.ndarray:
-    """Read an image file as float64 ``(H, W, channels)``.
+def read_image(path: str | os.PathLike, *, linear: bool = False, channels: int | None = 3) -> np.ndarray:
+    """Read an image file as float64 ``(H, W, C)``.
 
     8-bit and 16-bit integer images are scaled to [0, 1]; float images (EXR/HDR) stay as stored.
-    Grey images are repeated to RGB; an alpha channel is dropped. ``linear=True`` decodes sRGB
-    (integer images only; HDR files are linear already). ``.npy`` files are read with numpy.
+    ``linear=True`` decodes sRGB (integer images only; HDR files are linear already); an alpha
+    channel is never decoded. ``.npy`` files are read with numpy; a 2-D array is one grey channel.
+
+    ``channels`` says what comes back:
+
+    - ``3`` (default): RGB. Grey is repeated to RGB; the alpha of RGBA is dropped.
+    - ``1``: grey. RGB and RGBA are averaged over R, G, B; the alpha of RGBA is dropped.
+    - ``None``: the channels as stored: grey ``(H, W, 1)``, grey+alpha ``(H, W, 2)``, RGB
+      ``(H, W, 3)``, RGBA ``(H, W, 4)`` (any other count of a ``.npy`` or EXR file as stored too).
 
     Raises:
-        InputError: the file is missing, unreadable, or has an unsupported shape or channel count.
+        InputError: the file is missing, unreadable, or has an unsupported shape or channel count
+            (for ``channels`` 1 or 3: anything but 1, 3 or 4 channels, grey+alpha included).
+        ValueError: ``channels`` is not 1, 3 or ``None``.
     """
+    if channels not in (1, 3, None):
+        raise ValueError(f"read_image: channels must be 1, 3 or None, got {channels!r}")
     path = Path(path)
     if not path.is_file():
-        raise InputError("file not found", path=path)
+        raise InputError("is a folder, expected an image file" if path.is_dir() else "file not found", path=path)
     try:
         if path.suffix.lower() == ".npy":
             img = np.load(path, allow_pickle=False)
@@ -75,44 +103,125 @@ def read_image(path: str | os.PathLike, *, linear: bool = False, channels: int =
     img = np.asarray(img)
     if img.ndim == 2:
         img = img[..., None]
-    if img.ndim != 3:
+    if img.ndim != 3 or 0 in img.shape:
         raise InputError(f"expected an image of shape (H, W) or (H, W, C), got shape {img.shape}", path=path)
+    c = img.shape[-1]
+    # Grey+alpha and RGBA carry alpha last; it is coverage, not colour, so no sRGB decode.
+    n_colour = c - 1 if c in (2, 4) else c
     if np.issubdtype(img.dtype, np.integer):
         scale = float(np.iinfo(img.dtype).max)
         out = img.astype(np.float64) / scale
         if linear:
-            out = srgb_to_linear(out)
+            out[..., :n_colour] = srgb_to_linear(out[..., :n_colour])
     elif np.issubdtype(img.dtype, np.floating):
         out = img.astype(np.float64)
     else:
         raise InputError(f"unsupported pixel type {img.dtype}", path=path)
-    c = out.shape[-1]
+    if channels is None:
+        return out
+    if c not in (1, 3, 4):
+        # Grey+alpha is refused here (not silently read as grey): ask for channels=None to get it.
+        raise InputError(f"expected 1, 3 or 4 channels (grey, RGB, RGBA), got {c}", path=path)
+    colour = out[..., :n_colour]
     if channels == 3:
-        if c == 1:
-            out = np.repeat(out, 3, axis=-1)
-        elif c == 4:
-            out = out[..., :3]
-        elif c != 3:
-            raise InputError(f"expected 1, 3 or 4 channels, got {c}", path=path)
-    elif channels == 1:
-        if c in (3, 4):
-            out = out[..., :3].mean(axis=-1, keepdims=True)
-        elif c != 1:
-            raise InputError(f"expected 1, 3 or 4 channels, got {c}", path=path)
+        return np.repeat(colour, 3, axis=-1) if n_colour == 1 else colour
+    return colour if n_colour == 1 else colour.mean(axis=-1, keepdims=True)
+
+
+def _renamed(exc: OSError, path: Path, doing: str) -> OSError:
+    """``exc`` again, of the same type and errno, with a one-line message naming ``path`` (not a temporary file)."""
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    try:
+        out = type(exc)(f"{path}: cannot {doing} ({reason})")
+    except TypeError:  # an OSError subclass with another constructor
+        out = OSError(f"{path}: cannot {doing} ({reason})")
+    # errno only: with strerror set as well, str() would print "[Errno N] ..." instead of the message.
+    out.errno = exc.errno
     return out
 
 
-def write_bytes_atomic(path: str | os.PathLike, data: bytes, *, force: bool = False) -> None:
-    """Write ``data`` to ``path`` through a temporary file and an atomic rename.
+def _nearest_existing(folder: Path) -> Path:
+    """``folder`` or the nearest of its ancestors that exists (``Path(".")`` at worst)."""
+    for p in (folder, *folder.parents):
+        if os.path.lexists(p):
+            return p
+    return Path(".")
 
-    Raises ``FileExistsError`` if ``path`` exists and ``force`` is false; nothing is written then.
+
+def check_output_path(
+    path: str | os.PathLike, *, force: bool = False, suffixes: tuple[str, ...] | None = None, field: str | None = None
+) -> Path:
+    """Check, before any costly work, that ``path`` can be written as a new file; return it as a ``Path``.
+
+    The command line calls this before it loads or renders anything, so that a bad output path
+    fails in a second rather than after the work. It creates nothing. Checks, in order:
+    not a folder, ``suffixes`` (lower-case, with the dot; ``None`` accepts any), not an existing
+    file unless ``force``, its folder exists and is a folder, and the folder is writable.
+
+    Raises:
+        InputError: the suffix is not one of ``suffixes`` (``field`` names the option or field).
+        IsADirectoryError: ``path`` is a folder.
+        FileExistsError: ``path`` exists and ``force`` is false.
+        FileNotFoundError: the folder of ``path`` does not exist.
+        NotADirectoryError: a file stands where a folder of ``path`` should be.
+        PermissionError: the folder is not writable (never raised for root, who may write anyway).
     """
     path = Path(path)
-    if path.exists() and not force:
+    if path.is_dir():
+        raise IsADirectoryError(f"{path}: is a folder (expected the name of a file to write)")
+    suffix = path.suffix.lower()
+    if suffixes is not None and suffix not in suffixes:
+        got = f"{suffix!r}" if suffix else "no suffix"
+        msg = (
+            f"expected a {suffixes[0]} path, got {got}"
+            if len(suffixes) == 1
+            else f"unsupported output format {got} (expected {', '.join(suffixes)})"
+        )
+        raise InputError(msg, path=path, field=field)
+    if os.path.lexists(path) and not force:
         raise FileExistsError(f"{path}: exists (use --force / force=True to overwrite)")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    folder = path.parent
+    if not folder.is_dir():
+        anc = _nearest_existing(folder)
+        if anc.is_dir():
+            raise FileNotFoundError(f"{path}: folder {folder} does not exist")
+        raise NotADirectoryError(f"{path}: {anc} is a file, not a folder")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise PermissionError(f"{path}: cannot write in folder {folder} (permission denied)")
+    return path
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes, *, force: bool = False) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder and an atomic rename.
+
+    Missing folders of ``path`` are created. The file appears whole or not at all: on any error
+    (or ``KeyboardInterrupt``) the temporary file ``.NAME.XXXX.tmp`` is removed and ``path`` is
+    left as it was. The new file gets the mode a plain ``open()`` would give (0666 less the umask).
+
+    Raises:
+        FileExistsError: ``path`` exists and ``force`` is false; nothing is written then.
+        IsADirectoryError: ``path`` is a folder.
+        NotADirectoryError: a file stands where a folder of ``path`` should be.
+        OSError: the write failed (``PermissionError``, no space left, ...): the same type and
+            errno, with a one-line message naming ``path`` itself, never the temporary file.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path}: is a folder (expected the name of a file to write)")
+    if os.path.lexists(path) and not force:
+        raise FileExistsError(f"{path}: exists (use --force / force=True to overwrite)")
+    folder = path.parent
+    if not folder.is_dir():
+        anc = _nearest_existing(folder)
+        if not anc.is_dir():
+            raise NotADirectoryError(f"{path}: {anc} is a file, not a folder")
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise _renamed(e, path, f"create its folder {folder}") from None
+    tmp = None
     try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
         # mkstemp creates the file owner-only (0600); give it the mode a plain open() would.
@@ -120,33 +229,75 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes, *, force: bool = Fa
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+        tmp = None
+    except OSError as e:
+        raise _renamed(e, path, "write") from None
+    finally:
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass  # already gone, or the folder went away: nothing of ours is left to remove
 
 
-def write_image(path: str | os.PathLike, image: np.ndarray, *, force: bool = False, linear: bool = False) -> None:
-    """Write a float image ``(H, W, C)`` atomically.
-
-    ``.png``/``.jpg``: clipped to [0, 1] and quantised to 8 bits (sRGB-encoded first if
-    ``linear``). ``.npy``: float32 array as is. ``.exr``/``.hdr``: float32 through imageio
-    (needs an imageio plugin for the format). Refuses to overwrite without ``force``.
-    """
-    path = Path(path)
-    image = np.asarray(image, dtype=np.float64)
-    suffix = path.suffix.lower()
+def _encode(image: np.ndarray, suffix: str, linear: bool) -> bytes:
+    """The bytes of a float image ``(H, W, C)`` in the format of ``suffix`` (see :func:`write_image`)."""
     if suffix == ".npy":
         import io
 
         buf = io.BytesIO()
         np.save(buf, image.astype(np.float32))
-        data = buf.getvalue()
-    elif suffix in HDR_SUFFIXES:
-        data = iio.imwrite("<bytes>", image.astype(np.float32), extension=suffix)
-    elif suffix in (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"):
-        img = linear_to_srgb(image) if linear else np.clip(image, 0.0, 1.0)
-        data = iio.imwrite("<bytes>", np.round(img * 255.0).astype(np.uint8), extension=suffix)
-    else:
-        raise InputError(f"unsupported output format {suffix!r} (use .png, .jpg, .npy, .exr or .hdr)", path=path)
+        return buf.getvalue()
+    if suffix in HDR_SUFFIXES:
+        try:
+            with warnings.catch_warnings():
+                # Without a plugin for the format, Pillow warns before it fails: the failure is what we report.
+                warnings.simplefilter("ignore")
+                return iio.imwrite("<bytes>", image.astype(np.float32), extension=suffix)
+        except Exception:  # imageio raises KeyError, RuntimeError, ... when no plugin writes the format
+            raise InputError(
+                f"cannot write {suffix} files here: no installed imageio plugin writes them (install one, e.g. imageio's "
+                "freeimage plugin, or write .npy for float output)"
+            ) from None
+    img = linear_to_srgb(image) if linear else np.clip(image, 0.0, 1.0)
+    # Pillow explicitly: imageio's default for TIFF is a legacy plugin that fails on numpy 2.
+    return iio.imwrite("<bytes>", np.round(img * 255.0).astype(np.uint8), extension=suffix, plugin="pillow")
+
+
+def check_image_path(path: str | os.PathLike, *, force: bool = False, field: str | None = None) -> Path:
+    """:func:`check_output_path` for :func:`write_image`: a known image suffix whose encoder is installed.
+
+    Raises:
+        InputError: the suffix is not one of :data:`WRITE_SUFFIXES`, or no installed plugin writes it
+            (EXR/HDR need an imageio plugin); and as :func:`check_output_path`.
+    """
+    path = check_output_path(path, force=force, suffixes=WRITE_SUFFIXES, field=field)
+    try:
+        _encode(np.zeros((1, 1, 3)), path.suffix.lower(), False)  # a one-pixel probe: microseconds
+    except InputError as e:
+        raise InputError(str(e), path=path, field=field) from None
+    return path
+
+
+def write_image(path: str | os.PathLike, image: np.ndarray, *, force: bool = False, linear: bool = False) -> None:
+    """Write a float image ``(H, W, C)`` atomically (see :func:`write_bytes_atomic`).
+
+    ``.png``/``.jpg``/``.bmp``/``.tif``: clipped to [0, 1] and quantised to 8 bits (sRGB-encoded
+    first if ``linear``). ``.npy``: float32 array as is. ``.exr``/``.hdr``/``.pfm``: float32
+    through imageio (needs an imageio plugin for the format). Refuses to overwrite without ``force``.
+
+    Raises:
+        InputError: the suffix is not one of :data:`WRITE_SUFFIXES`, or no installed plugin writes it.
+        FileExistsError, IsADirectoryError, NotADirectoryError, OSError: as :func:`write_bytes_atomic`.
+    """
+    path = Path(path)
+    image = np.asarray(image, dtype=np.float64)
+    suffix = path.suffix.lower()
+    if suffix not in WRITE_SUFFIXES:
+        got = f"{suffix!r}" if suffix else "no suffix"
+        raise InputError(f"unsupported output format {got} (expected {', '.join(WRITE_SUFFIXES)})", path=path)
+    try:
+        data = _encode(image, suffix, linear)
+    except InputError as e:
+        raise InputError(str(e), path=path) from None
     write_bytes_atomic(path, data, force=force)

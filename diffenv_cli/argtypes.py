@@ -1,21 +1,33 @@
-"""Typed argparse values shared by the CLI subcommands (each raises ``argparse.ArgumentTypeError``)."""
+"""Typed argparse values and input-file checks shared by the CLI subcommands.
+
+The ``type=`` functions raise ``argparse.ArgumentTypeError`` with a message that says what was
+expected and what was given; the parser (:class:`diffenv_cli.main.OneLineParser`) prefixes the
+option, e.g. ``--size: expected WIDTHxHEIGHT with positive integers, got '0x5'``.
+:func:`check_input_file` is the check a command makes on a file argument before reading it.
+"""
 
 from __future__ import annotations
 
 import argparse
+import math
+import os
+from pathlib import Path
 
-__all__ = ["name_value", "positive_int", "size_arg"]
+__all__ = ["check_input_file", "name_value", "nonnegative_int", "positive_float", "positive_int", "size_arg"]
 
 
 def size_arg(text: str) -> tuple[int, int]:
-    """``"WIDTHxHEIGHT"`` (case-insensitive ``x``) as ``(width, height)``, both >= 1."""
+    """``"WIDTHxHEIGHT"`` (case-insensitive ``x``) as ``(width, height)``, both >= 1.
+
+    Upper limits are the camera's (:mod:`diffenv.camera`): the command reports them.
+    """
     try:
         w, h = text.lower().split("x")
         w, h = int(w), int(h)
         if w < 1 or h < 1:
             raise ValueError
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT with positive integers, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT with positive integers (e.g. 64x48), got {text!r}") from None
     return w, h
 
 
@@ -30,13 +42,59 @@ def positive_int(text: str) -> int:
     return v
 
 
+def nonnegative_int(text: str) -> int:
+    """An integer >= 0 (an index such as ``--camera``)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an index 0, 1, 2, ..., got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected an index 0, 1, 2, ..., got {text!r}")
+    return v
+
+
+def positive_float(text: str) -> float:
+    """A finite number > 0 (e.g. a time-out in seconds)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return v
+
+
 def name_value(text: str) -> tuple[str, object]:
-    """``"NAME=V"`` or ``"NAME=V1,V2,..."`` as ``(name, float)`` or ``(name, [floats])``."""
+    """``"NAME=V"`` or ``"NAME=V1,V2,..."`` as ``(name, float)`` or ``(name, [floats])``; the values are finite."""
     if "=" not in text:
         raise argparse.ArgumentTypeError(f"expected NAME=VALUE (e.g. eta=0.66,0.67,0.68), got {text!r}")
     name, value = text.split("=", 1)
+    name = name.strip()
+    if not name:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE with a name before '=', got {text!r}")
     try:
         vals = [float(v) for v in value.split(",")]
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected numbers after '{name}=', got {value!r}") from None
-    return name.strip(), vals[0] if len(vals) == 1 else vals
+    if not all(math.isfinite(v) for v in vals):
+        raise argparse.ArgumentTypeError(f"expected finite numbers after '{name}=', got {value!r}")
+    return name, vals[0] if len(vals) == 1 else vals
+
+
+def check_input_file(path: str | os.PathLike, what: str = "file") -> Path:
+    """``path`` as a ``Path`` if it is a non-empty file; the command calls it before reading the file.
+
+    Raises:
+        diffenv.InputError: ``path`` does not exist, is a folder, or is empty (message names ``path``
+            and says that ``what``, e.g. ``"a scene JSON file"``, was expected).
+    """
+    from diffenv import InputError
+
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"is a folder, expected {what}", path=path)
+    if not path.is_file():
+        raise InputError(f"not found (expected {what})" if not os.path.lexists(path) else f"not a regular file, expected {what}", path=path)
+    if path.stat().st_size == 0:
+        raise InputError(f"empty file, expected {what}", path=path)
+    return path

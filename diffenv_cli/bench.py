@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import sys
-from pathlib import Path
 
 from .argtypes import positive_int
 
@@ -13,15 +12,13 @@ __all__ = ["register"]
 
 def _cmd_bench(args) -> int:
     from diffenv import InputError
-    from diffenv.images import write_bytes_atomic
+    from diffenv.images import check_output_path, write_bytes_atomic
 
     # Refuse before measuring anything: a sweep takes minutes, a refusal should not.
-    outs = [(flag, Path(p)) for flag, p in (("--plot", args.plot), ("--json", args.json)) if p]
-    for flag, p in outs:
-        if flag == "--plot" and p.suffix.lower() != ".png":
-            raise InputError(f"expected a .png path, got {p.name!r}", field="--plot")
-        if p.exists() and not args.force:
-            raise FileExistsError(f"{p}: exists (use --force to overwrite)")
+    if args.plot:
+        check_output_path(args.plot, force=args.force, suffixes=(".png",), field="--plot")
+    if args.json:
+        check_output_path(args.json, force=args.force, suffixes=(".json",), field="--json")
     if args.plot:
         try:
             import matplotlib  # noqa: F401
@@ -73,7 +70,7 @@ def register(sub) -> None:
     p.add_argument("--size", type=positive_int, default=None, help="base image width = height (default 256 render / 64 fit; quick 32 / 24)")
     p.add_argument("--repeats", type=positive_int, default=None, help="steady-state repeats per configuration")
     p.add_argument("--plot", default=None, metavar="PATH.png", help="write the speed/accuracy plot (needs matplotlib)")
-    p.add_argument("--json", default=None, metavar="PATH", help="write the raw rows as JSON")
+    p.add_argument("--json", default=None, metavar="PATH.json", help="write the raw rows as JSON")
     p.add_argument("--force", action="store_true", help="overwrite existing --plot / --json files")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=_cmd_bench)

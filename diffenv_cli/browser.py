@@ -20,7 +20,16 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-__all__ = ["CHROMIUM_NAMES", "ChromiumError", "decode_png_data_url", "find_chromium", "run_page", "screenshot", "snapshot_images"]
+__all__ = [
+    "CHROMIUM_NAMES",
+    "ChromiumError",
+    "decode_png_data_url",
+    "find_chromium",
+    "require_chromium",
+    "run_page",
+    "screenshot",
+    "snapshot_images",
+]
 
 CHROMIUM_NAMES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable", "chrome")
 _RESULT = re.compile(r'<pre id="diffenv-result">(.*?)</pre>', re.S)
@@ -40,6 +49,21 @@ def find_chromium() -> str | None:
         if p:
             return p
     return None
+
+
+def require_chromium() -> str:
+    """The Chromium executable of :func:`find_chromium`.
+
+    Raises:
+        ChromiumError: none is found; the one-line message says where it looked and how to install one.
+    """
+    exe = find_chromium()
+    if exe is None:
+        env = os.environ.get("DIFFENV_CHROMIUM")
+        names = ", ".join(CHROMIUM_NAMES)
+        looked = f"$DIFFENV_CHROMIUM={env} is not a program" if env else f"looked for {names} on PATH and $DIFFENV_CHROMIUM"
+        raise ChromiumError(f"Chromium not found ({looked}); install it, e.g. apt-get install chromium")
+    return exe
 
 
 def _chromium_args(exe, user_dir):
@@ -73,12 +97,7 @@ def run_page(page_html: str, *, timeout: float = 120.0, budget_ms: int = 60000) 
     Raises:
         ChromiumError: no Chromium, it failed or timed out, or the page reported an error.
     """
-    exe = find_chromium()
-    if exe is None:
-        raise ChromiumError(
-            f"Chromium not found (looked for {', '.join(CHROMIUM_NAMES)} on PATH, and $DIFFENV_CHROMIUM); "
-            "install it, e.g. apt-get install chromium"
-        )
+    exe = require_chromium()
     with tempfile.TemporaryDirectory(prefix="diffenv-chromium-") as tmp:
         page = Path(tmp) / "page.html"
         page.write_text(page_html, encoding="utf-8")
@@ -123,10 +142,12 @@ def snapshot_images(page_html: str, *, timeout: float = 120.0) -> dict:
 
 
 def screenshot(page_html: str, out_png: str | os.PathLike, *, window=(1000, 700), timeout: float = 120.0) -> None:
-    """A screenshot of the whole (interactive) page, panel included, as PNG (for documentation)."""
-    exe = find_chromium()
-    if exe is None:
-        raise ChromiumError("Chromium not found; install it, e.g. apt-get install chromium")
+    """A screenshot of the whole (interactive) page, panel included, written to ``out_png`` (overwritten).
+
+    Raises:
+        ChromiumError: no Chromium, it failed or timed out, or it wrote no screenshot.
+    """
+    exe = require_chromium()
     with tempfile.TemporaryDirectory(prefix="diffenv-chromium-") as tmp:
         page = Path(tmp) / "page.html"
         page.write_text(page_html, encoding="utf-8")
@@ -142,6 +163,10 @@ def screenshot(page_html: str, out_png: str | os.PathLike, *, window=(1000, 700)
             proc = subprocess.run(args, capture_output=True, timeout=timeout, stdin=subprocess.DEVNULL)
         except subprocess.TimeoutExpired:
             raise ChromiumError(f"Chromium did not finish within {timeout:g} s") from None
+        except OSError as e:
+            raise ChromiumError(f"cannot run {exe} ({e})") from None
         if not shot.is_file():
             raise ChromiumError(f"Chromium exited with {proc.returncode} and wrote no screenshot")
-        shutil.copyfile(shot, out_png)
+        from diffenv.images import write_bytes_atomic
+
+        write_bytes_atomic(out_png, shot.read_bytes(), force=True)  # whole or not at all

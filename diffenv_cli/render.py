@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
-from .argtypes import positive_int, size_arg
+from .argtypes import check_input_file, nonnegative_int, positive_int, size_arg
 
 __all__ = ["register"]
 
@@ -15,20 +14,24 @@ def _cmd_render(args) -> int:
     import numpy as np
 
     import diffenv
-    from diffenv.images import write_image
+    from diffenv.images import check_image_path, write_image
 
-    out = Path(args.output)
-    if out.exists() and not args.force:
-        raise FileExistsError(f"{out}: exists (use --force to overwrite)")
+    # Every check that costs nothing comes before the scene is loaded and rendered.
+    out = check_image_path(args.output, force=args.force, field="-o/--output")
+    scene_path = check_input_file(args.scene, "a scene JSON file")
     preset = diffenv.get_preset(args.preset) if args.preset else None
     if args.x64 or (preset is not None and preset.dtype == "float64"):
         import jax
 
         jax.config.update("jax_enable_x64", True)
     w, h = args.size if args.size else (None, None)
-    sf = diffenv.load_scene(args.scene, width=w, height=h, interfaces=args.interfaces)
-    if not 0 <= args.camera < len(sf.scenes):
-        raise diffenv.InputError(f"camera index {args.camera} out of range (the file has {len(sf.scenes)})", field="--camera")
+    sf = diffenv.load_scene(scene_path, width=w, height=h, interfaces=args.interfaces)
+    n = len(sf.scenes)
+    if not 0 <= args.camera < n:
+        have = f"the file has {n} camera{'s' if n > 1 else ''}"
+        raise diffenv.InputError(
+            f"expected a camera index from 0 to {n - 1} ({have}), got {args.camera}", path=scene_path, field="--camera"
+        )
     scene = sf.scenes[args.camera]
     if preset is not None:
         scene = diffenv.apply_preset(scene, preset)
@@ -52,13 +55,13 @@ def register(sub) -> None:
         "render", help="render a scene file to an image", description="Render a scene file to PNG (8-bit), EXR/HDR or NPY (float)."
     )
     r.add_argument("scene", help="scene JSON file")
-    r.add_argument("-o", "--output", required=True, help="output image (.png, .jpg, .npy, .exr, .hdr)")
+    r.add_argument("-o", "--output", required=True, help="output image (.png, .jpg, .bmp, .tif, .npy; .exr/.hdr with an imageio plugin)")
     r.add_argument("--spp", type=positive_int, default=None, help="samples per pixel (overrides the scene)")
     r.add_argument("--filter", choices=["nearest", "bilinear", "trilinear"], default=None, help="cube-map filter")
     r.add_argument("--edges", choices=["clamp", "seamless"], default=None, help="cube-map edge mode")
     r.add_argument("--interfaces", type=int, choices=[1, 2], default=None, help="refracting interfaces")
     r.add_argument("--size", type=size_arg, default=None, help="image size WIDTHxHEIGHT (overrides the camera)")
-    r.add_argument("--camera", type=int, default=0, help="which camera of a multi-view scene (default 0)")
+    r.add_argument("--camera", type=nonnegative_int, default=0, help="which camera of a multi-view scene (default 0)")
     r.add_argument(
         "--preset",
         choices=["fast", "balanced", "accurate"],

@@ -220,7 +220,10 @@ def test_render_configs_vary_one_knob_from_the_base():
 def _run(argv):
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = main(argv)
+        try:
+            rc = main(argv)
+        except SystemExit as e:  # a usage error (argparse)
+            rc = e.code
     return rc, out.getvalue(), err.getvalue()
 
 
@@ -274,3 +277,53 @@ def test_quick_fit_sweep_recovers_eta_and_reports_both_dtypes():
     import jax
 
     assert jax.config.jax_enable_x64  # restored after the float32 fit
+
+
+# -- the CLI's bad input: refused before measuring, one line, nothing written ------------------------
+def _no_sweep(*args, **kwargs):
+    raise AssertionError("the sweep ran before the bad input was refused")
+
+
+@pytest.mark.parametrize(
+    "argv,fragments",
+    [
+        (["--size", "0"], ["diffenv bench: error: --size: expected a positive integer, got '0' (see diffenv bench --help)"]),
+        (["--repeats", "0"], ["--repeats: expected a positive integer, got '0'"]),
+        (["--plot", "{t}/x.txt"], ["x.txt: --plot: expected a .png path, got '.txt'"]),
+        (["--json", "{t}/rows.txt"], ["rows.txt: --json: expected a .json path, got '.txt'"]),
+        (["--json", "{t}/afile/rows.json"], ["afile/rows.json", "afile is a file, not a folder"]),
+        (["--json", "{t}/nodir/rows.json"], ["nodir/rows.json: folder", "does not exist"]),
+        (["--plot", "{t}"], ["is a folder"]),
+    ],
+    ids=["size-0", "repeats-0", "plot-suffix", "json-suffix", "json-parent-is-a-file", "json-no-parent", "plot-is-a-folder"],
+)
+def test_cli_bad_input_is_refused_before_measuring(tmp_path, monkeypatch, argv, fragments):
+    monkeypatch.setattr(harness, "render_sweep", _no_sweep)
+    (tmp_path / "afile").write_text("x")
+    rc, out, err = _run(["bench", "--quick", *[a.format(t=tmp_path) for a in argv]])
+    assert rc == 2
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in err and out == "", err
+    assert all(f in lines[0] for f in fragments), lines[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
+def test_cli_unwritable_json_names_the_file_and_keeps_nothing(tmp_path, monkeypatch):
+    monkeypatch.setattr(harness, "render_sweep", lambda setup, progress=None: [])
+    monkeypatch.setattr("os.replace", lambda *a, **k: (_ for _ in ()).throw(PermissionError(13, "Permission denied")))
+    js = tmp_path / "rows.json"
+    rc, _, err = _run(["bench", "--quick", "-q", "--json", str(js)])
+    assert rc == 2
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert lines == [f"diffenv bench: error: {js}: cannot write (Permission denied)"]
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_interrupted_sweep_is_one_line_and_writes_nothing(tmp_path, monkeypatch):
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(harness, "render_sweep", interrupted)
+    rc, _, err = _run(["bench", "--quick", "-q", "--json", str(tmp_path / "rows.json")])
+    assert rc == 130 and err.strip() == "diffenv bench: interrupted"
+    assert list(tmp_path.iterdir()) == []

@@ -189,3 +189,109 @@ def test_a_missing_subcommand_module_is_an_error_not_a_skip(monkeypatch):
     monkeypatch.setattr(diffenv_cli.main, "SUBCOMMANDS", diffenv_cli.main.SUBCOMMANDS + ("diffenv_cli.no_such_command",))
     with pytest.raises(ModuleNotFoundError, match="no_such_command"):
         diffenv_cli.main.build_parser()
+
+
+# -- bad input: checked before the work, one line, nothing left behind -------------------------------
+def _listing(d):
+    return {str(p.relative_to(d)): (p.read_bytes() if p.is_file() else None) for p in sorted(d.rglob("*"))}
+
+
+def _raises(exc):
+    def f(*args, **kwargs):
+        raise exc
+
+    return f
+
+
+@pytest.fixture
+def fake_render(monkeypatch):
+    """``diffenv.render`` as a black image of the camera's size: the CLI's error paths without a compile."""
+    import jax.numpy as jnp
+
+    monkeypatch.setattr(diffenv, "render", lambda scene, params: jnp.zeros((scene.camera.height, scene.camera.width, 3)))
+
+
+@pytest.mark.parametrize(
+    "output,fragments",
+    [
+        ("o.txt", ["o.txt", "-o/--output", "unsupported output format '.txt'"]),
+        ("folder", ["folder: is a folder"]),
+        ("nodir/o.png", ["nodir/o.png", "folder", "does not exist"]),
+        ("afile/o.png", ["afile/o.png", "afile is a file, not a folder"]),
+        ("old.png", ["old.png: exists", "--force"]),
+    ],
+    ids=["suffix", "folder", "no-parent", "parent-is-a-file", "exists"],
+)
+def test_render_checks_the_output_before_loading_the_scene(scene_path, tmp_path, monkeypatch, capsys, output, fragments):
+    (tmp_path / "folder").mkdir()
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "old.png").write_bytes(b"precious")
+    before = _listing(tmp_path)
+    monkeypatch.setattr(diffenv, "load_scene", _raises(AssertionError("the scene was loaded before the output was checked")))
+    assert main(["render", str(scene_path), "-o", str(tmp_path / output)]) == 2
+    line = _one_line_error(capsys.readouterr().err)
+    assert line.startswith("diffenv render: error: ")
+    assert all(f in line for f in fragments), line
+    assert _listing(tmp_path) == before
+
+
+@pytest.mark.parametrize(
+    "make,fragments",
+    [
+        (lambda p: None, ["scene.json: not found"]),
+        (lambda p: p.mkdir(), ["scene.json: is a folder, expected a scene JSON file"]),
+        (lambda p: p.write_text(""), ["scene.json: empty file"]),
+        (lambda p: p.write_text("{not json"), ["scene.json: invalid JSON at line 1 column 2"]),
+        (lambda p: p.write_text("[1, 2]"), ["scene.json", "expected an object"]),
+    ],
+    ids=["missing", "folder", "empty", "not-json", "not-an-object"],
+)
+def test_render_bad_scene_files(tmp_path, capsys, make, fragments):
+    scene = tmp_path / "scene.json"
+    make(scene)
+    assert main(["render", str(scene), "-o", str(tmp_path / "o.png")]) == 2
+    line = _one_line_error(capsys.readouterr().err)
+    assert all(f in line for f in fragments), line
+    assert not (tmp_path / "o.png").exists()
+
+
+def test_render_camera_index_names_the_range(scene_path, tmp_path, capsys, fake_render):
+    assert main(["render", str(scene_path), "-o", str(tmp_path / "o.png"), "--camera", "3"]) == 2
+    line = _one_line_error(capsys.readouterr().err)
+    assert line == f"diffenv render: error: {scene_path}: --camera: expected a camera index from 0 to 0 (the file has 1 camera), got 3"
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_render_absurd_size_is_one_line(scene_path, tmp_path, capsys, monkeypatch):
+    pytest.importorskip("diffenv.limits", reason="the camera's size limits (diffenv/limits.py) are not in this tree yet")
+    monkeypatch.setattr(diffenv, "render", _raises(AssertionError("rendered a 100000x100000 image")))
+    assert main(["render", str(scene_path), "-o", str(tmp_path / "o.png"), "--size", "100000x100000"]) == 2
+    line = _one_line_error(capsys.readouterr().err)
+    assert line.startswith("diffenv render: error: ") and "100000" in line, line
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "exc,status",
+    [(PermissionError(13, "Permission denied"), 2), (OSError(28, "No space left on device"), 1)],
+    ids=["EACCES", "ENOSPC"],
+)
+def test_render_unwritable_output_names_the_file_not_the_temporary(scene_path, tmp_path, capsys, monkeypatch, fake_render, exc, status):
+    out = tmp_path / "out.png"
+    monkeypatch.setattr("os.replace", _raises(exc))
+    assert main(["render", str(scene_path), "-o", str(out)]) == status
+    line = _one_line_error(capsys.readouterr().err)
+    assert line == f"diffenv render: error: {out}: cannot write ({exc.strerror})"
+    assert list(tmp_path.iterdir()) == []  # neither the output nor the temporary file
+
+
+@pytest.mark.parametrize("where", ["render", "write"])
+def test_render_interrupted_is_one_line_and_leaves_nothing(scene_path, tmp_path, capsys, monkeypatch, fake_render, where):
+    out = tmp_path / "out.png"
+    if where == "render":
+        monkeypatch.setattr(diffenv, "render", _raises(KeyboardInterrupt()))
+    else:
+        monkeypatch.setattr("os.replace", _raises(KeyboardInterrupt()))
+    assert main(["render", str(scene_path), "-o", str(out)]) == 130
+    assert _one_line_error(capsys.readouterr().err) == "diffenv render: interrupted"
+    assert list(tmp_path.iterdir()) == []

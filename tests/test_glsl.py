@@ -397,3 +397,173 @@ def test_cli_snapshot_matches_render(chromium, fit_folder, tmp_path):
     err = errors(img, render(sc, res["params"]))
     hit, miss = interior(sc)
     assert p99(err, hit) <= TOL and p99(err, miss) <= TOL
+
+
+# ------------------------------------------------------------------------------------------------
+# CLI bad input (no browser): one line, exit 2, checked before the work, nothing left behind
+# ------------------------------------------------------------------------------------------------
+def _err_line(capsys):
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+def _tree(d):
+    return {str(p.relative_to(d)): (p.read_bytes() if p.is_file() else None) for p in sorted(d.rglob("*"))}
+
+
+def _result(fit_folder, **changes):
+    res = json.loads((fit_folder / "fit" / "result.json").read_text())
+    res.update(changes)
+    return json.dumps(res)
+
+
+@pytest.mark.parametrize(
+    "content,fragments",
+    [
+        ("", ["result.json: empty file"]),
+        ("{nope", ["result.json: invalid JSON at line 1 column 2"]),
+        ("[1, 2]", ["result.json: expected a JSON object", "got an array"]),
+        ('"text"', ["got a string"]),
+        (lambda f: _result(f, model="velvet"), ["result.json: model: expected one of", 'got "velvet"']),
+        (lambda f: _result(f, model=3), ["result.json: model:", "got 3"]),
+        (lambda f: _result(f, params={"eta": [0.6, 0.7]}), ["result.json: params.eta: expected", "got shape (2,)"]),
+        (lambda f: _result(f, params={"eta": 0.6, "roughness": 1}), ["result.json: params:", "roughness"]),
+        (lambda f: _result(f, params=[0.6]), ["result.json: params: expected an object"]),
+        (lambda f: _result(f, stderr=[0.1]), ["result.json: stderr: expected an object", "got an array"]),
+    ],
+    ids=[
+        "empty",
+        "not-json",
+        "array",
+        "string",
+        "unknown-model",
+        "model-not-a-string",
+        "params-shape",
+        "params-unknown",
+        "params-not-object",
+        "stderr-array",
+    ],
+)
+@pytest.mark.parametrize("command", ["export-glsl", "view"])
+def test_cli_bad_result_files(fit_folder, tmp_path, capsys, monkeypatch, command, content, fragments):
+    res = fit_folder / "fit" / "result.json"
+    res.write_text(content(fit_folder) if callable(content) else content)
+    before = _tree(tmp_path)
+    # The result's own fields are checked before its scene is loaded.
+    monkeypatch.setattr(diffenv, "load_scene", lambda *a, **k: pytest.fail("the scene was loaded before the result was checked"))
+    out = tmp_path / ("out" if command == "export-glsl" else "page.html")
+    assert main([command, str(res), "-o", str(out)]) == 2
+    line = _err_line(capsys)
+    assert line.startswith(f"diffenv {command}: error: ") and all(f in line for f in fragments), line
+    assert _tree(tmp_path) == before
+
+
+def test_cli_result_scene_is_a_folder_or_missing(fit_folder, tmp_path, capsys):
+    res = fit_folder / "fit" / "result.json"
+    assert main(["view", str(res), "--scene", str(tmp_path), "-o", str(tmp_path / "p.html")]) == 2
+    assert "is a folder, expected a scene JSON file" in _err_line(capsys)
+    assert main(["view", str(res), "--scene", str(tmp_path / "nope.json"), "-o", str(tmp_path / "p.html")]) == 2
+    assert "nope.json: not found" in _err_line(capsys)
+    assert main(["view", str(fit_folder / "scene.json"), "--camera", "2", "-o", str(tmp_path / "p.html")]) == 2
+    assert "--camera: expected a camera index from 0 to 0 (the scene has 1 camera), got 2" in _err_line(capsys)
+    assert list(tmp_path.iterdir()) == [fit_folder]
+
+
+@pytest.mark.parametrize(
+    "argv,fragments",
+    [
+        (["-o", "{t}/p.txt"], ["p.txt: -o/--output: unsupported output format '.txt' (expected .html, .htm)"]),
+        (["-o", "{t}/old.html"], ["old.html: exists (use --force"]),
+        (["-o", "{t}/nodir/p.html"], ["folder", "nodir", "does not exist"]),
+        (["-o", "{t}/afile/p.html"], ["afile is a file, not a folder"]),
+        (["--snapshot", "{t}/s.jpg"], ["s.jpg: --snapshot: expected a .png path, got '.jpg'"]),
+        (["--snapshot", "{t}/old.png"], ["old.png: exists"]),
+        ([], ["nothing to write: give -o PAGE.html, --snapshot OUT.png, or both"]),
+    ],
+    ids=["page-suffix", "page-exists", "page-no-parent", "page-parent-file", "snapshot-suffix", "snapshot-exists", "no-output"],
+)
+def test_cli_view_checks_outputs_before_loading(fit_folder, tmp_path, capsys, monkeypatch, argv, fragments):
+    t = tmp_path / "t"
+    t.mkdir()
+    (t / "old.html").write_text("keep")
+    (t / "old.png").write_bytes(b"keep")
+    (t / "afile").write_text("x")
+    before = _tree(t)
+    monkeypatch.setattr(diffenv, "load_scene", lambda *a, **k: pytest.fail("the scene was loaded before the outputs were checked"))
+    assert main(["view", str(fit_folder / "scene.json"), *[a.format(t=t) for a in argv]]) == 2
+    line = _err_line(capsys)
+    assert all(f in line for f in fragments), line
+    assert _tree(t) == before
+
+
+def test_cli_snapshot_without_chromium_is_one_line_and_writes_nothing(fit_folder, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("DIFFENV_CHROMIUM", str(tmp_path / "no-such-chromium"))
+    page, snap = tmp_path / "p.html", tmp_path / "s.png"
+    assert main(["view", str(fit_folder / "scene.json"), "-o", str(page), "--snapshot", str(snap)]) == 2
+    line = _err_line(capsys)
+    assert line.startswith("diffenv view: error: --snapshot: Chromium not found") and "no-such-chromium" in line, line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fit_folder"]  # not even the page
+
+
+def test_cli_failed_snapshot_leaves_no_page(fit_folder, tmp_path, capsys, monkeypatch):
+    from diffenv_cli import browser as b
+
+    monkeypatch.setattr(b, "require_chromium", lambda: "chromium")
+    monkeypatch.setattr(b, "snapshot_images", lambda *a, **k: (_ for _ in ()).throw(b.ChromiumError("Chromium did not finish within 1 s")))
+    page, snap = tmp_path / "p.html", tmp_path / "s.png"
+    assert main(["view", str(fit_folder / "scene.json"), "-o", str(page), "--snapshot", str(snap), "--timeout", "1"]) == 2
+    assert _err_line(capsys) == "diffenv view: error: --snapshot: Chromium did not finish within 1 s"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fit_folder"]
+
+
+@pytest.mark.parametrize(
+    "output,fragments",
+    [
+        ("afile", ["afile: is a file, expected a folder"]),
+        ("full", ["full: exists and is not empty (use --force"]),
+        ("nodir/out", ["nodir/out: folder", "does not exist"]),
+        ("afile/out", ["a file stands where its folder", "afile"]),
+    ],
+    ids=["a-file", "not-empty", "no-parent", "parent-is-a-file"],
+)
+def test_cli_export_checks_the_folder_before_loading(fit_folder, tmp_path, capsys, monkeypatch, output, fragments):
+    t = tmp_path / "t"
+    (t / "full").mkdir(parents=True)
+    (t / "full" / "keep.txt").write_text("keep")
+    (t / "afile").write_text("x")
+    before = _tree(t)
+    monkeypatch.setattr(diffenv, "load_scene", lambda *a, **k: pytest.fail("the scene was loaded before the folder was checked"))
+    assert main(["export-glsl", str(fit_folder / "scene.json"), "-o", str(t / output)]) == 2
+    line = _err_line(capsys)
+    assert all(f in line for f in fragments), line
+    assert _tree(t) == before
+
+
+def test_cli_export_interrupted_leaves_no_partial_folder(fit_folder, tmp_path, capsys, monkeypatch):
+    import diffenv.images
+
+    real, calls = diffenv.images.write_bytes_atomic, []
+
+    def interrupt_on_the_third(path, data, **kw):
+        calls.append(path)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        real(path, data, **kw)
+
+    monkeypatch.setattr(diffenv.images, "write_bytes_atomic", interrupt_on_the_third)
+    assert main(["export-glsl", str(fit_folder / "scene.json"), "-o", str(tmp_path / "out"), "--no-envmap"]) == 130
+    assert _err_line(capsys) == "diffenv export-glsl: interrupted"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fit_folder"]  # no out/, no temporary folder
+    monkeypatch.undo()
+    assert main(["export-glsl", str(fit_folder / "scene.json"), "-o", str(tmp_path / "out"), "--no-envmap", "-q"]) == 0
+    assert (tmp_path / "out" / "README.md").is_file() and (tmp_path / "out").stat().st_mode & 0o777 == 0o777 & ~_umask()
+
+
+def _umask():
+    import os
+
+    m = os.umask(0)
+    os.umask(m)
+    return m
