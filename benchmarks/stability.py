@@ -11,7 +11,9 @@ Three stages, each in float32 and float64:
 * ``render``: one configuration is one shaded pixel: ``n // image**2`` random parameter sets
   (material parameters, sphere centre and radius, camera position, scene scale 1e-3 .. 1e3),
   each rendering an ``image x image`` view of a sphere (vmapped), differentiated in the material
-  parameters and the sphere centre and radius.
+  parameters and the sphere centre and radius. A ``-2`` suffix on a model (``dielectric-2``,
+  ``fresnel-2``) renders it with ``interfaces=2`` (the dielectric's chain of internal
+  reflections; the Fresnel model's exit trace), ``max_bounces`` 4.
 
 About 15% of each stage's configurations are extremes: normal and grazing incidence, TIR just
 below, at and above onset, eta 1, 1e-3 and 10, power 1e-4 and 200, saturated Fresnel clamps,
@@ -39,9 +41,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import diffenv as de  # noqa: E402
+from diffenv.materials import Dielectric  # noqa: E402
 from diffenv_cli.harness.tables import markdown_table  # noqa: E402
 
-MODELS = ("glass", "fresnel", "dispersion", "mirror", "glossy")
+MODELS = ("glass", "fresnel", "dispersion", "mirror", "glossy", "dielectric", "dielectric-2", "fresnel-2")
 DTYPES = ("float32", "float64")
 STAGES = ("optics", "sampling", "render")
 SAMPLING_MODES = tuple((f, e) for f in ("nearest", "bilinear", "trilinear") for e in ("clamp", "seamless"))
@@ -288,12 +291,21 @@ def sweep_sampling(n, dtype, fd_samples, seed, mode):
 
 
 # -- render --------------------------------------------------------------------------------------
-N_THETA = {"glass": 1, "fresnel": 4, "dispersion": 6, "mirror": 0, "glossy": 11}
+N_THETA = {"glass": 1, "fresnel": 4, "dispersion": 6, "mirror": 0, "glossy": 11, "dielectric": 1}
+REFRACTING = ("glass", "fresnel", "dispersion", "dielectric")
 SPHERE = de.Sphere()
 LIGHTS = (de.Light((0.3, 1.0, 0.5), (1.0, 0.9, 0.8)), de.Light((2.0, 3.0, 4.0), (0.5, 0.5, 0.6), "point"))
 
 
+def _base(model):
+    """``(shading model, interfaces)`` of a row name (``"dielectric-2"``: the dielectric with two interfaces)."""
+    base, _, itf = model.partition("-")
+    return base, int(itf or 1)
+
+
 def _unpack(model, theta):
+    if model == "dielectric":
+        return Dielectric(theta[0])
     if model == "glass":
         return de.Glass(theta[0])
     if model == "fresnel":
@@ -307,9 +319,10 @@ def _unpack(model, theta):
 
 def _render_configs(rng, model, p):
     """Parameter sets: material theta, sphere centre/radius, camera eye/basis; ~15% extremes."""
+    model = _base(model)[0]
     k = N_THETA[model]
     theta = np.zeros((p, k))
-    if model in ("glass", "fresnel", "dispersion"):
+    if model in REFRACTING:
         eta = np.exp(rng.uniform(np.log(0.4), np.log(1.6), p))
         spread = rng.uniform(0.0, 0.05, p)
         etas = eta[:, None] * (1 + spread[:, None] * np.array([-1.0, 0.0, 1.0])) if model == "dispersion" else eta[:, None]
@@ -338,11 +351,11 @@ def _render_configs(rng, model, p):
             scale[j] = 1e-3
         elif kind == 1:
             scale[j] = 1e3
-        elif kind == 2 and model in ("glass", "fresnel", "dispersion"):
+        elif kind == 2 and model in REFRACTING:
             theta[j, : 3 if model == "dispersion" else 1] = 1.0  # eta exactly 1
-        elif kind == 3 and model in ("glass", "fresnel", "dispersion"):
+        elif kind == 3 and model in REFRACTING:
             theta[j, : 3 if model == "dispersion" else 1] = (1e-3, 10.0)[j % 2]
-        elif kind == 4 and model in ("glass", "fresnel", "dispersion"):
+        elif kind == 4 and model in REFRACTING:
             theta[j, : 3 if model == "dispersion" else 1] = 1.5  # eta > 1 from outside: TIR rims
         elif kind == 5 and model in ("fresnel", "dispersion"):
             theta[j, -1] = (1e-4, 200.0)[j % 2]
@@ -370,12 +383,13 @@ def _render_configs(rng, model, p):
 def _render_fn(model, image, dtype):
     env = de.procedural_envmap(32, "studio", dtype=dtype)
     lights = jax.tree_util.tree_map(lambda a: a.astype(dtype) if eqx.is_array(a) else a, LIGHTS)
+    model, interfaces = _base(model)
     k = N_THETA[model]
 
     def one(x, eye, basis):
         cam = de.Camera(eye, basis, 40.0, image, image)
         sphere = eqx.tree_at(lambda s: (s.center, s.radius), SPHERE, (x[k : k + 3], x[k + 3]))
-        scene = de.Scene(cam, sphere, env, model=model, edges="seamless", lights=lights)
+        scene = de.Scene(cam, sphere, env, model=model, edges="seamless", lights=lights, interfaces=interfaces)
         return de.render(scene, _unpack(model, x[:k]))
 
     return jax.vmap(one)
@@ -426,7 +440,7 @@ def sweep_render(n, model, dtype, fd_samples, seed, image):
         tx = _unit(rng.standard_normal(xs.shape))
         # Lengths scale with the scene (1e-3 .. 1e3): the centre/radius part of the step is
         # relative to the sphere's radius.
-        tx[:, N_THETA[model] :] *= x[idx, -1:]
+        tx[:, N_THETA[_base(model)[0]] :] *= x[idx, -1:]
         tx = jnp.asarray(tx)
         g = _FixedCamera(f, es, bs)
         err, excl, entries = _fd_errors(*_generic_fd(g, (xs,), (tx,)))

@@ -15,6 +15,7 @@ from .geometry import Torus as Torus
 from .glsl import export_glsl as export_glsl
 from .glsl import viewer_html as viewer_html
 from .materials import MODELS as MODELS
+from .materials import Dielectric as Dielectric
 from .materials import Dispersion as Dispersion
 from .materials import Fresnel as Fresnel
 from .materials import Glass as Glass
@@ -23,6 +24,7 @@ from .materials import Mirror as Mirror
 from .materials import Skybox as Skybox
 from .materials import make_params as make_params
 from .optics import Light as Light
+from .optics import fresnel_dielectric as fresnel_dielectric
 from .optics import fresnel_weight as fresnel_weight
 from .optics import phong as phong
 from .optics import reflect as reflect

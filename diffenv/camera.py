@@ -11,8 +11,45 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from .errors import InputError
+from .limits import (
+    FOV_MAX,
+    FOV_MIN,
+    IMAGE_SIZE_MAX,
+    RENDER_BYTES_PER_RAY,
+    SEED_MAX,
+    SPP_MAX,
+    check_allocation,
+    check_coords,
+    check_count,
+    show_value,
+)
 
 __all__ = ["Camera"]
+
+
+def _is_real(v) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+
+
+def _int(v, field: str) -> int:
+    """``v`` as an ``int`` if it is an integer (a float such as 8.5, or 8.0, is not), else :class:`InputError`."""
+    if not isinstance(v, (int, np.integer)) or isinstance(v, (bool, np.bool_)):
+        raise InputError(f"expected an integer, got {show_value(v)}", field=field)
+    return int(v)
+
+
+def _point(v, field: str, *, bounded: bool = True) -> np.ndarray:
+    """``v`` as 3 finite float64 numbers (within ``|x_i| <= 1e6`` if ``bounded``), else :class:`InputError`."""
+    try:
+        a = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"expected 3 finite numbers, got {v!r}", field=field) from None
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        shown = list(v) if isinstance(v, (list, tuple)) else a.tolist() if a.size < 7 else f"shape {a.shape}"
+        raise InputError(f"expected 3 finite numbers, got {shown}", field=field)
+    if bounded:
+        check_coords(a, field)
+    return a
 
 
 class Camera(eqx.Module):
@@ -30,6 +67,9 @@ class Camera(eqx.Module):
         width, height: image size in pixels (static).
         spp: samples per pixel (static).
         seed: jitter seed (static).
+
+    Construction checks the limits listed in :meth:`look_at` (:class:`~diffenv.InputError`
+    naming the field), including an estimate of a render's memory before anything is allocated.
     """
 
     eye: Float[Array, "3"]
@@ -41,12 +81,24 @@ class Camera(eqx.Module):
     seed: int = eqx.field(static=True, default=0)
 
     def __check_init__(self):
-        if not (0.0 < self.fov_y < 180.0):
-            raise InputError(f"must be in (0, 180) degrees, got {self.fov_y}", field="camera.fov_y")
-        for name in ("width", "height", "spp"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, np.integer)) or v < 1:
-                raise InputError(f"must be a positive integer, got {v!r}", field=f"camera.{name}")
+        fov = self.fov_y
+        if not _is_real(fov) or not FOV_MIN <= fov <= FOV_MAX:
+            want = f"a vertical field of view in [{FOV_MIN:g}, {FOV_MAX:g}] degrees"
+            raise InputError(f"expected {want}, got {show_value(fov)}", field="camera.fov_y")
+        check_count(self.width, "camera.width", IMAGE_SIZE_MAX)
+        check_count(self.height, "camera.height", IMAGE_SIZE_MAX)
+        check_count(self.spp, "camera.spp", SPP_MAX)
+        check_count(self.seed, "camera.seed", SEED_MAX, minimum=0)
+        try:
+            eye = np.asarray(self.eye)
+        except Exception:  # a tracer inside jit: its values are unknown
+            eye = None
+        if eye is not None:
+            check_coords(eye, "camera.eye")
+        # The estimate before anything is allocated: rays() and a render hold a few arrays per ray.
+        rays = self.width * self.height * self.spp
+        per_ray = RENDER_BYTES_PER_RAY * jnp.dtype(self.basis.dtype).itemsize / 4
+        check_allocation(rays * per_ray, f"a {self.width}x{self.height} render at {self.spp} spp ({rays:,} rays)", field="camera")
 
     @classmethod
     def look_at(
@@ -64,36 +116,57 @@ class Camera(eqx.Module):
     ) -> "Camera":
         """gluLookAt: look from ``eye`` at ``target`` with ``up`` as the approximate up direction.
 
+        Limits (:mod:`diffenv.limits`): ``eye`` and ``target`` within ``|x_i| <= 1e6``; ``up``
+        any non-zero finite length; ``fov_y`` in [0.001, 179.999] degrees; ``width`` and
+        ``height`` integers in [1, 16384], ``spp`` in [1, 4096], ``seed`` in [0, 2**32 - 1]; and
+        the render's estimated memory (:data:`~diffenv.limits.RENDER_BYTES_PER_RAY` per ray)
+        within half the machine's physical memory.
+
         Raises:
-            InputError: ``eye == target``, a zero-length ``up``, or ``up`` parallel to the view direction.
+            InputError: naming the field (``camera.eye``, ...): a value out of its range, ``eye ==
+                target``, a zero-length ``up``, ``up`` parallel to the view direction, or a
+                camera too large for the memory.
         """
-        eye_np = np.asarray(eye, dtype=np.float64)
-        f = np.asarray(target, dtype=np.float64) - eye_np
-        up_np = np.asarray(up, dtype=np.float64)
-        for name, v in (("eye", eye_np), ("target", f), ("up", up_np)):
-            if v.shape != (3,) or not np.all(np.isfinite(v)):
-                raise InputError(f"expected 3 finite numbers, got {v.tolist()}", field=f"camera.{name}")
-        if np.linalg.norm(f) == 0:
+        eye_np = _point(eye, "camera.eye")
+        target_np = _point(target, "camera.target")
+        up_np = _point(up, "camera.up", bounded=False)
+        f = target_np - eye_np
+        if not np.any(f):
             raise InputError("eye and target coincide", field="camera.target")
-        if np.linalg.norm(up_np) == 0:
+        if not np.any(up_np):
             raise InputError("up vector has zero length", field="camera.up")
+        # Divided by the largest component first: no overflow (up = 1e300) or underflow (a
+        # target 1e-320 from the eye) on the way to unit length.
+        f = f / np.max(np.abs(f))
         f = f / np.linalg.norm(f)
+        up_np = up_np / np.max(np.abs(up_np))
         r = np.cross(f, up_np)
         if np.linalg.norm(r) <= 1e-12 * np.linalg.norm(up_np):
             raise InputError("up vector is parallel to the view direction", field="camera.up")
         r = r / np.linalg.norm(r)
         u = np.cross(r, f)
+        if not _is_real(fov_y):
+            raise InputError(f"expected a number of degrees, got {show_value(fov_y)}", field="camera.fov_y")
         dtype = dtype or jnp.result_type(float)
         basis = jnp.asarray(np.stack([r, u, -f]), dtype=dtype)
-        return cls(jnp.asarray(eye_np, dtype=dtype), basis, float(fov_y), int(width), int(height), int(spp), int(seed))
+        return cls(
+            jnp.asarray(eye_np, dtype=dtype),
+            basis,
+            float(fov_y),
+            _int(width, "camera.width"),
+            _int(height, "camera.height"),
+            _int(spp, "camera.spp"),
+            _int(seed, "camera.seed"),
+        )
 
     def with_size(self, width: int, height: int) -> "Camera":
         """The same camera with another image size (same vertical field of view)."""
-        return Camera(self.eye, self.basis, self.fov_y, int(width), int(height), self.spp, self.seed)
+        return Camera(self.eye, self.basis, self.fov_y, _int(width, "camera.width"), _int(height, "camera.height"), self.spp, self.seed)
 
     def with_spp(self, spp: int, seed: int | None = None) -> "Camera":
         """The same camera with another sample count."""
-        return Camera(self.eye, self.basis, self.fov_y, self.width, self.height, int(spp), self.seed if seed is None else int(seed))
+        seed = self.seed if seed is None else _int(seed, "camera.seed")
+        return Camera(self.eye, self.basis, self.fov_y, self.width, self.height, _int(spp, "camera.spp"), seed)
 
     def sample_offsets(self) -> Float[Array, "spp H W 2"]:
         """Sample positions inside each pixel, in [0, 1)^2 (x right, y down); 0.5 is the centre."""

@@ -5,10 +5,18 @@ from __future__ import annotations
 import numpy as np
 
 from .cubemap import CubeMap, face_st_to_direction
+from .errors import InputError
+from .limits import FACE_SIZE_MAX, TEXEL_BYTES_PROCEDURAL, check_allocation, check_count
 
 __all__ = ["procedural_envmap", "ramp_envmap", "ENVIRONMENTS"]
 
 ENVIRONMENTS = ("studio", "checker", "ramp")
+
+
+def _check_size(size, kind: str) -> None:
+    """The face size cap and the memory estimate, before anything is allocated."""
+    check_count(size, "size", FACE_SIZE_MAX)
+    check_allocation(6 * size * size * TEXEL_BYTES_PROCEDURAL, f"a {kind!r} environment of {size}x{size} faces", field="size")
 
 
 def _texel_directions(size: int) -> np.ndarray:
@@ -32,11 +40,17 @@ def procedural_envmap(size: int = 64, kind: str = "studio", dtype=None) -> CubeM
     checker walls around the horizon (red towards +x, green towards +z, blue towards -x,
     yellow towards -z). ``"checker"``: a colourful lat-long checker (rough; hard for fitting).
     ``"ramp"``: see :func:`ramp_envmap`.
+
+    Raises:
+        InputError: an unknown ``kind`` (field ``kind``), or a ``size`` that is not an integer in
+            [1, 8192] or whose estimated memory (``TEXEL_BYTES_PROCEDURAL`` per texel while it is
+            built) exceeds half the physical memory (field ``size``; :mod:`diffenv.limits`).
     """
+    if kind not in ENVIRONMENTS:
+        raise InputError(f"expected one of {list(ENVIRONMENTS)}, got {kind!r}", field="kind")
     if kind == "ramp":
         return ramp_envmap(size, dtype=dtype)
-    if kind not in ENVIRONMENTS:
-        raise ValueError(f"kind must be one of {ENVIRONMENTS}, got {kind!r}")
+    _check_size(size, kind)
     d = _texel_directions(size)
     x, y, z = d[..., 0], d[..., 1], d[..., 2]
     if kind == "checker":
@@ -69,8 +83,10 @@ def ramp_envmap(size: int = 16, dtype=None) -> CubeMap:
     """Faces coloured by index and coordinates, for orientation tests.
 
     Texel ``(row, col)`` of face ``f`` is ``(f/5, (col + 0.5)/S, (row + 0.5)/S)``: the red channel
-    names the face, green ramps with ``s`` and blue with ``t``.
+    names the face, green ramps with ``s`` and blue with ``t``. ``size`` is checked as in
+    :func:`procedural_envmap`.
     """
+    _check_size(size, "ramp")
     c = (np.arange(size) + 0.5) / size
     t, s = np.meshgrid(c, c, indexing="ij")
     faces = np.stack([np.stack([np.full_like(s, f / 5), s, t], axis=-1) for f in range(6)])

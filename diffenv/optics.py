@@ -1,4 +1,4 @@
-"""GLSL optics: reflect, refract, the lecture's empirical Fresnel weight, and Phong.
+"""GLSL optics: reflect, refract, the lecture's empirical Fresnel weight, the exact Fresnel reflectance, and Phong.
 
 All functions broadcast over leading dimensions; vectors are on the last axis (size 3).
 Forward values are exactly the GLSL formulas (docs/conventions.md §3); derivatives are finite
@@ -12,9 +12,19 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from .safemath import dot, safe_normalize, safe_pow, safe_sqrt
+from .safemath import dot, safe_div, safe_normalize, safe_pow, safe_sqrt
 
-__all__ = ["Light", "fresnel_from_base", "fresnel_weight", "phong", "reflect", "refract", "tir_mask"]
+__all__ = [
+    "Light",
+    "eta_for_side",
+    "fresnel_dielectric",
+    "fresnel_from_base",
+    "fresnel_weight",
+    "phong",
+    "reflect",
+    "refract",
+    "tir_mask",
+]
 
 
 def reflect(I: Float[ArrayLike, "*batch 3"], N: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 3"]:
@@ -108,6 +118,64 @@ def fresnel_from_base(base, bias, scale, power):
     # Not jnp.clip: its max/min split ties evenly, giving the derivative 1/2 at w = 0 or 1 exactly.
     # Strict comparisons keep the documented derivative 1 there (and 0 strictly outside [0, 1]).
     return jnp.where(w < 0, 0.0, jnp.where(w > 1, 1.0, w))
+
+
+def eta_for_side(eta: Float[ArrayLike, "*batch"], inside) -> Float[Array, "*batch"]:
+    """The ratio a ray sees at the surface: ``eta`` from outside, ``1/eta`` from inside (conventions.md §3.3).
+
+    ``eta`` is the object's n_outside / n_inside; ``inside`` a boolean array broadcasting against
+    it. ``eta = 0`` from inside gives 1 (no bending) instead of a division by zero.
+    """
+    eta = jnp.asarray(eta)
+    return jnp.where(inside, safe_div(1.0, eta, fill=1.0), eta)
+
+
+def fresnel_dielectric(
+    I: Float[ArrayLike, "*batch 3"], N: Float[ArrayLike, "*batch 3"], eta: Float[ArrayLike, "*batch"]
+) -> Float[Array, "*batch"]:
+    """Exact unpolarised Fresnel reflectance of a smooth dielectric interface (docs/conventions.md §3.8).
+
+    ``cos_i = -dot(N, I)``, ``cos_t^2 = 1 - eta^2 (1 - cos_i^2)``; total internal reflection
+    (``cos_t^2 < 0``) gives ``F = 1``; otherwise ``F = (Rs + Rp) / 2`` with
+    ``Rs = ((eta cos_i - cos_t) / (eta cos_i + cos_t))^2`` and
+    ``Rp = ((cos_i - eta cos_t) / (cos_i + eta cos_t))^2``: the textbook ``(n1 cos_i - n2 cos_t) /
+    (n1 cos_i + n2 cos_t)`` and ``(n2 cos_i - n1 cos_t) / (n2 cos_i + n1 cos_t)`` divided by ``n2``.
+    The transmitted fraction is ``1 - F`` (no absorption).
+
+    Args:
+        I: unit incident direction ``(*batch, 3)``.
+        N: unit normal facing the incoming ray (``dot(N, I) <= 0``), ``(*batch, 3)``.
+        eta: ratio n_incident / n_transmitted (> 0; air to glass about 1/1.5), broadcast against
+            ``*batch``. At normal incidence ``F = ((1 - n) / (1 + n))^2`` with ``n = 1/eta``.
+
+    Returns:
+        ``F`` in [0, 1], shape ``*batch`` (the broadcast of the directions' batch and ``eta``).
+
+    Degenerate inputs: ``cos_i`` is ``|dot(N, I)|`` clipped to 1, so a normal facing away from the
+    ray (a smooth mesh normal past a silhouette) gives the value of the flipped normal and
+    rounding past 1 is harmless. Grazing incidence (``cos_i = 0``) gives ``F = 1``; where a
+    denominator vanishes (``cos_i = 0`` with ``eta = 1``, or ``eta = 0``) ``F`` is 1 as well.
+    Derivatives are finite everywhere (safe sqrt and divisions, conventions.md §3.7): at the
+    onset of TIR exactly (``cos_t^2 = 0``) the derivative of ``cos_t`` is taken as 0 (the
+    analytic one is infinite: ``F`` approaches 1 like ``sqrt(cos_t^2)``, so just below the
+    critical angle the derivatives are large, though finite); inside TIR they are 0.
+    """
+    I = jnp.asarray(I)
+    N = jnp.asarray(N)
+    eta = jnp.asarray(eta)
+    c = jnp.abs(dot(N, I))
+    # where rather than minimum: jnp.minimum splits the derivative in half at a tie (c = 1 exactly).
+    c = jnp.where(c > 1, 1.0, c)
+    # (1 - c)(1 + c): no cancellation in 1 - c^2 near normal incidence.
+    ct2 = 1.0 - eta * eta * ((1.0 - c) * (1.0 + c))
+    tir = ct2 < 0
+    # safe_sqrt: 0 with derivative 0 for ct2 <= 0 (the TIR branch below discards it anyway).
+    ct = safe_sqrt(ct2)
+    a = eta * c
+    rs = safe_div(a - ct, a + ct, fill=1.0)
+    rp = safe_div(c - eta * ct, c + eta * ct, fill=1.0)
+    F = 0.5 * (rs * rs + rp * rp)
+    return jnp.where(tir, 1.0, F)
 
 
 class Light(eqx.Module):

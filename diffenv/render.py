@@ -27,12 +27,15 @@ class Scene(eqx.Module):
         camera: :class:`Camera` (its ``spp`` sets the supersampling).
         geometry: ``Sphere``, ``Torus``, ``Plane``, ``Mesh`` or ``None`` (environment only).
         envmap: :class:`CubeMap`.
-        model: ``"skybox" | "mirror" | "glossy" | "glass" | "fresnel" | "dispersion"`` (static).
+        model: ``"skybox" | "mirror" | "glossy" | "glass" | "fresnel" | "dispersion" | "dielectric"``
+            (static; ``dielectric`` needs a closed object).
         filter: ``"nearest" | "bilinear" | "trilinear"`` (static, default bilinear).
         edges: ``"clamp" | "seamless"`` (static, default clamp, the lecture's GL_CLAMP).
         tir: ``"reflect"`` (default: a TIR ray takes the reflected colour) or ``"black"``.
-        interfaces: 1 (the lecture's single refraction) or 2 (enter and leave the closed object).
-        max_bounces: internal TIR reflections followed with ``interfaces=2`` (default 4).
+        interfaces: 1 (the lecture's single refraction) or 2 (enter and leave the closed object;
+            for ``dielectric`` the chain of internal reflections, conventions.md §4.4).
+        max_bounces: internal reflections followed with ``interfaces=2`` (default 4): the TIR ones, or
+            for ``dielectric`` every one (its chain).
         exit: ``"transmit"`` (no weight at the exit) or ``"fresnel"`` (``1 - w`` at the exit).
         lod: fixed trilinear level of detail, or ``None`` for the ray footprint (static).
         lights: lights for the ``glossy`` model's Phong term.
@@ -71,6 +74,12 @@ class Scene(eqx.Module):
             raise InputError(f"exit='fresnel' needs a Fresnel model (fresnel or dispersion), got {self.model!r}", field="scene.exit")
         if self.geometry is None and self.model != "skybox":
             raise InputError(f"model {self.model!r} needs a geometry", field="scene.geometry")
+        if self.model == "dielectric" and self.geometry is not None and not getattr(self.geometry, "closed", False):
+            raise InputError(
+                f"model 'dielectric' needs a closed object (sphere, torus or watertight mesh), got {type(self.geometry).__name__}"
+                + (" that is not watertight" if hasattr(self.geometry, "watertight") else ""),
+                field="scene.geometry",
+            )
         if self.interfaces == 2 and self.model in ("glass", "fresnel", "dispersion") and not getattr(self.geometry, "closed", False):
             raise InputError(
                 f"interfaces=2 needs a closed (watertight) object, got {type(self.geometry).__name__}"

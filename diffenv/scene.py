@@ -19,90 +19,39 @@ minor), ``plane`` (point, normal, extent), ``mesh`` (path, smooth, backend, scal
 translate). Environment: ``folder`` (+ optional ``prefix``), ``files`` (face name -> path),
 ``cross``, ``equirect`` (+ ``size``), or ``procedural`` (``studio``/``checker``/``ramp``, +
 ``size``); ``linear: true`` decodes sRGB.
+
+``"params"`` may be left out (the model's defaults); if given it must name every parameter of
+the model, each a JSON number or a list of numbers (``"0.6"`` and ``true`` are not numbers).
+
+Ranges (:mod:`diffenv.limits`): points (centres, eye, target, ``translate``, light positions)
+``|x| <= 1e6``; sizes (radius, major, minor, extent, mesh ``scale``) in [1e-6, 1e6]; camera
+``width``/``height`` at most 16384, ``spp`` at most 4096; environment ``size`` at most 8192;
+``max_bounces`` at most 64; and estimated memory within half the machine's.
+
+Every error is an :class:`~diffenv.InputError` naming the scene file and the field as written in
+it (``scene.json: cameras[1].up: expected 3 finite numbers, got [0, 1]``); errors about another
+file (an image, a mesh) name that file. Keys must be unique within an object.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from pathlib import Path
-
-import numpy as np
 
 from .camera import Camera
 from .cubemap import CubeMap
 from .environments import ENVIRONMENTS, procedural_envmap
 from .errors import InputError
+from .faces import FACE_NAMES, LECTURE_NAMES
 from .geometry import Mesh, Plane, Sphere, Torus
-from .materials import make_params
+from .jsonfields import FieldReader, is_json_number, json_kind, read_json, relabelled, show_json
+from .limits import BOUNCES_MAX, FACE_SIZE_MAX, check_count
+from .materials import MODELS, make_params
 from .optics import Light
 from .render import Scene
 
-__all__ = ["SceneFile", "load_scene", "parse_scene"]
-
-_NUMBER = (int, float)
-
-
-class _Reader:
-    """Typed access to a JSON object with errors naming the file and the field."""
-
-    def __init__(self, obj, path, prefix):
-        self.path, self.prefix = path, prefix
-        if not isinstance(obj, dict):
-            raise InputError(f"expected an object, got {type(obj).__name__}", path=path, field=prefix or "(top level)")
-        self.obj = obj
-
-    def field(self, name):
-        return f"{self.prefix}.{name}" if self.prefix else name
-
-    def check_keys(self, allowed):
-        unknown = sorted(set(self.obj) - set(allowed))
-        if unknown:
-            raise InputError(f"unknown field(s) {unknown}; allowed: {sorted(allowed)}", path=self.path, field=self.prefix or "(top level)")
-
-    def err(self, name, msg):
-        return InputError(msg, path=self.path, field=self.field(name))
-
-    def get(self, name, kind, default=dataclasses.MISSING):
-        if name not in self.obj:
-            if default is dataclasses.MISSING:
-                raise self.err(name, "missing required field")
-            return default
-        v = self.obj[name]
-        if v is None and default is None:
-            return None
-        if kind == "number":
-            if isinstance(v, bool) or not isinstance(v, _NUMBER) or not np.isfinite(v):
-                raise self.err(name, f"expected a number, got {v!r}")
-            return float(v)
-        if kind == "int":
-            if isinstance(v, bool) or not isinstance(v, int):
-                raise self.err(name, f"expected an integer, got {v!r}")
-            return v
-        if kind == "vec3":
-            if not (isinstance(v, list) and len(v) == 3 and all(isinstance(x, _NUMBER) and not isinstance(x, bool) for x in v)):
-                raise self.err(name, f"expected a list of 3 numbers, got {v!r}")
-            return [float(x) for x in v]
-        if kind == "str":
-            if not isinstance(v, str):
-                raise self.err(name, f"expected a string, got {v!r}")
-            return v
-        if kind == "bool":
-            if not isinstance(v, bool):
-                raise self.err(name, f"expected true or false, got {v!r}")
-            return v
-        if kind == "path":
-            if not isinstance(v, str):
-                raise self.err(name, f"expected a file path string, got {v!r}")
-            return (Path(self.path).parent / v) if self.path is not None else Path(v)
-        if kind == "object":
-            return _Reader(v, self.path, self.field(name))
-        if kind == "list":
-            if not isinstance(v, list):
-                raise self.err(name, f"expected a list, got {type(v).__name__}")
-            return v
-        raise AssertionError(kind)
+__all__ = ["SceneFile", "load_scene", "parse_scene", "read_json"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,91 +83,65 @@ class SceneFile:
         return self.scenes[0].model
 
 
-def _camera(r: _Reader, in_list: bool):
+def _camera(r: FieldReader, in_list: bool):
     keys = {"eye", "target", "up", "fov_y", "width", "height", "spp", "seed"}
     if in_list:
         keys |= {"image", "mask"}
     r.check_keys(keys)
-    # _with_field: Camera's own errors (zero-length up, eye == target, width 0, ...) name the
-    # field but not the file; add the scene file so the message names both.
-    cam = _with_field(
-        lambda: Camera.look_at(
-            r.get("eye", "vec3"),
-            r.get("target", "vec3", [0.0, 0.0, 0.0]),
-            r.get("up", "vec3", [0.0, 1.0, 0.0]),
-            r.get("fov_y", "number", 45.0),
-            r.get("width", "int"),
-            r.get("height", "int"),
-            spp=r.get("spp", "int", 1),
-            seed=r.get("seed", "int", 0),
-        ),
-        r.path,
-        r.prefix,
+    args = (
+        r.get("eye", "point"),
+        r.get("target", "point", [0.0, 0.0, 0.0]),
+        r.get("up", "direction", [0.0, 1.0, 0.0]),
+        r.get("fov_y", "number", 45.0),
+        r.get("width", "int"),
+        r.get("height", "int"),
     )
+    spp, seed = r.get("spp", "int", 1), r.get("seed", "int", 0)
+    # Camera's own errors (ranges, eye == target, up parallel to the view, memory) name
+    # "camera.<field>": rename them to this camera's place in the file.
+    cam = relabelled(lambda: Camera.look_at(*args, spp=spp, seed=seed), r.path, {"camera": r.prefix})
     image = r.get("image", "path", None) if in_list else None
     mask = r.get("mask", "path", None) if in_list else None
     return cam, image, mask
 
 
-def _with_field(fn, path, field):
-    try:
-        return fn()
-    except InputError as e:
-        if e.path is None:
-            raise InputError(str(e), path=path) from None
-        raise
+_GEOMETRY_FIELDS = {"sphere": "geometry", "torus": "geometry", "plane": "geometry", "mesh": "geometry"}
 
 
-def _geometry(r: _Reader):
+def _geometry(r: FieldReader):
     kind = r.get("type", "str")
     if kind == "sphere":
         r.check_keys({"type", "center", "radius"})
-        return _with_field(lambda: Sphere(r.get("center", "vec3", [0.0, 0.0, 0.0]), r.get("radius", "number")), r.path, "geometry")
+        center, radius = r.get("center", "point", [0.0, 0.0, 0.0]), r.get("radius", "size")
+        return relabelled(lambda: Sphere(center, radius), r.path, _GEOMETRY_FIELDS)
     if kind == "torus":
         r.check_keys({"type", "center", "axis", "major", "minor"})
-        return _with_field(
-            lambda: Torus(
-                r.get("center", "vec3", [0.0, 0.0, 0.0]),
-                r.get("axis", "vec3", [0.0, 1.0, 0.0]),
-                r.get("major", "number"),
-                r.get("minor", "number"),
-            ),
-            r.path,
-            "geometry",
-        )
+        center, axis = r.get("center", "point", [0.0, 0.0, 0.0]), r.get("axis", "direction", [0.0, 1.0, 0.0])
+        args = (center, axis, r.get("major", "size"), r.get("minor", "size"))
+        return relabelled(lambda: Torus(*args), r.path, _GEOMETRY_FIELDS)
     if kind == "plane":
         r.check_keys({"type", "point", "normal", "extent"})
-        return _with_field(
-            lambda: Plane(
-                r.get("point", "vec3", [0.0, 0.0, 0.0]), r.get("normal", "vec3", [0.0, 1.0, 0.0]), r.get("extent", "number", None)
-            ),
-            r.path,
-            "geometry",
-        )
+        point, normal = r.get("point", "point", [0.0, 0.0, 0.0]), r.get("normal", "direction", [0.0, 1.0, 0.0])
+        args = (point, normal, r.get("extent", "size", None, nullable=True))
+        return relabelled(lambda: Plane(*args), r.path, _GEOMETRY_FIELDS)
     if kind == "mesh":
         r.check_keys({"type", "path", "smooth", "backend", "scale", "translate"})
-        import trimesh
-
-        mpath = r.get("path", "path")
-        if not mpath.is_file():
-            raise r.err("path", f"mesh file not found: {mpath}")
-        try:
-            tm = trimesh.load(mpath, force="mesh")
-        except Exception as exc:
-            raise r.err("path", f"cannot read mesh {mpath} ({type(exc).__name__}: {exc})") from None
-        tm = tm.copy()
-        tm.apply_scale(r.get("scale", "number", 1.0))
-        tm.apply_translation(r.get("translate", "vec3", [0.0, 0.0, 0.0]))
-        # _with_field: an unknown backend is reported by Mesh without the scene file.
-        return _with_field(
-            lambda: Mesh.from_trimesh(tm, smooth=r.get("smooth", "bool", True), backend=r.get("backend", "str", "auto"), source=mpath),
-            r.path,
-            "geometry",
+        mpath = r.get("path", "file")
+        smooth = r.get("smooth", "bool", True)
+        backend = r.get("backend", "str", "auto")
+        if backend not in Mesh.backends:
+            raise r.err("backend", f"expected one of {list(Mesh.backends)}, got {show_json(backend)}")
+        scale = r.get("scale", "size", 1.0)
+        translate = r.get("translate", "point", [0.0, 0.0, 0.0])
+        # scale and translate are applied after the mesh is cleaned: they never change which
+        # triangles survive (Mesh.from_trimesh).
+        return relabelled(
+            lambda: Mesh.from_file(mpath, smooth=smooth, backend=backend, scale=scale, translate=translate), r.path, _GEOMETRY_FIELDS
         )
-    raise r.err("type", f"expected one of ['sphere', 'torus', 'plane', 'mesh'], got {kind!r}")
+    raise r.err("type", f"expected one of ['sphere', 'torus', 'plane', 'mesh'], got {show_json(kind)}")
 
 
-def _envmap(r: _Reader):
+def _envmap(r: FieldReader):
     sources = [k for k in ("folder", "files", "cross", "equirect", "procedural") if k in r.obj]
     if len(sources) != 1:
         raise InputError(f"give exactly one of folder, files, cross, equirect, procedural; got {sources}", path=r.path, field=r.prefix)
@@ -226,37 +149,90 @@ def _envmap(r: _Reader):
     linear = r.get("linear", "bool", False)
     if src == "folder":
         r.check_keys({"folder", "prefix", "linear"})
-        return CubeMap.from_folder(r.get("folder", "path"), prefix=r.get("prefix", "str", None), linear=linear)
+        return CubeMap.from_folder(r.get("folder", "folder"), prefix=r.get("prefix", "str", None, nullable=True), linear=linear)
     if src == "files":
         r.check_keys({"files", "linear"})
         files = r.get("files", "object")
-        return CubeMap.from_files({k: files.get(k, "path") for k in files.obj}, linear=linear)
+        # Face names first (CubeMap.from_files checks them too), so that a misspelt name is not
+        # reported as a missing file.
+        names = {n.lower() for n in FACE_NAMES + LECTURE_NAMES}
+        unknown = sorted(k for k in files.obj if k.lower() not in names)
+        if unknown:
+            raise r.err("files", f"unknown face name(s) {unknown}; expected {'/'.join(FACE_NAMES)} or {'/'.join(LECTURE_NAMES)}")
+        paths = {k: files.get(k, "file") for k in files.obj}
+        return relabelled(lambda: CubeMap.from_files(paths, linear=linear), r.path, {"faces": files.prefix})
     if src == "cross":
         r.check_keys({"cross", "linear"})
-        return CubeMap.from_cross(r.get("cross", "path"), linear=linear)
-    # A face size below 1 would build an empty cube map: reject it here, naming the field.
+        return CubeMap.from_cross(r.get("cross", "file"), linear=linear)
+    # Checked here, naming the field, before any image is read or anything allocated.
     size = r.get("size", "int", None)
-    if size is not None and size < 1:
-        raise r.err("size", f"must be a positive integer, got {size}")
+    if size is not None:
+        check_count(size, r.field("size"), FACE_SIZE_MAX, path=r.path)
     if src == "equirect":
         r.check_keys({"equirect", "size", "linear"})
-        return CubeMap.from_equirect(r.get("equirect", "path"), size, linear=linear)
+        image = r.get("equirect", "file")
+        return relabelled(lambda: CubeMap.from_equirect(image, size, linear=linear), r.path, {"size": r.field("size")})
     r.check_keys({"procedural", "size"})
     kind = r.get("procedural", "str")
     if kind not in ENVIRONMENTS:
-        raise r.err("procedural", f"expected one of {list(ENVIRONMENTS)}, got {kind!r}")
-    return procedural_envmap(64 if size is None else size, kind)
+        raise r.err("procedural", f"expected one of {list(ENVIRONMENTS)}, got {show_json(kind)}")
+    return relabelled(lambda: procedural_envmap(64 if size is None else size, kind), r.path, {"size": r.field("size")})
 
 
-def _light(r: _Reader):
+def _light(r: FieldReader):
     kind = r.get("type", "str", "directional")
     if kind == "point":
         r.check_keys({"type", "position", "color"})
-        return Light(r.get("position", "vec3"), r.get("color", "vec3", [1.0, 1.0, 1.0]), "point")
+        return Light(r.get("position", "point"), r.get("color", "color", [1.0, 1.0, 1.0]), "point")
     if kind == "directional":
         r.check_keys({"type", "direction", "color"})
-        return Light(r.get("direction", "vec3"), r.get("color", "vec3", [1.0, 1.0, 1.0]), "directional")
-    raise r.err("type", f"expected 'point' or 'directional', got {kind!r}")
+        return Light(r.get("direction", "direction"), r.get("color", "color", [1.0, 1.0, 1.0]), "directional")
+    raise r.err("type", f"expected 'point' or 'directional', got {show_json(kind)}")
+
+
+# Exponents: pow(x, 0) or a negative power is no material (docs/scene.schema.json says the same).
+_POSITIVE_PARAMS = {"power", "shininess"}
+
+
+def _params(r: FieldReader, model: str):
+    """The ``"params"`` object: JSON numbers or lists of numbers only, and every parameter of the model."""
+    obj = r.obj.get("params")
+    if not isinstance(obj, dict):
+        raise r.err("params", f"expected an object of parameter names, got {json_kind(obj)}")
+    for k, v in obj.items():
+        if k in MODELS[model].names and not (is_json_number(v) or (isinstance(v, list) and v and all(is_json_number(x) for x in v))):
+            raise r.err(f"params.{k}", f"expected a number or a list of numbers, got {show_json(v)}")
+    params = make_params(model, obj, source=r.path)  # unknown names (checked first), shapes, finiteness
+    for k in _POSITIVE_PARAMS & set(obj):
+        if obj[k] <= 0:
+            raise r.err(f"params.{k}", f"must be > 0 (an exponent), got {show_json(obj[k])}")
+    missing = [n for n in MODELS[model].names if n not in obj]
+    if missing:
+        every = list(MODELS[model].names)
+        raise r.err("params", f"missing parameter(s) {missing} of model {model!r}; give all of {every} (or no params for the defaults)")
+    return params
+
+
+def _render_options(r: FieldReader):
+    opts = r.get("render", "object", None)
+    ro = {}
+    if opts is None:
+        return ro
+    opts.check_keys({"filter", "edges", "tir", "interfaces", "max_bounces", "exit", "lod"})
+    for k in ("filter", "edges", "tir", "exit"):
+        if k in opts.obj:
+            ro[k] = opts.get(k, "str")
+    if "interfaces" in opts.obj:
+        ro["interfaces"] = opts.get("interfaces", "int")
+    if "max_bounces" in opts.obj:
+        # Each bounce is one more traced step in the compiled program: bounded, like every size.
+        ro["max_bounces"] = check_count(opts.get("max_bounces", "int"), opts.field("max_bounces"), BOUNCES_MAX, path=r.path, minimum=0)
+    if "lod" in opts.obj:
+        lod = opts.get("lod", "number", None, nullable=True)
+        if lod is not None and lod < 0:
+            raise opts.err("lod", f"expected a level of detail >= 0 (or null for the ray footprint), got {show_json(opts.obj['lod'])}")
+        ro["lod"] = lod
+    return ro
 
 
 def parse_scene(obj: dict, path: str | os.PathLike | None = None, *, overrides: dict | None = None) -> SceneFile:
@@ -266,11 +242,14 @@ def parse_scene(obj: dict, path: str | os.PathLike | None = None, *, overrides: 
     ``max_bounces``, ``exit``, ``lod``) and camera settings (``spp``, ``width``, ``height``).
     """
     path = Path(path) if path is not None else None
-    r = _Reader(obj, path, "")
+    r = FieldReader(obj, path, "")
     r.check_keys({"model", "params", "camera", "cameras", "geometry", "envmap", "render", "lights", "comment"})
+    r.get("comment", "str", None)
     model = r.get("model", "str")
+    if model not in MODELS:
+        raise r.err("model", f"unknown model {show_json(model)}; expected one of {sorted(MODELS)}")
     has_params = "params" in r.obj
-    params = make_params(model, r.obj.get("params"), source=path) if has_params else make_params(model, None, source=path)
+    params = _params(r, model) if has_params else make_params(model, None, source=path)
     if ("camera" in r.obj) == ("cameras" in r.obj):
         raise InputError("give exactly one of 'camera' or 'cameras'", path=path, field="camera")
     if "camera" in r.obj:
@@ -279,46 +258,25 @@ def parse_scene(obj: dict, path: str | os.PathLike | None = None, *, overrides: 
         lst = r.get("cameras", "list")
         if not lst:
             raise r.err("cameras", "expected at least one camera")
-        views = [_camera(_Reader(c, path, f"cameras[{i}]"), True) for i, c in enumerate(lst)]
+        views = [_camera(FieldReader(c, path, f"cameras[{i}]"), True) for i, c in enumerate(lst)]
     geometry = _geometry(r.get("geometry", "object")) if "geometry" in r.obj else None
     envmap = _envmap(r.get("envmap", "object"))
-    opts = r.get("render", "object", None)
-    ro = {}
-    if opts is not None:
-        opts.check_keys({"filter", "edges", "tir", "interfaces", "max_bounces", "exit", "lod"})
-        for k in ("filter", "edges", "tir", "exit"):
-            if k in opts.obj:
-                ro[k] = opts.get(k, "str")
-        for k in ("interfaces", "max_bounces"):
-            if k in opts.obj:
-                ro[k] = opts.get(k, "int")
-        if "lod" in opts.obj:
-            ro["lod"] = opts.get("lod", "number", None)
-    lights = tuple(_light(_Reader(x, path, f"lights[{i}]")) for i, x in enumerate(r.get("lights", "list", [])))
+    ro = _render_options(r)
+    lights = tuple(_light(FieldReader(x, path, f"lights[{i}]")) for i, x in enumerate(r.get("lights", "list", [])))
     overrides = dict(overrides or {})
     cam_over = {k: overrides.pop(k) for k in ("spp", "width", "height") if overrides.get(k) is not None}
     ro.update({k: v for k, v in overrides.items() if v is not None})
+    # The Scene's errors name "scene.<option>": in the file those are the "render" options (or
+    # the top-level model and geometry).
+    renames = {"scene.model": "model", "scene.geometry": "geometry", "scene.lights": "lights", "scene": "render"}
     scenes = []
     for cam, _, _ in views:
         if "width" in cam_over or "height" in cam_over:
             cam = cam.with_size(cam_over.get("width", cam.width), cam_over.get("height", cam.height))
         if "spp" in cam_over:
             cam = cam.with_spp(cam_over["spp"])
-        scenes.append(_with_field(lambda cam=cam: Scene(cam, geometry, envmap, model, lights=lights, **ro), path, "scene"))
+        scenes.append(relabelled(lambda cam=cam: Scene(cam, geometry, envmap, model, lights=lights, **ro), path, renames))
     return SceneFile(path, scenes, params, has_params, [v[1] for v in views], [v[2] for v in views])
-
-
-def read_json(path: str | os.PathLike, what: str = "file"):
-    """Parse a JSON file; a missing file or invalid JSON is an :class:`InputError` naming the file."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{what} not found", path=path)
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(f"invalid JSON at line {e.lineno} column {e.colno}: {e.msg}", path=path) from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"cannot read ({e})", path=path) from None
 
 
 def load_scene(path: str | os.PathLike, **overrides) -> SceneFile:

@@ -7,9 +7,11 @@ from typing import NamedTuple
 import jax.numpy as jnp
 from jaxtyping import Array
 
+from .dielectric import shade_dielectric
 from .geometry import Hits
-from .materials import Fresnel, Glass, Glossy, Mirror, Skybox
-from .optics import Light, fresnel_from_base, fresnel_weight, phong, reflect, refract, tir_mask
+from .inside import inner_hit
+from .materials import Dielectric, Fresnel, Glass, Glossy, Mirror, Skybox
+from .optics import Light, eta_for_side, fresnel_from_base, fresnel_weight, phong, reflect, refract, tir_mask
 from .safemath import safe_div, safe_normalize, safe_sqrt
 from .sampling import Texture, lookup, lookup_channel
 
@@ -17,11 +19,6 @@ __all__ = ["shade", "shade_channel", "has_fast_path", "trace_through", "Through"
 
 TIR_POLICIES = ("reflect", "black")
 EXIT_MODES = ("transmit", "fresnel")
-
-
-def _eta_for_side(eta, inside):
-    # A ray arriving from inside sees the inverse ratio (n_inside / n_outside).
-    return jnp.where(inside, safe_div(1.0, eta, fill=1.0), eta)
 
 
 # interfaces=2: the exit trace. `_through` (what `shade` calls) is a thin wrapper over the public
@@ -90,7 +87,6 @@ def trace_through(
         A :class:`Through`. Differentiable (forward and reverse) in ``eta``, the params, the rays
         and the analytic geometry; the masks are piecewise constant.
     """
-    t_min = rel_eps * geometry.scale
     eta = jnp.asarray(eta)
     inv_eta = safe_div(1.0, eta, fill=1.0)
     batch = direction.shape[:-1]
@@ -104,8 +100,7 @@ def trace_through(
     pos, cur = origin, direction
     for _ in range(max_bounces + 1):
         done = exited | lost
-        h = geometry.intersect(pos, cur, t_min)
-        N = -h.normal  # the ray travels outward: the facing normal is the inward one
+        h, N = inner_hit(geometry, pos, cur, rel_eps)
         T = refract(cur, N, inv_eta)
         tir_here = tir_mask(cur, N, inv_eta)
         leave = h.mask & ~tir_here & ~done
@@ -160,13 +155,17 @@ def shade(
     Misses show the environment along the ray. Refraction uses the facing normal and, for rays
     arriving from inside, ``1/eta``. TIR: ``"reflect"`` takes the reflected direction's colour,
     ``"black"`` gives 0. With ``interfaces=2`` the refracted ray is traced through ``geometry``
-    (a closed object) to its exit (see :func:`_through`).
+    (a closed object) to its exit (see :func:`_through`). A :class:`~diffenv.Dielectric` is shaded
+    by :func:`diffenv.dielectric.shade_dielectric` (its own Fresnel weights; ``exit_mode`` unused).
     """
     I = directions
     hit = hits.mask
     N = jnp.where(hits.inside[..., None], -hits.normal, hits.normal)
     if isinstance(params, Skybox):
         return lookup(tex, I, lod)
+    if isinstance(params, Dielectric):
+        opts = dict(tir=tir, interfaces=interfaces, geometry=geometry, max_bounces=max_bounces, lod=lod, rel_eps=rel_eps)
+        return shade_dielectric(params, tex, directions, hits, **opts)
     R = reflect(I, N)
     # One lookup serves the background (misses) and the reflection (hits).
     A = lookup(tex, jnp.where(hit[..., None], R, I), lod)
@@ -181,7 +180,7 @@ def shade(
     etas = [eta] if eta.ndim == 0 else [eta[c] for c in range(3)]
     channels = []
     for c, e in enumerate(etas):
-        e_side = _eta_for_side(e, hits.inside)
+        e_side = eta_for_side(e, hits.inside)
         T = refract(I, N, e_side)
         tirm = tir_mask(I, N, e_side)
         weight = jnp.ones(hit.shape, I.dtype)
@@ -246,7 +245,7 @@ def shade_channel(params, tex: Texture, directions, hits: Hits, channel, *, tir:
         return A
     eta = jnp.asarray(params.eta)
     e = eta if eta.ndim == 0 else eta[jnp.asarray(channel)]
-    e = _eta_for_side(e, inside)
+    e = eta_for_side(e, inside)
     k = 1.0 - e * e * (1.0 - d * d)
     tirm = k < 0
     # safe_sqrt: finite derivatives at k <= 0; GLSL's zero vector where k < 0.

@@ -89,7 +89,7 @@ def _faces(d: Path, names, size=4, sizes=None):
 
 
 def _png(path: Path, arr):
-    write_image(path, np.asarray(arr, float))
+    write_image(path, np.asarray(arr, float), force=True)
 
 
 # -- the table: (id, setup(d) -> argv, fragments that the one-line error must contain) -------------

@@ -137,7 +137,7 @@ def test_with_size_and_with_spp_keep_the_view():
         (dict(eye=[0, 0, 1], target=[0, 0, 0], up=[0, 0, 2]), "camera.up", "parallel"),
         (dict(eye=[0, 0, 1], target=[0, 0, 0], up=[0, 0, -1]), "camera.up", "parallel"),
         (dict(eye=[0, 0, np.nan], target=[0, 0, 0]), "camera.eye", "finite"),
-        (dict(eye=[0, 0, 1], target=[0, 0, 0], fov_y=0.0), "camera.fov_y", "180"),
+        (dict(eye=[0, 0, 1], target=[0, 0, 0], fov_y=0.0), "camera.fov_y", "degrees"),
         (dict(eye=[0, 0, 1], target=[0, 0, 0], fov_y=180.0), "camera.fov_y", "180"),
         (dict(eye=[0, 0, 1], target=[0, 0, 0], width=0), "camera.width", "positive"),
         (dict(eye=[0, 0, 1], target=[0, 0, 0], height=-3), "camera.height", "positive"),
@@ -149,3 +149,86 @@ def test_bad_camera_input_raises_input_error_naming_the_field(kwargs, field, wha
         Camera.look_at(**kwargs)
     assert field in str(e.value)
     assert isinstance(e.value, ValueError)  # callers catching ValueError also catch it
+
+
+# -- limits (issue 14) --------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "kwargs,field,what",
+    [
+        (dict(eye=[0, 0, 1e300]), "camera.eye", "|x| <= 1e6, got [0, 0, 1e300]"),
+        (dict(target=[2e6, 0, 0]), "camera.target", "|x| <= 1e6, got [2e6, 0, 0]"),
+        (dict(target=[np.inf, 0, 0]), "camera.target", "expected 3 finite numbers"),
+        (dict(up=[0, 1]), "camera.up", "expected 3 finite numbers, got [0, 1]"),
+        (dict(eye="here"), "camera.eye", "expected 3 finite numbers"),
+        (dict(fov_y=179.9999), "camera.fov_y", "[0.001, 179.999] degrees"),
+        (dict(fov_y=np.nan), "camera.fov_y", "degrees"),
+        (dict(fov_y="40"), "camera.fov_y", "expected a number"),
+        (dict(width=8.5), "camera.width", "expected an integer, got 8.5"),
+        (dict(width=64.0), "camera.width", "expected an integer"),
+        (dict(height=True), "camera.height", "expected an integer"),
+        (dict(width=16385), "camera.width", "at most 16384"),
+        (dict(spp=4097), "camera.spp", "at most 4096"),
+        (dict(seed=-1), "camera.seed", "[0, 4294967295]"),
+        (dict(seed=2**32), "camera.seed", "[0, 4294967295]"),
+    ],
+)
+def test_camera_values_are_bounded(kwargs, field, what):
+    args = dict(eye=[0, 0, 4], target=[0, 0, 0])
+    args.update(kwargs)
+    with pytest.raises(diffenv.InputError) as e:
+        Camera.look_at(**args)
+    assert str(e.value).startswith(field + ":") and what in str(e.value), str(e.value)
+
+
+def test_camera_limits_apply_to_with_size_and_with_spp():
+    cam = Camera.look_at([0, 0, 4], [0, 0, 0])
+    with pytest.raises(diffenv.InputError, match="camera.width: must be a positive integer at most 16384, got 100000"):
+        cam.with_size(100000, 8)
+    with pytest.raises(diffenv.InputError, match="camera.spp: expected an integer"):
+        cam.with_spp(2.5)
+
+
+def test_extreme_but_valid_directions_give_an_orthonormal_basis():
+    for up, eye in (([1e300, 1e300, 0.0], [0.0, 0.0, 4.0]), ([0.0, 1e-320, 0.0], [0.0, 0.0, 4.0]), ([0.0, 1.0, 0.0], [0.0, 0.0, 1e-300])):
+        b = np.asarray(Camera.look_at(eye, [0.0, 0.0, 0.0], up).basis)
+        np.testing.assert_allclose(b @ b.T, np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(b[2], [0.0, 0.0, 1.0], atol=1e-12)
+
+
+def test_camera_memory_estimate(monkeypatch):
+    from diffenv import limits
+
+    monkeypatch.setattr(limits, "physical_memory", lambda: 2 * 10**9)  # 1 GB allowed
+    # 512 x 512 rays x 1536 B (float32) x 2 (the tests run in float64) = 805 MB: fits.
+    Camera.look_at([0, 0, 4], [0, 0, 0], width=512, height=512)
+    with pytest.raises(diffenv.InputError) as e:
+        Camera.look_at([0, 0, 4], [0, 0, 0], width=512, height=512, spp=2)
+    assert str(e.value) == (
+        "camera: a 512x512 render at 2 spp (524,288 rays) would need about 1.6 GB of memory, "
+        "more than the 1.0 GB allowed (50% of this machine's 2.0 GB)"
+    )
+    Camera.look_at([0, 0, 4], [0, 0, 0], width=512, height=512, spp=2, dtype=np.float32)  # half the bytes per ray
+
+
+@pytest.mark.parametrize(
+    "model,kw",
+    [
+        ("fresnel", dict(interfaces=2)),
+        pytest.param("dispersion", dict(interfaces=2, filter="trilinear"), marks=pytest.mark.slow),  # the worst case; 7 s to compile
+    ],
+)
+def test_render_memory_per_ray_is_within_the_documented_estimate(model, kw):
+    # XLA's own count of a jitted render's buffers (temporaries and output) per primary ray, against
+    # RENDER_BYTES_PER_RAY (given for float32; the tests run in float64). The environment is tiny so
+    # that the per-ray arrays dominate.
+    import jax
+
+    from diffenv import limits
+
+    cam = Camera.look_at([0, 0, 4], [0, 0, 0], fov_y=40.0, width=64, height=64)
+    scene = diffenv.Scene(cam, diffenv.Sphere(), diffenv.procedural_envmap(4), model, **kw)
+    ma = jax.jit(lambda p: diffenv.render(scene, p)).lower(diffenv.make_params(model)).compile().memory_analysis()
+    per_ray = (ma.temp_size_in_bytes + ma.output_size_in_bytes) / (64 * 64)
+    assert 0 < per_ray <= limits.RENDER_BYTES_PER_RAY * np.dtype(cam.basis.dtype).itemsize / 4

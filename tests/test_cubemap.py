@@ -397,3 +397,107 @@ def test_cubemap_rejects_empty_faces():
     # Regression: a 0x0 face (e.g. "size": 0 in a scene file) used to be accepted.
     with pytest.raises(diffenv.InputError, match="CubeMap.faces"):
         CubeMap(np.zeros((6, 0, 0, 3)))
+
+
+# -- bad input (issue 14) --------------------------------------------------------------------------
+
+
+def test_from_folder_mixing_name_sets_is_fine_but_a_face_twice_is_not(tmp_path):
+    u8 = _faces_u8(seed=4)
+    names = list(FACE_NAMES[:3]) + list(LECTURE_NAMES[3:])  # posx negx posy bottom front back
+    _write_faces(tmp_path, u8, names)
+    np.testing.assert_array_equal(np.asarray(CubeMap.from_folder(tmp_path).faces), u8 / 255.0)
+    iio.imwrite(tmp_path / "top.png", u8[2])
+    with pytest.raises(diffenv.InputError, match=r"2 files for face posy: posy\.png and top\.png"):
+        CubeMap.from_folder(tmp_path)
+
+
+def test_from_folder_names_the_missing_face_in_the_name_set_used(tmp_path):
+    _write_faces(tmp_path, _faces_u8()[:5], LECTURE_NAMES[:5])
+    with pytest.raises(diffenv.InputError, match=r"missing face file\(s\) for \['back'\]"):
+        CubeMap.from_folder(tmp_path)
+
+
+def test_from_folder_on_a_file(tmp_path):
+    (tmp_path / "x.png").write_bytes(b"")
+    with pytest.raises(diffenv.InputError, match="x.png: not a folder"):
+        CubeMap.from_folder(tmp_path / "x.png")
+
+
+def test_nan_texels_are_an_error_naming_the_file(tmp_path):
+    _write_faces(tmp_path, _faces_u8()[:5], FACE_NAMES[:5])
+    face = np.full((8, 8, 3), 0.5)
+    face[2, 3, 1] = np.nan
+    face[0, 0, 0] = np.inf
+    np.save(tmp_path / "negz.npy", face)
+    with pytest.raises(diffenv.InputError) as e:
+        CubeMap.from_folder(tmp_path)
+    assert str(e.value) == f"{tmp_path / 'negz.npy'}: texel values must be finite, found NaN and Inf in 2 value(s)"
+    with pytest.raises(diffenv.InputError, match="CubeMap.faces: texel values must be finite, found NaN"):
+        CubeMap.from_faces(np.full((6, 2, 2, 3), np.nan))
+
+
+@pytest.mark.parametrize("shape", [(10, 12, 3), (16, 16, 3), (8, 17, 3), (9, 15, 3)])
+def test_from_equirect_rejects_an_image_that_is_not_2_to_1(shape):
+    with pytest.raises(diffenv.InputError) as e:
+        CubeMap.from_equirect(np.zeros(shape), 4)
+    assert "2:1 lat-long image" in str(e.value) and f"got {shape[1]}x{shape[0]}" in str(e.value)
+
+
+@pytest.mark.parametrize("shape", [(8, 16, 3), (9, 16, 3)])
+def test_from_equirect_accepts_both_2_to_1_forms(shape):
+    assert CubeMap.from_equirect(np.full(shape, 0.25), 2).size == 2
+
+
+@pytest.mark.parametrize("size,what", [(0, "positive"), (-4, "positive"), (8.5, "integer"), (True, "integer"), (10**9, "at most 8192")])
+def test_from_equirect_size_is_checked(size, what):
+    with pytest.raises(diffenv.InputError, match=f"size: .*{what}"):
+        CubeMap.from_equirect(np.zeros((8, 16, 3)), size)
+
+
+@pytest.mark.parametrize("size,what", [(10**9, "at most 8192"), (0, "positive"), (8.0, "integer"), (None, "integer")])
+@pytest.mark.parametrize("kind", ["studio", "checker", "ramp"])
+def test_procedural_size_is_capped(kind, size, what):
+    with pytest.raises(diffenv.InputError, match=f"^size: .*{what}"):
+        diffenv.procedural_envmap(size, kind)
+
+
+def test_procedural_unknown_kind_is_an_input_error():
+    with pytest.raises(diffenv.InputError, match="^kind: expected one of"):
+        diffenv.procedural_envmap(8, "beach")
+
+
+def test_memory_estimate_before_allocating(monkeypatch):
+    from diffenv import limits
+
+    monkeypatch.setattr(limits, "physical_memory", lambda: 2 * 10**9)  # a 2 GB machine: 1 GB allowed
+    with pytest.raises(diffenv.InputError) as e:
+        diffenv.procedural_envmap(1024, "studio")  # 6 * 1024^2 * 256 B = 1.6 GB
+    assert str(e.value) == (
+        "size: a 'studio' environment of 1024x1024 faces would need about 1.6 GB of memory, "
+        "more than the 1.0 GB allowed (50% of this machine's 2.0 GB)"
+    )
+    with pytest.raises(diffenv.InputError, match=r"^size: a cube map of 2048x2048 faces would need about 3.2 GB of memory"):
+        CubeMap.from_equirect(np.zeros((4, 8, 3)), 2048)  # checked before anything is allocated
+    assert CubeMap.from_equirect(np.zeros((4, 8, 3)), 64).size == 64
+    # No physical memory figure: a fixed cap.
+    monkeypatch.setattr(limits, "physical_memory", lambda: None)
+    assert limits.memory_budget() == limits.FALLBACK_MEMORY
+    limits.check_allocation(limits.FALLBACK_MEMORY, "exactly the cap")
+    with pytest.raises(diffenv.InputError, match="more than the 8.6 GB allowed \\(the fixed cap\\)"):
+        limits.check_allocation(limits.FALLBACK_MEMORY + 1, "one byte more")
+
+
+@pytest.mark.parametrize(
+    "args,what",
+    [
+        ((1,), "height: must be an integer in [2, 16384], got 1"),
+        ((8, 0), "width: must be a positive"),
+        ((8.0,), "height: expected an integer"),
+    ],
+)
+def test_to_equirect_sizes_are_checked(args, what):
+    # Regression: height 1 divided by height - 1 = 0 (NaN rows).
+    with pytest.raises(diffenv.InputError) as e:
+        diffenv.procedural_envmap(4).to_equirect(*args)
+    assert str(e.value).startswith(what), str(e.value)

@@ -115,7 +115,7 @@ def mutated_scenes(draw):
                 parent[key] = [x * factor if isinstance(x, (int, float)) and not isinstance(x, bool) else x for x in v]
         else:
             target = parent if isinstance(parent, dict) else scene
-            target[draw(st.sampled_from(["colour", "Model", "eta", "size", "__proto__"]))] = draw(st.sampled_from(ODD_VALUES))
+            target[draw(st.sampled_from(["colour", "Model", "eta", "size", "__proto__"]))] = copy.deepcopy(draw(st.sampled_from(ODD_VALUES)))
     return scene
 
 

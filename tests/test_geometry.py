@@ -120,6 +120,29 @@ def test_sphere_rejects_bad_centre():
         Sphere([0.0, 0.0], 1.0)
 
 
+# Regression (issue 14): a sphere of radius or centre 1e308 was accepted and a fit then "succeeded".
+@pytest.mark.parametrize(
+    "center,radius,field,what",
+    [
+        ([0.0, 0.0, 0.0], 1e308, "sphere.radius", "[1e-6, 1e6], got 1e308"),
+        ([0.0, 0.0, 0.0], 1e-9, "sphere.radius", "[1e-6, 1e6], got 1e-9"),
+        ([1e308, 0.0, 0.0], 1.0, "sphere.center", "|x| <= 1e6, got [1e308, 0, 0]"),
+        ([0.0, -2e6, 0.0], 1.0, "sphere.center", "|x| <= 1e6"),
+        ([np.nan, 0.0, 0.0], 1.0, "sphere.center", "finite"),
+    ],
+)
+def test_sphere_numbers_are_bounded(center, radius, field, what):
+    with pytest.raises(diffenv.InputError) as e:
+        Sphere(center, radius)
+    assert str(e.value).startswith(field + ":") and what in str(e.value), str(e.value)
+
+
+def test_sphere_at_the_limits_is_accepted():
+    s = Sphere([1e6, -1e6, 0.0], 1e6)
+    assert float(s.radius) == 1e6
+    assert float(Sphere([0.0, 0.0, 0.0], 1e-6).radius) == 1e-6
+
+
 # -- torus ----------------------------------------------------------------------------------------
 
 TORI = [
@@ -220,6 +243,10 @@ def test_torus_rays_in_the_equatorial_plane_hit_the_outer_wall():
         (dict(major=1.0, minor=0.0), "torus.minor"),
         (dict(major=-1.0, minor=0.2), "torus.major"),
         (dict(major=1.0, minor=0.2, axis=[0.0, 0.0, 0.0]), "torus.axis"),
+        (dict(major=2e6, minor=0.2), "torus.major"),
+        (dict(major=1.0, minor=1e-7), "torus.minor"),
+        (dict(major=1.0, minor=0.2, center=[0.0, 0.0, 1e7]), "torus.center"),
+        (dict(major=1.0, minor=0.2, axis=[0.0, np.inf, 0.0]), "torus.axis"),
     ],
 )
 def test_torus_rejects_bad_parameters(kwargs, field):
@@ -253,11 +280,35 @@ def test_plane_extent_limits_the_square():
 
 
 @pytest.mark.parametrize(
-    "kwargs,field", [(dict(extent=0.0), "plane.extent"), (dict(extent=-2.0), "plane.extent"), (dict(normal=[0, 0, 0]), "plane.normal")]
+    "kwargs,field",
+    [
+        (dict(extent=0.0), "plane.extent"),
+        (dict(extent=-2.0), "plane.extent"),
+        (dict(extent=1e7), "plane.extent"),
+        (dict(extent="wide"), "plane.extent"),
+        (dict(normal=[0, 0, 0]), "plane.normal"),
+        (dict(point=[0.0, 1e9, 0.0]), "plane.point"),
+    ],
 )
 def test_plane_rejects_bad_parameters(kwargs, field):
     with pytest.raises(diffenv.InputError, match=field):
         Plane(**kwargs)
+
+
+@pytest.mark.parametrize("scale", [1e300, 1e-320])
+def test_direction_of_any_finite_length_normalises_without_overflow(scale):
+    # Regression: np.linalg.norm([1e300, 1e300, 0]) overflows to inf, which made the unit normal 0.
+    want = np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0)
+    np.testing.assert_allclose(np.asarray(Plane(normal=[scale, scale, 0.0]).normal), want, rtol=1e-15)
+    np.testing.assert_allclose(np.asarray(Torus(axis=[scale, scale, 0.0]).axis), want, rtol=1e-15)
+
+
+def test_geometry_checks_skip_tracers_inside_jit():
+    import jax
+
+    # Values inside jit are unknown: construction must not try to check them.
+    r = jax.jit(lambda c, r: Sphere(c, r).radius * 2)(jnp.zeros(3), 1.5)
+    assert float(r) == 3.0
 
 
 # -- meshes ---------------------------------------------------------------------------------------

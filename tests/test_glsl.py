@@ -119,7 +119,7 @@ def test_export_writes_shaders_with_the_values():
     p = diffenv.Fresnel(0.6543, 0.0812, 0.913, 2.37)
     files = export_glsl(sc, p, stderr={"eta": 0.0012, "bias": 0.003, "scale": 0.01, "power": 0.05}, source="x/result.json")
     names = {"environment.vert", "raycast.vert", "raycast.frag"} | {
-        f"{m}.frag" for m in ("mirror", "glass", "fresnel", "dispersion", "glossy")
+        f"{m}.frag" for m in ("mirror", "glass", "fresnel", "dispersion", "glossy", "dielectric")
     }
     for ver in VERSIONS:
         assert {k.split("/", 1)[1] for k in files if k.startswith(ver + "/")} == names
@@ -186,7 +186,7 @@ def test_glslang_validates_both_dialects(tmp_path):
 
 def test_viewer_params_derivation():
     pbm = viewer_params("dispersion", diffenv.Dispersion((0.6, 0.66, 0.72), 0.1, 0.8, 3.0))
-    assert set(pbm) == {"skybox", "mirror", "glass", "fresnel", "dispersion", "glossy"}
+    assert set(pbm) == {"skybox", "mirror", "glass", "fresnel", "dispersion", "glossy", "dielectric"}
     assert float(pbm["glass"].eta) == pytest.approx(0.66)
     assert float(pbm["fresnel"].power) == pytest.approx(3.0)
     pbm = viewer_params("glass", {"eta": 0.7}, {"fresnel": {"eta": 0.5}})

@@ -5,10 +5,10 @@ from __future__ import annotations
 import hashlib
 import os
 import threading
-import warnings
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -18,7 +18,9 @@ import trimesh
 from jaxtyping import Array, Float, Int
 
 from ..errors import InputError
+from ..limits import COORD_MAX, SIZE_MAX, SIZE_MIN, check_coords, check_size, format_number
 from ..safemath import cross, dot, safe_div, safe_normalize
+from .cleaning import clean_mesh, load_failure_reason, mesh_size
 from .hits import Hits
 
 __all__ = ["Mesh", "embree_available"]
@@ -175,9 +177,11 @@ class Mesh(eqx.Module):
     watertight: bool = eqx.field(static=True, default=False)
     backend: str = eqx.field(static=True, default="auto")
 
+    backends: ClassVar[tuple[str, ...]] = ("auto", "embree", "jax")
+
     def __check_init__(self):
-        if self.backend not in ("auto", "embree", "jax"):
-            raise InputError(f"must be 'auto', 'embree' or 'jax', got {self.backend!r}", field="mesh.backend")
+        if self.backend not in self.backends:
+            raise InputError(f"expected one of {list(self.backends)}, got {self.backend!r}", field="mesh.backend")
 
     @property
     def closed(self) -> bool:
@@ -190,31 +194,57 @@ class Mesh(eqx.Module):
         return 0.5 * jnp.linalg.norm(hi - lo)
 
     @classmethod
-    def from_trimesh(cls, mesh: trimesh.Trimesh, *, smooth: bool = True, backend: str = "auto", source: object = "mesh") -> "Mesh":
-        """From a :class:`trimesh.Trimesh`. Degenerate triangles are dropped with a warning.
+    def from_trimesh(
+        cls,
+        mesh: trimesh.Trimesh,
+        *,
+        smooth: bool = True,
+        backend: str = "auto",
+        scale: float = 1.0,
+        translate=(0.0, 0.0, 0.0),
+        source: object = "mesh",
+    ) -> "Mesh":
+        """From a :class:`trimesh.Trimesh`, cleaned with tolerances relative to its size, then scaled and moved.
+
+        Cleaning: vertices closer than ``MERGE_REL`` (1e-8) of the mesh size (its bounding-box
+        diagonal) are merged, and triangles thinner than ``DEGENERATE_REL`` (1e-12) of it (zero
+        area up to float64 rounding) are dropped with a warning. Both are relative, so a mesh
+        and the same mesh in other units keep the same triangles. Then vertices become
+        ``scale * v + translate``; this comes after cleaning, so neither changes which
+        triangles survive (nor the normals, nor ``watertight``).
 
         Raises:
-            InputError: empty mesh or non-finite vertices.
+            InputError: an empty mesh, non-finite vertices, faces referring to missing vertices,
+                no non-degenerate triangle, ``scale`` outside [1e-6, 1e6], ``translate`` or the
+                final vertices outside ``|x| <= 1e6``, or a final size outside [1e-6, 1e6]
+                (:mod:`diffenv.limits`).
         """
+        check_size(scale, "mesh.scale")
+        translate = np.asarray(translate, dtype=np.float64)
+        if translate.shape != (3,):
+            raise InputError(f"expected 3 numbers, got shape {translate.shape}", field="mesh.translate")
+        check_coords(translate, "mesh.translate")
         if not isinstance(mesh, trimesh.Trimesh):
             raise InputError(f"expected a trimesh.Trimesh, got {type(mesh).__name__}", path=source)
-        if len(mesh.faces) == 0 or len(mesh.vertices) == 0:
-            raise InputError("mesh has no triangles", path=source)
-        if not np.all(np.isfinite(mesh.vertices)):
-            raise InputError("mesh has non-finite (NaN or Inf) vertex coordinates", path=source)
-        mesh = mesh.copy()
-        mesh.merge_vertices()
-        good = mesh.nondegenerate_faces() if hasattr(mesh, "nondegenerate_faces") else mesh.area_faces > 0
-        good = np.asarray(good) & (mesh.area_faces > 0)
-        if not np.all(good):
-            warnings.warn(f"{source}: dropped {int((~good).sum())} degenerate triangle(s)", stacklevel=2)
-            mesh.update_faces(good)
-            mesh.remove_unreferenced_vertices()
-        if len(mesh.faces) == 0:
-            raise InputError("mesh has no non-degenerate triangles", path=source)
+        mesh = clean_mesh(mesh, source)
+        size = float(scale) * mesh_size(mesh.vertices)
+        if not SIZE_MIN <= size <= SIZE_MAX:
+            after = " after scale" if scale != 1 else ""
+            lo, hi = format_number(SIZE_MIN), format_number(SIZE_MAX)
+            raise InputError(
+                f"mesh size (bounding-box diagonal) {format_number(size, 3)}{after} is outside the supported [{lo}, {hi}]", path=source
+            )
+        verts = np.asarray(mesh.vertices, np.float64) * float(scale) + translate
+        reach = float(np.max(np.abs(verts)))
+        if reach > COORD_MAX:
+            moved = " after scale and translate" if scale != 1 or np.any(translate) else ""
+            limit = format_number(COORD_MAX)
+            raise InputError(
+                f"vertex coordinates reach {format_number(reach, 3)}{moved}; the supported range is |x| <= {limit}", path=source
+            )
         dtype = jnp.result_type(float)
         return cls(
-            jnp.asarray(mesh.vertices, dtype),
+            jnp.asarray(verts, dtype),
             jnp.asarray(mesh.faces, jnp.int32),
             jnp.asarray(mesh.vertex_normals, dtype),
             smooth,
@@ -223,21 +253,34 @@ class Mesh(eqx.Module):
         )
 
     @classmethod
-    def from_file(cls, path: str | os.PathLike, *, smooth: bool = True, backend: str = "auto") -> "Mesh":
-        """Load OBJ, PLY, STL, GLB, ... through trimesh; a multi-object scene is merged into one mesh."""
+    def from_file(
+        cls, path: str | os.PathLike, *, smooth: bool = True, backend: str = "auto", scale: float = 1.0, translate=(0.0, 0.0, 0.0)
+    ) -> "Mesh":
+        """Load OBJ, PLY, STL, GLB, ... through trimesh; a multi-object scene is merged into one mesh.
+
+        The file is read without trimesh's own processing (which merges vertices with an
+        absolute tolerance) and cleaned as :meth:`from_trimesh` describes; ``scale`` and
+        ``translate`` are applied after cleaning.
+
+        Raises:
+            InputError: naming the file: missing, not a mesh trimesh can read (with trimesh's
+                reason where it says something), no triangles, or any error of :meth:`from_trimesh`.
+        """
         path = Path(path)
         if not path.is_file():
             raise InputError("mesh file not found", path=path)
         try:
-            loaded = trimesh.load(path, force="mesh")
-        except Exception as exc:
-            raise InputError(f"cannot read mesh ({type(exc).__name__}: {exc})", path=path) from None
+            loaded = trimesh.load(path, force="mesh", process=False)
+        except Exception as exc:  # trimesh's readers raise anything from KeyError to ImportError on bad bytes
+            raise InputError(f"not a mesh trimesh can read ({load_failure_reason(exc, path)})", path=path) from None
         if isinstance(loaded, trimesh.Scene):
             geoms = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)]
             if not geoms:
-                raise InputError("mesh file holds no triangles", path=path)
+                raise InputError("not a mesh trimesh can read (no triangles found)", path=path)
             loaded = trimesh.util.concatenate(geoms)
-        return cls.from_trimesh(loaded, smooth=smooth, backend=backend, source=path)
+        if isinstance(loaded, trimesh.Trimesh) and len(loaded.faces) == 0:
+            raise InputError("no triangles found: not a mesh trimesh can read, or an empty mesh", path=path)
+        return cls.from_trimesh(loaded, smooth=smooth, backend=backend, scale=scale, translate=translate, source=path)
 
     def to_trimesh(self) -> trimesh.Trimesh:
         return trimesh.Trimesh(np.asarray(self.vertices), np.asarray(self.faces), process=False)

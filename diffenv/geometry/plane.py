@@ -8,8 +8,9 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ..errors import InputError
+from ..limits import check_size
 from ..safemath import dot, orthonormal_basis, safe_div
-from .checks import concrete_vec3
+from .checks import concrete_direction, concrete_vec3
 from .hits import Hits
 
 __all__ = ["Plane"]
@@ -18,7 +19,9 @@ __all__ = ["Plane"]
 class Plane(eqx.Module):
     """The plane through ``point`` with unit ``normal``; ``extent`` is the half-width of a square.
 
-    The square's edges follow the frame :func:`diffenv.safemath.orthonormal_basis` builds from the
+    ``point`` must satisfy ``|x_i| <= 1e6`` and a finite ``extent`` lie in ``[1e-6, 1e6]``
+    (:mod:`diffenv.limits`); ``normal`` may have any non-zero finite length. The square's
+    edges follow the frame :func:`diffenv.safemath.orthonormal_basis` builds from the
     normal (for ``normal = +y`` they are the world z and x axes). ``extent=None`` (or ``inf``) is
     an infinite plane. The plane is two-sided; ``Hits.inside`` is true on its back side. It is
     not a closed object, so two-interface refraction does not apply to it.
@@ -30,17 +33,20 @@ class Plane(eqx.Module):
     closed = False
 
     def __init__(self, point=(0.0, 0.0, 0.0), normal=(0.0, 1.0, 0.0), extent: float | None = None):
-        n = np.asarray(normal, dtype=np.float64)
-        if n.shape != (3,) or not np.all(np.isfinite(n)) or np.linalg.norm(n) == 0:
-            raise InputError(f"expected 3 finite numbers, not all zero, got {n.tolist()}", field="plane.normal")
+        concrete_vec3(point, "plane.point")
+        n = concrete_direction(normal, "plane.normal")
+        if extent is not None:
+            try:
+                extent = float(extent)
+            except (TypeError, ValueError):
+                raise InputError(f"expected a number (or null for an infinite plane), got {extent!r}", field="plane.extent") from None
+            if extent != float("inf"):
+                if not extent > 0:
+                    raise InputError(f"must be positive (or null for an infinite plane), got {extent}", field="plane.extent")
+                check_size(extent, "plane.extent")
         self.point = jnp.asarray(point, dtype=float)
-        self.normal = jnp.asarray(n / np.linalg.norm(n), dtype=float)
-        self.extent = float("inf") if extent is None else float(extent)
-
-    def __check_init__(self):
-        concrete_vec3(self.point, "plane.point")
-        if not self.extent > 0:
-            raise InputError(f"must be positive (or null for an infinite plane), got {self.extent}", field="plane.extent")
+        self.normal = jnp.asarray(n, dtype=float)
+        self.extent = float("inf") if extent is None else extent
 
     @property
     def scale(self):

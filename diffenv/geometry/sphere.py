@@ -14,9 +14,12 @@ __all__ = ["Sphere"]
 
 
 class Sphere(eqx.Module):
-    """A sphere ``|p - center| = radius`` (``radius > 0``); a closed object.
+    """A sphere ``|p - center| = radius``; a closed object.
 
-    Intersection is differentiable with respect to ``center`` and ``radius`` (and the rays).
+    ``center`` must satisfy ``|x_i| <= 1e6`` and ``radius`` lie in ``[1e-6, 1e6]`` (the ranges of
+    :mod:`diffenv.limits`), else :class:`~diffenv.InputError`; values given as tracers (inside
+    ``jit``) are not checked. Intersection is differentiable with respect to ``center`` and
+    ``radius`` (and the rays).
     """
 
     center: Float[Array, "3"]
@@ -24,12 +27,11 @@ class Sphere(eqx.Module):
     closed = True
 
     def __init__(self, center: Float[ArrayLike, "3"] = (0.0, 0.0, 0.0), radius: float | Float[ArrayLike, ""] = 1.0):
+        # Checked before the conversion: 1e308 would become inf in float32 and hide the value given.
+        concrete_vec3(center, "sphere.center")
+        concrete_positive(radius, "sphere.radius")
         self.center = jnp.asarray(center, dtype=float)
         self.radius = jnp.asarray(radius, dtype=float)
-
-    def __check_init__(self):
-        concrete_vec3(self.center, "sphere.center")
-        concrete_positive(self.radius, "sphere.radius")
 
     @property
     def scale(self):

@@ -5,12 +5,11 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Float
 
 from ..errors import InputError
 from ..safemath import dot, orthonormal_basis, safe_div, safe_normalize, safe_sqrt
-from .checks import concrete_positive, concrete_vec3
+from .checks import concrete_direction, concrete_positive, concrete_vec3
 from .hits import Hits
 
 __all__ = ["Torus"]
@@ -44,7 +43,9 @@ def _bisect(coeffs, a, b, iters):
 class Torus(eqx.Module):
     """A ring torus around ``axis`` through ``center``: tube radius ``minor`` at distance ``major``.
 
-    ``major > minor > 0`` (a ring torus: no self-intersection); closed object.
+    ``major > minor`` (a ring torus: no self-intersection), both in ``[1e-6, 1e6]``, and
+    ``|center_i| <= 1e6`` (:mod:`diffenv.limits`); ``axis`` may have any non-zero finite length.
+    A closed object.
 
     Intersection (outside or inside): the ray is clipped to the bounding sphere, the quartic in
     the ray parameter is split into monotone pieces at the roots of its derivative (found from
@@ -63,23 +64,22 @@ class Torus(eqx.Module):
     closed = True
 
     def __init__(self, center=(0.0, 0.0, 0.0), axis=(0.0, 1.0, 0.0), major=1.0, minor=0.4):
-        a = np.asarray(axis, dtype=np.float64)
-        if a.shape != (3,) or not np.all(np.isfinite(a)) or np.linalg.norm(a) == 0:
-            raise InputError(f"expected 3 finite numbers, not all zero, got {a.tolist()}", field="torus.axis")
+        # Checked before the conversion: 1e308 would become inf in float32 and hide the value given.
+        concrete_vec3(center, "torus.center")
+        a = concrete_direction(axis, "torus.axis")
+        concrete_positive(major, "torus.major")
+        concrete_positive(minor, "torus.minor")
+        try:
+            big, small = float(major), float(minor)
+        except (TypeError, jax.errors.ConcretizationTypeError):  # tracers inside jit: not checked
+            pass
+        else:
+            if small >= big:
+                raise InputError(f"must be smaller than major ({big}), got {small}", field="torus.minor")
         self.center = jnp.asarray(center, dtype=float)
-        self.axis = jnp.asarray(a / np.linalg.norm(a), dtype=float)
+        self.axis = jnp.asarray(a, dtype=float)
         self.major = jnp.asarray(major, dtype=float)
         self.minor = jnp.asarray(minor, dtype=float)
-
-    def __check_init__(self):
-        concrete_vec3(self.center, "torus.center")
-        concrete_positive(self.major, "torus.major")
-        concrete_positive(self.minor, "torus.minor")
-        try:
-            if float(self.minor) >= float(self.major):
-                raise InputError(f"must be smaller than major ({float(self.major)}), got {float(self.minor)}", field="torus.minor")
-        except jax.errors.ConcretizationTypeError:
-            pass
 
     @property
     def scale(self):

@@ -28,7 +28,8 @@ def export_glsl(
 
     For each GLSL version (``glsl300es/``, ``glsl330/``): ``environment.vert`` (the lecture's
     vertex program), ``mirror.frag``, ``glass.frag``, ``fresnel.frag``, ``dispersion.frag``,
-    ``glossy.frag`` (the lecture's fragment programs, with ``params`` written in for the scene's
+    ``glossy.frag``, ``dielectric.frag`` (the lecture's fragment programs and the dielectric's
+    one-interface program, with ``params`` written in for the scene's
     model and values derived from them for the others, see :func:`viewer_params`) and
     ``raycast.vert``/``raycast.frag`` (the viewer's ray caster for an analytic object; absent for
     meshes). Also ``params.json`` (the values), ``README.md`` and, with ``envmap=True``, the
@@ -42,7 +43,7 @@ def export_glsl(
     analytic = not isinstance(scene.geometry, Mesh)
     for ver in VERSIONS:
         files[f"{ver}/environment.vert"] = vertex_program(ver)
-        for m in ("mirror", "glass", "fresnel", "dispersion", "glossy"):
+        for m in ("mirror", "glass", "fresnel", "dispersion", "glossy", "dielectric"):
             note = value_noter(m, model, None, word, stderr)
             files[f"{ver}/{m}.frag"] = fragment_program(m, pbm[m], version=ver, lights=scene.lights, tir=scene.tir, note=note)
         if analytic:
@@ -80,8 +81,9 @@ def _readme(scene, p, stderr, source, word, analytic, envmap) -> str:
         '  matches `diffenv render` (with `edges="seamless"`) to 1/255: draw one triangle\n'
         "  (`glDrawArrays(GL_TRIANGLES, 0, 3)`, no attributes) and set `env` and `resolution` (the viewport\n"
         "  size); the camera (`cam_*`, `tan_half_fov`) and the material are written in. `model` switches the\n"
-        "  model (0 skybox, 1 mirror, 2 glass, 3 fresnel, 4 dispersion, 5 glossy); `show_object = false` draws\n"
-        "  only the environment (a background pass under a mesh).\n"
+        "  model (0 skybox, 1 mirror, 2 glass, 3 fresnel, 4 dispersion, 5 glossy, 6 dielectric); `show_object = false`\n"
+        "  draws only the environment (a background pass under a mesh). With `interfaces = 2` the dielectric\n"
+        "  follows its chain of internal reflections (`MAX_BOUNCES`).\n"
         if analytic
         else ""
     )
@@ -111,6 +113,9 @@ the programs are the same otherwise.
   others hold the values they share with it, else diffenv's defaults. Beyond the lecture they
   follow diffenv: a back face (a ray from inside) uses the flipped normal and `1/eta_ratio`, and
   total internal reflection takes {"the reflected colour" if scene.tir == "reflect" else "black"} (the lecture's shader samples `vec3(0)`).
+- `dielectric.frag`: the dielectric model at one interface, `F * reflection + (1 - F) * refraction`
+  with the exact unpolarised Fresnel reflectance `F` (`fresnel_dielectric`, from `eta_ratio` alone;
+  an RGB `eta_ratio` weights and refracts each channel on its own). Inputs as above.
 {rc}
 In `glsl330/` the values are uniform initializers (`uniform float eta_ratio = ...;`), so
 `glUniform*` can still change them. GLSL ES forbids uniform initializers, so in `glsl300es/` they

@@ -14,7 +14,7 @@ from ..materials import MODELS, Fresnel, make_params, params_to_dict
 __all__ = ["MODEL_CODE", "VIEWER_MODELS", "format_stderr", "model_declarations", "raycast_declarations", "value_noter", "viewer_params"]
 
 # The viewer's model switch, in order; the integer codes are the shader's `model` uniform.
-VIEWER_MODELS = ("skybox", "mirror", "glass", "fresnel", "dispersion", "glossy")
+VIEWER_MODELS = ("skybox", "mirror", "glass", "fresnel", "dispersion", "glossy", "dielectric")
 MODEL_CODE = {m: i for i, m in enumerate(VIEWER_MODELS)}
 
 
@@ -30,7 +30,8 @@ def viewer_params(model: str, params=None, alternatives: dict | None = None) -> 
     ``model``'s own entry is ``params`` (``make_params`` defaults where absent); the others take
     what they share with it (``eta``; ``bias``, ``scale``, ``power``; the Phong terms), else
     their class defaults: a scalar-``eta`` model seen from dispersion takes the mean of the RGB
-    ``eta``, dispersion seen from a scalar ``eta`` repeats it per channel. ``alternatives``
+    ``eta`` (the dielectric keeps it RGB), dispersion seen from a scalar ``eta`` repeats it per
+    channel. ``alternatives``
     (``{model: params}``) replaces entries.
     """
     base = make_params(model, params)
@@ -47,7 +48,7 @@ def viewer_params(model: str, params=None, alternatives: dict | None = None) -> 
             if m == "dispersion":
                 kw["eta"] = np.broadcast_to(e, (3,)).tolist()
             else:
-                kw["eta"] = _scalar_eta(e) if model == "dispersion" else e.tolist()
+                kw["eta"] = _scalar_eta(e) if model == "dispersion" and m != "dielectric" else e.tolist()
         for k in ("bias", "scale", "power", "w", "ambient", "diffuse", "specular", "shininess"):
             if k in cls.names and k in d:
                 kw[k] = d[k]
@@ -82,7 +83,7 @@ def value_noter(m: str, model: str, alternatives, word: str, stderr):
         if m == model:
             return f"{word}{format_stderr(stderr, name)}"
         if name in base:
-            extra = " (mean of the RGB eta)" if name == "eta" and model == "dispersion" and m != "dispersion" else ""
+            extra = " (mean of the RGB eta)" if name == "eta" and model == "dispersion" and m not in ("dispersion", "dielectric") else ""
             return f"{word} {model} value{extra}"
         return "diffenv default"
 
@@ -119,17 +120,17 @@ def model_declarations(m: str, p, note=lambda name: ""):
 def raycast_declarations(scene, params_by_model: dict, model: str):
     """The ray-casting program's material and option rows (one set for all models of the switch).
 
-    ``eta`` comes from ``model`` where it refracts, else from fresnel; the Fresnel terms from
+    ``eta`` comes from ``model`` where it refracts (the dielectric included), else from fresnel; the Fresnel terms from
     ``model`` where it has them, else from fresnel; the Phong terms from glossy. ``eta_ratio`` is
     always a ``vec3`` (a scalar repeated); ``eta_rgb`` is whether ``eta`` is RGB (one refraction per channel).
     """
     p = params_by_model
-    eta_of = p[model] if model in ("glass", "fresnel", "dispersion") else p["fresnel"]
+    eta_of = p[model] if model in ("glass", "fresnel", "dispersion", "dielectric") else p["fresnel"]
     eta = np.asarray(eta_of.eta, dtype=np.float64)
     fr = p[model] if model in ("fresnel", "dispersion") else p["fresnel"]
     gl = p["glossy"]
     return [
-        ("int", "model", MODEL_CODE[model], "0 skybox, 1 mirror, 2 glass, 3 fresnel, 4 dispersion, 5 glossy"),
+        ("int", "model", MODEL_CODE[model], "0 skybox, 1 mirror, 2 glass, 3 fresnel, 4 dispersion, 5 glossy, 6 dielectric"),
         ("vec3", "eta_ratio", np.broadcast_to(eta, (3,)), "n_incident / n_transmitted (per channel if eta_rgb)"),
         ("bool", "eta_rgb", eta.ndim == 1, "one refraction per channel (dispersion)"),
         ("float", "fresnel_bias", float(fr.bias), ""),
@@ -140,7 +141,7 @@ def raycast_declarations(scene, params_by_model: dict, model: str):
         ("vec3", "diffuse", np.asarray(gl.diffuse), ""),
         ("vec3", "specular", np.asarray(gl.specular), ""),
         ("float", "shininess", float(gl.shininess), ""),
-        ("int", "interfaces", int(scene.interfaces), "1: the lecture's single refraction; 2: enter and leave"),
+        ("int", "interfaces", int(scene.interfaces), "1: the lecture's single refraction; 2: enter and leave (dielectric: the chain)"),
         ("bool", "tir_black", scene.tir == "black", 'TIR policy: false = "reflect" (default), true = "black"'),
         ("bool", "exit_fresnel", scene.exit == "fresnel", 'interfaces=2: weight the exit by 1 - w (exit="fresnel")'),
     ]

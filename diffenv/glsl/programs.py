@@ -54,17 +54,32 @@ def _refraction_lookup(tir: str) -> str:
     return fill("refraction_lookup.glsl", TIR_COMMENT='TIR: black (tir="black")', TIR_COLOR="vec3(0.0)")
 
 
+# The dielectric program's colour, for a scalar eta and (True) an RGB one: one refraction per channel.
+_DIELECTRIC_COLOR = {
+    False: "    float eta = inside ? 1.0 / eta_ratio : eta_ratio;\n    vec3 color = dielectric_color(eye_to_point, n, eta, reflection);\n",
+    True: (
+        "    vec3 eta = inside ? 1.0 / eta_ratio : eta_ratio;\n"
+        "    // One refraction (and one Fresnel weight) per channel: channel c uses eta[c].\n"
+        "    vec3 color = vec3(dielectric_color(eye_to_point, n, eta.r, reflection).r,\n"
+        "                      dielectric_color(eye_to_point, n, eta.g, reflection).g,\n"
+        "                      dielectric_color(eye_to_point, n, eta.b, reflection).b);\n"
+    ),
+}
+
+
 def fragment_program(model: str, params=None, *, version: str = "glsl300es", lights=(), tir: str = "reflect", note=None) -> str:
     """The lecture's fragment program for ``model`` with the values of ``params`` written in.
 
-    Models: ``mirror``, ``glossy``, ``glass``, ``fresnel``, ``dispersion``. Inputs are the vertex
+    Models: ``mirror``, ``glossy``, ``glass``, ``fresnel``, ``dispersion``, ``dielectric`` (one
+    interface: ``F * reflection + (1 - F) * refraction`` with the exact Fresnel ``F`` of
+    docs/conventions.md §3.8; the chain of two interfaces is in :func:`raycast_program`). Inputs are the vertex
     program's world-space ``position`` and ``normal``; uniforms ``eye`` (world-space eye
     position) and ``env`` (the cube map). Beyond the lecture, it follows diffenv's rules for a
     ray arriving from inside (a back face: flipped normal and ``1/eta``) and its TIR policy
     (``tir``: ``"reflect"`` or ``"black"``); an RGB ``eta`` (of any refracting model) refracts
     per channel. ``note(name)`` gives the comment written after each value.
     """
-    if model not in ("mirror", "glossy", "glass", "fresnel", "dispersion"):
+    if model not in ("mirror", "glossy", "glass", "fresnel", "dispersion", "dielectric"):
         raise InputError(f"no fragment program for model {model!r}", field="model")
     p = make_params(model, params)
     head = header(version, "frag")
@@ -74,6 +89,8 @@ def fragment_program(model: str, params=None, *, version: str = "glsl300es", lig
         return fill("mirror.frag", **common)
     if model == "glossy":
         return fill("glossy.frag", DECLS=decls, PHONG=phong_glsl(lights), **common)
+    if model == "dielectric":
+        return fill("dielectric.frag", MODEL=model, DECLS=decls, ETA_COLOR=_DIELECTRIC_COLOR[np.asarray(p.eta).ndim == 1], **common)
     name = ("fresnel" if isinstance(p, Fresnel) else "refraction") + ("_rgb" if np.asarray(p.eta).ndim == 1 else "")
     return fill(f"{name}.frag", MODEL=model, DECLS=decls, REFRACTION_LOOKUP=_refraction_lookup(tir), **common)
 

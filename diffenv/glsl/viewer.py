@@ -115,7 +115,7 @@ def viewer_html(
     """One self-contained HTML page (WebGL2) showing the scene's object with the material in its environment.
 
     Interactive: drag to orbit (around the point of the view axis nearest the object), wheel to
-    zoom, a model switch (mirror / glass / fresnel / dispersion / glossy / skybox), sliders for
+    zoom, a model switch (mirror / glass / fresnel / dispersion / glossy / dielectric / skybox), sliders for
     the parameters, the TIR policy and (closed analytic objects) one or two interfaces. The cube
     map is embedded as six base64 PNG data URLs and uploaded top row first with no flips
     (``UNPACK_FLIP_Y_WEBGL = false``) to ``TEXTURE_CUBE_MAP_POSITIVE_X + i``, ``LINEAR`` (the
@@ -141,7 +141,7 @@ def viewer_html(
     Raises :class:`InputError` for a mesh with ``interfaces=2`` on a refracting model, an unknown
     snapshot model or a ``flip_face`` outside 0..5.
     """
-    if scene.interfaces == 2 and isinstance(scene.geometry, Mesh) and scene.model in ("glass", "fresnel", "dispersion"):
+    if scene.interfaces == 2 and isinstance(scene.geometry, Mesh) and scene.model in ("glass", "fresnel", "dispersion", "dielectric"):
         raise InputError(
             "the viewer rasterises meshes with one interface only (interfaces=2 needs a sphere or torus); use --interfaces 1",
             field="render.interfaces",

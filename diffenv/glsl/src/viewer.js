@@ -74,7 +74,7 @@ function setUniforms(prog, cam, W, H) {
   v3('cam_eye', cam.eye); v3('cam_right', cam.r); v3('cam_up', cam.u); v3('cam_back', cam.b);
   f1('tan_half_fov', cam0.tan_half_fov);
   i1('model', CFG.codes[m]);
-  const ref = (m === 'glass' || m === 'fresnel' || m === 'dispersion') ? P[m] : P.fresnel;
+  const ref = (m === 'glass' || m === 'fresnel' || m === 'dispersion' || m === 'dielectric') ? P[m] : P.fresnel;
   v3('eta_ratio', ref.eta); i1('eta_rgb', Array.isArray(ref.eta) ? 1 : 0);
   const fr = (m === 'fresnel' || m === 'dispersion') ? P[m] : P.fresnel;
   f1('fresnel_bias', fr.bias); f1('fresnel_scale', fr.scale); f1('fresnel_power', fr.power);
@@ -215,7 +215,7 @@ function buildPanel() {
       };
     });
   }
-  if (['glass', 'fresnel', 'dispersion'].includes(state.model)) {
+  if (['glass', 'fresnel', 'dispersion', 'dielectric'].includes(state.model)) {
     const lt = el('label', {}, panel, 'total internal reflection ');
     const ts = el('select', {}, lt);
     for (const t of ['reflect', 'black']) { const o = el('option', {value: t}, ts, t); if (t === state.tir) o.selected = true; }
