@@ -12,6 +12,7 @@ from .camera import Camera
 from .cubemap import CubeMap
 from .errors import InputError
 from .geometry import Hits
+from .limits import BOUNCES_MAX
 from .materials import MODELS, make_params
 from .optics import Light
 from .sampling import EDGES, FILTERS, Texture, prepare
@@ -70,6 +71,9 @@ class Scene(eqx.Module):
             bad("exit", self.exit, EXIT_MODES)
         if self.interfaces not in (1, 2):
             bad("interfaces", self.interfaces, (1, 2))
+        # The internal bounces are unrolled in the compiled program: cap them (diffenv.limits).
+        if isinstance(self.max_bounces, bool) or not isinstance(self.max_bounces, int) or not 0 <= self.max_bounces <= BOUNCES_MAX:
+            raise InputError(f"must be an integer in [0, {BOUNCES_MAX}], got {self.max_bounces!r}", field="scene.max_bounces")
         if self.exit == "fresnel" and self.model not in ("fresnel", "dispersion"):
             raise InputError(f"exit='fresnel' needs a Fresnel model (fresnel or dispersion), got {self.model!r}", field="scene.exit")
         if self.geometry is None and self.model != "skybox":
