@@ -53,6 +53,12 @@ def build_parser() -> OneLineParser:
     sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     for name in SUBCOMMANDS:
         importlib.import_module(name).register(sub)
+    for sp in sub.choices.values():
+        sp.add_argument(
+            "--no-cache",
+            action="store_true",
+            help="do not use the persistent compilation cache (also: DIFFENV_NO_CACHE=1; folder: DIFFENV_CACHE_DIR)",
+        )
     p.subcommands = dict(sub.choices)  # name -> its parser (main reports unknown options through it)
     return p
 
@@ -75,6 +81,9 @@ def main(argv: list[str] | None = None) -> int:
         if extra:
             # Reported by the subcommand's parser, whose --help lists the options that do exist.
             parser.subcommands[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
+        from .cache import enable
+
+        enable(no_cache=args.no_cache)
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print(f"{command}: interrupted", file=sys.stderr)

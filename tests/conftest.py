@@ -6,6 +6,9 @@ from pathlib import Path
 import jax
 
 jax.config.update("jax_enable_x64", True)
+# The CLI's persistent compilation cache stays off in tests (in-process and subprocess runs alike),
+# so that no test writes to the user's cache folder; tests/test_cli_cache.py turns it on in a tmp dir.
+os.environ.setdefault("DIFFENV_NO_CACHE", "1")
 
 # Small synthetic data that ships with the tests (made by tests/data/make_test_data.py; see its README).
 DATA = Path(__file__).resolve().parent / "data"

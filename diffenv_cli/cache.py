@@ -1,0 +1,66 @@
+"""The command line's persistent compilation cache: JAX's, kept in the user's cache folder.
+
+The first ``diffenv fit`` or ``diffenv render`` of a scene spends most of its time compiling
+XLA programs; with the cache, a later run of the same shapes loads them instead. The folder is
+``$DIFFENV_CACHE_DIR``, else ``$XDG_CACHE_HOME/diffenv/jax``, else ``~/.cache/diffenv/jax``.
+``--no-cache`` on any subcommand, or ``DIFFENV_NO_CACHE=1``, turns it off; a
+``JAX_COMPILATION_CACHE_DIR`` the user set already is respected as it is. The library never
+turns the cache on by itself: this is the command line's choice.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+__all__ = ["ENV_DIR", "ENV_OFF", "cache_dir", "enable"]
+
+ENV_OFF = "DIFFENV_NO_CACHE"
+ENV_DIR = "DIFFENV_CACHE_DIR"
+# Programs that compile faster than this are not worth a file (JAX's default is 1 s, which
+# leaves out most of a small fit's programs, each 0.1-1 s).
+MIN_COMPILE_SECONDS = 0.1
+
+
+def cache_dir() -> Path:
+    """The cache folder (not created here)."""
+    if os.environ.get(ENV_DIR):
+        return Path(os.environ[ENV_DIR])
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return base / "diffenv" / "jax"
+
+
+def _off() -> bool:
+    return os.environ.get(ENV_OFF, "").strip().lower() not in ("", "0", "false", "no")
+
+
+def enable(no_cache: bool = False) -> Path | None:
+    """Point JAX's persistent compilation cache at :func:`cache_dir`; returns the folder, or ``None`` when off.
+
+    Call it before JAX compiles anything. A folder that cannot be created leaves the cache off
+    (the command still runs, only without the cache).
+    """
+    if no_cache or _off():
+        return None
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return Path(os.environ["JAX_COMPILATION_CACHE_DIR"])
+    folder = cache_dir()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    settings = {
+        "jax_compilation_cache_dir": str(folder),
+        "jax_persistent_cache_min_compile_time_secs": MIN_COMPILE_SECONDS,
+        "jax_persistent_cache_min_entry_size_bytes": 0,
+    }
+    if "jax" in sys.modules:  # imported already (e.g. main() called from Python): set it directly
+        import jax
+
+        for k, v in settings.items():
+            jax.config.update(k, v)
+    else:  # read by JAX when the command imports it
+        for k, v in settings.items():
+            os.environ[k.upper()] = str(v)
+    return folder

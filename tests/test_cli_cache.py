@@ -1,0 +1,54 @@
+"""The command line's persistent compilation cache (diffenv_cli.cache): on by default, off on request."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from diffenv_cli import cache
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _render(tmp_path, cache_dir, *extra):
+    env = {k: v for k, v in os.environ.items() if k not in ("DIFFENV_NO_CACHE", "JAX_COMPILATION_CACHE_DIR")}
+    env["DIFFENV_CACHE_DIR"] = str(cache_dir)
+    out = tmp_path / f"x{len(list(tmp_path.glob('x*.png')))}.png"
+    cmd = [sys.executable, "-m", "diffenv_cli", "render", str(ROOT / "examples" / "sphere.json"), "-o", str(out), "--size", "12x10", *extra]
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert out.is_file()
+
+
+def test_the_cli_fills_the_cache_folder_and_no_cache_keeps_it_empty(tmp_path):
+    on, off = tmp_path / "on", tmp_path / "off"
+    _render(tmp_path, on)
+    assert any(p.is_file() for p in on.rglob("*")), "no compiled program was cached"
+    _render(tmp_path, off, "--no-cache")
+    assert not off.exists() or not any(off.rglob("*"))
+
+
+@pytest.mark.parametrize("value,on", [("1", False), ("yes", False), ("0", True), ("", True)])
+def test_the_environment_variable_turns_it_off(monkeypatch, tmp_path, value, on):
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+    monkeypatch.setenv("DIFFENV_NO_CACHE", value)
+    monkeypatch.setenv("DIFFENV_CACHE_DIR", str(tmp_path / "c"))
+    import jax
+
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        got = cache.enable()
+        assert (got == tmp_path / "c") is on
+        assert (tmp_path / "c").is_dir() is on
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
+
+
+def test_the_default_folder_is_under_the_user_cache(monkeypatch, tmp_path):
+    monkeypatch.delenv("DIFFENV_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert cache.cache_dir() == tmp_path / "diffenv" / "jax"
