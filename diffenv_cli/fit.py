@@ -1,27 +1,92 @@
-"""``diffenv fit FOLDER``: the command-line layer over :func:`fitting.fit` (no numerics here)."""
+"""``diffenv fit FOLDER``: the command-line layer over :func:`fitting.fit` (no numerics here).
+
+Order of work, so that bad input fails before the costly part and nothing a user had is lost:
+the output folder is checked first (writable, by a probe file; :mod:`diffenv_cli.fit_output`),
+then the fit folder is read and checked (scene, targets, masks, ``truth.json``; with ``--resume``
+the previous ``result.json``), then the parameters (``fitting.check_start``), and only then does
+the fit run. The result is written through a temporary folder, ``result.json`` last and atomically
+(:func:`diffenv_cli.fit_output.write_staged`), with SIGINT and SIGTERM deferred until it is done.
+The library's errors are reworded for the command line: ``init.eta`` becomes ``--init eta``,
+``scenes[1]`` becomes ``scene.json: cameras[1]``, and so on.
+"""
 
 from __future__ import annotations
 
 import json
-import shutil
-import signal
 import sys
-import tempfile
 from pathlib import Path
+from typing import NamedTuple
 
 from .argtypes import name_value, positive_int
+from .fit_output import check_out_folder, remove_stale_tmp, signals_deferred, sigterm_interrupts, write_staged
 
-__all__ = ["TARGET_NAMES", "load_folder", "register"]
+__all__ = ["TARGET_NAMES", "FitFolder", "load_folder", "register"]
 
 TARGET_NAMES = ("target.png", "target.exr", "target.hdr", "target.npy", "target.jpg")
+_CHANNEL_NAMES = {1: "grey", 2: "grey and alpha", 4: "RGBA"}
 
 
-def load_folder(folder: Path):
+def _read_target(path: Path):
+    """A target image as RGB ``(H, W, 3)``; grey, grey+alpha or a translucent RGBA is an error."""
+    import numpy as np
+
+    from diffenv import InputError
+    from diffenv.images import read_image
+
+    t = read_image(path, channels=None)
+    c = t.shape[-1]
+    if c == 4:
+        # An opaque alpha carries nothing; a translucent one would weigh pixels, which is a mask's job.
+        if not np.all(t[..., 3] >= 1.0):
+            raise InputError(
+                "target has an alpha channel that is not opaque everywhere; give the weights as a mask (cameras[i].mask)", path=path
+            )
+        t = t[..., :3]
+    elif c != 3:
+        name = f" ({_CHANNEL_NAMES[c]})" if c in _CHANNEL_NAMES else ""
+        raise InputError(f"target has {c} channel{'s' if c != 1 else ''}{name}; expected RGB", path=path)
+    return t
+
+
+def _check_truth(tp: Path, truth) -> None:
+    """``truth.json``: an object whose optional ``params`` maps names to numbers or lists of numbers."""
+    from diffenv import InputError
+
+    if not isinstance(truth, dict):
+        raise InputError(f"expected a JSON object, got {type(truth).__name__}", path=tp)
+    params = truth.get("params")
+    if "params" in truth and not isinstance(params, dict):
+        raise InputError(f"expected an object of parameter names to numbers, got {type(params).__name__}", path=tp, field="params")
+
+    def number(v):
+        return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+    for k, v in (params or {}).items():
+        if not (number(v) or (isinstance(v, list) and v and all(number(e) for e in v))):
+            raise InputError(f"expected a number or a list of numbers, got {json.dumps(v)}", path=tp, field=f"params.{k}")
+
+
+class FitFolder(NamedTuple):
+    """A fit folder read by :func:`load_folder`."""
+
+    scene_file: object  # diffenv.scene.SceneFile
+    images: list  # per view the target image's path
+    targets: list  # per view (H, W, 3) float64
+    masks: list  # per view (H, W, 1) float64, or None
+    truth: dict | None  # truth.json, checked
+
+
+def load_folder(folder: Path) -> FitFolder:
     """Read a fit folder: ``scene.json`` plus one target image per camera (and optional masks).
 
     Layout: ``scene.json`` with ``"cameras": [{..., "image": "view0.png", "mask": "mask0.png"}]``,
-    or with one ``"camera"`` and a ``target.png`` (or .exr/.hdr/.npy) beside it. Returns
-    ``(scene_file, targets, masks, truth_or_None)``.
+    or with one ``"camera"`` and a ``target.png`` (or .exr/.hdr/.npy) beside it.
+
+    Raises :class:`diffenv.InputError` naming the file (and field) for: a target that is not RGB
+    (grey, grey+alpha, an RGBA image whose alpha is not opaque everywhere: give a mask instead),
+    holds NaN/Inf or does not match its camera; a mask that does not match its camera or selects
+    no pixel (``cameras[i].mask``); a ``truth.json`` that is not JSON, not an object, or whose
+    ``params`` is not an object of names to numbers or lists of numbers.
     """
     import numpy as np
 
@@ -46,7 +111,7 @@ def load_folder(folder: Path):
     for i, (img, msk, sc) in enumerate(zip(images, sf.masks, sf.scenes, strict=True)):
         if img is None:
             raise InputError("missing field 'image' (each camera needs its target image)", path=scene_path, field=f"cameras[{i}].image")
-        t = read_image(img)
+        t = _read_target(img)
         if not np.all(np.isfinite(t)):
             raise InputError(f"target holds {int((~np.isfinite(t)).sum())} NaN/Inf value(s)", path=img)
         H, W = sc.camera.height, sc.camera.width
@@ -57,6 +122,8 @@ def load_folder(folder: Path):
             m = read_image(msk, channels=1)
             if m.shape[:2] != (H, W):
                 raise InputError(f"mask is {m.shape[1]}x{m.shape[0]} but its camera is {W}x{H}", path=msk)
+            if not np.any(m > 0):
+                raise InputError("mask selects no pixel (it is black everywhere)", path=msk, field=f"cameras[{i}].mask")
             masks.append(m)
         else:
             masks.append(None)
@@ -65,9 +132,71 @@ def load_folder(folder: Path):
     if tp.is_file():
         try:
             truth = json.loads(tp.read_text())
-        except json.JSONDecodeError as e:
-            raise InputError(f"invalid JSON ({e.msg})", path=tp) from None
-    return sf, targets, masks, truth
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise InputError(f"invalid JSON ({getattr(e, 'msg', None) or e.reason})", path=tp) from None
+        _check_truth(tp, truth)
+    return FitFolder(sf, images, targets, masks, truth)
+
+
+def _message(e) -> str:
+    """An InputError's message without its ``path: field:`` prefix."""
+    prefix = ": ".join(str(p) for p in (e.path, e.field) if p is not None)
+    s = str(e)
+    return s[len(prefix) + 2 :] if prefix and s.startswith(prefix + ": ") else s
+
+
+def _for_cli(e, scene_path: Path, images, masks, init_from: Path | None = None):
+    """The library's InputError ``e`` reworded for the command line: its option, file and field.
+
+    ``init.NAME`` -> ``--init NAME``, ``fixed.NAME`` -> ``--fix NAME`` (or ``params.NAME`` and
+    ``fixed.NAME`` of ``init_from``, a resumed result.json), ``scenes[i]`` -> ``cameras[i]`` of
+    scene.json, ``masks[i]`` and ``targets[i]`` -> the image file.
+    """
+    import re
+
+    from diffenv import InputError
+
+    f, msg = e.field or "", _message(e)
+    if f.startswith("init."):
+        if init_from is not None:
+            return InputError(msg, path=init_from, field="params." + f[5:])
+        return InputError(msg, field="--init " + f[5:])
+    if f.startswith("fixed."):
+        if init_from is not None:
+            return InputError(msg, path=init_from, field=f)
+        return InputError(msg, field="--fix " + f[6:])
+    m = re.fullmatch(r"(scenes|masks|targets)\[(\d+)\]", f)
+    if m:
+        i = int(m.group(2))
+        if m.group(1) == "scenes":
+            return InputError(msg, path=scene_path, field=f"cameras[{i}]")
+        if m.group(1) == "masks" and i < len(masks) and masks[i] is not None:
+            return InputError(msg, path=masks[i], field=f"cameras[{i}].mask")
+        if m.group(1) == "targets" and i < len(images):
+            return InputError(msg, path=images[i])
+    return e
+
+
+def _load_previous(path: Path, model: str) -> dict:
+    """The result.json ``--resume`` continues: an object of ``model`` with its ``params`` (checked
+    by the caller through the fit's own checks) and an optional ``fixed``."""
+    from diffenv import InputError
+
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise InputError(f"invalid JSON ({getattr(e, 'msg', None) or e.reason})", path=path) from None
+    if not isinstance(data, dict):
+        raise InputError(f"expected a JSON object (a diffenv fit result), got {type(data).__name__}", path=path)
+    if data.get("model") != model:
+        hint = f" (give --model {data['model']} to resume it)" if isinstance(data.get("model"), str) else ""
+        raise InputError(f"the previous fit is of model {data.get('model')!r}, this one of {model!r}{hint}", path=path, field="model")
+    for key in ("params", "fixed"):
+        if not isinstance(data.get(key, {}), dict):
+            raise InputError(f"expected an object of parameter names, got {type(data[key]).__name__}", path=path, field=key)
+    if "params" not in data:
+        raise InputError("missing field 'params' (the parameters to resume from)", path=path)
+    return data
 
 
 def _plot_cost(history, path):
@@ -90,6 +219,23 @@ def _plot_cost(history, path):
 
 
 def _cmd_fit(args) -> int:
+    from diffenv import InputError
+
+    folder = Path(args.folder)
+    if not folder.is_dir():
+        raise InputError("fit folder not found", path=folder)
+    out = Path(args.out) if args.out else folder / "fit"
+    result_path = out / "result.json"
+    if args.resume:
+        if args.init:
+            raise InputError("--resume starts from the previous result's parameters: give --init without --resume", field="--init")
+        if not result_path.is_file():
+            raise InputError("no previous result to resume (run diffenv fit without --resume first)", path=result_path, field="--resume")
+    elif result_path.exists() and not args.force:
+        raise FileExistsError(f"{result_path}: exists (use --force to overwrite)")
+    check_out_folder(out)
+    remove_stale_tmp(out)  # left by a killed run: removed before anything else can fail
+
     import jax
 
     if not args.f32:
@@ -98,83 +244,109 @@ def _cmd_fit(args) -> int:
 
     import diffenv
     import fitting
-    from diffenv import InputError
-    from diffenv.images import write_image
+    from fitting.options import DEFAULT_ETA_RANGE, FitOptions, check_scan_start
 
-    folder = Path(args.folder)
-    out = Path(args.out) if args.out else folder / "fit"
-    if (out / "result.json").exists() and not args.force:
-        raise FileExistsError(f"{out / 'result.json'}: exists (use --force to overwrite)")
-    sf, targets, masks, truth = load_folder(folder)
+    sf, images, targets, masks, truth = load_folder(folder)
     model = args.model or sf.model
     names = set(diffenv.MODELS[model].names) if model != "auto" else {"eta", "bias", "scale", "power"}
     for flag, pairs in (("--fix", args.fix), ("--init", args.init)):
         for k, _ in pairs:
             if k not in names:
                 raise InputError(f"unknown parameter {k!r} for model {model!r}; it has {sorted(names) or 'none'}", field=flag)
-    init = dict(args.init) or (diffenv.materials.params_to_dict(sf.params) if sf.has_params and model == sf.model else None)
-    fixed = dict(args.fix)
-    if init:
-        init = {k: v for k, v in init.items() if k not in fixed}
+    # The scene's own "params" are render parameters: the fit never starts from them (a target
+    # rendered from the same file would otherwise be "recovered" for free).
+    init, fixed, strategy, previous = dict(args.init), dict(args.fix), args.strategy, None
+    mask_files = list(sf.masks)
+    if args.resume:
+        previous = _load_previous(result_path, model)
+        try:  # the previous result's own parameters: errors name result.json
+            kept = {k: v for k, v in previous.get("fixed", {}).items() if k not in fixed}
+            fitting.check_start(FitOptions(model=model, init=previous["params"], fixed=kept, ordered=args.ordered, strategy="local"))
+        except InputError as e:
+            raise _for_cli(e, sf.path, images, mask_files, result_path) from None
+        fixed = {**kept, **fixed}
+        init = dict(previous["params"])
+        strategy = "local"  # the scans ran (or were interrupted) in the fit resumed
+    init = {k: v for k, v in init.items() if k not in fixed} or None
+    try:  # counts, types and bounds first; the scan's range below, in the command line's words
+        fitting.check_start(FitOptions(model=model, init=init, fixed=fixed, ordered=args.ordered, strategy="local"))
+    except InputError as e:
+        raise _for_cli(e, sf.path, images, mask_files) from None
+    if strategy == "scan" and init and "eta" in init and "eta" in names and "eta" not in fixed:
+        check_scan_start(init["eta"], DEFAULT_ETA_RANGE, field="--init eta", hint="--strategy local")
+    if sf.has_params:
+        print("note: scene.json params are render parameters; the fit does not start from them (use --init)", file=sys.stderr)
     quiet = args.quiet
 
     def progress(i, cost):
         if not quiet:
             print(f"\r  evaluation {i:4d}  cost {cost:.6e}", end="", file=sys.stderr, flush=True)
 
-    def on_term(signum, frame):
-        raise KeyboardInterrupt
-
-    old = signal.signal(signal.SIGTERM, on_term)
-    try:
-        res = fitting.fit(
-            sf.scenes,
-            targets,
-            model=model,
-            init=init,
-            fixed=fixed,
-            masks=masks,
-            solver=args.solver,
-            strategy=args.strategy,
-            ordered=args.ordered,
-            max_steps=args.max_steps,
-            progress=progress,
-            preset=args.preset,
-        )
-    finally:
-        signal.signal(signal.SIGTERM, old)
-    if not quiet:
-        print(file=sys.stderr)
-    # Write everything into a temporary folder first, then move the files into place.
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".fit-", dir=out))
-    try:
+    # SIGTERM stops the fit as Ctrl-C does (the best parameters so far are written); before this
+    # point it ends the process, which has written nothing yet.
+    with sigterm_interrupts():
+        try:
+            res = fitting.fit(
+                sf.scenes,
+                targets,
+                model=model,
+                init=init,
+                fixed=fixed,
+                masks=masks,
+                solver=args.solver,
+                strategy=strategy,
+                ordered=args.ordered,
+                max_steps=args.max_steps,
+                progress=progress,
+                preset=args.preset,
+            )
+        except InputError as e:
+            raise _for_cli(e, sf.path, images, mask_files) from None
+        if not quiet:
+            print(file=sys.stderr)
+        # An interrupted resumed fit replaces the previous result only if it improved on it (beyond
+        # the rounding of re-evaluating the same parameters).
+        if previous is not None and res.interrupted and not res.cost < _number(previous.get("cost"), np.inf) * (1 - 1e-9):
+            print(res.summary())
+            print(f"interrupted before improving on {result_path}: left as it was")
+            return 130
         data = res.to_json()
         if truth is not None:
             data["truth"] = truth
-        (tmp / "result.json").write_text(json.dumps(data, indent=2) + "\n")
-        import equinox as eqx
+        if previous is not None:
+            data["resumed_from"] = {k: previous.get(k) for k in ("steps", "cost", "rmse", "interrupted", "seconds")}
+        with signals_deferred() as signalled:
+            write_staged(out, lambda tmp: _write_files(tmp, data, res, sf, targets, masks))
+    print(res.summary())
+    if truth is not None and "params" in truth:
+        print("truth:")
+        for k, v in truth["params"].items():
+            print(f"  {k:10s} {json.dumps(v)}")
+    print(f"wrote {out}/result.json")
+    return 130 if res.interrupted or signalled else 0
 
-        problem = fitting.Problem.build(sf.scenes, targets, masks, model=res.model)
-        renders = eqx.filter_jit(lambda pr, p: pr.renders(p))(problem, res.params)
-        for i, (img, t) in enumerate(zip(renders, targets, strict=True)):
-            img = np.asarray(img)
-            write_image(tmp / f"fit_view{i}.png", img)
-            write_image(tmp / f"residual_view{i}.png", 0.5 + (img - t))
-            np.save(tmp / f"residual_view{i}.npy", (img - t).astype(np.float32))
-        _plot_cost(res.history, tmp / "cost.png")
-        for f in sorted(tmp.iterdir(), key=lambda p: p.name == "result.json"):  # result.json last
-            f.replace(out / f.name)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    if not quiet:
-        print(res.summary())
-        if truth is not None and "params" in truth:
-            print("truth:")
-            for k, v in truth["params"].items():
-                print(f"  {k:10s} {json.dumps(v)}")
-        print(f"wrote {out}/result.json")
-    return 130 if res.interrupted else 0
+
+def _number(v, default: float) -> float:
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else default
+
+
+def _write_files(tmp: Path, data: dict, res, sf, targets, masks) -> None:
+    """result.json, the fitted renders and residuals of every view, and the cost plot, into ``tmp``."""
+    import equinox as eqx
+    import numpy as np
+
+    import fitting
+    from diffenv.images import write_image
+
+    (tmp / "result.json").write_text(json.dumps(data, indent=2) + "\n")
+    problem = fitting.Problem.build(sf.scenes, targets, masks, model=res.model)
+    renders = eqx.filter_jit(lambda pr, p: pr.renders(p))(problem, res.params)
+    for i, (img, t) in enumerate(zip(renders, targets, strict=True)):
+        img = np.asarray(img)
+        write_image(tmp / f"fit_view{i}.png", img)
+        write_image(tmp / f"residual_view{i}.png", 0.5 + (img - t))
+        np.save(tmp / f"residual_view{i}.npy", (img - t).astype(np.float32))
+    _plot_cost(res.history, tmp / "cost.png")
 
 
 def register(sub) -> None:
@@ -192,7 +364,12 @@ def register(sub) -> None:
         help="model to fit (default: the scene's)",
     )
     p.add_argument(
-        "--init", type=name_value, action="append", default=[], metavar="NAME=VALUE", help="start value (repeatable), e.g. eta=0.7,0.7,0.7"
+        "--init",
+        type=name_value,
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="start value (repeatable), e.g. eta=0.7,0.7,0.7 (default: the library's; never scene.json's params, which are for rendering)",
     )
     p.add_argument("--fix", type=name_value, action="append", default=[], metavar="NAME=VALUE", help="hold a parameter fixed (repeatable)")
     p.add_argument("--solver", choices=["lm", "gn", "dogleg", "bfgs"], default=None, help="optimistix solver (default lm, or the preset's)")
@@ -206,7 +383,12 @@ def register(sub) -> None:
     p.add_argument("--ordered", action="store_true", help="physically ordered dispersion eta_r >= eta_g >= eta_b")
     p.add_argument("--max-steps", type=positive_int, default=200, help="solver step limit (default 200)")
     p.add_argument("--out", default=None, help="output folder (default FOLDER/fit)")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the fit in OUT/result.json (e.g. an interrupted one) from its parameters, locally; replaces it when done",
+    )
     p.add_argument("--f32", action="store_true", help="compute in float32 (default float64)")
     p.add_argument("--force", action="store_true", help="overwrite an existing result")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress lines (the summary and the 'wrote' line still print)")
     p.set_defaults(func=_cmd_fit)

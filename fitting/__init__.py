@@ -5,7 +5,8 @@ built on it) does not pay for importing JAX.
 
 Modules:
 
-* :mod:`fitting.solve`: :func:`fit`, the entry point; it resolves a :class:`fitting.options.FitOptions`.
+* :mod:`fitting.solve`: :func:`fit`, the entry point; it resolves a :class:`fitting.options.FitOptions`;
+  :func:`check_start` validates the parameter options alone (no images).
 * :mod:`fitting.options`: the frozen options of one fit, the solver, loss and strategy names.
 * :mod:`fitting.single`: one model fitted, at one resolution or coarse to fine.
 * :mod:`fitting.scan`: the global eta scan (why and how: its docstring).
@@ -27,6 +28,7 @@ _EXPORTS = {
     "Problem": ".problem",
     "FitResult": ".report",
     "SOLVERS": ".options",
+    "check_start": ".solve",
     "fit": ".solve",
 }
 

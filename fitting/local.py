@@ -32,7 +32,7 @@ from .params import ParamSpace
 from .problem import Problem
 from .progress import Recorder, record
 
-__all__ = ["free_mask", "local_solve", "make_solver", "normal_at", "normal_in_flat", "num_steps", "per_channel_eta", "robust"]
+__all__ = ["cost_at", "free_mask", "local_solve", "make_solver", "normal_at", "normal_in_flat", "num_steps", "per_channel_eta", "robust"]
 
 
 def make_solver(name: str, rtol: float, atol: float):
@@ -105,6 +105,13 @@ def _solve_normal(views, z0, fixed, space, mask, max_steps, rtol, atol):
 
 
 @eqx.filter_jit
+def cost_at(problem: Problem, z: dict, fixed: dict, space: ParamSpace) -> Float[Array, ""]:
+    """``0.5 * sum(residual^2)`` at the unconstrained point ``z`` (the problem's per-view passes)."""
+    res = problem.residuals(space.material(space.z_to_theta(z), fixed))
+    return 0.5 * sum(jnp.sum(r * r) for r in jax.tree.leaves(res))
+
+
+@eqx.filter_jit
 def normal_at(views: Views, z: dict, fixed: dict, space: ParamSpace) -> tuple[Float[Array, ""], Float[Array, " p"], Float[Array, "p p"]]:
     """``(cost, g, H)`` at ``z`` in the solver's ravelled ``u`` (see :func:`fitting.normal.normal_equations`)."""
     return normal_equations(lambda z_: space.material(space.z_to_theta(z_), fixed), z, views, per_channel_eta(space))
@@ -154,19 +161,21 @@ def local_solve(
     names=None,
     rtol=1e-8,
     atol=1e-10,
+    label: str = "joint solve",
 ) -> tuple[dict, optx.Solution]:
     """One local solve from the natural parameters ``theta``; returns ``(theta, solution)``.
 
     Without ``views``: ``solver`` on the problem's residuals (``loss`` and ``delta`` apply to a
     minimiser). With ``views`` (the normal-equations path): :class:`NormalLM` at ``rtol``,
     ``atol`` (arrays, so that different tolerances share one compiled solve), and ``names``
-    restricts the solve to those parameters (the others stay at ``theta``).
+    restricts the solve to those parameters (the others stay at ``theta``). ``label`` names the
+    stage in the recorder (its best point is a candidate for an interrupted fit).
 
     Raises :class:`fitting.progress.Stopped` if the fit was interrupted before it started.
     """
     recorder.check()  # interrupted between stages
     z0 = space.theta_to_z(theta)
-    recorder.stage = space
+    recorder.begin(space, label)
     if views is not None:
         mask = free_mask(space, space.free if names is None else names)
         sol = _solve_normal(views, z0, space.fixed_arrays(), space, mask, max_steps, rtol, atol)

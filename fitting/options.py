@@ -12,13 +12,29 @@ import dataclasses
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import numpy as np
+
 from diffenv import InputError
 
-__all__ = ["LOSSES", "SOLVERS", "STRATEGIES", "FitOptions", "check_loss", "check_solver", "check_strategy", "default_tolerances"]
+__all__ = [
+    "DEFAULT_ETA_RANGE",
+    "LOSSES",
+    "SOLVERS",
+    "STRATEGIES",
+    "FitOptions",
+    "check_loss",
+    "check_scan_grid",
+    "check_scan_start",
+    "check_solver",
+    "check_strategy",
+    "default_tolerances",
+]
 
 SOLVERS = ("lm", "gn", "dogleg", "bfgs")
 LOSSES = ("l2", "huber", "cauchy")
 STRATEGIES = ("scan", "local")
+# The eta values the global scan covers (fitting.scan), unless a fit names its own.
+DEFAULT_ETA_RANGE = (0.4, 0.99)
 
 
 def check_strategy(strategy: str) -> None:
@@ -37,6 +53,38 @@ def check_solver(solver: str) -> None:
     """Raise :class:`InputError` (field ``solver``) unless it is one of :data:`SOLVERS`."""
     if solver not in SOLVERS:
         raise InputError(f"unknown solver {solver!r}; expected one of {list(SOLVERS)}", field="solver")
+
+
+def check_scan_grid(eta_range, n_grid) -> None:
+    """Raise :class:`InputError` (field ``eta_range`` or ``n_grid``) unless ``eta_range`` is two
+    finite numbers ``0 < lo < hi`` and ``n_grid`` an integer >= 2 (the scan's step is a grid spacing)."""
+    try:
+        lo, hi = (float(v) for v in eta_range)
+    except (TypeError, ValueError):
+        raise InputError(f"expected two numbers (lo, hi), got {eta_range!r}", field="eta_range") from None
+    if not (np.isfinite(lo) and np.isfinite(hi) and 0.0 < lo < hi):
+        raise InputError(f"expected finite 0 < lo < hi, got {[lo, hi]}", field="eta_range")
+    if isinstance(n_grid, bool) or not isinstance(n_grid, (int, np.integer)) or n_grid < 2:
+        raise InputError(f"expected an integer >= 2, got {n_grid!r}", field="n_grid")
+
+
+def check_scan_start(eta, eta_range, *, field: str = "init.eta", hint: str = "strategy='local'") -> None:
+    """Raise :class:`InputError` (``field``) when a start ``eta`` (a number or per-channel list) lies
+    outside ``eta_range``.
+
+    The global scan replaces the start's eta by the best value on its grid over ``eta_range``,
+    so a start outside the grid would be silently ignored; the message names the range and
+    suggests ``hint`` (the local strategy, which starts from the given values).
+    """
+    v = np.atleast_1d(np.asarray(eta, dtype=np.float64))
+    lo, hi = (float(e) for e in eta_range)
+    if np.any(v < lo) or np.any(v > hi):
+        shown = v.tolist() if v.size > 1 else float(v[0])
+        raise InputError(
+            f"{shown} is outside the eta range the global scan covers [{lo:g}, {hi:g}] (the scan would replace it); "
+            f"use {hint} to start from it",
+            field=field,
+        )
 
 
 def default_tolerances(wide: bool) -> tuple[float, float]:
@@ -68,7 +116,8 @@ class FitOptions:
         accumulate: per-view normal equations (``None``: whenever they apply).
         devices: devices to split the views over with ``accumulate`` (``None``: all, for 2+ views).
 
-    Raises :class:`InputError` on construction for an unknown strategy, loss or solver.
+    Raises :class:`InputError` on construction for an unknown strategy, loss or solver, or a
+    bad scan grid (:func:`check_scan_grid`).
     """
 
     model: str
@@ -83,7 +132,7 @@ class FitOptions:
     max_steps: int = 200
     rtol: float = 1e-8
     atol: float = 1e-10
-    eta_range: tuple[float, float] = (0.4, 0.99)
+    eta_range: tuple[float, float] = DEFAULT_ETA_RANGE
     n_grid: int = 60
     scan_size: int = 128
     progress: Callable[[int, float], Any] | None = None
@@ -94,6 +143,7 @@ class FitOptions:
         check_strategy(self.strategy)
         check_loss(self.loss)
         check_solver(self.solver)
+        check_scan_grid(self.eta_range, self.n_grid)
 
     def replace(self, **changes) -> "FitOptions":
         """A copy with ``changes`` (validated again)."""

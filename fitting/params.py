@@ -35,7 +35,7 @@ from jaxtyping import Array, ArrayLike, Float
 import diffenv
 from diffenv import InputError
 
-__all__ = ["BOUNDS", "DEFAULT_INIT", "PLAUSIBLE", "ParamSpace", "check_in_bounds", "ordered_eta_theta"]
+__all__ = ["BOUNDS", "DEFAULT_INIT", "PLAUSIBLE", "ParamSpace", "as_value", "check_in_bounds", "material_shapes", "ordered_eta_theta"]
 
 BOUNDS = {
     "eta": (0.0, np.inf),
@@ -98,6 +98,39 @@ def ordered_eta_theta(eta: Float[ArrayLike, "*c"]) -> dict[str, float]:
     return {"eta_base": float(eta[1]), "eta_spread": max(spread, 1e-3)}
 
 
+def material_shapes(name: str) -> tuple[tuple[int, ...], ...]:
+    """The shapes a material parameter's value may take: ``()`` or ``(3,)`` (one per channel) for
+    ``eta`` and the Phong colours, ``()`` for the rest (:func:`diffenv.make_params` accepts the same)."""
+    return ((), (3,)) if name in ("eta", "ambient", "diffuse", "specular") else ((),)
+
+
+def as_value(name: str, value, shapes: tuple[tuple[int, ...], ...], what: str) -> np.ndarray:
+    """``value`` (a number or a list of numbers) as a float64 array of one of ``shapes``.
+
+    A single number (or a one-element list) broadcasts to the first shape; a list must have as
+    many entries as a shape of ``shapes``. Raises :class:`InputError` (field ``{what}.{name}``)
+    for anything else: not numbers (a string, ``None``, a nested list), or the wrong count, e.g.
+    ``expected 1 or 3 values, got 2``. Finiteness and bounds are :func:`check_in_bounds`'s.
+    """
+    field = f"{what}.{name}"
+    try:
+        raw = np.asarray(value) if not isinstance(value, (str, bytes, dict)) else np.asarray(None)
+    except ValueError:  # a ragged nested list
+        raw = np.asarray(None)
+    if raw.dtype.kind not in "biuf":
+        shown = value if isinstance(value, (str, int, float, list, tuple, type(None))) else type(value).__name__
+        raise InputError(f"expected a number or a list of numbers, got {shown!r}", field=field)
+    v = raw.astype(np.float64)
+    if v.ndim > 1:
+        raise InputError(f"expected a number or a flat list of numbers, got an array of shape {v.shape}", field=field)
+    if v.size == 1:
+        return np.array(np.broadcast_to(v.reshape(()), shapes[0]))
+    if v.shape in shapes:
+        return np.array(v)
+    counts = " or ".join(str(n) for n in sorted({1} | {int(np.prod(s)) for s in shapes}))
+    raise InputError(f"expected {counts} {'value' if counts == '1' else 'values'}, got {v.size}", field=field)
+
+
 def check_in_bounds(name: str, value: Float[ArrayLike, "*s"], what: str, closed: bool = False) -> None:
     """Raise :class:`InputError` (field ``{what}.{name}``) unless ``value`` lies in ``BOUNDS[name]``.
 
@@ -147,11 +180,14 @@ class ParamSpace:
         for k in list(fixed) + list(free or []):
             if k not in names:
                 raise InputError(
-                    f"model {model!r} has no parameter {k!r}; it uses {list(names) or 'none'}", field="fix" if k in fixed else "free"
+                    f"model {model!r} has no parameter {k!r}; it uses {list(names) or 'none'}", field=f"fixed.{k}" if k in fixed else "free"
                 )
         chosen = [n for n in (free if free is not None else names) if n not in fixed]
         for k, v in fixed.items():
-            check_in_bounds(k, v, "fix", closed=True)
+            # A single number stays a scalar (a per-channel eta may be fixed at one value).
+            v = as_value(k, v, material_shapes(k), "fixed")
+            check_in_bounds(k, v, "fixed", closed=True)
+            fixed[k] = v
         shapes = {}
         for n in chosen:
             if n == "eta":
@@ -239,11 +275,23 @@ class ParamSpace:
         return diffenv.make_params(self.model, self.material_dict(theta, fixed))
 
     def init_theta(self, init: dict | None) -> dict:
-        """Natural-parameter start values from a material-name dict (defaults where absent)."""
+        """Natural-parameter start values from a material-name dict (defaults where absent).
+
+        Every entry of ``init`` must name a parameter of the model; an entry for a parameter that
+        is not fixed must have as many values as the parameter (one, or three for an RGB eta; one
+        broadcasts), finite and strictly inside :data:`BOUNDS` (a fixed parameter's start is
+        ignored: it is held at its fixed value).
+        Raises :class:`InputError` with field ``init.NAME`` otherwise.
+        """
         init = dict(init or {})
-        for k in init:
+        for k, v in init.items():
             if k not in diffenv.MODELS[self.model].names:
                 raise InputError(f"model {self.model!r} has no parameter {k!r}", field=f"init.{k}")
+            if k in self.fixed:
+                continue  # held at its fixed value (checked by build); the start is not used
+            shape = self.shapes.get(k, (3,) if k == "eta" and self.ordered else None)
+            init[k] = as_value(k, v, (shape,) if shape is not None else material_shapes(k), "init")
+            check_in_bounds(k, init[k], "init")
         theta = {}
         for n in self.free:
             if n in ("eta_base", "eta_spread"):

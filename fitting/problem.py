@@ -58,7 +58,9 @@ class Problem(eqx.Module):
         a 3-channel mask is averaged over its channels. ``model`` re-shades every scene with it.
 
         Raises :class:`InputError` when the counts differ, a target or mask does not match its
-        camera, a target holds NaN/Inf, or a mask weight is negative or not finite.
+        camera, a target holds NaN/Inf, a mask weight is negative or not finite, a mask selects
+        no pixel (``masks[i]``: every weight 0), or the object covers no pixel of a view where
+        its mask selects (``scenes[i]``: such a view has no pixel a material parameter changes).
         """
         if isinstance(scenes, diffenv.Scene):
             scenes = [scenes]
@@ -82,10 +84,13 @@ class Problem(eqx.Module):
         for i, (s, t, m) in enumerate(zip(scenes, targets, masks, strict=True)):
             t = np.asarray(t, dtype=np.float64)
             H, W = s.camera.height, s.camera.width
-            if t.shape != (H, W, 3):
-                raise InputError(f"target of shape {t.shape} does not match its camera ({H}x{W}x3)", field=f"targets[{i}]")
+            if t.ndim != 3 or t.shape[2] != 3:
+                raise InputError(f"expected an RGB image (H, W, 3), got shape {t.shape}", field=f"targets[{i}]")
+            if t.shape[:2] != (H, W):
+                raise InputError(f"target is {t.shape[1]}x{t.shape[0]} but its camera is {W}x{H}", field=f"targets[{i}]")
             if not np.all(np.isfinite(t)):
                 raise InputError(f"target holds {int((~np.isfinite(t)).sum())} NaN/Inf value(s)", field=f"targets[{i}]")
+            masked = m
             if m is None:
                 m = np.ones((H, W, 1))
             m = np.asarray(m, dtype=np.float64)
@@ -98,9 +103,19 @@ class Problem(eqx.Module):
             if not np.all(np.isfinite(m)) or np.any(m < 0):
                 raise InputError("mask weights must be finite and >= 0", field=f"masks[{i}]")
             m = m.mean(axis=-1, keepdims=True)
+            # An empty selection would "fit" with rmse 0: nothing of this view constrains anything.
+            if not np.any(m > 0):
+                raise InputError("mask selects no pixel (every weight is 0)", field=f"masks[{i}]")
+            gp = _geometry_pass(s)
+            # Where the object is not seen the render is the environment alone, which no material
+            # parameter changes: a view without the object (where the mask selects) says nothing.
+            seen = np.asarray(gp.hits.mask).any(axis=0) & (m[..., 0] > 0)
+            if not np.any(seen):
+                where = "" if masked is None else " where the mask selects"
+                raise InputError(f"the object covers no pixel of this view{where}", field=f"scenes[{i}]")
             tg.append(jnp.asarray(t, dtype))
             wt.append(jnp.asarray(m, dtype))
-            ps.append(_geometry_pass(s))
+            ps.append(gp)
         return cls(tuple(scenes), tuple(ps), tuple(tg), tuple(wt), _textures(scenes))
 
     @property

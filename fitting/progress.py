@@ -9,7 +9,13 @@ the ``KeyboardInterrupt`` while XLA computes; it then marks the recorder stopped
 residual evaluation raises :class:`Stopped` inside the callback, which aborts the XLA computation
 and ends the worker. jax logs a failed callback with a traceback; while a fit runs,
 :func:`recording` installs a logging filter that drops that log record when the failure is our
-own stop request (and only then).
+own stop request (and only then). A progress callback that raises ``KeyboardInterrupt`` stops
+the fit the same way (the recorder turns it into :class:`Stopped`).
+
+What an interrupted fit keeps: every stage offers its best parameter set to the recorder (a
+scan's best grid point, :meth:`Recorder.offer`; a local solve's best evaluated point, kept when
+the next solve begins), and :func:`fitting.single.fit_one` re-evaluates them on the whole problem
+and keeps the lowest (the stages' own costs are not comparable: the scans run downsampled).
 """
 
 from __future__ import annotations
@@ -37,16 +43,20 @@ class Stopped(Exception):
 
 
 class Recorder:
-    """Collects the cost of every residual evaluation (through :func:`record`).
+    """Collects the cost of every residual evaluation (through :func:`record`), and the best
+    parameter set each stage of the fit has reached (for an interrupted fit to keep).
 
     Attributes:
         space: the parameter space of the fit (the final, joint solve).
-        progress: ``callable(evaluation, cost)`` called after each evaluation, or ``None``.
+        progress: ``callable(evaluation, cost)`` called after each evaluation, or ``None``. A
+            ``KeyboardInterrupt`` raised by it stops the fit as Ctrl-C does.
         history: the cost of every evaluation, in order.
-        best: ``(cost, z)``: the lowest finite cost and its unconstrained point (``(inf, None)``
-            before the first finite evaluation).
+        best: ``(cost, z)``: the lowest finite cost of the local solve now running and its
+            unconstrained point (``(inf, None)`` before its first finite evaluation).
         stage: the space the solve now running works in (stages of the global strategy solve
-            over different spaces); ``best_stage`` the space of ``best``'s point.
+            over different spaces); ``label`` names it.
+        candidates: ``(label, theta)`` per finished stage: its best parameter set as natural
+            parameters of ``space`` (a scan's best grid point, a solve's best evaluated point).
         stopped: set on interrupt; the next evaluation then raises :class:`Stopped`.
     """
 
@@ -55,14 +65,14 @@ class Recorder:
         self.progress = progress
         self.history: list[float] = []
         self.best: tuple[float, Any] = (math.inf, None)
-        # Fix (fitting tests): remember which space each best point belongs to, so an interrupt
-        # during an earlier stage (e.g. the Fresnel sub-solve at a fixed eta) can still return
-        # the best parameters evaluated, instead of falling back to the start values.
+        # Stages solve over different spaces (the Fresnel sub-solve at a fixed eta): each best
+        # point is kept with its space, so an interrupt in any stage can return it.
         self.stage = space
-        self.best_stage: ParamSpace | None = None
-        # Fix (fitting tests): set on interrupt; the next evaluation then raises inside the
-        # callback, which aborts the XLA computation so the worker thread ends (a worker left
-        # running in XLA aborted the process at exit, and kept recording into later fits).
+        self.label = "local solve"
+        self.candidates: list[tuple[str, dict]] = []
+        # Set on interrupt; the next evaluation then raises inside the callback, which aborts the
+        # XLA computation so the worker thread ends (a worker left running in XLA aborted the
+        # process at exit, and kept recording into later fits).
         self.stopped = False
         self.lock = threading.Lock()
 
@@ -74,25 +84,50 @@ class Recorder:
             self.history.append(cost)
             if math.isfinite(cost) and cost < self.best[0]:
                 self.best = (cost, jax.tree_util.tree_map(np.asarray, z))
-                self.best_stage = self.stage
         if self.progress is not None:
-            self.progress(len(self.history), cost)
+            try:
+                self.progress(len(self.history), cost)
+            except KeyboardInterrupt:
+                # A progress callback may stop the fit (a GUI's stop button, a test): as Ctrl-C.
+                self.stopped = True
+                raise Stopped("fit interrupted") from None
 
     def check(self) -> None:
         """Raise :class:`Stopped` if the fit was interrupted (called between stages)."""
         if self.stopped:
             raise Stopped("fit interrupted")
 
-    def best_theta(self, space: ParamSpace) -> dict | None:
-        """The best point evaluated so far as natural parameters of ``space``.
+    def begin(self, stage: ParamSpace, label: str) -> None:
+        """A local solve over ``stage`` starts: the previous solve's best point becomes a candidate."""
+        with self.lock:
+            self._close()
+            self.stage, self.label, self.best = stage, label, (math.inf, None)
 
-        ``None`` when nothing finite was evaluated yet, or when the best point's stage lacks a
-        parameter of ``space`` (a stage that never moved it).
-        """
+    def offer(self, label: str, theta: dict) -> None:
+        """Record a stage's best parameter set ``theta`` (natural parameters of ``space``)."""
+        with self.lock:
+            self.candidates.append((label, {k: np.array(v) for k, v in theta.items()}))
+
+    def so_far(self) -> list[tuple[str, dict]]:
+        """Every stage's best parameter set so far, the running solve's best point last."""
+        with self.lock:
+            self._close()
+            self.best = (math.inf, None)
+            return list(self.candidates)
+
+    def _close(self) -> None:
         cost, z = self.best
-        stage = self.best_stage
-        if z is None or stage is None:
-            return None
+        if z is not None:
+            theta = self.best_theta(self.space, z, self.stage)
+            if theta is not None:
+                self.candidates.append((self.label, theta))
+
+    @staticmethod
+    def best_theta(space: ParamSpace, z: dict, stage: ParamSpace) -> dict | None:
+        """The point ``z`` of a solve over ``stage`` as natural parameters of ``space``.
+
+        ``None`` when ``stage`` lacks a parameter of ``space`` (a stage that never moved it).
+        """
         if stage is space:
             return {k: np.asarray(v) for k, v in space.z_to_theta(z).items()}
         m = {k: np.asarray(v) for k, v in stage.material_dict(stage.z_to_theta(z)).items()}
@@ -150,13 +185,17 @@ def recording(recorder: Recorder) -> Iterator[Recorder]:
         logger.removeFilter(quiet)
 
 
-def interruptible(fn: Callable[[], Any], on_interrupt: Callable[[], None] | None = None) -> tuple[Any, bool]:
+def interruptible(
+    fn: Callable[[], Any], on_interrupt: Callable[[], None] | None = None, stopped: Callable[[], bool] | None = None
+) -> tuple[Any, bool]:
     """Run ``fn`` in a worker thread so Ctrl-C reaches Python while XLA computes.
 
     Returns ``(value, interrupted)``; ``value`` is ``None`` when interrupted. On interrupt
     ``on_interrupt()`` is called (it makes the worker's computation stop at its next residual
     evaluation) and the worker is waited for; a second Ctrl-C stops waiting and leaves it to
-    finish in the background. An exception raised by ``fn`` is re-raised in the caller's thread.
+    finish in the background. An exception raised by ``fn`` is re-raised in the caller's thread,
+    unless ``stopped()`` is true by then: the worker stopped itself on request (a progress
+    callback raised ``KeyboardInterrupt``), which counts as an interrupt.
     """
     box = {}
     # Fix (fitting tests): wait on an Event, not Thread.join: on Python 3.11 a KeyboardInterrupt
@@ -190,5 +229,7 @@ def interruptible(fn: Callable[[], Any], on_interrupt: Callable[[], None] | None
             pass
         return None, True
     if "error" in box:
+        if stopped is not None and stopped():
+            return None, True
         raise box["error"]
     return box["value"], False

@@ -68,6 +68,18 @@ class FitResult:
     selection: dict | None = None
     num_residuals: int = 0
 
+    def __repr__(self) -> str:
+        # The dataclass repr would print the whole optimistix solution (its solver state).
+        def show(v):
+            a = np.asarray(v, dtype=float)
+            return f"{float(a):.6g}" if a.ndim == 0 else "[" + ", ".join(f"{float(e):.6g}" for e in a.ravel()) + "]"
+
+        params = "{" + ", ".join(f"{k}: {show(v)}" for k, v in self.params_dict.items()) + "}"
+        return (
+            f"FitResult(model={self.model!r}, params={params}, rmse={self.rmse:.4g}, steps={self.steps}, "
+            f"interrupted={self.interrupted}, flags={len(self.flags)})"
+        )
+
     @property
     def params_dict(self) -> dict:
         """The fitted parameters by material name (:func:`diffenv.materials.params_to_dict`)."""

@@ -36,7 +36,7 @@ from .params import ParamSpace, ordered_eta_theta
 from .problem import Problem
 from .progress import Recorder
 
-__all__ = ["global_scan", "profile_batch", "sse_batch"]
+__all__ = ["global_scan", "profile_batch", "sse_batch", "with_eta"]
 
 
 @eqx.filter_jit
@@ -129,22 +129,24 @@ def global_scan(
         prof = np.asarray(profile_batch(scan_views, jnp.asarray(grid)))
         g0 = float(grid[int(np.argmin(prof))])
         log.append(f"profile scan over eta in [{grid[0]:.3f}, {grid[-1]:.3f}] ({n_grid} values): best common eta {g0:.4f}")
+        # The scan's per-pixel weights are no parameters: its best parameter set is eta at g0
+        # with the Fresnel start (what an interrupt from here on can keep).
+        at_g0 = with_eta(space, theta, np.full(3, g0) if rgb else np.asarray(g0))
+        recorder.offer("profile scan", at_g0)
         # Stage 2: Fresnel parameters with eta held there.
         if views is not None:
             # One compiled solve for both stages: the joint space with eta frozen at g0.
-            at_g0 = dict(theta)
-            if space.ordered:
-                at_g0.update(ordered_eta_theta(np.full(3, g0)))
-            elif "eta" in space.free:
-                at_g0["eta"] = np.full(space.shapes["eta"], g0)
-            theta, sol = local_solve(full[0], space, at_g0, solver, max_steps, "l2", 1.0, recorder, full[1], fresnel_free, *tol)
+            theta, sol = local_solve(
+                full[0], space, at_g0, solver, max_steps, "l2", 1.0, recorder, full[1], fresnel_free, *tol, label="Fresnel solve"
+            )
             sub_theta = {n: theta[n] for n in fresnel_free}
         else:
             fixed_eta = {"eta": np.full(3, g0) if rgb else np.asarray(g0)}
             sub = ParamSpace.build(space.model, free=fresnel_free, fixed={**space.fixed, **fixed_eta})
             sub_theta = {n: theta[n] for n in fresnel_free}
-            sub_theta, sol = local_solve(problem, sub, sub_theta, solver, max_steps, "l2", 1.0, recorder)
-            theta = {**theta, **sub_theta}
+            sub_theta, sol = local_solve(problem, sub, sub_theta, solver, max_steps, "l2", 1.0, recorder, label="Fresnel solve")
+            theta = {**at_g0, **sub_theta}
+        recorder.offer("Fresnel solve", theta)
         log.append(
             "Fresnel parameters at that eta: "
             + ", ".join(f"{k} {float(v):.4g}" for k, v in sub_theta.items())
@@ -160,6 +162,8 @@ def global_scan(
         best = grid[np.argmin(sse, axis=0)]
     else:
         best = grid[int(np.argmin(sse.sum(axis=-1)))]
+    recorder.offer("eta scan", with_eta(space, base, best))
+    recorder.check()  # interrupted during the coarse scan
     # The fine grid is padded to the coarse grid's length (repeating its last value) so that
     # both scans share one compiled function; the padding never wins the argmin (ties go first).
     fine = np.linspace(-1.5 * h, 1.5 * h, 13)
@@ -171,9 +175,19 @@ def global_scan(
     else:
         best = float(etas2[int(np.argmin(sse2.sum(axis=-1)))])
     log.append(f"eta scan with the other parameters fixed: eta {np.round(best, 5).tolist()}")
-    out = dict(base)
+    out = with_eta(space, base, best)
+    recorder.offer("refined eta scan", out)
+    return out
+
+
+def with_eta(space: ParamSpace, theta: dict, eta) -> dict:
+    """``theta`` (natural parameters of ``space``) with its eta replaced by ``eta`` (a number, or
+    per channel ``(3,)``): ``eta_base``/``eta_spread`` for ordered dispersion (nearest ordered
+    values, :func:`fitting.params.ordered_eta_theta`), ``eta`` broadcast to its shape otherwise,
+    nothing where eta is not free."""
+    out = dict(theta)
     if space.ordered:
-        out.update(ordered_eta_theta(best))
-    else:
-        out["eta"] = np.asarray(best)
+        out.update(ordered_eta_theta(eta))
+    elif "eta" in space.free:
+        out["eta"] = np.array(np.broadcast_to(np.asarray(eta, dtype=float), space.shapes["eta"]))
     return out

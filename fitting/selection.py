@@ -17,11 +17,12 @@ import numpy as np
 import diffenv
 
 from .options import FitOptions
+from .params import as_value, material_shapes
 from .problem import Problem
 from .report import FitResult
 from .single import fit_one
 
-__all__ = ["AUTO_MODELS", "bic", "select_model"]
+__all__ = ["AUTO_MODELS", "bic", "candidate_options", "select_model"]
 
 AUTO_MODELS = ("glass", "fresnel", "dispersion")
 
@@ -37,6 +38,19 @@ def bic(cost: float, num_residuals: int, num_params: int) -> float:
     return n * math.log(rss / n) + num_params * math.log(n)
 
 
+def candidate_options(options: FitOptions, model: str) -> FitOptions:
+    """The options of ``model=auto``'s candidate ``model`` (see :func:`select_model`).
+
+    Raises :class:`InputError` (field ``init.eta``) for a start eta that is not one or three numbers.
+    """
+    names = diffenv.MODELS[model].names
+    mi = {k: v for k, v in (options.init or {}).items() if k in names}
+    if model != "dispersion" and "eta" in mi:
+        mi["eta"] = float(np.mean(as_value("eta", mi["eta"], material_shapes("eta"), "init")))
+    mf = {k: v for k, v in (options.fixed or {}).items() if k in names}
+    return options.replace(model=model, init=mi, free=None, fixed=mf, ordered=options.ordered and model == "dispersion")
+
+
 def select_model(scenes: Sequence[diffenv.Scene], targets, masks, options: FitOptions, t0: float) -> FitResult:
     """Fit every model of :data:`AUTO_MODELS` and return the one with the lowest BIC.
 
@@ -48,13 +62,8 @@ def select_model(scenes: Sequence[diffenv.Scene], targets, masks, options: FitOp
     """
     results, table = {}, {}
     for m in AUTO_MODELS:
-        names = diffenv.MODELS[m].names
+        candidate = candidate_options(options, m)
         problem = Problem.build(scenes, targets, masks, model=m)
-        mi = {k: v for k, v in (options.init or {}).items() if k in names}
-        if m != "dispersion" and "eta" in mi:
-            mi["eta"] = float(np.mean(mi["eta"]))
-        mf = {k: v for k, v in (options.fixed or {}).items() if k in names}
-        candidate = options.replace(model=m, init=mi, free=None, fixed=mf, ordered=options.ordered and m == "dispersion")
         res = fit_one(problem, candidate, t0)
         k = len(res.labels)
         results[m] = res

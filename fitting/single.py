@@ -21,16 +21,16 @@ import optimistix as optx
 import diffenv
 from diffenv import InputError
 
-from .local import local_solve, make_solver, normal_at, normal_in_flat, num_steps
+from .local import cost_at, local_solve, make_solver, normal_at, normal_in_flat, num_steps
 from .normal import check_solver_for_normal, stack_views
-from .options import FitOptions
-from .params import DEFAULT_INIT, ParamSpace, check_in_bounds
+from .options import FitOptions, check_scan_start
+from .params import DEFAULT_INIT, ParamSpace, as_value, check_in_bounds, material_shapes
 from .problem import Problem
 from .progress import Recorder, interruptible, recording
 from .report import FitResult, uncertainty
 from .scan import global_scan
 
-__all__ = ["coarse_to_fine", "device_count", "fit_one"]
+__all__ = ["coarse_to_fine", "device_count", "fit_one", "start_point"]
 
 
 def device_count(devices: int | None, n_views: int) -> int:
@@ -57,10 +57,54 @@ def _space(options: FitOptions) -> ParamSpace:
         fixed = dict(fixed or {})
         held = [n for n in diffenv.MODELS[options.model].names if n not in free and n not in fixed]
         for n in held:
-            v = (init or {}).get(n, DEFAULT_INIT[n])
+            v = as_value(n, (init or {}).get(n, DEFAULT_INIT[n]), material_shapes(n), "init")
             check_in_bounds(n, v, "init")
             fixed[n] = v
     return ParamSpace.build(options.model, free=free, fixed=fixed, ordered=options.ordered)
+
+
+def start_point(options: FitOptions) -> tuple[ParamSpace, dict]:
+    """The parameter space of ``options`` and its start (natural parameters); nothing is rendered.
+
+    Raises :class:`InputError` for a parameter the model lacks (``fixed.NAME``, ``init.NAME``,
+    ``free``), a value of the wrong count or type or outside :data:`fitting.params.BOUNDS`
+    (``fixed.NAME``, ``init.NAME``), a start eta outside the range the global scan covers when it
+    would run (``init.eta``: the scan would replace it), or a robust loss without ``bfgs``.
+    """
+    o = options
+    space = _space(o)
+    theta = space.init_theta(o.init)
+    if o.strategy == "scan" and ("eta" in space.free or space.ordered) and "eta" in (o.init or {}):
+        check_scan_start(o.init["eta"], o.eta_range)
+    if o.loss != "l2" and o.solver != "bfgs":
+        raise InputError(f"loss {o.loss!r} needs a minimiser: use solver 'bfgs'", field="loss")
+    return space, theta
+
+
+def _best_so_far(problem: Problem, views, space: ParamSpace, candidates: list[tuple[str, dict]]):
+    """The candidate parameter set with the lowest cost on the whole problem: ``(theta, label, normal)``.
+
+    Each stage's best is re-evaluated here because the stages' own costs are not comparable
+    (the scans run on downsampled views, the profile scan's per-pixel weights are no
+    parameters). ``normal`` is ``(rss, H_u)`` of the chosen point on the normal-equations path
+    (``None`` otherwise). With nothing free, or no finite cost, the first candidate (the start).
+    """
+    theta, label = candidates[0][1], candidates[0][0]
+    if space.size == 0:
+        return theta, label, None
+    fixed = space.fixed_arrays()
+    best, normal = math.inf, None
+    for lab, th in candidates:
+        z = space.theta_to_z(th)
+        if views is not None:
+            c, _, H_u = normal_at(views, z, fixed, space)
+            c = float(c)
+        else:
+            c, H_u = float(cost_at(problem, z, fixed, space)), None
+        if math.isfinite(c) and c < best:
+            best, theta, label = c, th, lab
+            normal = (2.0 * c, H_u) if H_u is not None else None
+    return theta, label, normal
 
 
 def _result_message(sol, interrupted: bool) -> str:
@@ -79,18 +123,17 @@ def fit_one(problem: Problem | Callable[[], Problem], options: FitOptions, t0: f
     fit then keeps one copy). ``t0`` is the ``time.perf_counter()`` at which the whole fit
     started (``FitResult.seconds`` counts from it).
 
-    Raises :class:`InputError` for parameters the model lacks, start values out of bounds, a
-    robust loss without ``solver="bfgs"``, or ``accumulate=True`` with another solver or loss.
-    Ctrl-C returns the best parameters evaluated so far with ``interrupted=True``.
+    Raises :class:`InputError` for the options :func:`start_point` rejects (before building the
+    problem), or ``accumulate=True`` with another solver or loss. Ctrl-C (or SIGTERM turned into
+    ``KeyboardInterrupt``, or a progress callback raising it) returns the best parameter set so
+    far with ``interrupted=True``: the lowest cost, on the whole problem, among the start and
+    each stage's best (the scans' best grid points and every solve's best evaluated point).
     """
+    o = options
+    space, theta = start_point(o)
+    solver = make_solver(o.solver, o.rtol, o.atol)
     if callable(problem):
         problem = problem()
-    o = options
-    space = _space(o)
-    theta = space.init_theta(o.init)
-    solver = make_solver(o.solver, o.rtol, o.atol)
-    if o.loss != "l2" and o.solver != "bfgs":
-        raise InputError(f"loss {o.loss!r} needs a minimiser: use solver 'bfgs'", field="loss")
     accumulate = o.accumulate
     if accumulate is None:
         accumulate = o.solver == "lm" and o.loss == "l2"
@@ -107,15 +150,12 @@ def fit_one(problem: Problem | Callable[[], Problem], options: FitOptions, t0: f
     log: list[str] = []
     if accumulate:
         log.append(f"normal equations accumulated per view ({len(problem.scenes)} view(s), {len(views.groups)} group(s), {ndev} device(s))")
-    # The start of the joint solve, for an interrupt before anything finite was evaluated.
-    stage_state = {"theta": theta}
 
     def run():
         th = theta
         eta_free = "eta" in space.free or space.ordered
         if o.strategy == "scan" and eta_free:
             th = global_scan(problem, space, th, o, recorder, log, views)
-            stage_state["theta"] = th
         if space.size == 0:
             return th, None
         th, sol = local_solve(
@@ -129,12 +169,12 @@ def fit_one(problem: Problem | Callable[[], Problem], options: FitOptions, t0: f
         recorder.stopped = True
 
     with recording(recorder):
-        value, interrupted = interruptible(run, stop)
+        value, interrupted = interruptible(run, stop, lambda: recorder.stopped)
+    normal_u = None
     if interrupted:
-        best = recorder.best_theta(space)
-        theta = best if best is not None else stage_state["theta"]
         sol = None
-        log.append("interrupted: keeping the best parameters evaluated so far")
+        theta, label, normal_u = _best_so_far(problem, views, space, [("start", theta), *recorder.so_far()])
+        log.append(f"interrupted: keeping the best parameters so far (from the {label})")
     else:
         theta, sol = value
     normal = None
@@ -142,6 +182,8 @@ def fit_one(problem: Problem | Callable[[], Problem], options: FitOptions, t0: f
         z = space.theta_to_z(theta)
         if sol is not None and not interrupted:
             rss, H_u = 2.0 * float(sol.aux[2]), sol.aux[1]
+        elif normal_u is not None:
+            rss, H_u = normal_u
         else:
             c, _, H_u = normal_at(views, z, space.fixed_arrays(), space)
             rss = 2.0 * float(c)

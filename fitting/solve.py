@@ -13,14 +13,35 @@ from collections.abc import Callable, Sequence
 import jax.numpy as jnp
 
 import diffenv
+from diffenv import InputError
 
-from .options import SOLVERS, FitOptions, check_loss, check_strategy, default_tolerances
+from .options import DEFAULT_ETA_RANGE, SOLVERS, FitOptions, check_loss, check_strategy, default_tolerances
 from .problem import Image, Mask, Problem
 from .report import FitResult
-from .selection import select_model
-from .single import coarse_to_fine, fit_one
+from .selection import AUTO_MODELS, candidate_options, select_model
+from .single import coarse_to_fine, fit_one, start_point
 
-__all__ = ["SOLVERS", "fit"]
+__all__ = ["SOLVERS", "check_start", "fit"]
+
+
+def check_start(options: FitOptions) -> None:
+    """Validate the parameters of ``options`` without images or rendering (what :func:`fit`
+    checks before it builds anything): the names, counts, types and bounds of ``init`` and
+    ``fixed``, and a start eta inside the scan's range (:func:`fitting.single.start_point`).
+    With ``model="auto"`` each candidate model's share, and every name must belong to one of them.
+
+    Raises :class:`InputError` with field ``init.NAME``, ``fixed.NAME``, ``free`` or ``model``.
+    """
+    if options.model != "auto":
+        start_point(options)
+        return
+    known = set().union(*(diffenv.MODELS[m].names for m in AUTO_MODELS))
+    for what, given in (("init", options.init), ("fixed", options.fixed)):
+        for k in given or {}:
+            if k not in known:
+                raise InputError(f"no model of 'auto' ({', '.join(AUTO_MODELS)}) has a parameter {k!r}", field=f"{what}.{k}")
+    for m in AUTO_MODELS:
+        start_point(candidate_options(options, m))
 
 
 def fit(
@@ -40,7 +61,7 @@ def fit(
     max_steps: int = 200,
     rtol: float | None = None,
     atol: float | None = None,
-    eta_range: tuple[float, float] = (0.4, 0.99),
+    eta_range: tuple[float, float] = DEFAULT_ETA_RANGE,
     n_grid: int = 60,
     progress: Callable[[int, float], object] | None = None,
     accumulate: bool | None = None,
@@ -55,10 +76,12 @@ def fit(
         targets: matching images ``(H, W, 3)`` (floats, same value convention as the cube map).
         model: the shading model; ``None`` takes the scenes' model; ``"auto"`` fits glass,
             fresnel and dispersion and keeps the one with the lowest BIC (see ``selection``).
-        init: start values by material name (defaults: eta 0.72, bias 0.1, scale 1, power 2, ...).
-            Must lie inside the bounds of :mod:`fitting.params`.
+        init: start values by material name (defaults: eta 0.72, bias 0.1, scale 1, power 2, ...):
+            a number, or one per channel for a dispersion eta. Must lie inside the bounds of
+            :mod:`fitting.params`, and with ``strategy="scan"`` a start eta inside ``eta_range``
+            (the scan replaces it; ``strategy="local"`` starts from it).
         free: names to fit (default: every parameter of the model not in ``fixed``).
-        fixed: ``{name: value}`` held fixed.
+        fixed: ``{name: value}`` held fixed (a number, or 3 for eta and the Phong colours).
         masks: per view ``(H, W)``, ``(H, W, 1)`` or ``(H, W, 3)`` (averaged) weights (1 fits, 0 ignores).
         solver: ``"lm"`` (default, or the preset's), ``"gn"``, ``"dogleg"``, or ``"bfgs"`` (minimiser).
         strategy: ``"scan"`` (global eta scan then a joint solve; the default) or ``"local"``.
@@ -82,8 +105,15 @@ def fit(
             (``jax.shard_map``; default: all local devices when there are two or more views).
 
     Returns:
-        :class:`FitResult`. Ctrl-C during the fit returns the best parameters evaluated so far with
-        ``interrupted=True``.
+        :class:`FitResult`. Ctrl-C during the fit (or ``KeyboardInterrupt`` raised by
+        ``progress``) returns the best parameter set found so far with ``interrupted=True``.
+
+    Raises:
+        InputError: bad options (field ``init.NAME``, ``fixed.NAME``, ``free``, ``model``,
+            ``solver``, ``strategy``, ``loss``, ``eta_range``, ``n_grid``), checked before any
+            rendering; a target or mask that does not fit its view, a mask that selects no
+            pixel, or a view in which the object covers no selected pixel (``targets[i]``,
+            ``masks[i]``, ``scenes[i]``; see :meth:`fitting.Problem.build`).
     """
     t0 = time.perf_counter()
     check_strategy(strategy)
@@ -119,6 +149,8 @@ def fit(
         accumulate=accumulate,
         devices=devices,
     )
+    # Every parameter checked before anything is rendered (a bad start fails at once).
+    check_start(options)
     if model == "auto":
         return select_model(scene_list, targets, masks, options, t0)
     if len(schedule) == 1:

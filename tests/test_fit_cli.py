@@ -173,7 +173,7 @@ BAD_INPUTS = {
     "nan_target": (_nan_target, [], "NaN"),
     "mask_size": (_bad_mask, [], "mask"),
     "unknown_fix": (lambda f: None, ["--fix", "w=0.5"], "'w'"),
-    "init_out_of_bounds": (lambda f: None, ["--init", "bias=1.5"], "init.bias"),
+    "init_out_of_bounds": (lambda f: None, ["--init", "bias=1.5"], "--init bias"),
     "no_folder": (lambda f: shutil.rmtree(f), [], "not found"),
 }
 

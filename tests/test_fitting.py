@@ -473,7 +473,7 @@ def test_init_outside_bounds_raises(init, field):
 def test_fixed_outside_bounds_raises():
     with pytest.raises(InputError) as e:
         fitting.fit(scene("fresnel"), np.zeros((SIZE, SIZE, 3)), fixed={"scale": 4.5})
-    assert e.value.field == "fix.scale"
+    assert e.value.field == "fixed.scale"
 
 
 def _sigmoid(z):
