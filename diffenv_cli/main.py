@@ -110,9 +110,10 @@ def _out_of_memory(e: BaseException) -> bool:
 
 def _status(e: BaseException) -> int | None:
     """The exit status for ``e``, or ``None`` for a bug (re-raised, with its traceback)."""
-    from diffenv import InputError  # imported by then: every command imports diffenv
-
-    if isinstance(e, (InputError, *_INPUT_OS_ERRORS)):
+    # Looked up, not imported: an interrupt or failure during `import diffenv` leaves a half-built
+    # module, and importing it again here would raise from inside the error handler.
+    input_error = getattr(sys.modules.get("diffenv.errors"), "InputError", None)
+    if isinstance(e, _INPUT_OS_ERRORS) or (input_error is not None and isinstance(e, input_error)):
         return 2
     if isinstance(e, OSError) or _out_of_memory(e):
         return 1

@@ -428,7 +428,7 @@ def _result(fit_folder, **changes):
         ('"text"', ["got a string"]),
         (lambda f: _result(f, model="velvet"), ["result.json: model: expected one of", 'got "velvet"']),
         (lambda f: _result(f, model=3), ["result.json: model:", "got 3"]),
-        (lambda f: _result(f, params={"eta": [0.6, 0.7]}), ["result.json: params.eta: expected", "got shape (2,)"]),
+        (lambda f: _result(f, params={"eta": [0.6, 0.7]}), ["result.json: params.eta: expected", "got 2 numbers"]),
         (lambda f: _result(f, params={"eta": 0.6, "roughness": 1}), ["result.json: params:", "roughness"]),
         (lambda f: _result(f, params=[0.6]), ["result.json: params: expected an object"]),
         (lambda f: _result(f, stderr=[0.1]), ["result.json: stderr: expected an object", "got an array"]),
