@@ -1,12 +1,12 @@
 """diffenv: a differentiable environment-map renderer (cube maps, GLSL optics, JAX)."""
 
+from . import limits as limits
 from .camera import Camera as Camera
 from .cubemap import FACE_NAMES as FACE_NAMES
 from .cubemap import CubeMap as CubeMap
 from .cubemap import cube_face_st as cube_face_st
 from .environments import procedural_envmap as procedural_envmap
 from .environments import ramp_envmap as ramp_envmap
-from . import limits as limits
 from .errors import InputError as InputError
 from .geometry import Hits as Hits
 from .geometry import Mesh as Mesh

@@ -115,7 +115,8 @@ def mutated_scenes(draw):
                 parent[key] = [x * factor if isinstance(x, (int, float)) and not isinstance(x, bool) else x for x in v]
         else:
             target = parent if isinstance(parent, dict) else scene
-            target[draw(st.sampled_from(["colour", "Model", "eta", "size", "__proto__"]))] = copy.deepcopy(draw(st.sampled_from(ODD_VALUES)))
+            key = draw(st.sampled_from(["colour", "Model", "eta", "size", "__proto__"]))
+            target[key] = copy.deepcopy(draw(st.sampled_from(ODD_VALUES)))
     return scene
 
 
