@@ -31,6 +31,12 @@ def _is_real(v) -> bool:
     return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
 
 
+def _safe_scale(v: np.ndarray) -> np.ndarray:
+    """``v`` divided by its largest component when its squared norm would not be a normal float64."""
+    m = np.max(np.abs(v))
+    return v / m if not 1e-150 < m < 1e150 else v
+
+
 def _int(v, field: str) -> int:
     """``v`` as an ``int`` if it is an integer (a float such as 8.5, or 8.0, is not), else :class:`InputError`."""
     if not isinstance(v, (int, np.integer)) or isinstance(v, (bool, np.bool_)):
@@ -135,11 +141,13 @@ class Camera(eqx.Module):
             raise InputError("eye and target coincide", field="camera.target")
         if not np.any(up_np):
             raise InputError("up vector has zero length", field="camera.up")
-        # Divided by the largest component first: no overflow (up = 1e300) or underflow (a
-        # target 1e-320 from the eye) on the way to unit length.
-        f = f / np.max(np.abs(f))
+        # Vectors whose squared length would overflow (up = 1e300) or underflow (a target 1e-320
+        # from the eye) are divided by their largest component first. Others are left as they
+        # are, so that ordinary cameras keep bit-identical bases (a rescaling moves the rays by an
+        # ulp, which matters at the singular points the gradient tests sit on).
+        f = _safe_scale(f)
         f = f / np.linalg.norm(f)
-        up_np = up_np / np.max(np.abs(up_np))
+        up_np = _safe_scale(up_np)
         r = np.cross(f, up_np)
         if np.linalg.norm(r) <= 1e-12 * np.linalg.norm(up_np):
             raise InputError("up vector is parallel to the view direction", field="camera.up")

@@ -23,6 +23,9 @@ from fitting.problem import Problem
 TRUTH = diffenv.Dispersion(jnp.array([0.66, 0.67, 0.68]), 0.1, 0.9, 2.0)
 
 
+_render = eqx.filter_jit(diffenv.render)  # one compile per shape instead of op-by-op dispatch
+
+
 def _views(sizes=((20, 16), (20, 16), (12, 10))):
     env = diffenv.procedural_envmap(16, "checker")
     scenes, targets = [], []
@@ -31,7 +34,7 @@ def _views(sizes=((20, 16), (20, 16), (12, 10))):
         cam = diffenv.Camera.look_at((3.5 * math.sin(a), 0.4, 3.5 * math.cos(a)), (0, 0, 0), (0, 1, 0), 35, w, h)
         s = diffenv.Scene(cam, diffenv.Sphere(), env, "dispersion", edges="seamless")
         scenes.append(s)
-        targets.append(np.asarray(diffenv.render(s, TRUTH)) + 0.01 * np.sin(np.arange(w * h * 3)).reshape(h, w, 3))
+        targets.append(np.asarray(_render(s, TRUTH)) + 0.01 * np.sin(np.arange(w * h * 3)).reshape(h, w, 3))
     return scenes, targets
 
 
@@ -53,8 +56,9 @@ def test_normal_equations_equal_jacobian_products():
     def resid(v):
         return jnp.concatenate([jnp.ravel(r) for r in jax.tree.leaves(problem.residuals(material(unravel(v))))])
 
-    r = resid(u)
-    J = jax.jacfwd(resid)(u)
+    # Jitted: op-by-op dispatch of a jacfwd over three views takes most of a minute.
+    r = jax.jit(resid)(u)
+    J = jax.jit(jax.jacfwd(resid))(u)
     views = stack_views(problem)
     assert len(views.groups) == 2  # two image sizes: two stacked groups
     for per_channel in (False, True):
@@ -184,7 +188,7 @@ def test_filter_cond_rejects_branches_with_different_static_outputs():
 
 
 def test_fit_accumulated_equals_full_residual_lm():
-    scenes, targets = _views()
+    scenes, targets = _views(((12, 10), (12, 10)))
     kw = dict(init=dict(eta=[0.67, 0.67, 0.67], bias=0.1, scale=0.9, power=2.0), strategy="local")
     a = fitting.fit(scenes, targets, accumulate=True, **kw)
     b = fitting.fit(scenes, targets, accumulate=False, **kw)

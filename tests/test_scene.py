@@ -349,10 +349,12 @@ def test_grad_and_jvp_through_a_dict_with_a_list_of_tracers():
         return jnp.sum(diffenv.render(scene, diffenv.Dispersion(jnp.stack([e, e * 1.01, e * 1.02]), 0.1, 0.9, 2.0)))
 
     e = jnp.asarray(0.66)
-    assert float(from_list(e)) == pytest.approx(float(from_pytree(e)), rel=1e-12)
-    g = float(jax.grad(from_list)(e))
-    assert g != 0.0 and g == pytest.approx(float(jax.grad(from_pytree)(e)), rel=1e-10)
-    (_, t_list), (_, t_tree) = jax.jvp(from_list, (e,), (jnp.ones(()),)), jax.jvp(from_pytree, (e,), (jnp.ones(()),))
+    # Jitted (the list is then a list of tracers at trace time too): eager dispatch is slow.
+    assert float(jax.jit(from_list)(e)) == pytest.approx(float(jax.jit(from_pytree)(e)), rel=1e-12)
+    g = float(jax.jit(jax.grad(from_list))(e))
+    assert g != 0.0 and g == pytest.approx(float(jax.jit(jax.grad(from_pytree))(e)), rel=1e-10)
+    jvp = jax.jit(lambda f, x: jax.jvp(f, (x,), (jnp.ones(()),)), static_argnums=0)
+    (_, t_list), (_, t_tree) = jvp(from_list, e), jvp(from_pytree, e)
     assert float(t_list) == pytest.approx(float(t_tree), rel=1e-10) and float(t_list) == pytest.approx(g, rel=1e-10)
     # Mixed tuples of tracers and numbers are stacked too; their shape is still checked.
     assert jax.grad(lambda e: jnp.sum(diffenv.make_params("glass", {"eta": (e, 0.5, e)}).eta))(e) == 2.0
