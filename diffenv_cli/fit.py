@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 from typing import NamedTuple
 
-from .argtypes import name_value, positive_int
+from .argtypes import name_value, positive_float, positive_int
 from .fit_output import check_out_folder, remove_stale_tmp, signals_deferred, sigterm_interrupts, write_staged
 
 __all__ = ["TARGET_NAMES", "FitFolder", "load_folder", "register"]
@@ -299,6 +299,7 @@ def _cmd_fit(args) -> int:
                 max_steps=args.max_steps,
                 progress=progress,
                 preset=args.preset,
+                noise=args.noise,
             )
         except InputError as e:
             raise _for_cli(e, sf.path, images, mask_files) from None
@@ -318,6 +319,8 @@ def _cmd_fit(args) -> int:
         with signals_deferred() as signalled:
             write_staged(out, lambda tmp: _write_files(tmp, data, res, sf, targets, masks))
     print(res.summary())
+    if res.selection is not None:
+        print("model selection: " + res.selection["reason"])
     if truth is not None and "params" in truth:
         print("truth:")
         for k, v in truth["params"].items():
@@ -332,6 +335,8 @@ def _number(v, default: float) -> float:
 
 def _write_files(tmp: Path, data: dict, res, sf, targets, masks) -> None:
     """result.json, the fitted renders and residuals of every view, and the cost plot, into ``tmp``."""
+    import dataclasses
+
     import equinox as eqx
     import numpy as np
 
@@ -339,7 +344,11 @@ def _write_files(tmp: Path, data: dict, res, sf, targets, masks) -> None:
     from diffenv.images import write_image
 
     (tmp / "result.json").write_text(json.dumps(data, indent=2) + "\n")
-    problem = fitting.Problem.build(sf.scenes, targets, masks, model=res.model)
+    scenes = sf.scenes
+    if res.selection is not None and res.selection.get("interfaces") is not None:
+        # model="auto" chose a candidate traced through the object (fitting.selection).
+        scenes = [dataclasses.replace(s, interfaces=res.selection["interfaces"]) for s in scenes]
+    problem = fitting.Problem.build(scenes, targets, masks, model=res.model)
     renders = eqx.filter_jit(lambda pr, p: pr.renders(p))(problem, res.params)
     for i, (img, t) in enumerate(zip(renders, targets, strict=True)):
         img = np.asarray(img)
@@ -359,7 +368,7 @@ def register(sub) -> None:
     p.add_argument("folder", help="folder with scene.json and target image(s)")
     p.add_argument(
         "--model",
-        choices=["glass", "fresnel", "dispersion", "glossy", "mirror", "auto"],
+        choices=["glass", "fresnel", "dispersion", "dielectric", "glossy", "mirror", "auto"],
         default=None,
         help="model to fit (default: the scene's)",
     )
@@ -381,6 +390,14 @@ def register(sub) -> None:
     )
     p.add_argument("--strategy", choices=["scan", "local"], default="scan", help="global eta scan first (default) or local only")
     p.add_argument("--ordered", action="store_true", help="physically ordered dispersion eta_r >= eta_g >= eta_b")
+    p.add_argument(
+        "--noise",
+        type=positive_float,
+        default=None,
+        metavar="SIGMA",
+        help="the images' noise standard deviation (linear units), for the verdict: a residual rmse over 3x it flags the model "
+        "(default: estimated from the images)",
+    )
     p.add_argument("--max-steps", type=positive_int, default=200, help="solver step limit (default 200)")
     p.add_argument("--out", default=None, help="output folder (default FOLDER/fit)")
     p.add_argument(

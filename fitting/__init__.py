@@ -17,6 +17,7 @@ Modules:
 * :mod:`fitting.problem`: :class:`Problem` (targets, masks, geometry passes, residuals).
 * :mod:`fitting.params`: :class:`ParamSpace`, :data:`BOUNDS`, :data:`PLAUSIBLE`.
 * :mod:`fitting.report`: :class:`FitResult` and the uncertainty analysis.
+* :mod:`fitting.verdict`: the images' noise (:func:`estimate_noise`) and whether the residual exceeds it.
 """
 
 import importlib
@@ -29,6 +30,7 @@ _EXPORTS = {
     "FitResult": ".report",
     "SOLVERS": ".options",
     "check_start": ".solve",
+    "estimate_noise": ".verdict",
     "fit": ".solve",
 }
 

@@ -23,6 +23,7 @@ __all__ = [
     "STRATEGIES",
     "FitOptions",
     "check_loss",
+    "check_noise",
     "check_scan_grid",
     "check_scan_start",
     "check_solver",
@@ -87,6 +88,15 @@ def check_scan_start(eta, eta_range, *, field: str = "init.eta", hint: str = "st
         )
 
 
+def check_noise(noise) -> None:
+    """Raise :class:`InputError` (field ``noise``) unless ``noise`` is ``None`` or a finite number > 0."""
+    if noise is None:
+        return
+    ok = isinstance(noise, (int, float, np.integer, np.floating)) and not isinstance(noise, bool)
+    if not ok or not (np.isfinite(float(noise)) and float(noise) > 0):
+        raise InputError(f"expected a finite number > 0 (the images' noise standard deviation), got {noise!r}", field="noise")
+
+
 def default_tolerances(wide: bool) -> tuple[float, float]:
     """``(rtol, atol)`` for a float64 (``wide``) or float32 fit.
 
@@ -115,9 +125,11 @@ class FitOptions:
         progress: ``callable(evaluation, cost)`` after each residual evaluation, or ``None``.
         accumulate: per-view normal equations (``None``: whenever they apply).
         devices: devices to split the views over with ``accumulate`` (``None``: all, for 2+ views).
+        noise: the images' noise standard deviation for the verdict (:mod:`fitting.verdict`);
+            ``None`` estimates it from the targets.
 
     Raises :class:`InputError` on construction for an unknown strategy, loss or solver, or a
-    bad scan grid (:func:`check_scan_grid`).
+    bad scan grid (:func:`check_scan_grid`), or a bad ``noise`` (:func:`check_noise`).
     """
 
     model: str
@@ -138,8 +150,10 @@ class FitOptions:
     progress: Callable[[int, float], Any] | None = None
     accumulate: bool | None = None
     devices: int | None = None
+    noise: float | None = None
 
     def __post_init__(self):
+        check_noise(self.noise)
         check_strategy(self.strategy)
         check_loss(self.loss)
         check_solver(self.solver)

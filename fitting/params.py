@@ -167,9 +167,11 @@ class ParamSpace:
     ordered: bool = False
 
     @classmethod
-    def build(cls, model: str, free=None, fixed=None, ordered: bool = False) -> "ParamSpace":
+    def build(cls, model: str, free=None, fixed=None, ordered: bool = False, rgb: bool = False) -> "ParamSpace":
         """Free = the model's parameters minus ``fixed`` (or exactly ``free`` when given).
 
+        A free ``eta`` is per channel ``(3,)`` for ``dispersion``, and for ``dielectric`` with
+        ``rgb`` (one chain per channel, conventions.md §4.4); a scalar otherwise.
         Raises :class:`InputError` for a name the model does not use (a mirror has no eta).
         """
         cls_ = diffenv.MODELS.get(model)
@@ -191,7 +193,7 @@ class ParamSpace:
         shapes = {}
         for n in chosen:
             if n == "eta":
-                shapes[n] = (3,) if model == "dispersion" else ()
+                shapes[n] = (3,) if model == "dispersion" or (rgb and model == "dielectric") else ()
             elif n in ("ambient", "diffuse", "specular"):
                 shapes[n] = (3,)
             else:

@@ -21,8 +21,14 @@ Mask = Float[ArrayLike, "H W"] | Float[ArrayLike, "H W 1"] | Float[ArrayLike, "H
 
 
 def with_model(scene: diffenv.Scene, model: str) -> diffenv.Scene:
-    """The same scene shaded with another model."""
-    return dataclasses.replace(scene, model=model)
+    """The same scene shaded with another model.
+
+    ``exit="fresnel"`` belongs to the Fresnel models (fresnel, dispersion): for any other model
+    the exit becomes ``"transmit"`` (a dielectric weights every exit by its own ``1 - F``), so a
+    scene set up for a Fresnel fit can be refitted with, e.g., ``model="dielectric"``.
+    """
+    exit_mode = scene.exit if model in ("fresnel", "dispersion") else "transmit"
+    return dataclasses.replace(scene, model=model, exit=exit_mode)
 
 
 class Problem(eqx.Module):

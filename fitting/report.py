@@ -45,6 +45,11 @@ class FitResult:
         interrupted: true when the fit was stopped (Ctrl-C / SIGTERM) and holds the best so far.
         fixed: the parameters held fixed.
         selection: for ``model="auto"``, each candidate's cost, BIC and the reason for the choice.
+        num_residuals: the weighted residual entries (masked pixels x 3).
+        noise: the images' noise standard deviation the verdict used (``None``: no estimate);
+            noise_source: ``"given"`` (``fit(noise=...)``) or ``"estimated"`` (from the targets).
+        residual_ratio: ``rmse`` over the noise (floored at 8-bit quantisation); above 3 the
+            flag ``flags["model"]`` says the model does not explain the images (:mod:`fitting.verdict`).
     """
 
     model: str
@@ -67,6 +72,9 @@ class FitResult:
     fixed: dict = dataclasses.field(default_factory=dict)
     selection: dict | None = None
     num_residuals: int = 0
+    noise: float | None = None
+    noise_source: str | None = None
+    residual_ratio: float | None = None
 
     def __repr__(self) -> str:
         # The dataclass repr would print the whole optimistix solution (its solver state).
@@ -118,6 +126,9 @@ class FitResult:
                 "correlation": np.asarray(self.correlation),
                 "strategy": self.strategy,
                 "selection": self.selection,
+                "noise": None if self.noise is None else float(self.noise),
+                "noise_source": self.noise_source,
+                "residual_ratio": None if self.residual_ratio is None else float(self.residual_ratio),
             }
         )
 
@@ -128,6 +139,8 @@ class FitResult:
             se = self.stderr.get(k)
             fmt = lambda x: "[" + ", ".join(f"{float(e):.6g}" for e in np.ravel(x)) + "]" if np.ndim(x) else f"{float(x):.6g}"  # noqa: E731
             lines.append(f"  {k:10s} {fmt(v)}  +- {fmt(se) if se is not None else '-'}")
+        if self.residual_ratio is not None:
+            lines.append(f"  noise {self.noise:.3g} ({self.noise_source}); residual rmse / noise {self.residual_ratio:.2f}")
         for k, why in self.flags.items():
             lines.append(f"  flag {k}: {why}")
         return "\n".join(lines)

@@ -71,12 +71,20 @@ def profile_batch(views: Views, grid: Float[Array, " G"]) -> Float[Array, " G"]:
     per-pixel weight ``w = clip(<d, e> / <d, d>, 0, 1)`` with ``d = mirror - glass``,
     ``e = target - glass`` (the colour is linear in ``w``; ``w = 0`` where ``d = 0``). Channel
     planes throughout.
+
+    The mirror and glass planes are rendered with ``exit="transmit"`` (the only exit those models
+    take). With ``exit="fresnel"`` the true colour is ``w A + (1 - w)(1 - v) T``, ``v`` the exit's
+    Fresnel weight: no longer one weight per pixel. The scan still fits ``w A + (1 - w) T``: ``v``
+    only dims the refracted picture (by ``1 - v``, near ``1 - bias`` away from grazing exits), it
+    does not move it, so the eta whose refraction lines up with the target still wins, and the
+    per-pixel ``w`` absorbs most of the dimming. Stages 2 and 3 and the joint solve use the real
+    scene (its Fresnel exit included), so the start is refined with the exact model.
     """
 
     def view_cost(view):
         scene, (gp, tex, t, w) = view
-        A = diffenv.render_planes(dataclasses.replace(scene, model="mirror"), diffenv.Mirror(), gp, tex)
-        glass = dataclasses.replace(scene, model="glass")
+        A = diffenv.render_planes(dataclasses.replace(scene, model="mirror", exit="transmit"), diffenv.Mirror(), gp, tex)
+        glass = dataclasses.replace(scene, model="glass", exit="transmit")
 
         def one(g):
             T = diffenv.render_planes(glass, diffenv.Glass(g), gp, tex)

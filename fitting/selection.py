@@ -3,6 +3,13 @@
 ``BIC = n log(RSS / n) + k log(n)`` with ``n`` the weighted residual entries and ``k`` the free
 parameter entries: an extra parameter pays for itself only if it lowers the RSS by a factor of
 more than ``n^(1/n)`` (about ``1 + log(n) / n``).
+
+The candidates (:func:`auto_candidates`): glass, fresnel and dispersion as the scenes are set up
+(their ``interfaces``), and where every view's object is closed (sphere, torus, watertight mesh)
+also the two physical light paths through it: dispersion with ``interfaces=2`` (unless the
+scenes already have it) and the ``dielectric`` with ``interfaces=2`` (the exact Fresnel
+reflectance at every interface, one eta). A real glass object is fitted much better by a
+two-interface model than by the lecture's single refraction, and the BIC says by how much.
 """
 
 from __future__ import annotations
@@ -22,9 +29,37 @@ from .problem import Problem
 from .report import FitResult
 from .single import fit_one
 
-__all__ = ["AUTO_MODELS", "bic", "candidate_options", "select_model"]
+__all__ = ["AUTO_MODELS", "Candidate", "auto_candidates", "bic", "candidate_options", "select_model"]
 
 AUTO_MODELS = ("glass", "fresnel", "dispersion")
+
+
+@dataclasses.dataclass(frozen=True)
+class Candidate:
+    """One model ``model="auto"`` fits: its ``label`` (the key of the BIC table), the shading
+    ``model``, and ``interfaces`` (``None``: the scenes' own; ``2``: every scene traced through)."""
+
+    label: str
+    model: str
+    interfaces: int | None = None
+
+    def scenes(self, scenes: Sequence[diffenv.Scene]) -> list[diffenv.Scene]:
+        """``scenes`` with this candidate's interfaces (the model is set by :meth:`Problem.build`)."""
+        if self.interfaces is None:
+            return list(scenes)
+        return [dataclasses.replace(s, interfaces=self.interfaces) for s in scenes]
+
+
+def auto_candidates(scenes: Sequence[diffenv.Scene]) -> list[Candidate]:
+    """The candidates of ``model="auto"`` for ``scenes`` (module docstring): :data:`AUTO_MODELS`,
+    plus ``"dispersion, 2 interfaces"`` (when some scene has one interface) and
+    ``"dielectric, 2 interfaces"`` when every scene's geometry is closed."""
+    out = [Candidate(m, m) for m in AUTO_MODELS]
+    if scenes and all(getattr(s.geometry, "closed", False) for s in scenes):
+        if any(s.interfaces != 2 for s in scenes):
+            out.append(Candidate("dispersion, 2 interfaces", "dispersion", 2))
+        out.append(Candidate("dielectric, 2 interfaces", "dielectric", 2))
+    return out
 
 
 def bic(cost: float, num_residuals: int, num_params: int) -> float:
@@ -52,29 +87,38 @@ def candidate_options(options: FitOptions, model: str) -> FitOptions:
 
 
 def select_model(scenes: Sequence[diffenv.Scene], targets, masks, options: FitOptions, t0: float) -> FitResult:
-    """Fit every model of :data:`AUTO_MODELS` and return the one with the lowest BIC.
+    """Fit every candidate of :func:`auto_candidates` and return the one with the lowest BIC.
 
     Each candidate takes the parts of ``options.init`` and ``options.fixed`` its model uses (a
     scalar-eta model starts from the mean of an RGB ``eta``), frees everything else, and is
-    ordered only for dispersion. The result carries ``selection`` (``chosen``, ``reason`` and
-    every candidate's cost, rmse, parameter count and BIC), a last ``strategy`` line, and
-    ``seconds`` of the whole selection from ``t0``.
+    ordered only for dispersion. The result carries ``selection``: ``chosen`` (the label),
+    ``model`` and ``interfaces`` (the chosen candidate's; ``interfaces`` ``None`` for the scenes'
+    own), ``reason`` (one line: why, with every candidate's BIC) and ``candidates`` (the BIC table:
+    per label the model, interfaces, cost, rmse, parameter count and BIC), a last ``strategy`` line,
+    and ``seconds`` of the whole selection from ``t0``.
     """
     results, table = {}, {}
-    for m in AUTO_MODELS:
-        candidate = candidate_options(options, m)
-        problem = Problem.build(scenes, targets, masks, model=m)
-        res = fit_one(problem, candidate, t0)
+    candidates = auto_candidates(scenes)
+    for c in candidates:
+        problem = Problem.build(c.scenes(scenes), targets, masks, model=c.model)
+        res = fit_one(problem, candidate_options(options, c.model), t0)
         k = len(res.labels)
-        results[m] = res
-        table[m] = {"cost": res.cost, "rmse": res.rmse, "num_params": k, "bic": bic(res.cost, res.num_residuals, k)}
+        results[c.label] = res
+        table[c.label] = {
+            "model": c.model,
+            "interfaces": c.interfaces,
+            "cost": res.cost,
+            "rmse": res.rmse,
+            "num_params": k,
+            "bic": bic(res.cost, res.num_residuals, k),
+        }
     best = min(table, key=lambda m: table[m]["bic"])
     order = sorted(table, key=lambda m: table[m]["bic"])
-    reason = f"{best} has the lowest BIC ({table[best]['bic']:.1f}); " + ", ".join(
+    reason = f"{best} has the lowest BIC ({table[best]['bic']:.1f}, rmse {table[best]['rmse']:.3g}); " + ", ".join(
         f"{m}: {table[m]['bic']:.1f} (rmse {table[m]['rmse']:.3g}, {table[m]['num_params']} parameters)" for m in order if m != best
     )
-    out = dataclasses.replace(
-        results[best], selection={"chosen": best, "reason": reason, "candidates": table}, seconds=time.perf_counter() - t0
-    )
+    chosen = next(c for c in candidates if c.label == best)
+    selection = {"chosen": best, "model": chosen.model, "interfaces": chosen.interfaces, "reason": reason, "candidates": table}
+    out = dataclasses.replace(results[best], selection=selection, seconds=time.perf_counter() - t0)
     out.strategy.append("model selection: " + reason)
     return out

@@ -3,7 +3,7 @@
 :func:`fit_one` builds the parameter space, runs the strategy (the global eta scan of
 :mod:`fitting.scan` when eta is free and ``strategy="scan"``, then the joint local solve of
 :mod:`fitting.local`) in an interruptible worker (:mod:`fitting.progress`), and reports the
-result with its uncertainty (:mod:`fitting.report`).
+result with its uncertainty (:mod:`fitting.report`) and its verdict (:mod:`fitting.verdict`).
 """
 
 from __future__ import annotations
@@ -29,8 +29,9 @@ from .problem import Problem
 from .progress import Recorder, interruptible, recording
 from .report import FitResult, uncertainty
 from .scan import global_scan
+from .verdict import estimate_noise, model_verdict
 
-__all__ = ["coarse_to_fine", "device_count", "fit_one", "start_point"]
+__all__ = ["coarse_to_fine", "device_count", "dielectric_rgb", "fit_one", "start_point"]
 
 
 def device_count(devices: int | None, n_views: int) -> int:
@@ -60,7 +61,20 @@ def _space(options: FitOptions) -> ParamSpace:
             v = as_value(n, (init or {}).get(n, DEFAULT_INIT[n]), material_shapes(n), "init")
             check_in_bounds(n, v, "init")
             fixed[n] = v
-    return ParamSpace.build(options.model, free=free, fixed=fixed, ordered=options.ordered)
+    # A dielectric's eta is per channel when its start names three values (dielectric_rgb).
+    return ParamSpace.build(options.model, free=free, fixed=fixed, ordered=options.ordered, rgb=dielectric_rgb(options))
+
+
+def dielectric_rgb(options: FitOptions) -> bool:
+    """Whether ``options`` fits a per-channel (RGB) dielectric eta: model ``dielectric`` with a
+    start ``init["eta"]`` of three values (one value, or none, fits a scalar eta). Each channel's
+    light then depends only on its own eta, which the global scan uses (:mod:`fitting.scan`)."""
+    if options.model != "dielectric" or "eta" not in (options.init or {}):
+        return False
+    try:
+        return np.size(np.asarray(options.init["eta"], dtype=float)) == 3
+    except (TypeError, ValueError):  # not numbers: init_theta names the field
+        return False
 
 
 def start_point(options: FitOptions) -> tuple[ParamSpace, dict]:
@@ -190,6 +204,11 @@ def fit_one(problem: Problem | Callable[[], Problem], options: FitOptions, t0: f
         normal = (rss, normal_in_flat(space, z, H_u))
     stderr, corr, flags, cond, rank, rss = uncertainty(problem, space, theta, normal=normal)
     n = problem.num_residuals
+    rmse = math.sqrt(rss / max(n, 1))
+    noise, source = (o.noise, "given") if o.noise is not None else (estimate_noise(problem.targets, problem.weights), "estimated")
+    ratio, verdict = model_verdict(rmse, noise)
+    if verdict is not None:
+        flags = {**flags, "model": verdict}
     return FitResult(
         model=o.model,
         params=space.material(theta),
@@ -197,7 +216,7 @@ def fit_one(problem: Problem | Callable[[], Problem], options: FitOptions, t0: f
         correlation=corr,
         labels=space.labels(),
         cost=0.5 * rss,
-        rmse=math.sqrt(rss / max(n, 1)),
+        rmse=rmse,
         steps=num_steps(sol) if sol is not None else 0,
         seconds=time.perf_counter() - t0,
         result=_result_message(sol, interrupted),
@@ -210,6 +229,9 @@ def fit_one(problem: Problem | Callable[[], Problem], options: FitOptions, t0: f
         interrupted=interrupted,
         fixed={k: np.asarray(v).tolist() for k, v in space.fixed.items()},
         num_residuals=n,
+        noise=noise,
+        noise_source=source if noise is not None else None,
+        residual_ratio=ratio,
     )
 
 
@@ -227,6 +249,9 @@ def coarse_to_fine(problem: Problem, options: FitOptions, schedule: tuple[int, .
         if res is not None:
             start = {k: v for k, v in res.params_dict.items() if k not in (options.fixed or {})}
             level_options = options.replace(init=start, strategy="local")
+        if options.noise is not None:
+            # The box filter averages factor^2 independent pixels: the noise of a level is sigma / factor.
+            level_options = level_options.replace(noise=options.noise / factor)
         level = problem.downsample(factor)
         res = fit_one(level, level_options, t0)
         H, W = level.scenes[0].camera.height, level.scenes[0].camera.width

@@ -68,6 +68,7 @@ def fit(
     devices: int | None = None,
     scan_size: int = 128,
     preset: str | None = None,
+    noise: float | None = None,
 ) -> FitResult:
     """Recover material parameters from target images.
 
@@ -96,6 +97,11 @@ def fit(
             scenes with the preset's filter, edges, samples per pixel, cube-map size and dtype,
             and fits coarse to fine by its ``schedule`` (each level starts from the previous
             one's result; levels after the first solve locally); ``solver`` defaults to its.
+        noise: the images' noise standard deviation (per channel value, the targets' units) for
+            the verdict: a residual RMSE above 3 times it flags ``flags["model"]`` (the model
+            does not explain the images; :mod:`fitting.verdict`). ``None`` estimates it from the
+            targets (a robust high-pass estimator). The result's ``noise``, ``noise_source`` and
+            ``residual_ratio`` report it.
         progress: ``callable(evaluation, cost)`` called after each residual evaluation.
         accumulate: solve on normal equations accumulated view by view (``fitting.normal``):
             memory of one view's Jacobian, time linear in the views. ``None`` (default) uses it
@@ -110,7 +116,7 @@ def fit(
 
     Raises:
         InputError: bad options (field ``init.NAME``, ``fixed.NAME``, ``free``, ``model``,
-            ``solver``, ``strategy``, ``loss``, ``eta_range``, ``n_grid``), checked before any
+            ``solver``, ``strategy``, ``loss``, ``eta_range``, ``n_grid``, ``noise``), checked before any
             rendering; a target or mask that does not fit its view, a mask that selects no
             pixel, or a view in which the object covers no selected pixel (``targets[i]``,
             ``masks[i]``, ``scenes[i]``; see :meth:`fitting.Problem.build`).
@@ -148,6 +154,7 @@ def fit(
         progress=progress,
         accumulate=accumulate,
         devices=devices,
+        noise=noise,
     )
     # Every parameter checked before anything is rendered (a bad start fails at once).
     check_start(options)

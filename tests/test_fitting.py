@@ -440,7 +440,8 @@ def test_auto_picks_fresnel_for_scalar_eta():
     assert res.model == "fresnel", res.selection
     assert res.selection["chosen"] == "fresnel"
     assert "fresnel" in res.selection["reason"] and "BIC" in res.selection["reason"]
-    assert set(res.selection["candidates"]) == {"glass", "fresnel", "dispersion"}
+    # A sphere is closed: the two physical two-interface paths are candidates too (fitting.selection).
+    assert set(res.selection["candidates"]) == {"glass", "fresnel", "dispersion", "dispersion, 2 interfaces", "dielectric, 2 interfaces"}
 
 
 @pytest.mark.slow
