@@ -27,6 +27,8 @@ def test_fit_recovers_fresnel_parameters_through_two_interfaces(two_interface_sc
     assert res.flags == {}
 
 
+# ~20 s on 2 cores (a two-interface fit): -m slow.
+@pytest.mark.slow
 def test_camera_inside_glass_sphere_is_not_traced_through_again():
     # From inside, the first hit is the exit: with interfaces=2 the colour must equal the
     # single-interface colour (the ray refracts once, with 1/eta, and leaves).

@@ -247,6 +247,8 @@ SHARDED = textwrap.dedent(
 )
 
 
+# ~35 s on 2 cores (a subprocess with 2 emulated devices compiling the sharded fit): -m slow.
+@pytest.mark.slow
 def test_sharded_normal_equations_and_fit_equal_one_device():
     # The psum over devices reorders float additions: equal to ~1e-15 relative; 1e-11 leaves
     # room for the LM iterates to differ by rounding while a wrong shard (a view lost or

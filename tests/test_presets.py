@@ -60,6 +60,8 @@ def test_float64_preset_needs_x64():
             diffenv.apply_preset(_scene(), "accurate")
 
 
+# ~20 s on 2 cores (two resolution levels, each compiled): -m slow.
+@pytest.mark.slow
 def test_fit_with_a_schedule_runs_coarse_then_fine():
     s = _scene(32)
     truth = diffenv.Dispersion(jnp.array([0.66, 0.67, 0.68]), 0.1, 0.9, 2.0)
