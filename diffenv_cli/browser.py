@@ -87,6 +87,16 @@ def _chromium_args(exe, user_dir):
     ]
 
 
+def _run(args: list[str], exe: str, timeout: float) -> subprocess.CompletedProcess:
+    """Run Chromium; a time-out or a failure to start is a :class:`ChromiumError`."""
+    try:
+        return subprocess.run(args, capture_output=True, timeout=timeout, stdin=subprocess.DEVNULL)
+    except subprocess.TimeoutExpired:
+        raise ChromiumError(f"Chromium did not finish within {timeout:g} s") from None
+    except OSError as e:
+        raise ChromiumError(f"cannot run {exe} ({e})") from None
+
+
 def run_page(page_html: str, *, timeout: float = 120.0, budget_ms: int = 60000) -> dict:
     """Open ``page_html`` in a fresh headless Chromium and return the JSON the page reported.
 
@@ -102,12 +112,7 @@ def run_page(page_html: str, *, timeout: float = 120.0, budget_ms: int = 60000) 
         page = Path(tmp) / "page.html"
         page.write_text(page_html, encoding="utf-8")
         args = _chromium_args(exe, Path(tmp) / "profile") + [f"--virtual-time-budget={int(budget_ms)}", "--dump-dom", page.as_uri()]
-        try:
-            proc = subprocess.run(args, capture_output=True, timeout=timeout, stdin=subprocess.DEVNULL)
-        except subprocess.TimeoutExpired:
-            raise ChromiumError(f"Chromium did not finish within {timeout:g} s") from None
-        except OSError as e:
-            raise ChromiumError(f"cannot run {exe} ({e})") from None
+        proc = _run(args, exe, timeout)
     out = proc.stdout.decode("utf-8", "replace")
     m = _RESULT.search(out)
     if m is None:
@@ -159,12 +164,7 @@ def screenshot(page_html: str, out_png: str | os.PathLike, *, window=(1000, 700)
             f"--screenshot={shot}",
             page.as_uri(),
         ]
-        try:
-            proc = subprocess.run(args, capture_output=True, timeout=timeout, stdin=subprocess.DEVNULL)
-        except subprocess.TimeoutExpired:
-            raise ChromiumError(f"Chromium did not finish within {timeout:g} s") from None
-        except OSError as e:
-            raise ChromiumError(f"cannot run {exe} ({e})") from None
+        proc = _run(args, exe, timeout)
         if not shot.is_file():
             raise ChromiumError(f"Chromium exited with {proc.returncode} and wrote no screenshot")
         from diffenv.images import write_bytes_atomic

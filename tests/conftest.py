@@ -4,6 +4,7 @@ import os
 from pathlib import Path
 
 import jax
+import pytest
 
 jax.config.update("jax_enable_x64", True)
 # The CLI's persistent compilation cache stays off in tests (in-process and subprocess runs alike),
@@ -49,3 +50,23 @@ def pytest_generate_tests(metafunc):
         if name in metafunc.fixturenames:
             ids = ["shipped"] + (["shared"] if _PRESENT[name] else [])
             metafunc.parametrize(name, [sets[i] for i in ids], ids=ids)
+
+
+@pytest.fixture(scope="session")
+def chromium():
+    """Skip (with the reason) when Chromium or its WebGL2 is missing; other failures are errors.
+
+    Shared by the GLSL parity tests (tests/test_glsl.py, tests/test_glsl_dielectric.py).
+    """
+    from diffenv.glsl import compile_check_html
+    from diffenv_cli import browser
+
+    if browser.find_chromium() is None:
+        pytest.skip("chromium not installed (apt-get install chromium): GLSL parity tests skipped")
+    try:
+        browser.run_page(compile_check_html({}), timeout=60)
+    except browser.ChromiumError as e:
+        if "WebGL2 is not available" in str(e):
+            pytest.skip(f"this Chromium has no WebGL2 ({e})")
+        raise
+    return True

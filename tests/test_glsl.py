@@ -87,20 +87,6 @@ def p99(err, mask):
     return float(np.percentile(err[mask], 99))
 
 
-@pytest.fixture(scope="session")
-def chromium():
-    """Skip (with the reason) when Chromium or its WebGL2 is missing; other failures are errors."""
-    if browser.find_chromium() is None:
-        pytest.skip("chromium not installed (apt-get install chromium): GLSL parity tests skipped")
-    try:
-        browser.run_page(compile_check_html({}), timeout=60)
-    except browser.ChromiumError as e:
-        if "WebGL2 is not available" in str(e):
-            pytest.skip(f"this Chromium has no WebGL2 ({e})")
-        raise
-    return True
-
-
 # ------------------------------------------------------------------------------------------------
 # export: files and values (no browser)
 # ------------------------------------------------------------------------------------------------

@@ -65,19 +65,6 @@ def p99_error(img_u8, scene, params):
     return float(np.percentile(err[hit], 99))
 
 
-@pytest.fixture(scope="session")
-def chromium():
-    if browser.find_chromium() is None:
-        pytest.skip("chromium not installed (apt-get install chromium): GLSL parity tests skipped")
-    try:
-        browser.run_page(compile_check_html({}), timeout=60)
-    except browser.ChromiumError as e:
-        if "WebGL2 is not available" in str(e):
-            pytest.skip(f"this Chromium has no WebGL2 ({e})")
-        raise
-    return True
-
-
 # -- export (no tools) ---------------------------------------------------------------------------
 def test_export_writes_the_dielectric_program_with_its_values():
     files = export_glsl(scene_for(interfaces=2), Dielectric(0.6543), envmap=False)
