@@ -277,10 +277,16 @@ def _cmd_fit(args) -> int:
     if sf.has_params:
         print("note: scene.json params are render parameters; the fit does not start from them (use --init)", file=sys.stderr)
     quiet = args.quiet
+    # The first evaluation waits for XLA to compile the fit's programs (seconds): on a terminal, say
+    # so, so that the start is not silent; the evaluation lines then overwrite this one, and an
+    # error erases it (errors stay one line).
+    compiling = not quiet and sys.stderr.isatty()
+    if compiling:
+        print(f"  compiling the fit for {len(targets)} view(s) ...", end="", file=sys.stderr, flush=True)
 
     def progress(i, cost):
         if not quiet:
-            print(f"\r  evaluation {i:4d}  cost {cost:.6e}", end="", file=sys.stderr, flush=True)
+            print(f"\r  evaluation {i:4d}  cost {cost:.6e}" + " " * 24, end="", file=sys.stderr, flush=True)
 
     # SIGTERM stops the fit as Ctrl-C does (the best parameters so far are written); before this
     # point it ends the process, which has written nothing yet.
@@ -301,8 +307,12 @@ def _cmd_fit(args) -> int:
                 preset=args.preset,
                 noise=args.noise,
             )
-        except InputError as e:
-            raise _for_cli(e, sf.path, images, mask_files) from None
+        except BaseException as e:
+            if compiling:
+                print("\r\033[K", end="", file=sys.stderr, flush=True)  # erase the progress line
+            if isinstance(e, InputError):
+                raise _for_cli(e, sf.path, images, mask_files) from None
+            raise
         if not quiet:
             print(file=sys.stderr)
         # An interrupted resumed fit replaces the previous result only if it improved on it (beyond

@@ -238,3 +238,16 @@ def test_sigterm_writes_interrupted_result(tmp_path):
     for k in REQUIRED_KEYS:
         assert k in data, k
     assert all(np.all(np.isfinite(np.asarray(v, dtype=float))) for v in data["params"].values())
+
+
+def test_a_line_says_the_fit_is_compiling_before_the_first_evaluation(folder, tmp_path, capsys, monkeypatch):
+    """On a terminal the first seconds of a fit (XLA compilation) are not silent; -q keeps them quiet."""
+    import sys
+
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
+    out = tmp_path / "compiling"
+    assert main(["fit", str(folder), "--out", str(out), "--strategy", "local", "--init", "eta=0.66,0.67,0.68", "--max-steps", "3"]) == 0
+    err = capsys.readouterr().err
+    assert err.index("compiling the fit for") < err.index("evaluation")
+    assert main(["fit", str(folder), "-q", "--out", str(tmp_path / "quiet"), "--strategy", "local", "--max-steps", "3"]) == 0
+    assert "compiling" not in capsys.readouterr().err
