@@ -15,5 +15,6 @@ class InputError(ValueError):
     def __init__(self, message: str, *, path: object | None = None, field: str | None = None):
         parts = [str(p) for p in (path, field) if p is not None]
         super().__init__(": ".join(parts + [message]))
+        self.message = message  # without the path and field (for callers that re-label them)
         self.path = path
         self.field = field

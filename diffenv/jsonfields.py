@@ -141,7 +141,7 @@ def relabelled(fn, path, renames: dict[str, str]):
         if e.path is not None:
             raise
         field = e.field
-        message = str(e)[len(field) + 2 :] if field is not None else str(e)
+        message = e.message
         for old, new in renames.items():
             if field is not None and (field == old or field.startswith(old + ".")):
                 field = new + field[len(old) :]

@@ -46,7 +46,6 @@ from .errors import InputError
 from .faces import FACE_NAMES, LECTURE_NAMES
 from .geometry import Mesh, Plane, Sphere, Torus
 from .jsonfields import FieldReader, is_json_number, json_kind, read_json, relabelled, show_json
-from .limits import BOUNCES_MAX, FACE_SIZE_MAX, check_count
 from .materials import MODELS, make_params
 from .optics import Light
 from .render import Scene
@@ -164,10 +163,8 @@ def _envmap(r: FieldReader):
     if src == "cross":
         r.check_keys({"cross", "linear"})
         return CubeMap.from_cross(r.get("cross", "file"), linear=linear)
-    # Checked here, naming the field, before any image is read or anything allocated.
+    # The loaders check the size first, before reading or allocating (relabelled to this field).
     size = r.get("size", "int", None)
-    if size is not None:
-        check_count(size, r.field("size"), FACE_SIZE_MAX, path=r.path)
     if src == "equirect":
         r.check_keys({"equirect", "size", "linear"})
         image = r.get("equirect", "file")
@@ -225,8 +222,7 @@ def _render_options(r: FieldReader):
     if "interfaces" in opts.obj:
         ro["interfaces"] = opts.get("interfaces", "int")
     if "max_bounces" in opts.obj:
-        # Each bounce is one more traced step in the compiled program: bounded, like every size.
-        ro["max_bounces"] = check_count(opts.get("max_bounces", "int"), opts.field("max_bounces"), BOUNCES_MAX, path=r.path, minimum=0)
+        ro["max_bounces"] = opts.get("max_bounces", "int")  # bounded by Scene (diffenv.limits.BOUNCES_MAX)
     if "lod" in opts.obj:
         lod = opts.get("lod", "number", None, nullable=True)
         if lod is not None and lod < 0:

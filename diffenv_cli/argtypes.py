@@ -31,37 +31,30 @@ def size_arg(text: str) -> tuple[int, int]:
     return w, h
 
 
+def _number(text: str, convert, ok, expected: str):
+    """``convert(text)`` if it parses and ``ok`` holds, else the one-line ``expected ..., got ...`` error."""
+    try:
+        v = convert(text)
+    except ValueError:
+        v = None
+    if v is None or not ok(v):
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+    return v
+
+
 def positive_int(text: str) -> int:
     """An integer >= 1."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return v
+    return _number(text, int, lambda v: v >= 1, "a positive integer")
 
 
 def nonnegative_int(text: str) -> int:
     """An integer >= 0 (an index such as ``--camera``)."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an index 0, 1, 2, ..., got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected an index 0, 1, 2, ..., got {text!r}")
-    return v
+    return _number(text, int, lambda v: v >= 0, "an index 0, 1, 2, ...")
 
 
 def positive_float(text: str) -> float:
     """A finite number > 0 (e.g. a time-out in seconds)."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return v
+    return _number(text, float, lambda v: math.isfinite(v) and v > 0, "a positive number")
 
 
 def name_value(text: str) -> tuple[str, object]:

@@ -42,14 +42,15 @@ def _cmd_bench(args) -> int:
         out.append(f"## fit\n\n{setup.describe()}\n\n{harness.format_table(fit_rows)}\n")
     if not args.quiet:
         print(file=sys.stderr)
-    print(f"# diffenv bench{' --quick' if args.quick else ''}\n\n{harness.machine_note()}\n")
+    note = harness.machine_note()  # once: the header, the JSON and the plot title agree
+    print(f"# diffenv bench{' --quick' if args.quick else ''}\n\n{note}\n")
     print("\n".join(out))
     if args.json:
-        data = {"machine": harness.machine_note(), "render": render_rows, "fit": fit_rows}
+        data = {"machine": note, "render": render_rows, "fit": fit_rows}
         write_bytes_atomic(args.json, (json.dumps(data, indent=1) + "\n").encode(), force=args.force)
         print(f"wrote {args.json}")
     if args.plot:
-        write_bytes_atomic(args.plot, harness.plot(render_rows, fit_rows, title=harness.machine_note()), force=args.force)
+        write_bytes_atomic(args.plot, harness.plot(render_rows, fit_rows, title=note), force=args.force)
         print(f"wrote {args.plot}")
     return 0
 

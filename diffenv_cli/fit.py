@@ -138,13 +138,6 @@ def load_folder(folder: Path) -> FitFolder:
     return FitFolder(sf, images, targets, masks, truth)
 
 
-def _message(e) -> str:
-    """An InputError's message without its ``path: field:`` prefix."""
-    prefix = ": ".join(str(p) for p in (e.path, e.field) if p is not None)
-    s = str(e)
-    return s[len(prefix) + 2 :] if prefix and s.startswith(prefix + ": ") else s
-
-
 def _for_cli(e, scene_path: Path, images, masks, init_from: Path | None = None):
     """The library's InputError ``e`` reworded for the command line: its option, file and field.
 
@@ -156,7 +149,7 @@ def _for_cli(e, scene_path: Path, images, masks, init_from: Path | None = None):
 
     from diffenv import InputError
 
-    f, msg = e.field or "", _message(e)
+    f, msg = e.field or "", e.message
     if f.startswith("init."):
         if init_from is not None:
             return InputError(msg, path=init_from, field="params." + f[5:])

@@ -6,6 +6,7 @@ its scene); ``view --snapshot`` renders the page in headless Chromium (:mod:`dif
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -33,7 +34,7 @@ def load_target(path, scene_path=None, *, camera: int = 0, size=None, interfaces
             errors that are not an object, or no scene; a camera index out of range.
     """
     import diffenv
-    from diffenv import InputError, Scene
+    from diffenv import InputError
     from diffenv.scene import read_json
 
     path = check_input_file(path, "a scene JSON file or a fit's result.json")
@@ -71,8 +72,7 @@ def load_target(path, scene_path=None, *, camera: int = 0, size=None, interfaces
         raise InputError(f"expected a camera index from 0 to {n - 1} ({have}), got {camera}", path=sf.path, field="--camera")
     sc = sf.scenes[camera]
     if sc.model != model:
-        sc = Scene(sc.camera, sc.geometry, sc.envmap, model, filter=sc.filter, edges=sc.edges, tir=sc.tir, interfaces=sc.interfaces,
-                   max_bounces=sc.max_bounces, exit=sc.exit, lod=sc.lod, lights=sc.lights)  # fmt: skip
+        sc = dataclasses.replace(sc, model=model)  # re-checked by Scene.__check_init__
     return sc, params, stderr, str(path), fitted
 
 

@@ -24,10 +24,9 @@ import optimistix as optx
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 import diffenv
-from diffenv import InputError
 
 from .normal import NormalLM, Views, masked, normal_equations
-from .options import SOLVERS
+from .options import check_solver
 from .params import ParamSpace
 from .problem import Problem
 from .progress import Recorder, record
@@ -38,15 +37,9 @@ __all__ = ["cost_at", "free_mask", "local_solve", "make_solver", "normal_at", "n
 def make_solver(name: str, rtol: float, atol: float):
     """The optimistix solver for a name: ``lm`` Levenberg-Marquardt (default), ``gn``
     Gauss-Newton, ``dogleg``, or ``bfgs`` (a minimiser, for robust losses)."""
-    if name == "lm":
-        return optx.LevenbergMarquardt(rtol=rtol, atol=atol)
-    if name == "gn":
-        return optx.GaussNewton(rtol=rtol, atol=atol)
-    if name == "dogleg":
-        return optx.Dogleg(rtol=rtol, atol=atol)
-    if name == "bfgs":
-        return optx.BFGS(rtol=rtol, atol=atol)
-    raise InputError(f"unknown solver {name!r}; expected one of {list(SOLVERS)}", field="solver")
+    check_solver(name)
+    cls = {"lm": optx.LevenbergMarquardt, "gn": optx.GaussNewton, "dogleg": optx.Dogleg, "bfgs": optx.BFGS}[name]
+    return cls(rtol=rtol, atol=atol)
 
 
 def robust(loss: str, r2: Float[ArrayLike, "*batch"], delta: float) -> Float[Array, "*batch"]:

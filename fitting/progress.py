@@ -185,9 +185,7 @@ def recording(recorder: Recorder) -> Iterator[Recorder]:
         logger.removeFilter(quiet)
 
 
-def interruptible(
-    fn: Callable[[], Any], on_interrupt: Callable[[], None] | None = None, stopped: Callable[[], bool] | None = None
-) -> tuple[Any, bool]:
+def interruptible(fn: Callable[[], Any], on_interrupt: Callable[[], None], stopped: Callable[[], bool]) -> tuple[Any, bool]:
     """Run ``fn`` in a worker thread so Ctrl-C reaches Python while XLA computes.
 
     Returns ``(value, interrupted)``; ``value`` is ``None`` when interrupted. On interrupt
@@ -220,8 +218,7 @@ def interruptible(
         # Fix (fitting tests): stop the worker and wait for it instead of abandoning it inside XLA
         # (a daemon thread still in XLA at interpreter exit aborted the process: "FATAL: exception
         # not rethrown", exit status -6).
-        if on_interrupt is not None:
-            on_interrupt()
+        on_interrupt()
         try:
             while not done.wait(0.05):
                 pass
@@ -229,7 +226,7 @@ def interruptible(
             pass
         return None, True
     if "error" in box:
-        if stopped is not None and stopped():
+        if stopped():
             return None, True
         raise box["error"]
     return box["value"], False

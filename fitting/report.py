@@ -22,6 +22,12 @@ __all__ = ["FitResult", "uncertainty"]
 _NULL_TOL = 1e-7
 
 
+def _fmt(x) -> str:
+    """A value for the summary and the repr: ``.6g`` for a scalar, ``[a, b, ...]`` for an array."""
+    a = np.asarray(x, dtype=float)
+    return f"{float(a):.6g}" if a.ndim == 0 else "[" + ", ".join(f"{float(e):.6g}" for e in a.ravel()) + "]"
+
+
 @dataclasses.dataclass
 class FitResult:
     """The outcome of :func:`fitting.fit`.
@@ -78,11 +84,7 @@ class FitResult:
 
     def __repr__(self) -> str:
         # The dataclass repr would print the whole optimistix solution (its solver state).
-        def show(v):
-            a = np.asarray(v, dtype=float)
-            return f"{float(a):.6g}" if a.ndim == 0 else "[" + ", ".join(f"{float(e):.6g}" for e in a.ravel()) + "]"
-
-        params = "{" + ", ".join(f"{k}: {show(v)}" for k, v in self.params_dict.items()) + "}"
+        params = "{" + ", ".join(f"{k}: {_fmt(v)}" for k, v in self.params_dict.items()) + "}"
         return (
             f"FitResult(model={self.model!r}, params={params}, rmse={self.rmse:.4g}, steps={self.steps}, "
             f"interrupted={self.interrupted}, flags={len(self.flags)})"
@@ -137,8 +139,7 @@ class FitResult:
         lines = [f"model {self.model}: rmse {self.rmse:.3g}, {self.steps} steps, {self.seconds:.2f} s, {self.result}"]
         for k, v in self.params_dict.items():
             se = self.stderr.get(k)
-            fmt = lambda x: "[" + ", ".join(f"{float(e):.6g}" for e in np.ravel(x)) + "]" if np.ndim(x) else f"{float(x):.6g}"  # noqa: E731
-            lines.append(f"  {k:10s} {fmt(v)}  +- {fmt(se) if se is not None else '-'}")
+            lines.append(f"  {k:10s} {_fmt(v)}  +- {_fmt(se) if se is not None else '-'}")
         if self.residual_ratio is not None:
             lines.append(f"  noise {self.noise:.3g} ({self.noise_source}); residual rmse / noise {self.residual_ratio:.2f}")
         for k, why in self.flags.items():

@@ -114,7 +114,7 @@ def global_scan(
     max_steps, eta_range, n_grid = options.max_steps, options.eta_range, options.n_grid
     # The Fresnel-only stage runs at full resolution: it then shares the joint solve's compiled
     # program (measured: one compile less is worth more than the cheaper coarse steps).
-    full = (problem, views)
+    full_problem = problem
     H = max(s.camera.height for s in problem.scenes)
     W = max(s.camera.width for s in problem.scenes)
     smallest = min(min(s.camera.height for s in problem.scenes), min(s.camera.width for s in problem.scenes))
@@ -139,18 +139,18 @@ def global_scan(
         log.append(f"profile scan over eta in [{grid[0]:.3f}, {grid[-1]:.3f}] ({n_grid} values): best common eta {g0:.4f}")
         # The scan's per-pixel weights are no parameters: its best parameter set is eta at g0
         # with the Fresnel start (what an interrupt from here on can keep).
-        at_g0 = with_eta(space, theta, np.full(3, g0) if rgb else np.asarray(g0))
+        eta0 = np.full(3, g0) if rgb else np.asarray(g0)
+        at_g0 = with_eta(space, theta, eta0)
         recorder.offer("profile scan", at_g0)
         # Stage 2: Fresnel parameters with eta held there.
         if views is not None:
             # One compiled solve for both stages: the joint space with eta frozen at g0.
             theta, sol = local_solve(
-                full[0], space, at_g0, solver, max_steps, "l2", 1.0, recorder, full[1], fresnel_free, *tol, label="Fresnel solve"
+                full_problem, space, at_g0, solver, max_steps, "l2", 1.0, recorder, views, fresnel_free, *tol, label="Fresnel solve"
             )
             sub_theta = {n: theta[n] for n in fresnel_free}
         else:
-            fixed_eta = {"eta": np.full(3, g0) if rgb else np.asarray(g0)}
-            sub = ParamSpace.build(space.model, free=fresnel_free, fixed={**space.fixed, **fixed_eta})
+            sub = ParamSpace.build(space.model, free=fresnel_free, fixed={**space.fixed, "eta": eta0})
             sub_theta = {n: theta[n] for n in fresnel_free}
             sub_theta, sol = local_solve(problem, sub, sub_theta, solver, max_steps, "l2", 1.0, recorder, label="Fresnel solve")
             theta = {**at_g0, **sub_theta}

@@ -15,7 +15,7 @@ os.environ.setdefault("DIFFENV_NO_CACHE", "1")
 DATA = Path(__file__).resolve().parent / "data"
 # Large real third-party data, outside the repository (a clone does not have it). The environment
 # variable DIFFENV_SHARED_DATA names another folder for it; point it at a missing folder to check
-# that the "shared" test variants skip cleanly.
+# that the "shared" test variants are then not collected.
 SHARED = Path(os.environ.get("DIFFENV_SHARED_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data")
 SKYBOX = SHARED / "skybox_yokohama"
 MESHES = SHARED / "meshes"

@@ -263,7 +263,6 @@ def test_render_camera_index_names_the_range(scene_path, tmp_path, capsys, fake_
 
 
 def test_render_absurd_size_is_one_line(scene_path, tmp_path, capsys, monkeypatch):
-    pytest.importorskip("diffenv.limits", reason="the camera's size limits (diffenv/limits.py) are not in this tree yet")
     monkeypatch.setattr(diffenv, "render", _raises(AssertionError("rendered a 100000x100000 image")))
     assert main(["render", str(scene_path), "-o", str(tmp_path / "o.png"), "--size", "100000x100000"]) == 2
     line = _one_line_error(capsys.readouterr().err)

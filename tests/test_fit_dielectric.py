@@ -139,9 +139,9 @@ def test_auto_picks_a_two_interface_model_for_a_dielectric_sphere():
     img = img + np.random.default_rng(7).normal(0.0, 0.005, img.shape)
     res = fitting.fit(dataclasses.replace(truth, model="fresnel", interfaces=1), img, model="auto")
     sel = res.selection
-    assert sel["interfaces"] == 2 and sel["chosen"].endswith("2 interfaces"), sel["reason"]
-    assert sel["reason"].startswith(sel["chosen"] + " has the lowest BIC")
     bics = {k: v["bic"] for k, v in sel["candidates"].items()}
+    print(sel["reason"], bics)  # the README's BIC figures come from this line
+    assert sel["chosen"] == "dielectric, 2 interfaces" and sel["interfaces"] == 2, sel["reason"]
+    assert sel["reason"].startswith(sel["chosen"] + " has the lowest BIC")
     assert min(bics, key=bics.get) == sel["chosen"] and len(bics) == 5
-    if res.model == "dielectric":
-        assert abs(res.params_dict["eta"] - ETA) < 5e-3
+    assert res.model == "dielectric" and abs(res.params_dict["eta"] - ETA) < 5e-3

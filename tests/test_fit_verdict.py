@@ -29,6 +29,7 @@ def test_noise_estimate_within_20_percent(renders, kind):
     rng = np.random.default_rng(1)
     for sigma in (0.005, 0.01, 0.02, 0.05):
         got = estimate_noise([img + rng.normal(0.0, sigma, img.shape)])
+        print(f"{kind} sigma {sigma}: estimate / sigma = {got / sigma:.3f}")  # the README's figure
         assert abs(got / sigma - 1) < 0.2, (kind, sigma, got)
     # Noise-free: far below the smallest noise above (the renders' own high frequencies).
     assert estimate_noise([img]) < 0.2 * 0.005

@@ -308,7 +308,8 @@ def test_real_skybox_is_seamless_under_the_face_table(skybox_dir):
     # 0.94 at 32 px, 0.99 at 256 px), so the ratio is about 1; measured 0.93 (shipped) and 0.86 (real).
     # A wrongly oriented face puts unrelated texels side by side: flipping any one shipped face upside
     # down gives 2.5 (-Y) to 13 (+-X, +-Z), the real faces 2.3-2.6, except the nearly uniform night
-    # ground of the real -Y face (1.07). 1.2 leaves room for texture that is not smooth at one texel.
+    # ground of the real -Y face (1.07). The bound is the continuous image's own ratio, 1: both data
+    # sets are deterministic and pass with room (0.93, 0.86), and every single-face flip fails it.
     inner = np.mean(
         [
             np.abs(faces[:, :, -1] - faces[:, :, -2]).mean(),  # s = 1 side (last column)
@@ -317,7 +318,7 @@ def test_real_skybox_is_seamless_under_the_face_table(skybox_dir):
             np.abs(faces[:, 0] - faces[:, 1]).mean(),  # t = 0 side
         ]
     )
-    assert across < 1.2 * inner
+    assert across < inner, (across, inner)
     # Control: with +Z and -Z swapped the seams are clearly wrong (measured 7.3x worse on the shipped
     # faces, 4.4x on the real ones).
     swapped = CubeMap(cm.faces[jnp.array([0, 1, 2, 3, 5, 4])])

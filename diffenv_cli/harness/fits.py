@@ -137,16 +137,12 @@ def _max_rel_error(params: dict, truth: dict) -> float:
     return max(float(np.max(np.abs(np.asarray(params[k], np.float64) - np.asarray(v)) / np.abs(np.asarray(v)))) for k, v in truth.items())
 
 
-def _plain(d: dict) -> dict:
-    return {k: np.asarray(v, np.float64).tolist() for k, v in d.items()}
-
-
 def _fit_levels(levels, setup, cfg):
     """One coarse-to-fine fit: the setup's strategy on the first level, local solves after it."""
     init = {k: list(v) if isinstance(v, tuple) else v for k, v in setup.init}
     res = fitting.fit(levels[0][0], levels[0][1], init=init, solver=cfg.solver, strategy=setup.strategy)
     for scene, target in levels[1:]:
-        res = fitting.fit(scene, target, init=_plain(res.params_dict), solver=cfg.solver, strategy="local")
+        res = fitting.fit(scene, target, init=res.params_dict, solver=cfg.solver, strategy="local")
     return res
 
 
@@ -211,7 +207,7 @@ def fit_sweep(setup: FitSetup | None = None, configs: list[FitConfig] | None = N
                 "rmse": float(res.rmse),
                 "steps": int(res.steps),
                 "result": res.result,
-                "params": _plain(pd),
+                "params": pd,
             }
         )
     base = rows[0]["median_s"]
