@@ -186,9 +186,12 @@ def main():
     print(markdown_table(["renderer", "compile s", "median ms", "spread ms", "ratio to mitsuba"], body))
     means = ", ".join(f"{k} {images[k].mean():.3f}" for k in images)
     print(f"\nimage means (sanity, not expected equal): {means}")
+    # The target is met by the call a user makes (the README's `eqx.filter_jit(diffenv.render)(scene,
+    # params)`, the "traces inside" row), not by the fastest path one has to know to ask for.
+    user = timings["diffenv (traces inside)"].median_s
     best = min(t.median_s for k, t in timings.items() if k.startswith("diffenv"))
-    verdict = "MET" if best <= 0.5 * mts else "NOT met"
-    print(f"target diffenv <= 0.5x mitsuba: {verdict} (best diffenv row {best / mts:.2f}x)")
+    verdict = "MET" if user <= 0.5 * mts else "NOT met"
+    print(f"target diffenv <= 0.5x mitsuba (the README call): {verdict} ({user / mts:.2f}x; fastest cached path {best / mts:.2f}x)")
 
 
 if __name__ == "__main__":
