@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import os
 import tempfile
-import warnings
 from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
 
 from .errors import InputError
+from .hdrio import encode_float_image, read_float_image
 
 __all__ = [
     "WRITE_SUFFIXES",
@@ -93,11 +93,15 @@ def read_image(path: str | os.PathLike, *, linear: bool = False, channels: int |
     try:
         if path.suffix.lower() == ".npy":
             img = np.load(path, allow_pickle=False)
+        elif path.suffix.lower() in HDR_SUFFIXES:
+            img = read_float_image(path)
         else:
             # Pillow (imageio's PNG reader) reduces 16-bit RGB/RGBA PNGs to 8 bits: decode those here.
             img = _read_png16_colour(path)
             if img is None:
                 img = iio.imread(path)
+    except InputError:
+        raise
     except Exception as exc:  # imageio raises many types; the user needs the file and the reason
         raise InputError(f"cannot read image ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})", path=path) from None
     img = np.asarray(img)
@@ -249,16 +253,7 @@ def _encode(image: np.ndarray, suffix: str, linear: bool) -> bytes:
         np.save(buf, image.astype(np.float32))
         return buf.getvalue()
     if suffix in HDR_SUFFIXES:
-        try:
-            with warnings.catch_warnings():
-                # Without a plugin for the format, Pillow warns before it fails: the failure is what we report.
-                warnings.simplefilter("ignore")
-                return iio.imwrite("<bytes>", image.astype(np.float32), extension=suffix)
-        except Exception:  # imageio raises KeyError, RuntimeError, ... when no plugin writes the format
-            raise InputError(
-                f"cannot write {suffix} files here: no installed imageio plugin writes them (install one, e.g. imageio's "
-                "freeimage plugin, or write .npy for float output)"
-            ) from None
+        return encode_float_image(image, suffix)
     img = linear_to_srgb(image) if linear else np.clip(image, 0.0, 1.0)
     # Pillow explicitly: imageio's default for TIFF is a legacy plugin that fails on numpy 2.
     return iio.imwrite("<bytes>", np.round(img * 255.0).astype(np.uint8), extension=suffix, plugin="pillow")
@@ -284,7 +279,7 @@ def write_image(path: str | os.PathLike, image: np.ndarray, *, force: bool = Fal
 
     ``.png``/``.jpg``/``.bmp``/``.tif``: clipped to [0, 1] and quantised to 8 bits (sRGB-encoded
     first if ``linear``). ``.npy``: float32 array as is. ``.exr``/``.hdr``/``.pfm``: float32
-    through imageio (needs an imageio plugin for the format). Refuses to overwrite without ``force``.
+    (:mod:`diffenv.hdrio`; needs the ``hdr`` extra). Refuses to overwrite without ``force``.
 
     Raises:
         InputError: the suffix is not one of :data:`WRITE_SUFFIXES`, or no installed plugin writes it.

@@ -18,7 +18,9 @@ scene file. Geometry types: ``sphere`` (center, radius), ``torus`` (center, axis
 minor), ``plane`` (point, normal, extent), ``mesh`` (path, smooth, backend, scale,
 translate). Environment: ``folder`` (+ optional ``prefix``), ``files`` (face name -> path),
 ``cross``, ``equirect`` (+ ``size``), or ``procedural`` (``studio``/``checker``/``ramp``, +
-``size``); ``linear: true`` decodes sRGB.
+``size``); ``linear: true`` decodes sRGB. ``"targets": {"encoding": "srgb"}`` says the target
+images are sRGB-encoded (8-bit photographs): the fit decodes them to linear; the default
+``"linear"`` takes their values as they are.
 
 ``"params"`` may be left out (the model's defaults); if given it must name every parameter of
 the model, each a JSON number or a list of numbers (``"0.6"`` and ``true`` are not numbers).
@@ -64,6 +66,9 @@ class SceneFile:
         has_params: whether the file gave ``"params"``.
         images: per view, the target image path or ``None``.
         masks: per view, the mask path or ``None``.
+        target_encoding: how the target images' integer values are encoded: ``"linear"`` (the
+            default: values / 255 as they are) or ``"srgb"`` (decoded to linear before fitting,
+            e.g. 8-bit photographs). Float images (``.npy``, ``.exr``, ``.hdr``) are linear either way.
     """
 
     path: Path | None
@@ -72,6 +77,7 @@ class SceneFile:
     has_params: bool
     images: list
     masks: list
+    target_encoding: str = "linear"
 
     @property
     def scene(self) -> Scene:
@@ -210,6 +216,21 @@ def _params(r: FieldReader, model: str):
     return params
 
 
+TARGET_ENCODINGS = ("linear", "srgb")
+
+
+def _targets(r: FieldReader) -> str:
+    """The ``"targets"`` object: ``{"encoding": "linear" | "srgb"}`` (default linear)."""
+    t = r.get("targets", "object", None)
+    if t is None:
+        return "linear"
+    t.check_keys({"encoding"})
+    enc = t.get("encoding", "str", "linear")
+    if enc not in TARGET_ENCODINGS:
+        raise t.err("encoding", f"expected one of {list(TARGET_ENCODINGS)}, got {show_json(enc)}")
+    return enc
+
+
 def _render_options(r: FieldReader):
     opts = r.get("render", "object", None)
     ro = {}
@@ -239,8 +260,9 @@ def parse_scene(obj: dict, path: str | os.PathLike | None = None, *, overrides: 
     """
     path = Path(path) if path is not None else None
     r = FieldReader(obj, path, "")
-    r.check_keys({"model", "params", "camera", "cameras", "geometry", "envmap", "render", "lights", "comment"})
+    r.check_keys({"model", "params", "camera", "cameras", "geometry", "envmap", "render", "lights", "targets", "comment"})
     r.get("comment", "str", None)
+    encoding = _targets(r)
     model = r.get("model", "str")
     if model not in MODELS:
         raise r.err("model", f"unknown model {show_json(model)}; expected one of {sorted(MODELS)}")
@@ -272,7 +294,7 @@ def parse_scene(obj: dict, path: str | os.PathLike | None = None, *, overrides: 
         if "spp" in cam_over:
             cam = cam.with_spp(cam_over["spp"])
         scenes.append(relabelled(lambda cam=cam: Scene(cam, geometry, envmap, model, lights=lights, **ro), path, renames))
-    return SceneFile(path, scenes, params, has_params, [v[1] for v in views], [v[2] for v in views])
+    return SceneFile(path, scenes, params, has_params, [v[1] for v in views], [v[2] for v in views], encoding)
 
 
 def load_scene(path: str | os.PathLike, **overrides) -> SceneFile:

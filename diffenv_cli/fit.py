@@ -26,14 +26,26 @@ TARGET_NAMES = ("target.png", "target.exr", "target.hdr", "target.npy", "target.
 _CHANNEL_NAMES = {1: "grey", 2: "grey and alpha", 4: "RGBA"}
 
 
-def _read_target(path: Path):
-    """A target image as RGB ``(H, W, 3)``; grey, grey+alpha or a translucent RGBA is an error."""
+def _read_target(path: Path, encoding: str = "linear", scene_path: Path | None = None):
+    """A target image as linear RGB ``(H, W, 3)``; grey, grey+alpha or a translucent RGBA is an error.
+
+    ``encoding="srgb"`` (the scene file's ``targets.encoding``) decodes an integer image's sRGB
+    values to linear; a float image (``.npy``, ``.exr``, ``.hdr``, ``.pfm``) is linear already, so
+    asking to decode one is an error naming the scene file's field.
+    """
     import numpy as np
 
     from diffenv import InputError
-    from diffenv.images import read_image
+    from diffenv.images import HDR_SUFFIXES, read_image
 
-    t = read_image(path, channels=None)
+    if encoding == "srgb" and path.suffix.lower() in HDR_SUFFIXES + (".npy",):
+        raise InputError(
+            f"targets.encoding is 'srgb', but {path.name} is a float image (linear already): give 8/16-bit PNG/JPEG targets "
+            "or encoding 'linear'",
+            path=scene_path,
+            field="targets.encoding",
+        )
+    t = read_image(path, channels=None, linear=encoding == "srgb")
     c = t.shape[-1]
     if c == 4:
         # An opaque alpha carries nothing; a translucent one would weigh pixels, which is a mask's job.
@@ -111,7 +123,7 @@ def load_folder(folder: Path) -> FitFolder:
     for i, (img, msk, sc) in enumerate(zip(images, sf.masks, sf.scenes, strict=True)):
         if img is None:
             raise InputError("missing field 'image' (each camera needs its target image)", path=scene_path, field=f"cameras[{i}].image")
-        t = _read_target(img)
+        t = _read_target(img, sf.target_encoding, scene_path)
         if not np.all(np.isfinite(t)):
             raise InputError(f"target holds {int((~np.isfinite(t)).sum())} NaN/Inf value(s)", path=img)
         H, W = sc.camera.height, sc.camera.width

@@ -262,20 +262,13 @@ def test_write_image_formats_round_trip(tmp_path, suffix):
         np.testing.assert_allclose(back, img, atol=1e-7 if suffix == ".npy" else 0.5 / 255)
 
 
-def _can_write(suffix):
-    try:
-        check_image_path(Path("/tmp") / f"never-written{suffix}", force=True)
-        return True
-    except diffenv.InputError:
-        return False
-
-
-@pytest.mark.skipif(_can_write(".exr"), reason="an imageio plugin for EXR is installed here")
-def test_hdr_without_a_plugin_is_an_input_error_before_any_work(tmp_path):
-    with pytest.raises(diffenv.InputError, match=r"x\.exr: -o: cannot write \.exr files here"):
-        check_image_path(tmp_path / "x.exr", field="-o")
-    with pytest.raises(diffenv.InputError, match="cannot write .exr files"):
-        write_image(tmp_path / "x.exr", np.zeros((2, 2, 3)))
+@pytest.mark.parametrize("suffix, module", [(".exr", "OpenEXR"), (".hdr", "cv2")])
+def test_hdr_without_its_library_is_an_input_error_before_any_work(tmp_path, monkeypatch, suffix, module):
+    monkeypatch.setitem(sys.modules, module, None)  # import fails as if not installed
+    with pytest.raises(diffenv.InputError, match=rf"x\{suffix}: -o: {suffix} files need the .* package: pip install 'diffenv\[hdr\]'"):
+        check_image_path(tmp_path / f"x{suffix}", field="-o")
+    with pytest.raises(diffenv.InputError, match=rf"{suffix} files need"):
+        write_image(tmp_path / f"x{suffix}", np.zeros((2, 2, 3)))
     assert list(tmp_path.iterdir()) == []
 
 
