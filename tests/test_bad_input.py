@@ -126,6 +126,17 @@ def c_unknown_key(d):
     return _fit(d)
 
 
+def c_targets_encoding_unknown(d):
+    _scene(d, targets={"encoding": "gamma22"})
+    return _fit(d)
+
+
+def c_targets_srgb_on_float(d):
+    np.save(d / "view0.npy", np.zeros((8, 8, 3), np.float32))
+    _scene(d, targets={"encoding": "srgb"}, edit=lambda s: s["cameras"][0].update(image="view0.npy"))
+    return _fit(d)
+
+
 def c_camera_and_cameras(d):
     _scene(d, camera=SCENE["cameras"][0])
     return _fit(d)
@@ -529,6 +540,8 @@ CLI_CASES = [
     ("scene empty", c_scene_empty, ["scene.json"]),
     ("scene is a list", c_scene_list, ["scene.json", "object"]),
     ("unknown scene key", c_unknown_key, ["scene.json", "colour"]),
+    ("targets.encoding unknown", c_targets_encoding_unknown, ["scene.json", "targets.encoding", "gamma22"]),
+    ("srgb targets that are float", c_targets_srgb_on_float, ["scene.json", "targets.encoding", "view0.npy", "float"]),
     ("camera and cameras", c_camera_and_cameras, ["scene.json", "camera"]),
     ("cameras empty", c_cameras_empty, ["scene.json", "cameras"]),
     ("cameras[1].up", c_second_camera_up, ["scene.json", "cameras[1].up"]),
