@@ -13,7 +13,7 @@ import math
 import os
 from pathlib import Path
 
-__all__ = ["check_input_file", "name_value", "nonnegative_int", "positive_float", "positive_int", "size_arg"]
+__all__ = ["check_input_file", "name_list", "name_value", "nonnegative_int", "positive_float", "positive_int", "size_arg"]
 
 
 def size_arg(text: str) -> tuple[int, int]:
@@ -72,6 +72,16 @@ def name_value(text: str) -> tuple[str, object]:
     if not all(math.isfinite(v) for v in vals):
         raise argparse.ArgumentTypeError(f"expected finite numbers after '{name}=', got {value!r}")
     return name, vals[0] if len(vals) == 1 else vals
+
+
+def name_list(text: str) -> list[str]:
+    """``"a,b,c"`` as ``["a", "b", "c"]``: non-empty names, none repeated."""
+    names = [n.strip() for n in text.split(",")]
+    if not all(names):
+        raise argparse.ArgumentTypeError(f"expected comma-separated names (e.g. eta,exposure), got {text!r}")
+    if len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(f"a name is repeated in {text!r}")
+    return names
 
 
 def check_input_file(path: str | os.PathLike, what: str = "file") -> Path:

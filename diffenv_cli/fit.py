@@ -15,139 +15,12 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import NamedTuple
 
-from .argtypes import name_value, positive_float, positive_int
+from .argtypes import name_list, name_value, positive_float, positive_int
+from .fit_folder import TARGET_NAMES, FitFolder, load_folder
 from .fit_output import check_out_folder, remove_stale_tmp, signals_deferred, sigterm_interrupts, write_staged
 
 __all__ = ["TARGET_NAMES", "FitFolder", "load_folder", "register"]
-
-TARGET_NAMES = ("target.png", "target.exr", "target.hdr", "target.npy", "target.jpg")
-_CHANNEL_NAMES = {1: "grey", 2: "grey and alpha", 4: "RGBA"}
-
-
-def _read_target(path: Path, encoding: str = "linear", scene_path: Path | None = None):
-    """A target image as linear RGB ``(H, W, 3)``; grey, grey+alpha or a translucent RGBA is an error.
-
-    ``encoding="srgb"`` (the scene file's ``targets.encoding``) decodes an integer image's sRGB
-    values to linear; a float image (``.npy``, ``.exr``, ``.hdr``, ``.pfm``) is linear already, so
-    asking to decode one is an error naming the scene file's field.
-    """
-    import numpy as np
-
-    from diffenv import InputError
-    from diffenv.images import HDR_SUFFIXES, read_image
-
-    if encoding == "srgb" and path.suffix.lower() in HDR_SUFFIXES + (".npy",):
-        raise InputError(
-            f"targets.encoding is 'srgb', but {path.name} is a float image (linear already): give 8/16-bit PNG/JPEG targets "
-            "or encoding 'linear'",
-            path=scene_path,
-            field="targets.encoding",
-        )
-    t = read_image(path, channels=None, linear=encoding == "srgb")
-    c = t.shape[-1]
-    if c == 4:
-        # An opaque alpha carries nothing; a translucent one would weigh pixels, which is a mask's job.
-        if not np.all(t[..., 3] >= 1.0):
-            raise InputError(
-                "target has an alpha channel that is not opaque everywhere; give the weights as a mask (cameras[i].mask)", path=path
-            )
-        t = t[..., :3]
-    elif c != 3:
-        name = f" ({_CHANNEL_NAMES[c]})" if c in _CHANNEL_NAMES else ""
-        raise InputError(f"target has {c} channel{'s' if c != 1 else ''}{name}; expected RGB", path=path)
-    return t
-
-
-def _check_truth(tp: Path, truth) -> None:
-    """``truth.json``: an object whose optional ``params`` maps names to numbers or lists of numbers."""
-    from diffenv import InputError
-
-    if not isinstance(truth, dict):
-        raise InputError(f"expected a JSON object, got {type(truth).__name__}", path=tp)
-    params = truth.get("params")
-    if "params" in truth and not isinstance(params, dict):
-        raise InputError(f"expected an object of parameter names to numbers, got {type(params).__name__}", path=tp, field="params")
-
-    def number(v):
-        return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-    for k, v in (params or {}).items():
-        if not (number(v) or (isinstance(v, list) and v and all(number(e) for e in v))):
-            raise InputError(f"expected a number or a list of numbers, got {json.dumps(v)}", path=tp, field=f"params.{k}")
-
-
-class FitFolder(NamedTuple):
-    """A fit folder read by :func:`load_folder`."""
-
-    scene_file: object  # diffenv.scene.SceneFile
-    images: list  # per view the target image's path
-    targets: list  # per view (H, W, 3) float64
-    masks: list  # per view (H, W, 1) float64, or None
-    truth: dict | None  # truth.json, checked
-
-
-def load_folder(folder: Path) -> FitFolder:
-    """Read a fit folder: ``scene.json`` plus one target image per camera (and optional masks).
-
-    Layout: ``scene.json`` with ``"cameras": [{..., "image": "view0.png", "mask": "mask0.png"}]``,
-    or with one ``"camera"`` and a ``target.png`` (or .exr/.hdr/.npy) beside it.
-
-    Raises :class:`diffenv.InputError` naming the file (and field) for: a target that is not RGB
-    (grey, grey+alpha, an RGBA image whose alpha is not opaque everywhere: give a mask instead),
-    holds NaN/Inf or does not match its camera; a mask that does not match its camera or selects
-    no pixel (``cameras[i].mask``); a ``truth.json`` that is not JSON, not an object, or whose
-    ``params`` is not an object of names to numbers or lists of numbers.
-    """
-    import numpy as np
-
-    import diffenv
-    from diffenv import InputError
-    from diffenv.images import read_image
-
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise InputError("fit folder not found", path=folder)
-    scene_path = folder / "scene.json"
-    if not scene_path.is_file():
-        raise InputError("missing scene file scene.json", path=folder)
-    sf = diffenv.load_scene(scene_path)
-    images = list(sf.images)
-    if len(images) == 1 and images[0] is None:
-        found = [folder / n for n in TARGET_NAMES if (folder / n).is_file()]
-        if not found:
-            raise InputError(f"no target image: give cameras[i].image in scene.json or add one of {list(TARGET_NAMES)}", path=folder)
-        images = [found[0]]
-    targets, masks = [], []
-    for i, (img, msk, sc) in enumerate(zip(images, sf.masks, sf.scenes, strict=True)):
-        if img is None:
-            raise InputError("missing field 'image' (each camera needs its target image)", path=scene_path, field=f"cameras[{i}].image")
-        t = _read_target(img, sf.target_encoding, scene_path)
-        if not np.all(np.isfinite(t)):
-            raise InputError(f"target holds {int((~np.isfinite(t)).sum())} NaN/Inf value(s)", path=img)
-        H, W = sc.camera.height, sc.camera.width
-        if t.shape[:2] != (H, W):
-            raise InputError(f"image is {t.shape[1]}x{t.shape[0]} but its camera is {W}x{H}", path=img)
-        targets.append(t)
-        if msk is not None:
-            m = read_image(msk, channels=1)
-            if m.shape[:2] != (H, W):
-                raise InputError(f"mask is {m.shape[1]}x{m.shape[0]} but its camera is {W}x{H}", path=msk)
-            if not np.any(m > 0):
-                raise InputError("mask selects no pixel (it is black everywhere)", path=msk, field=f"cameras[{i}].mask")
-            masks.append(m)
-        else:
-            masks.append(None)
-    truth = None
-    tp = folder / "truth.json"
-    if tp.is_file():
-        try:
-            truth = json.loads(tp.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise InputError(f"invalid JSON ({getattr(e, 'msg', None) or e.reason})", path=tp) from None
-        _check_truth(tp, truth)
-    return FitFolder(sf, images, targets, masks, truth)
 
 
 def _for_cli(e, scene_path: Path, images, masks, init_from: Path | None = None):
@@ -249,15 +122,22 @@ def _cmd_fit(args) -> int:
 
     import diffenv
     import fitting
+    from fitting.nuisance import nuisance_spec
     from fitting.options import DEFAULT_ETA_RANGE, FitOptions, check_scan_start
 
     sf, images, targets, masks, truth = load_folder(folder)
     model = args.model or sf.model
     names = set(diffenv.MODELS[model].names) if model != "auto" else {"eta", "bias", "scale", "power"}
-    for flag, pairs in (("--fix", args.fix), ("--init", args.init)):
+    nuisance = nuisance_spec(sf.scene.geometry)
+    for flag, pairs in (("--fix", args.fix), ("--init", args.init), ("--free", [(n, None) for n in args.free or []])):
         for k, _ in pairs:
-            if k not in names:
-                raise InputError(f"unknown parameter {k!r} for model {model!r}; it has {sorted(names) or 'none'}", field=flag)
+            if k not in names and k not in nuisance:
+                raise InputError(
+                    f"unknown parameter {k!r} for model {model!r}; it has {sorted(names) or 'none'} and the nuisance parameters "
+                    f"{sorted(nuisance)}",
+                    field=flag,
+                )
+    free = args.free
     # The scene's own "params" are render parameters: the fit never starts from them (a target
     # rendered from the same file would otherwise be "recovered" for free).
     init, fixed, strategy, previous = dict(args.init), dict(args.fix), args.strategy, None
@@ -266,19 +146,37 @@ def _cmd_fit(args) -> int:
         previous = _load_previous(result_path, model)
         try:  # the previous result's own parameters: errors name result.json
             kept = {k: v for k, v in previous.get("fixed", {}).items() if k not in fixed}
-            fitting.check_start(FitOptions(model=model, init=previous["params"], fixed=kept, ordered=args.ordered, strategy="local"))
+            fitting.check_start(
+                FitOptions(model=model, init=previous["params"], fixed=kept, ordered=args.ordered, strategy="local", nuisance=nuisance)
+            )
         except InputError as e:
             raise _for_cli(e, sf.path, images, mask_files, result_path) from None
         fixed = {**kept, **fixed}
         init = dict(previous["params"])
+        # The nuisance parameters the previous fit moved start where it left them, and stay free.
+        moved = {k: d["value"] for k, d in (previous.get("nuisance") or {}).items() if isinstance(d, dict) and not d.get("fixed")}
+        init.update({k: v for k, v in moved.items() if k in nuisance})
+        if free is None and moved:
+            free = [n for n in diffenv.MODELS[model].names if n not in fixed] + [k for k in moved if k in nuisance and k not in fixed]
         strategy = "local"  # the scans ran (or were interrupted) in the fit resumed
     init = {k: v for k, v in init.items() if k not in fixed} or None
     try:  # counts, types and bounds first; the scan's range below, in the command line's words
-        fitting.check_start(FitOptions(model=model, init=init, fixed=fixed, ordered=args.ordered, strategy="local"))
+        fitting.check_start(
+            FitOptions(model=model, init=init, free=free, fixed=fixed, ordered=args.ordered, strategy="local", nuisance=nuisance)
+        )
     except InputError as e:
         raise _for_cli(e, sf.path, images, mask_files) from None
     if strategy == "scan" and init and "eta" in init and "eta" in names and "eta" not in fixed:
         check_scan_start(init["eta"], DEFAULT_ETA_RANGE, field="--init eta", hint="--strategy local")
+    if args.mask == "object":
+        # The object's pixels in every view (shrunk by the pose margin), within the mask files' weights.
+        objects = []
+        for i, s in enumerate(sf.scenes):
+            try:
+                objects.append(fitting.object_mask(s))
+            except InputError as e:
+                raise InputError(f"--mask object: {e.message}", path=sf.path, field=f"cameras[{i}]") from None
+        masks = [o[..., None] if m is None else o[..., None] * np.asarray(m) for o, m in zip(objects, masks, strict=True)]
     if sf.has_params:
         print("note: scene.json params are render parameters; the fit does not start from them (use --init)", file=sys.stderr)
     quiet = args.quiet
@@ -302,6 +200,7 @@ def _cmd_fit(args) -> int:
                 targets,
                 model=model,
                 init=init,
+                free=free,
                 fixed=fixed,
                 masks=masks,
                 solver=args.solver,
@@ -364,7 +263,8 @@ def _write_files(tmp: Path, data: dict, res, sf, targets, masks) -> None:
         # model="auto" chose a candidate traced through the object (fitting.selection).
         scenes = [dataclasses.replace(s, interfaces=res.selection["interfaces"]) for s in scenes]
     problem = fitting.Problem.build(scenes, targets, masks, model=res.model)
-    renders = eqx.filter_jit(lambda pr, p: pr.renders(p))(problem, res.params)
+    nuisance = {k: np.asarray(d["value"], dtype=float) for k, d in res.nuisance.items()}
+    renders = eqx.filter_jit(lambda pr, p, nu: pr.renders(p, nu))(problem, res.params, nuisance)
     for i, (img, t) in enumerate(zip(renders, targets, strict=True)):
         img = np.asarray(img)
         write_image(tmp / f"fit_view{i}.png", img)
@@ -394,6 +294,21 @@ def register(sub) -> None:
         default=[],
         metavar="NAME=VALUE",
         help="start value (repeatable), e.g. eta=0.7,0.7,0.7 (default: the library's; never scene.json's params, which are for rendering)",
+    )
+    p.add_argument(
+        "--free",
+        type=name_list,
+        default=None,
+        metavar="NAMES",
+        help="exactly the parameters to fit, comma-separated, e.g. eta,exposure,geometry.radius (default: every material parameter; "
+        "the nuisance parameters exposure and the pose, geometry.center/radius/major/minor/translation/scale/rotation, only when named)",
+    )
+    p.add_argument(
+        "--mask",
+        choices=["object"],
+        default=None,
+        help="object: fit only the pixels that see the object, shrunk by a margin for the pose's uncertainty (for photographs, "
+        "whose background is not the environment map); combined with the scene's mask files",
     )
     p.add_argument("--fix", type=name_value, action="append", default=[], metavar="NAME=VALUE", help="hold a parameter fixed (repeatable)")
     p.add_argument("--solver", choices=["lm", "gn", "dogleg", "bfgs"], default=None, help="optimistix solver (default lm, or the preset's)")

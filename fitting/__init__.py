@@ -15,6 +15,8 @@ Modules:
 * :mod:`fitting.selection`: ``model="auto"`` (the lowest BIC).
 * :mod:`fitting.progress`: the cost recorder, Ctrl-C, the quiet stop.
 * :mod:`fitting.problem`: :class:`Problem` (targets, masks, geometry passes, residuals).
+* :mod:`fitting.nuisance`: exposure and pose, fitted only when ``free`` names them.
+* :mod:`fitting.masks`: :func:`object_mask` (``masks="object"``, for photographs).
 * :mod:`fitting.params`: :class:`ParamSpace`, :data:`BOUNDS`, :data:`PLAUSIBLE`.
 * :mod:`fitting.report`: :class:`FitResult` and the uncertainty analysis.
 * :mod:`fitting.verdict`: the images' noise (:func:`estimate_noise`) and whether the residual exceeds it.
@@ -31,6 +33,7 @@ _EXPORTS = {
     "SOLVERS": ".options",
     "check_start": ".solve",
     "estimate_noise": ".verdict",
+    "object_mask": ".masks",
     "fit": ".solve",
 }
 

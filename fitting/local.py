@@ -67,7 +67,7 @@ def robust(loss: str, r2: Float[ArrayLike, "*batch"], delta: float) -> Float[Arr
 def _solve(problem, z0, fixed, space, solver, max_steps, loss, delta):
     def residuals(z, args):
         prob, fx = args
-        res = prob.residuals(space.material(space.z_to_theta(z), fx))
+        res = prob.residuals(*space.split(space.z_to_theta(z), fx))
         cost = 0.5 * sum(jnp.sum(r * r) for r in jax.tree.leaves(res))
         jax.debug.callback(record, cost, z)
         return res
@@ -89,7 +89,7 @@ def _solve_normal(views, z0, fixed, space, mask, max_steps, rtol, atol):
 
     def fn(u, args):
         views_, fx, mask_ = args
-        c, g, H = normal_equations(lambda z: space.material(space.z_to_theta(z), fx), unravel(u), views_, per_channel_eta(space))
+        c, g, H = normal_equations(lambda z: space.split(space.z_to_theta(z), fx), unravel(u), views_, per_channel_eta(space))
         jax.debug.callback(record, c, unravel(u))
         g, H = masked(g, H, mask_)
         return c, (g, H, c)
@@ -100,14 +100,14 @@ def _solve_normal(views, z0, fixed, space, mask, max_steps, rtol, atol):
 @eqx.filter_jit
 def cost_at(problem: Problem, z: dict, fixed: dict, space: ParamSpace) -> Float[Array, ""]:
     """``0.5 * sum(residual^2)`` at the unconstrained point ``z`` (the problem's per-view passes)."""
-    res = problem.residuals(space.material(space.z_to_theta(z), fixed))
+    res = problem.residuals(*space.split(space.z_to_theta(z), fixed))
     return 0.5 * sum(jnp.sum(r * r) for r in jax.tree.leaves(res))
 
 
 @eqx.filter_jit
 def normal_at(views: Views, z: dict, fixed: dict, space: ParamSpace) -> tuple[Float[Array, ""], Float[Array, " p"], Float[Array, "p p"]]:
     """``(cost, g, H)`` at ``z`` in the solver's ravelled ``u`` (see :func:`fitting.normal.normal_equations`)."""
-    return normal_equations(lambda z_: space.material(space.z_to_theta(z_), fixed), z, views, per_channel_eta(space))
+    return normal_equations(lambda z_: space.split(space.z_to_theta(z_), fixed), z, views, per_channel_eta(space))
 
 
 def per_channel_eta(space: ParamSpace) -> bool:

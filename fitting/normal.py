@@ -41,6 +41,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, PyTree
 import diffenv
 from diffenv import InputError
 
+from .nuisance import render_planes
 from .problem import Problem
 
 __all__ = [
@@ -114,7 +115,9 @@ def view_terms(
 
     ``view`` is ``(scene, (pass, texture, target, weight), unravel)``: a view as
     :func:`sum_over_views` passes it, plus the ``unravel`` of ``jax.flatten_util.ravel_pytree(z)``.
-    ``material_fn`` takes the parameter dict ``z`` (``u`` is ``ravel_pytree(z)``, keys sorted).
+    ``material_fn`` takes the parameter dict ``z`` (``u`` is ``ravel_pytree(z)``, keys sorted) and
+    returns the material, or ``(material, nuisance)`` with the exposure and pose of
+    :mod:`fitting.nuisance` (a pose recomputes the view's geometry pass).
     With ``per_channel_eta`` (dispersion with a free RGB ``eta``: channel ``c`` depends only on
     ``eta[c]``) the Jacobian is formed by groups: one tangent per channel through that channel's
     refraction only, and the other parameters' tangents with ``eta`` held constant (their
@@ -125,7 +128,9 @@ def view_terms(
     sw = jnp.sqrt(w[..., 0])
 
     def res_z(z):
-        planes = diffenv.render_planes(scene, material_fn(z), gp, tex)
+        out = material_fn(z)
+        material, nuisance = out if isinstance(out, tuple) else (out, None)
+        planes = render_planes(scene, material, nuisance, gp, tex)
         return tuple(sw * (pl - t[..., c]) for c, pl in enumerate(planes))
 
     p = u.shape[0]

@@ -127,6 +127,8 @@ class FitOptions:
         devices: devices to split the views over with ``accumulate`` (``None``: all, for 2+ views).
         noise: the images' noise standard deviation for the verdict (:mod:`fitting.verdict`);
             ``None`` estimates it from the targets.
+        nuisance: the nuisance parameters the scenes have, ``{name: (shapes, start)}``
+            (:func:`fitting.nuisance.nuisance_spec`; ``None``: none may be named).
 
     Raises :class:`InputError` on construction for an unknown strategy, loss or solver, or a
     bad scan grid (:func:`check_scan_grid`), or a bad ``noise`` (:func:`check_noise`).
@@ -151,6 +153,7 @@ class FitOptions:
     accumulate: bool | None = None
     devices: int | None = None
     noise: float | None = None
+    nuisance: dict | None = None
 
     def __post_init__(self):
         check_noise(self.noise)

@@ -35,6 +35,8 @@ from jaxtyping import Array, ArrayLike, Float
 import diffenv
 from diffenv import InputError
 
+from .nuisance import NUISANCE_BOUNDS, is_nuisance
+
 __all__ = ["BOUNDS", "DEFAULT_INIT", "PLAUSIBLE", "ParamSpace", "as_value", "check_in_bounds", "material_shapes", "ordered_eta_theta"]
 
 BOUNDS = {
@@ -49,6 +51,7 @@ BOUNDS = {
     "specular": (-np.inf, np.inf),
     "eta_base": (0.0, np.inf),
     "eta_spread": (0.0, np.inf),
+    **NUISANCE_BOUNDS,  # exposure and pose (fitting.nuisance)
 }
 
 # The box random starts are drawn from (and the default eta scan range).
@@ -158,6 +161,8 @@ class ParamSpace:
         shapes: shape of each free natural parameter.
         ordered: ``True`` when ``eta`` is parametrised as ordered dispersion
             (``eta_r >= eta_g >= eta_b`` via ``eta_base``, ``eta_spread``).
+        starts: the default start of each nuisance parameter the scene has
+            (:func:`fitting.nuisance.nuisance_spec`; not part of the structure).
     """
 
     model: str
@@ -165,34 +170,46 @@ class ParamSpace:
     fixed: dict
     shapes: dict
     ordered: bool = False
+    starts: dict = dataclasses.field(default_factory=dict)
 
     @classmethod
-    def build(cls, model: str, free=None, fixed=None, ordered: bool = False, rgb: bool = False) -> "ParamSpace":
+    def build(
+        cls, model: str, free=None, fixed=None, ordered: bool = False, rgb: bool = False, nuisance: dict | None = None
+    ) -> "ParamSpace":
         """Free = the model's parameters minus ``fixed`` (or exactly ``free`` when given).
 
         A free ``eta`` is per channel ``(3,)`` for ``dispersion``, and for ``dielectric`` with
         ``rgb`` (one chain per channel, conventions.md §4.4); a scalar otherwise.
-        Raises :class:`InputError` for a name the model does not use (a mirror has no eta).
+        ``nuisance``: the nuisance parameters the scene has, ``{name: (shape, start)}``
+        (:mod:`fitting.nuisance`); they are free only where ``free`` names them, and may be fixed.
+        Raises :class:`InputError` for a name the model does not use (a mirror has no eta) and
+        the scene has no nuisance parameter of.
         """
         cls_ = diffenv.MODELS.get(model)
         if cls_ is None:
             raise InputError(f"unknown model {model!r}; expected one of {sorted(diffenv.MODELS)}", field="model")
+        nuisance = dict(nuisance or {})
         names = cls_.names
         fixed = dict(fixed or {})
         for k in list(fixed) + list(free or []):
-            if k not in names:
+            if k not in names and k not in nuisance:
+                extra = f" (nuisance parameters here: {sorted(nuisance)})" if nuisance and not is_nuisance(k) else ""
+                what = "the scene has no nuisance parameter" if is_nuisance(k) else f"model {model!r} has no parameter"
                 raise InputError(
-                    f"model {model!r} has no parameter {k!r}; it uses {list(names) or 'none'}", field=f"fixed.{k}" if k in fixed else "free"
+                    f"{what} {k!r}; the model uses {list(names) or 'none'}{extra}", field=f"fixed.{k}" if k in fixed else "free"
                 )
         chosen = [n for n in (free if free is not None else names) if n not in fixed]
         for k, v in fixed.items():
             # A single number stays a scalar (a per-channel eta may be fixed at one value).
-            v = as_value(k, v, material_shapes(k), "fixed")
-            check_in_bounds(k, v, "fixed", closed=True)
+            v = as_value(k, v, (nuisance[k][0],) if k in nuisance else material_shapes(k), "fixed")
+            # A fixed nuisance size or exposure must still be > 0 (a zero radius is no object).
+            check_in_bounds(k, v, "fixed", closed=not is_nuisance(k))
             fixed[k] = v
         shapes = {}
         for n in chosen:
-            if n == "eta":
+            if n in nuisance:
+                shapes[n] = nuisance[n][0]
+            elif n == "eta":
                 shapes[n] = (3,) if model == "dispersion" or (rgb and model == "dielectric") else ()
             elif n in ("ambient", "diffuse", "specular"):
                 shapes[n] = (3,)
@@ -206,7 +223,7 @@ class ParamSpace:
             shapes.pop("eta")
             shapes["eta_base"] = ()
             shapes["eta_spread"] = ()
-        return cls(model, tuple(chosen), fixed, shapes, ordered)
+        return cls(model, tuple(chosen), fixed, shapes, ordered, {k: np.asarray(st, np.float64) for k, (_, st) in nuisance.items()})
 
     def _key(self):
         return (self.model, self.free, tuple(sorted(self.fixed)), tuple(sorted(self.shapes.items())), self.ordered)
@@ -262,9 +279,9 @@ class ParamSpace:
 
         ``fixed`` overrides the stored fixed values (jitted code passes them as arrays).
         """
-        m = dict(self.fixed_arrays() if fixed is None else fixed)
+        m = {k: v for k, v in (self.fixed_arrays() if fixed is None else fixed).items() if not is_nuisance(k)}
         for n in self.free:
-            if n in ("eta_base", "eta_spread"):
+            if n in ("eta_base", "eta_spread") or is_nuisance(n):
                 continue
             m[n] = theta[n]
         if self.ordered:
@@ -275,6 +292,21 @@ class ParamSpace:
     def material(self, theta: dict, fixed: dict | None = None):
         """The material pytree (:func:`diffenv.make_params`) of :meth:`material_dict`."""
         return diffenv.make_params(self.model, self.material_dict(theta, fixed))
+
+    def nuisance(self, theta: dict, fixed: dict | None = None) -> dict:
+        """The nuisance values (exposure, pose) of ``theta`` plus the fixed ones, by name; ``{}`` when none."""
+        out = {k: v for k, v in (self.fixed_arrays() if fixed is None else fixed).items() if is_nuisance(k)}
+        out.update({n: theta[n] for n in self.free if is_nuisance(n)})
+        return out
+
+    def split(self, theta: dict, fixed: dict | None = None) -> tuple:
+        """``(material, nuisance)``: what :func:`fitting.nuisance.render_planes` takes."""
+        return self.material(theta, fixed), self.nuisance(theta, fixed)
+
+    @property
+    def nuisance_free(self) -> tuple[str, ...]:
+        """The free nuisance parameters, in ``free`` order."""
+        return tuple(n for n in self.free if is_nuisance(n))
 
     def init_theta(self, init: dict | None) -> dict:
         """Natural-parameter start values from a material-name dict (defaults where absent).
@@ -287,7 +319,7 @@ class ParamSpace:
         """
         init = dict(init or {})
         for k, v in init.items():
-            if k not in diffenv.MODELS[self.model].names:
+            if k not in diffenv.MODELS[self.model].names and k not in self.starts:
                 raise InputError(f"model {self.model!r} has no parameter {k!r}", field=f"init.{k}")
             if k in self.fixed:
                 continue  # held at its fixed value (checked by build); the start is not used
@@ -303,7 +335,8 @@ class ParamSpace:
                     raise InputError(f"ordered dispersion needs eta_r >= eta_g >= eta_b, got {eta.tolist()}", field="init.eta")
                 theta.update(ordered_eta_theta(eta))
                 continue
-            v = np.broadcast_to(np.asarray(init.get(n, DEFAULT_INIT[n]), dtype=float), self.shapes[n])
+            default = self.starts[n] if n in self.starts else DEFAULT_INIT[n]
+            v = np.broadcast_to(np.asarray(init.get(n, default), dtype=float), self.shapes[n])
             check_in_bounds(n, v, "init")
             theta[n] = np.array(v)
         return theta

@@ -13,6 +13,9 @@ from jaxtyping import Array, ArrayLike, Float
 import diffenv
 from diffenv import InputError
 
+from .masks import object_mask
+from .nuisance import render_planes
+
 __all__ = ["Image", "Mask", "Problem", "with_model"]
 
 # A target image; a mask of per-pixel weights (one weight, or one per channel, which are averaged).
@@ -55,13 +58,15 @@ class Problem(eqx.Module):
         cls,
         scenes: diffenv.Scene | Sequence[diffenv.Scene],
         targets: Image | Sequence[Image],
-        masks: Mask | Sequence[Mask | None] | None = None,
+        masks: Mask | Sequence[Mask | None] | str | None = None,
         model: str | None = None,
     ) -> "Problem":
         """Validate shapes and compute each view's geometry pass once.
 
         One scene serves every target. ``masks``: one per target (``None``: every pixel weighs 1);
-        a 3-channel mask is averaged over its channels. ``model`` re-shades every scene with it.
+        a 3-channel mask is averaged over its channels; ``"object"``: each view's object pixels
+        shrunk by a margin (:func:`fitting.masks.object_mask`), for photographs whose background
+        is not the environment map. ``model`` re-shades every scene with it.
 
         Raises :class:`InputError` when the counts differ, a target or mask does not match its
         camera, a target holds NaN/Inf, a mask weight is negative or not finite, a mask selects
@@ -78,6 +83,10 @@ class Problem(eqx.Module):
             scenes = scenes * len(targets)
         if len(scenes) != len(targets):
             raise InputError(f"got {len(scenes)} scenes for {len(targets)} target images", field="targets")
+        if isinstance(masks, str):
+            if masks != "object":
+                raise InputError(f"expected 'object', a mask or a list of masks, got {masks!r}", field="masks")
+            masks = [object_mask(s) for s in scenes]
         if masks is None:
             masks = [None] * len(targets)
         masks = list(masks) if isinstance(masks, (list, tuple)) else [masks]
@@ -137,21 +146,29 @@ class Problem(eqx.Module):
         """View ``i``'s prepared cube map, or ``None`` (prepared inside every render)."""
         return None if self.textures is None else self.textures[i]
 
-    def renders(self, material) -> tuple[Float[Array, "H W 3"], ...]:
-        """Per view the ``(H, W, 3)`` image."""
+    def renders(self, material, nuisance: dict | None = None) -> tuple[Float[Array, "H W 3"], ...]:
+        """Per view the ``(H, W, 3)`` image (with the ``nuisance`` exposure and pose, :mod:`fitting.nuisance`)."""
+        if nuisance:
+            return tuple(
+                jnp.stack(render_planes(s, material, nuisance, gp, self.texture(i)), axis=-1)
+                for i, (s, gp) in enumerate(zip(self.scenes, self.passes, strict=True))
+            )
         return tuple(
             diffenv.render(s, material, gp, self.texture(i)) for i, (s, gp) in enumerate(zip(self.scenes, self.passes, strict=True))
         )
 
-    def residuals(self, material) -> tuple[tuple[Float[Array, "H W"], Float[Array, "H W"], Float[Array, "H W"]], ...]:
+    def residuals(
+        self, material, nuisance: dict | None = None
+    ) -> tuple[tuple[Float[Array, "H W"], Float[Array, "H W"], Float[Array, "H W"]], ...]:
         """Per view the three channel planes of ``sqrt(weight) * (render - target)``, ``(H, W)`` each.
 
         Channel planes (:func:`diffenv.render_planes`), not ``(H, W, 3)`` images: XLA runs them
-        several times faster (see ``benchmarks/render_speed.py``).
+        several times faster (see ``benchmarks/render_speed.py``). ``nuisance``: exposure and
+        pose (:func:`fitting.nuisance.render_planes`).
         """
         out = []
         for i, (s, gp, t, w) in enumerate(zip(self.scenes, self.passes, self.targets, self.weights, strict=True)):
-            planes = diffenv.render_planes(s, material, gp, self.texture(i))
+            planes = render_planes(s, material, nuisance, gp, self.texture(i))
             sw = jnp.sqrt(w[..., 0])
             out.append(tuple(sw * (pl - t[..., c]) for c, pl in enumerate(planes)))
         return tuple(out)

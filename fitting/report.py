@@ -13,6 +13,7 @@ from jaxtyping import ArrayLike, Float
 
 import diffenv
 
+from .nuisance import is_nuisance
 from .params import ParamSpace
 from .problem import Problem
 
@@ -56,6 +57,8 @@ class FitResult:
             noise_source: ``"given"`` (``fit(noise=...)``) or ``"estimated"`` (from the targets).
         residual_ratio: ``rmse`` over the noise (floored at 8-bit quantisation); above 3 the
             flag ``flags["model"]`` says the model does not explain the images (:mod:`fitting.verdict`).
+        nuisance: the nuisance parameters fitted or fixed (:mod:`fitting.nuisance`): per name
+            ``{"value": ..., "stderr": ..., "fixed": bool}`` (empty when the fit had none).
     """
 
     model: str
@@ -81,6 +84,7 @@ class FitResult:
     noise: float | None = None
     noise_source: str | None = None
     residual_ratio: float | None = None
+    nuisance: dict = dataclasses.field(default_factory=dict)
 
     def __repr__(self) -> str:
         # The dataclass repr would print the whole optimistix solution (its solver state).
@@ -131,6 +135,7 @@ class FitResult:
                 "noise": None if self.noise is None else float(self.noise),
                 "noise_source": self.noise_source,
                 "residual_ratio": None if self.residual_ratio is None else float(self.residual_ratio),
+                "nuisance": self.nuisance,
             }
         )
 
@@ -140,6 +145,8 @@ class FitResult:
         for k, v in self.params_dict.items():
             se = self.stderr.get(k)
             lines.append(f"  {k:10s} {_fmt(v)}  +- {_fmt(se) if se is not None else '-'}")
+        for k, d in self.nuisance.items():
+            lines.append(f"  {k:10s} {_fmt(d['value'])}  +- {_fmt(d['stderr'])}{'  (fixed)' if d['fixed'] else ''}")
         if self.residual_ratio is not None:
             lines.append(f"  noise {self.noise:.3g} ({self.noise_source}); residual rmse / noise {self.residual_ratio:.2f}")
         for k, why in self.flags.items():
@@ -151,7 +158,7 @@ class FitResult:
 def _residual_and_jacobian(problem, space, flat, fixed):
     def resid(f):
         th = space.flat_to_theta(f)
-        return jnp.concatenate([jnp.ravel(r) for r in jax.tree.leaves(problem.residuals(space.material(th, fixed)))])
+        return jnp.concatenate([jnp.ravel(r) for r in jax.tree.leaves(problem.residuals(*space.split(th, fixed)))])
 
     return resid(flat), jax.jacfwd(resid)(flat)
 
@@ -164,6 +171,7 @@ def uncertainty(
     ``cov = s^2 (J^T J)^+`` with ``s^2 = RSS / (n - p)`` and ``J`` the Jacobian of the weighted
     residuals with respect to the natural parameters (their own units); material standard errors
     follow by the delta method (for ordered dispersion: the RGB eta from base and spread).
+    Free nuisance parameters (:mod:`fitting.nuisance`) get their standard errors by name too.
     ``normal = (rss, JtJ)`` supplies them (accumulated per view by the fit) instead of forming
     ``J``. The analysis is on the column-scaled ``J^T J`` (eigen-decomposition: its eigenvalues
     are the squared singular values of the scaled ``J``).
@@ -178,7 +186,8 @@ def uncertainty(
     def mat_flat(flat):
         m = space.material_dict(space.flat_to_theta(flat), fixed)
         names = [n for n in diffenv.MODELS[space.model].names if n in m and n not in space.fixed]
-        return jnp.concatenate([jnp.ravel(m[n]) for n in names]), names
+        # (only nuisance parameters free: no material entry, an empty vector)
+        return jnp.concatenate([jnp.ravel(m[n]) for n in names] or [jnp.zeros((0,), flat.dtype)]), names
 
     if normal is None:
         r, J = _residual_and_jacobian(problem, space, flat0, fixed)
@@ -235,7 +244,7 @@ def uncertainty(
         if partners:
             flags[lab] = f"not determined: not separable from {sorted(partners)} (Jacobian rank {rank} < {p})"
             se[i] = math.inf
-        elif se[i] > max(abs(theta_vals[i]), 1e-12):
+        elif se[i] > max(abs(theta_vals[i]), 1e-12) and not additive(lab):
             flags[lab] = f"poorly determined: standard error {se[i]:.3g} exceeds the value {theta_vals[i]:.3g}"
     # Delta method to the material's own parameters.
     (mvals, names) = mat_flat(flat0)
@@ -252,6 +261,18 @@ def uncertainty(
         vals = se_m[i : i + k]
         stderr[n] = float(vals[0]) if m_shapes[n] == () else vals.tolist()
         i += k
+    i = 0
+    for n in space.free:  # nuisance parameters are natural parameters themselves
+        k = int(np.prod(space.shapes[n]))
+        if is_nuisance(n):
+            stderr[n] = float(se[i]) if space.shapes[n] == () else se[i : i + k].tolist()
+        i += k
     for n in space.fixed:
         stderr[n] = 0.0 if np.ndim(space.fixed[n]) == 0 else [0.0] * int(np.size(space.fixed[n]))
     return stderr, corr, flags, cond, rank, rss
+
+
+def additive(label: str) -> bool:
+    """Offsets (a centre, a translation, a rotation) have no scale of their own: a standard error
+    larger than a value near 0 says nothing, so they get no "poorly determined" flag."""
+    return label.split("[", 1)[0] in ("geometry.center", "geometry.translation", "geometry.rotation")

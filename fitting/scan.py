@@ -31,6 +31,7 @@ import diffenv
 
 from .local import local_solve, make_solver, num_steps
 from .normal import Views, stack_views, sum_over_views
+from .nuisance import is_nuisance
 from .options import FitOptions
 from .params import ParamSpace, ordered_eta_theta
 from .problem import Problem
@@ -150,7 +151,8 @@ def global_scan(
             )
             sub_theta = {n: theta[n] for n in fresnel_free}
         else:
-            sub = ParamSpace.build(space.model, free=fresnel_free, fixed={**space.fixed, "eta": eta0})
+            material_fixed = {k: v for k, v in space.fixed.items() if not is_nuisance(k)}
+            sub = ParamSpace.build(space.model, free=fresnel_free, fixed={**material_fixed, "eta": eta0})
             sub_theta = {n: theta[n] for n in fresnel_free}
             sub_theta, sol = local_solve(problem, sub, sub_theta, solver, max_steps, "l2", 1.0, recorder, label="Fresnel solve")
             theta = {**at_g0, **sub_theta}
@@ -162,15 +164,20 @@ def global_scan(
         )
     # Stage 3: per-channel (or scalar) eta scan with the other parameters fixed, then refine.
     recorder.check()  # interrupted between stages
-    base = {k: v for k, v in theta.items() if k not in ("eta", "eta_base", "eta_spread")}
-    scan_space = ParamSpace.build(space.model, free=[n for n in space.free if n in base], fixed=space.fixed)
+    # The scans render the material alone, at the scene's pose and exposure 1 (fitting.nuisance):
+    # the nuisance parameters keep their values through them.
+    nuis = {k: v for k, v in theta.items() if is_nuisance(k)}
+    base = {k: v for k, v in theta.items() if k not in ("eta", "eta_base", "eta_spread") and not is_nuisance(k)}
+    scan_space = ParamSpace.build(
+        space.model, free=[n for n in space.free if n in base], fixed={k: v for k, v in space.fixed.items() if not is_nuisance(k)}
+    )
     etas = np.repeat(grid[:, None], 3, axis=1) if rgb else grid
     sse = np.asarray(sse_batch(scan_views, scan_space, base, fixed, jnp.asarray(etas)))
     if rgb:
         best = grid[np.argmin(sse, axis=0)]
     else:
         best = grid[int(np.argmin(sse.sum(axis=-1)))]
-    recorder.offer("eta scan", with_eta(space, base, best))
+    recorder.offer("eta scan", with_eta(space, {**nuis, **base}, best))
     recorder.check()  # interrupted during the coarse scan
     # The fine grid is padded to the coarse grid's length (repeating its last value) so that
     # both scans share one compiled function; the padding never wins the argmin (ties go first).
@@ -183,7 +190,7 @@ def global_scan(
     else:
         best = float(etas2[int(np.argmin(sse2.sum(axis=-1)))])
     log.append(f"eta scan with the other parameters fixed: eta {np.round(best, 5).tolist()}")
-    out = with_eta(space, base, best)
+    out = with_eta(space, {**nuis, **base}, best)
     recorder.offer("refined eta scan", out)
     return out
 

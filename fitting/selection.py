@@ -79,11 +79,15 @@ def candidate_options(options: FitOptions, model: str) -> FitOptions:
     Raises :class:`InputError` (field ``init.eta``) for a start eta that is not one or three numbers.
     """
     names = diffenv.MODELS[model].names
-    mi = {k: v for k, v in (options.init or {}).items() if k in names}
+    nuisance = set(options.nuisance or {})
+    mi = {k: v for k, v in (options.init or {}).items() if k in names or k in nuisance}
     if model != "dispersion" and "eta" in mi:
         mi["eta"] = float(np.mean(as_value("eta", mi["eta"], material_shapes("eta"), "init")))
-    mf = {k: v for k, v in (options.fixed or {}).items() if k in names}
-    return options.replace(model=model, init=mi, free=None, fixed=mf, ordered=options.ordered and model == "dispersion")
+    mf = {k: v for k, v in (options.fixed or {}).items() if k in names or k in nuisance}
+    # Every material parameter free, plus the nuisance parameters ``free`` names.
+    extra = [n for n in (options.free or []) if n in nuisance and n not in mf]
+    free = [n for n in names if n not in mf] + extra if extra else None
+    return options.replace(model=model, init=mi, free=free, fixed=mf, ordered=options.ordered and model == "dispersion")
 
 
 def select_model(scenes: Sequence[diffenv.Scene], targets, masks, options: FitOptions, t0: float) -> FitResult:

@@ -23,6 +23,7 @@ from diffenv import InputError
 
 from .local import cost_at, local_solve, make_solver, normal_at, normal_in_flat, num_steps
 from .normal import check_solver_for_normal, stack_views
+from .nuisance import is_nuisance
 from .options import FitOptions, check_scan_start
 from .params import DEFAULT_INIT, ParamSpace, as_value, check_in_bounds, material_shapes
 from .problem import Problem
@@ -49,20 +50,31 @@ def device_count(devices: int | None, n_views: int) -> int:
 
 
 def _space(options: FitOptions) -> ParamSpace:
-    """The parameter space of ``options``; parameters neither free nor fixed are held at their start."""
-    fixed, free, init = options.fixed, options.free, options.init
+    """The parameter space of ``options``; parameters neither free nor fixed are held at their start.
+
+    A nuisance parameter (:mod:`fitting.nuisance`) is free only where ``free`` names it; one that
+    ``init`` names but ``free`` does not is held at that value. ``exposure`` is per channel when
+    its start or fixed value has three entries.
+    """
+    fixed, free, init = dict(options.fixed or {}), options.free, dict(options.init or {})
+    nuisance = {}
+    for n, (shapes, start) in (options.nuisance or {}).items():
+        given = fixed.get(n, init.get(n))
+        shape = as_value(n, given, shapes, "fixed" if n in fixed else "init").shape if given is not None else shapes[0]
+        nuisance[n] = (shape, start)
+        if n in init and n not in fixed and (free is None or n not in free):
+            fixed[n] = init[n]
     if free is not None and options.model in diffenv.MODELS:
         # Fix (fitting tests): parameters neither free nor fixed are held at their start values
         # (``init``, else DEFAULT_INIT). They were left out of the material, which then took the
         # class defaults (e.g. Fresnel scale 0.9, not the given init), silently ignoring ``init``.
-        fixed = dict(fixed or {})
         held = [n for n in diffenv.MODELS[options.model].names if n not in free and n not in fixed]
         for n in held:
-            v = as_value(n, (init or {}).get(n, DEFAULT_INIT[n]), material_shapes(n), "init")
+            v = as_value(n, init.get(n, DEFAULT_INIT[n]), material_shapes(n), "init")
             check_in_bounds(n, v, "init")
             fixed[n] = v
     # A dielectric's eta is per channel when its start names three values (dielectric_rgb).
-    return ParamSpace.build(options.model, free=free, fixed=fixed, ordered=options.ordered, rgb=dielectric_rgb(options))
+    return ParamSpace.build(options.model, free=free, fixed=fixed, ordered=options.ordered, rgb=dielectric_rgb(options), nuisance=nuisance)
 
 
 def dielectric_rgb(options: FitOptions) -> bool:
@@ -212,7 +224,7 @@ def fit_one(problem: Problem | Callable[[], Problem], options: FitOptions, t0: f
     return FitResult(
         model=o.model,
         params=space.material(theta),
-        stderr=stderr,
+        stderr={k: v for k, v in stderr.items() if not is_nuisance(k)},
         correlation=corr,
         labels=space.labels(),
         cost=0.5 * rss,
@@ -232,6 +244,10 @@ def fit_one(problem: Problem | Callable[[], Problem], options: FitOptions, t0: f
         noise=noise,
         noise_source=source if noise is not None else None,
         residual_ratio=ratio,
+        nuisance={
+            k: {"value": np.asarray(v).tolist(), "stderr": stderr.get(k), "fixed": k not in space.free}
+            for k, v in space.nuisance({n: theta[n] for n in space.free}, space.fixed).items()
+        },
     )
 
 
@@ -248,6 +264,7 @@ def coarse_to_fine(problem: Problem, options: FitOptions, schedule: tuple[int, .
         level_options = options
         if res is not None:
             start = {k: v for k, v in res.params_dict.items() if k not in (options.fixed or {})}
+            start.update({k: d["value"] for k, d in res.nuisance.items() if not d["fixed"]})
             level_options = options.replace(init=start, strategy="local")
         if options.noise is not None:
             # The box filter averages factor^2 independent pixels: the noise of a level is sigma / factor.

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import diffenv
 from diffenv import InputError
 
+from .nuisance import check_names, nuisance_spec
 from .options import DEFAULT_ETA_RANGE, SOLVERS, FitOptions, check_loss, check_strategy, default_tolerances
 from .problem import Image, Mask, Problem
 from .report import FitResult
@@ -35,7 +36,7 @@ def check_start(options: FitOptions) -> None:
     if options.model != "auto":
         start_point(options)
         return
-    known = set().union(*(diffenv.MODELS[m].names for m in AUTO_MODELS))
+    known = set().union(*(diffenv.MODELS[m].names for m in AUTO_MODELS)) | set(options.nuisance or {})
     for what, given in (("init", options.init), ("fixed", options.fixed)):
         for k in given or {}:
             if k not in known:
@@ -51,7 +52,7 @@ def fit(
     init: dict | None = None,
     free: Sequence[str] | None = None,
     fixed: dict | None = None,
-    masks: Mask | Sequence[Mask | None] | None = None,
+    masks: Mask | Sequence[Mask | None] | str | None = None,
     *,
     solver: str | None = None,
     strategy: str = "scan",
@@ -81,9 +82,19 @@ def fit(
             a number, or one per channel for a dispersion eta. Must lie inside the bounds of
             :mod:`fitting.params`, and with ``strategy="scan"`` a start eta inside ``eta_range``
             (the scan replaces it; ``strategy="local"`` starts from it).
-        free: names to fit (default: every parameter of the model not in ``fixed``).
+        free: names to fit (default: every parameter of the model not in ``fixed``); exactly
+            these are fitted, the others held at their start. Besides the material's names it may
+            name the nuisance parameters of :mod:`fitting.nuisance`: ``exposure`` (a gain, or
+            per channel with a 3-value start) and the object's pose (``geometry.center``,
+            ``geometry.radius`` of a sphere; ``geometry.center``, ``geometry.major``,
+            ``geometry.minor`` of a torus; ``geometry.translation``, ``geometry.scale``,
+            ``geometry.rotation`` of a mesh), which are fitted only when named; the result's
+            ``nuisance`` holds their values and standard errors. ``init`` and ``fixed`` take
+            them too (default start: exposure 1 and the scene's pose).
         fixed: ``{name: value}`` held fixed (a number, or 3 for eta and the Phong colours).
-        masks: per view ``(H, W)``, ``(H, W, 1)`` or ``(H, W, 3)`` (averaged) weights (1 fits, 0 ignores).
+        masks: per view ``(H, W)``, ``(H, W, 1)`` or ``(H, W, 3)`` (averaged) weights (1 fits, 0 ignores);
+            ``"object"``: only the pixels that see the object, shrunk by a margin for the pose's
+            uncertainty (:mod:`fitting.masks`; for photographs, whose background is not the map).
         solver: ``"lm"`` (default, or the preset's), ``"gn"``, ``"dogleg"``, or ``"bfgs"`` (minimiser).
         strategy: ``"scan"`` (global eta scan then a joint solve; the default) or ``"local"``.
         ordered: parametrise dispersion as ``eta_r >= eta_g >= eta_b`` (base and spread).
@@ -135,6 +146,9 @@ def fit(
     wide = jnp.result_type(float) == jnp.float64 and all(s.camera.basis.dtype == jnp.float64 for s in scene_list)
     default_rtol, default_atol = default_tolerances(wide)
     model = model or scene_list[0].model
+    geometry = scene_list[0].geometry
+    for what, names in (("free", free or []), ("init", init or {}), ("fixed", fixed or {})):
+        check_names(names, geometry, what if what == "free" else None, what)
     options = FitOptions(
         model=model,
         init=init,
@@ -155,6 +169,7 @@ def fit(
         accumulate=accumulate,
         devices=devices,
         noise=noise,
+        nuisance=nuisance_spec(geometry),
     )
     # Every parameter checked before anything is rendered (a bad start fails at once).
     check_start(options)
