@@ -403,6 +403,23 @@ def c_init_eta_two(d):
     return _fit(d, "--init", "eta=1,2")
 
 
+def c_free_mesh_name_on_sphere(d):
+    return _fit(d, "--free", "eta,geometry.scale")
+
+
+def c_free_repeated(d):
+    return _fit(d, "--free", "eta,eta")
+
+
+def c_init_exposure_negative(d):
+    return _fit(d, "--free", "eta,exposure", "--init", "exposure=-2")
+
+
+def c_mask_object_too_small(d):
+    _scene(d, edit=lambda s: s["geometry"].update(radius=0.05))
+    return _fit(d, "--mask", "object")
+
+
 def c_init_unknown(d):
     return _fit(d, "--init", "roughness=0.2")
 
@@ -592,6 +609,10 @@ CLI_CASES = [
     ("truth params a list", c_truth_params_list, ["truth.json", "params"]),
     ("--init eta=1,2", c_init_eta_two, ["--init", "eta"]),
     ("--init unknown", c_init_unknown, ["--init", "roughness"]),
+    ("--free geometry.scale of a sphere", c_free_mesh_name_on_sphere, ["--free", "geometry.scale", "geometry.radius"]),
+    ("--free repeated", c_free_repeated, ["--free", "repeated"]),
+    ("--init exposure negative", c_init_exposure_negative, ["--init exposure", "outside"]),
+    ("--mask object empty", c_mask_object_too_small, ["scene.json", "cameras[0]", "--mask object", "empty"]),
     ("--init out of the scan", c_init_out_of_scan, ["--init", "eta"]),
     ("--init negative", c_init_negative, ["--init", "eta"]),
     ("--init without =", c_init_no_equals, ["--init"]),

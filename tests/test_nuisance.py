@@ -215,3 +215,31 @@ def test_erode_by_a_disk():
     m[1:8, 1:8] = True
     np.testing.assert_array_equal(erode(m, 2), np.pad(np.ones((3, 3), bool), 3))
     assert erode(m, 0).sum() == 49
+
+
+def test_cli_free_and_mask_object(tmp_path, capsys):
+    """``diffenv fit --free eta,exposure --mask object``: the exposure is recovered and written under
+    ``nuisance`` in result.json; the background (here deliberately wrong) is ignored."""
+    import json
+
+    from diffenv_cli.main import main
+
+    scene = {
+        "model": "glass",
+        "geometry": {"type": "sphere", "center": [0, 0, 0], "radius": 1.0},
+        "envmap": {"procedural": "studio", "size": 32},
+        "targets": {"encoding": "linear"},
+        "cameras": [{"eye": [0, 0.5, 4], "target": [0, 0, 0], "fov_y": 38, "width": 20, "height": 20, "image": "view0.npy"}],
+    }
+    (tmp_path / "scene.json").write_text(json.dumps(scene))
+    sf = diffenv.load_scene(tmp_path / "scene.json")
+    img = 0.8 * np.asarray(eqx.filter_jit(diffenv.render)(sf.scene, diffenv.Glass(0.68)))
+    obj = object_mask(sf.scene)
+    img = np.where(obj[..., None] > 0, img, 0.3)  # a "photo" background the environment does not explain
+    np.save(tmp_path / "view0.npy", img.astype(np.float32))
+    assert main(["fit", str(tmp_path), "--free", "eta,exposure", "--mask", "object", "-q"]) == 0
+    data = json.loads((tmp_path / "fit" / "result.json").read_text())
+    assert data["params"]["eta"] == pytest.approx(0.68, abs=1e-5)
+    assert data["nuisance"]["exposure"]["value"] == pytest.approx(0.8, abs=1e-5) and data["nuisance"]["exposure"]["stderr"] > 0
+    assert "exposure" in capsys.readouterr().out
+    assert (tmp_path / "fit" / "fit_view0.png").is_file()
