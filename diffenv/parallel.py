@@ -14,6 +14,7 @@ from collections.abc import Sequence
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.sharding import AxisType, Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 from jaxtyping import Array, Float
@@ -113,7 +114,13 @@ def split_views(items: list):
             batched.append(None)
             shared.append(x0)
         else:
-            batched.append(jnp.stack([v[j] for v in per_view]))
+            vals = [v[j] for v in per_view]
+            if any(isinstance(x, jax.core.Tracer) for x in vals):
+                batched.append(jnp.stack(vals))
+            else:
+                # Concrete leaves are stacked on the host: jnp.stack would compile one small XLA
+                # program per leaf shape (a dozen per fit, ~0.1 s each on 2 cores).
+                batched.append(jnp.asarray(np.stack([np.asarray(x) for x in vals])))
             shared.append(None)
     return jax.tree.unflatten(treedef, batched), jax.tree.unflatten(treedef, shared)
 

@@ -82,19 +82,65 @@ def _solve(problem, z0, fixed, space, solver, max_steps, loss, delta):
     return optx.least_squares(residuals, solver, z0, (problem, fixed), max_steps=max_steps, throw=False)
 
 
-@eqx.filter_jit
-def _solve_normal(views, z0, fixed, space, mask, max_steps, rtol, atol):
-    """Levenberg-Marquardt on per-view normal equations (``fitting.normal``); ``mask`` freezes entries."""
-    u0, unravel = jax.flatten_util.ravel_pytree(z0)
+def _normal_fn(space: ParamSpace):
+    """The objective of the normal-equations solve: ``u -> (cost, (g, H, cost))``, masked."""
 
     def fn(u, args):
-        views_, fx, mask_ = args
+        views_, fx, mask_, unravel = args
         c, g, H = normal_equations(lambda z: space.split(space.z_to_theta(z), fx), unravel(u), views_, per_channel_eta(space))
-        jax.debug.callback(record, c, unravel(u))
         g, H = masked(g, H, mask_)
         return c, (g, H, c)
 
-    return optx.minimise(fn, NormalLM(rtol=rtol, atol=atol), u0, (views, fixed, mask), has_aux=True, max_steps=max_steps, throw=False)
+    return fn
+
+
+_TAGS = frozenset()
+
+
+@eqx.filter_jit
+def _normal_init(views, z0, fixed, space, mask, rtol, atol):
+    u0, unravel = jax.flatten_util.ravel_pytree(z0)
+    fn, args = _normal_fn(space), (views, fixed, mask, unravel)
+    f_struct, aux_struct = eqx.filter_eval_shape(fn, u0, args)
+    return u0, NormalLM(rtol=rtol, atol=atol).init(fn, u0, args, {}, f_struct, aux_struct, _TAGS)
+
+
+@eqx.filter_jit
+def _normal_step(views, z0, u, state, fixed, space, mask, rtol, atol):
+    """One Levenberg-Marquardt step: ``(u, state, aux, done, result)``."""
+    unravel = jax.flatten_util.ravel_pytree(z0)[1]
+    fn, args = _normal_fn(space), (views, fixed, mask, unravel)
+    solver = NormalLM(rtol=rtol, atol=atol)
+    u, state, aux = solver.step(fn, u, args, {}, state, _TAGS)
+    done, result = solver.terminate(fn, u, args, {}, state, _TAGS)
+    return u, state, aux, done, result
+
+
+def _solve_normal(views, z0, fixed, space, mask, max_steps, rtol, atol, recorder: Recorder | None = None) -> optx.Solution:
+    """Levenberg-Marquardt on per-view normal equations (``fitting.normal``); ``mask`` freezes entries.
+
+    Stepped from Python (optimistix's ``init``/``step``/``terminate``, each compiled once): every
+    evaluation is reported to ``recorder`` between steps, so the compiled programs hold no host
+    callback, and JAX's persistent compilation cache can keep them (it does not store programs
+    with callbacks). ``recorder`` raises :class:`fitting.progress.Stopped` after an interrupt.
+    """
+    u, state = _normal_init(views, z0, fixed, space, mask, rtol, atol)
+    unravel = jax.flatten_util.ravel_pytree(z0)[1]
+    aux, result, steps = None, optx.RESULTS.nonlinear_max_steps_reached, 0
+    while steps < max_steps:
+        if recorder is not None:
+            recorder.check()
+        u, state, aux, done, res = _normal_step(views, z0, u, state, fixed, space, mask, rtol, atol)
+        steps += 1
+        if recorder is not None:
+            recorder(state.last_f, unravel(state.last_y))
+        if bool(done):
+            result = res
+            break
+    if aux is None:  # max_steps 0: the start's terms
+        c, g, H = normal_at(views, z0, fixed, space)
+        aux = (*masked(g, H, mask), c)
+    return optx.Solution(value=u, result=result, aux=aux, stats={"num_steps": jnp.asarray(steps), "max_steps": max_steps}, state=state)
 
 
 @eqx.filter_jit
@@ -171,7 +217,7 @@ def local_solve(
     recorder.begin(space, label)
     if views is not None:
         mask = free_mask(space, space.free if names is None else names)
-        sol = _solve_normal(views, z0, space.fixed_arrays(), space, mask, max_steps, rtol, atol)
+        sol = _solve_normal(views, z0, space.fixed_arrays(), space, mask, max_steps, rtol, atol, recorder)
         z = jax.flatten_util.ravel_pytree(z0)[1](sol.value)
     else:
         sol = _solve(problem, z0, space.fixed_arrays(), space, solver, max_steps, loss, delta)

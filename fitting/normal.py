@@ -299,6 +299,10 @@ class _NormalState(eqx.Module):
     descent_state: Any
     terminate: jax.Array
     result: optx.RESULTS
+    # The point the last step evaluated and its cost (for a caller that steps the solver itself
+    # and reports every evaluation; NaN before the first step).
+    last_y: jax.Array
+    last_f: jax.Array
 
 
 def _info(fn, y, args):
@@ -342,6 +346,8 @@ class NormalLM(optx.AbstractMinimiser):
             descent_state=self.descent.init(y, f_info_struct),
             terminate=jnp.array(False),
             result=optx.RESULTS.successful,
+            last_y=y,
+            last_f=jnp.full((), jnp.nan, f_info_struct.f.dtype),
         )
 
     def step(self, fn, y, args, options, state, tags):
@@ -373,6 +379,8 @@ class NormalLM(optx.AbstractMinimiser):
             descent_state=descent_state,
             terminate=terminate,
             result=result,
+            last_y=state.y_eval,
+            last_f=f_eval_info.f,
         )
         return y, new, aux
 
