@@ -90,7 +90,9 @@ def run(name: str) -> list[dict]:
             }
         )
         r = rows[-1]
-        print(f"{name}: {r['fit']}: eta {np.round(eta, 5).tolist()} (truth {np.round(eta_true, 5).tolist()}), max error {r['max_error']:.2e}")
+        print(
+            f"{name}: {r['fit']}: eta {np.round(eta, 5).tolist()} (truth {np.round(eta_true, 5).tolist()}), max error {r['max_error']:.2e}"
+        )
     return rows
 
 
