@@ -69,6 +69,8 @@ class SceneFile:
         target_encoding: how the target images' integer values are encoded: ``"linear"`` (the
             default: values / 255 as they are) or ``"srgb"`` (decoded to linear before fitting,
             e.g. 8-bit photographs). Float images (``.npy``, ``.exr``, ``.hdr``) are linear either way.
+        spp_given: per view, whether the file (or an override) set the camera's ``spp`` (the fit
+            command uses its own default where it did not).
     """
 
     path: Path | None
@@ -78,6 +80,7 @@ class SceneFile:
     images: list
     masks: list
     target_encoding: str = "linear"
+    spp_given: list | None = None
 
     @property
     def scene(self) -> Scene:
@@ -107,7 +110,7 @@ def _camera(r: FieldReader, in_list: bool):
     cam = relabelled(lambda: Camera.look_at(*args, spp=spp, seed=seed), r.path, {"camera": r.prefix})
     image = r.get("image", "path", None) if in_list else None
     mask = r.get("mask", "path", None) if in_list else None
-    return cam, image, mask
+    return cam, image, mask, "spp" in r.obj
 
 
 _GEOMETRY_FIELDS = {"sphere": "geometry", "torus": "geometry", "plane": "geometry", "mesh": "geometry"}
@@ -288,13 +291,14 @@ def parse_scene(obj: dict, path: str | os.PathLike | None = None, *, overrides: 
     # the top-level model and geometry).
     renames = {"scene.model": "model", "scene.geometry": "geometry", "scene.lights": "lights", "scene": "render"}
     scenes = []
-    for cam, _, _ in views:
+    for cam, *_ in views:
         if "width" in cam_over or "height" in cam_over:
             cam = cam.with_size(cam_over.get("width", cam.width), cam_over.get("height", cam.height))
         if "spp" in cam_over:
             cam = cam.with_spp(cam_over["spp"])
         scenes.append(relabelled(lambda cam=cam: Scene(cam, geometry, envmap, model, lights=lights, **ro), path, renames))
-    return SceneFile(path, scenes, params, has_params, [v[1] for v in views], [v[2] for v in views], encoding)
+    spp_given = ["spp" in cam_over or v[3] for v in views]
+    return SceneFile(path, scenes, params, has_params, [v[1] for v in views], [v[2] for v in views], encoding, spp_given)
 
 
 def load_scene(path: str | os.PathLike, **overrides) -> SceneFile:
