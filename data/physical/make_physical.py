@@ -42,8 +42,9 @@ Paths are followed to depth 256 (the blob keeps some light inside for dozens of 
 Mitsuba (``pip install mitsuba``, with a libLLVM >= 16 for Dr.Jit's LLVM backend; set
 ``DRJIT_LIBLLVM_PATH`` or it is searched for) is needed only to regenerate; the datasets are
 shipped. Existing datasets are kept unless ``--force`` (``--only NAME`` regenerates one). On 2
-cores the whole run takes about 8 minutes (the blob 5 of them). Mitsuba's LLVM backend sums
-samples in parallel, so a rerun can differ in the last float bits; everything else is seeded.
+cores the whole run takes about 8 minutes (the blob 5 of them). Every random choice is seeded
+(Mitsuba's seeds, the photo's noise); a rerun here gives bit-identical renders (another machine
+or thread count might change the last float bits of Mitsuba's sums).
 """
 
 from __future__ import annotations
