@@ -130,11 +130,12 @@ def tangents_for(args, basis, seed=0, n_random=N_RANDOM, argnums=(0, 1, 2, 3), l
     return dirs, labels, unravel, flat.dtype
 
 
-def run_derivs(f, args, basis, seed=0, argnums=(0, 1, 2, 3), eps=FD64_RENDER["eps"], length_scale=1.0):
-    """One compiled call: value, VJP of a random cotangent, and JVP/central/forward/backward FDs
-    along every tangent of :func:`tangents_for`."""
+def run_derivs(f, args, basis, seed=0, argnums=(0, 1, 2, 3), eps=FD64_RENDER["eps"], length_scale=1.0, u=None):
+    """One compiled call: value, VJP of a cotangent ``u`` (default: random normal), and
+    JVP/central/forward/backward FDs along every tangent of :func:`tangents_for`."""
     dirs, labels, unravel, dtype = tangents_for(args, basis, seed, argnums=argnums, length_scale=length_scale)
-    u = np.random.default_rng(seed + 100).standard_normal(_out_size(f, args))
+    if u is None:
+        u = np.random.default_rng(seed + 100).standard_normal(_out_size(f, args))
     y, pulled, (jv, fd, fwd, bwd) = _derivs(f, args, _stack_tangents(unravel, dirs, dtype), jnp.asarray(u, _out_dtype(f, args)), eps, True)
     return dict(
         y=y,
@@ -166,13 +167,12 @@ def check_render_grads(
     """Per-pixel JVP vs central FD, excluding pixels whose one-sided FDs disagree by more than
     ``kink*(1 + |FD|)`` (a kink or jump within one step: a smooth pixel's one-sided FDs differ by
     eps*|f''| <~ 5e-5 here, a texel-centre kink by the jump of the slope, 1e-3 .. 1); the VJP
-    against the JVP by duality (``u . Jv == (u^T J) . v``, exact up to rounding) and, when
-    nothing was excluded, against ``u . FD``."""
+    against the JVP by duality (``u . Jv == (u^T J) . v``, exact up to rounding) and against
+    ``u . FD``, with ``u`` zero on the pixel channels excluded for any tangent."""
     r = run_derivs(f, args, basis, seed=seed, eps=eps, length_scale=length_scale)
     assert_finite((r["y"], r["pulled"], r["jv"]), f"{name}: value/VJP/JVP")
-    ct = np.asarray(ravel_pytree(r["pulled"])[0], np.float64)
-    excluded = []
-    for k, (v, label) in enumerate(zip(r["dirs"], r["labels"], strict=True)):
+    excluded, smooth_all = [], np.ones(r["u"].shape, bool)
+    for k, label in enumerate(r["labels"]):
         jv, fd, fwd, bwd = r["jv"][k], r["fd"][k], r["fwd"][k], r["bwd"][k]
         smooth = np.abs(fwd - bwd) <= kink * (1 + np.abs(fd))
         frac = 1 - smooth.mean()
@@ -184,18 +184,33 @@ def check_render_grads(
         assert_close(
             jv[smooth], fd[smooth], rtol=rtol, atol=atol, what=f"{name}: JVP vs central FD per pixel ({label}, {frac:.1%} excluded)"
         )
+        smooth_all &= smooth
+    # The reverse-mode checks use a cotangent that is zero on every excluded pixel channel: there
+    # the render jumps or kinks within one FD step, and its derivative can be dominated by
+    # rounding (pow(x, 1e-4) at a base x ~ 1e-16 left by the rounding of 1 + dot(N, I) at
+    # normal incidence has x-derivative ~1e12), so neither duality, exact only up to rounding
+    # times the condition number, nor the FD can be held to a tight tolerance there. One more
+    # run of the same compiled computation (only the cotangent changes).
+    if not smooth_all.all():
+        r = dict(
+            r,
+            u=r["u"] * smooth_all,
+            pulled=run_derivs(f, args, basis, seed=seed, eps=eps, length_scale=length_scale, u=r["u"] * smooth_all)["pulled"],
+        )
+    ct = np.asarray(ravel_pytree(r["pulled"])[0], np.float64)
+    for k, (v, label) in enumerate(zip(r["dirs"], r["labels"], strict=True)):
+        jv, fd = r["jv"][k], r["fd"][k]
         rev, dual = float(ct @ v), float(r["u"] @ jv)
         scale = float(np.linalg.norm(r["u"]) * np.linalg.norm(jv))
         assert_close(rev, dual, rtol=1e-9, atol=1e-12 * max(scale, 1.0), what=f"{name}: VJP vs JVP duality ({label})")
-        if smooth.all():
-            ref = float(r["u"] @ fd)
-            assert_close(
-                rev,
-                ref,
-                rtol=rtol,
-                atol=atol + rtol * float(np.linalg.norm(r["u"]) * np.linalg.norm(fd)),
-                what=f"{name}: VJP vs central FD ({label})",
-            )
+        ref = float(r["u"] @ fd)
+        assert_close(
+            rev,
+            ref,
+            rtol=rtol,
+            atol=atol + rtol * float(np.linalg.norm(r["u"]) * np.linalg.norm(fd)),
+            what=f"{name}: VJP vs central FD over the smooth pixels ({label})",
+        )
     return r, excluded
 
 
