@@ -12,6 +12,7 @@ and no absorption). With ``interfaces=1`` the transmitted ray goes straight to t
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -64,10 +65,8 @@ def dielectric_chain(
         the weights, the rays, the texels and the analytic geometry.
     """
     inv_eta = safe_div(1.0, jnp.asarray(eta), fill=1.0)
-    w = jnp.asarray(weight)
-    pos, cur = origin, direction
-    out = None
-    for _ in range(max_bounces + 1):
+
+    def hit(w, pos, cur):
         h, N = inner_hit(geometry, pos, cur, rel_eps)
         lost = ~h.mask
         F = fresnel_dielectric(cur, N, inv_eta)
@@ -76,10 +75,23 @@ def dielectric_chain(
         exit_dir = jnp.where(lost[..., None], cur, T)
         exit_w = jnp.where(lost, w, w * (1.0 - F))
         term = exit_w[..., None] * lookup(tex, exit_dir, lod, channel=channel)
-        out = term if out is None else out + term
         w = jnp.where(lost, 0.0, w * F)
         pos = jnp.where(lost[..., None], pos, h.position)
         cur = jnp.where(lost[..., None], cur, reflect(cur, N))
+        return term, w, pos, cur
+
+    # The first hit outside the loop (it fixes the shape of the sum), the other max_bounces in a
+    # lax.scan: one compiled hit however many bounces are followed (an unrolled chain grows the
+    # program, its compile time and its derivative's memory with max_bounces).
+    out, w, pos, cur = hit(jnp.asarray(weight), origin, direction)
+
+    def step(carry, _):
+        out, w, pos, cur = carry
+        term, w, pos, cur = hit(w, pos, cur)
+        return (out + term, w, pos, cur), None
+
+    if max_bounces > 0:
+        (out, w, pos, cur), _ = jax.lax.scan(step, (out, w, pos, cur), None, length=max_bounces)
     if tir == "reflect":
         out = out + w[..., None] * lookup(tex, cur, lod, channel=channel)
     return out

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
@@ -98,7 +99,9 @@ def trace_through(
     bounces = jnp.zeros(batch, jnp.int32)
     prim = jnp.full(batch, -1, jnp.int32)
     pos, cur = origin, direction
-    for _ in range(max_bounces + 1):
+
+    def step(carry, _):
+        weight, out, exit_pos, exited, lost, bounces, prim, pos, cur = carry
         done = exited | lost
         h, N = inner_hit(geometry, pos, cur, rel_eps)
         T = refract(cur, N, inv_eta)
@@ -120,6 +123,13 @@ def trace_through(
         # Trapped rays reflect internally and continue from the hit; finished rays stay put.
         pos = jnp.where(bounce[..., None], h.position, pos)
         cur = jnp.where(bounce[..., None], reflect(cur, N), cur)
+        return (weight, out, exit_pos, exited, lost, bounces, prim, pos, cur), None
+
+    # One compiled hit in a lax.scan however many bounces are followed (an unrolled loop grows
+    # the program, its compile time and its derivative's memory with max_bounces).
+    carry = (weight, out, exit_pos, exited, lost, bounces, prim, pos, cur)
+    carry, _ = jax.lax.scan(step, carry, None, length=max_bounces + 1)
+    weight, out, exit_pos, exited, lost, bounces, prim, pos, cur = carry
     # Still trapped after max_bounces internal reflections: the TIR policy decides.
     trapped = ~(exited | lost)
     out = jnp.where(trapped[..., None], cur, out)
