@@ -8,7 +8,8 @@ The candidates (:func:`auto_candidates`): glass, fresnel and dispersion as the s
 (their ``interfaces``), and where every view's object is closed (sphere, torus, watertight mesh)
 also the two physical light paths through it: dispersion with ``interfaces=2`` (unless the
 scenes already have it) and the ``dielectric`` with ``interfaces=2`` (the exact Fresnel
-reflectance at every interface, one eta). A real glass object is fitted much better by a
+reflectance at every interface) with one eta and with one eta per channel (dispersive glass).
+A real glass object is fitted much better by a
 two-interface model than by the lecture's single refraction, and the BIC says by how much.
 """
 
@@ -24,7 +25,7 @@ import numpy as np
 import diffenv
 
 from .options import FitOptions
-from .params import as_value, material_shapes
+from .params import DEFAULT_INIT, as_value, material_shapes
 from .problem import Problem
 from .report import FitResult
 from .single import fit_one
@@ -42,6 +43,7 @@ class Candidate:
     label: str
     model: str
     interfaces: int | None = None
+    rgb: bool = False  # eta per channel (the dielectric; dispersion always has it)
 
     def scenes(self, scenes: Sequence[diffenv.Scene]) -> list[diffenv.Scene]:
         """``scenes`` with this candidate's interfaces (the model is set by :meth:`Problem.build`)."""
@@ -53,12 +55,14 @@ class Candidate:
 def auto_candidates(scenes: Sequence[diffenv.Scene]) -> list[Candidate]:
     """The candidates of ``model="auto"`` for ``scenes`` (module docstring): :data:`AUTO_MODELS`,
     plus ``"dispersion, 2 interfaces"`` (when some scene has one interface) and
-    ``"dielectric, 2 interfaces"`` when every scene's geometry is closed."""
+    ``"dielectric, 2 interfaces"`` and ``"dielectric (RGB), 2 interfaces"`` when every scene's
+    geometry is closed."""
     out = [Candidate(m, m) for m in AUTO_MODELS]
     if scenes and all(getattr(s.geometry, "closed", False) for s in scenes):
         if any(s.interfaces != 2 for s in scenes):
             out.append(Candidate("dispersion, 2 interfaces", "dispersion", 2))
         out.append(Candidate("dielectric, 2 interfaces", "dielectric", 2))
+        out.append(Candidate("dielectric (RGB), 2 interfaces", "dielectric", 2, rgb=True))
     return out
 
 
@@ -73,8 +77,9 @@ def bic(cost: float, num_residuals: int, num_params: int) -> float:
     return n * math.log(rss / n) + num_params * math.log(n)
 
 
-def candidate_options(options: FitOptions, model: str) -> FitOptions:
-    """The options of ``model=auto``'s candidate ``model`` (see :func:`select_model`).
+def candidate_options(options: FitOptions, model: str, rgb: bool = False) -> FitOptions:
+    """The options of ``model=auto``'s candidate ``model`` (see :func:`select_model`); ``rgb``:
+    a dielectric with one eta per channel (its start: the given eta, or the default, per channel).
 
     Raises :class:`InputError` (field ``init.eta``) for a start eta that is not one or three numbers.
     """
@@ -84,6 +89,8 @@ def candidate_options(options: FitOptions, model: str) -> FitOptions:
     if model != "dispersion" and "eta" in mi:
         mi["eta"] = float(np.mean(as_value("eta", mi["eta"], material_shapes("eta"), "init")))
     mf = {k: v for k, v in (options.fixed or {}).items() if k in names or k in nuisance}
+    if rgb and "eta" not in mf:
+        mi["eta"] = [float(mi.get("eta", DEFAULT_INIT["eta"]))] * 3
     # Every material parameter free, plus the nuisance parameters ``free`` names.
     extra = [n for n in (options.free or []) if n in nuisance and n not in mf]
     free = [n for n in names if n not in mf] + extra if extra else None
@@ -105,7 +112,7 @@ def select_model(scenes: Sequence[diffenv.Scene], targets, masks, options: FitOp
     candidates = auto_candidates(scenes)
     for c in candidates:
         problem = Problem.build(c.scenes(scenes), targets, masks, model=c.model)
-        res = fit_one(problem, candidate_options(options, c.model), t0)
+        res = fit_one(problem, candidate_options(options, c.model, c.rgb), t0)
         k = len(res.labels)
         results[c.label] = res
         table[c.label] = {

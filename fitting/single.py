@@ -218,7 +218,7 @@ def fit_one(problem: Problem | Callable[[], Problem], options: FitOptions, t0: f
     n = problem.num_residuals
     rmse = math.sqrt(rss / max(n, 1))
     noise, source = (o.noise, "given") if o.noise is not None else (estimate_noise(problem.targets, problem.weights), "estimated")
-    ratio, verdict = model_verdict(rmse, noise)
+    ratio, verdict = model_verdict(rmse, noise, problem.scenes)
     if verdict is not None:
         flags = {**flags, "model": verdict}
     return FitResult(

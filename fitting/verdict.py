@@ -41,7 +41,7 @@ from collections.abc import Sequence
 import numpy as np
 from jaxtyping import ArrayLike, Float
 
-__all__ = ["NOISE_FLOOR", "RATIO_THRESHOLD", "estimate_noise", "model_verdict"]
+__all__ = ["NOISE_FLOOR", "RATIO_THRESHOLD", "SPP_ADVICE", "advice", "estimate_noise", "model_verdict"]
 
 RATIO_THRESHOLD = 3.0
 NOISE_FLOOR = 1.0 / (255.0 * math.sqrt(12.0))
@@ -110,12 +110,13 @@ def estimate_noise(
     return sigma
 
 
-def model_verdict(rmse: float, noise: float | None) -> tuple[float | None, str | None]:
+def model_verdict(rmse: float, noise: float | None, scenes: Sequence | None = None) -> tuple[float | None, str | None]:
     """``(ratio, flag)``: the residual RMSE over the noise (floored at :data:`NOISE_FLOOR`), and a
     sentence when the ratio exceeds :data:`RATIO_THRESHOLD` (else ``None``).
 
-    ``noise`` ``None`` (no estimate) gives ``(None, None)``; a non-finite ``rmse`` gives its ratio
-    and no flag (a failed fit says so elsewhere).
+    ``scenes`` (the fitted views, optional) make the sentence's advice fit them
+    (:func:`advice`). ``noise`` ``None`` (no estimate) gives ``(None, None)``; a non-finite
+    ``rmse`` gives its ratio and no flag (a failed fit says so elsewhere).
     """
     if noise is None or not math.isfinite(noise):
         return None, None
@@ -124,5 +125,29 @@ def model_verdict(rmse: float, noise: float | None) -> tuple[float | None, str |
         return ratio, None
     return ratio, (
         f"the model does not explain the images: the residual rmse {rmse:.3g} is {ratio:.1f} times the image noise "
-        f"{max(float(noise), NOISE_FLOOR):.3g} (more than {RATIO_THRESHOLD:g}x); try another model or render setting (e.g. interfaces=2)"
+        f"{max(float(noise), NOISE_FLOOR):.3g} (more than {RATIO_THRESHOLD:g}x); {advice(scenes)}"
     )
+
+
+# Below this many samples per pixel a render's pixel-integration error against an area-averaged
+# image (a photograph, a path tracer's box-filtered render) can exceed the noise by itself:
+# measured on data/physical/sphere_glass (96x96), the true dielectric leaves an rmse of 9.4e-3 at
+# 4 spp, 3.4e-3 at 16 and 1.8e-3 at 64 against Monte Carlo noise of 1.3e-3 (README).
+SPP_ADVICE = 16
+
+
+def advice(scenes: Sequence | None) -> str:
+    """What to try after a model flag, for these scenes: two interfaces for a closed object traced
+    through one; more samples per pixel below :data:`SPP_ADVICE` (the residual may be the render's
+    pixel integration, not the model); else another model."""
+    tips = []
+    if scenes and any(s.interfaces == 1 and getattr(s.geometry, "closed", False) for s in scenes):
+        tips.append("interfaces=2 (light through both sides of the closed object)")
+    if scenes:
+        spp = min(s.camera.spp for s in scenes)
+        if spp < SPP_ADVICE:
+            tips.append(
+                f"more samples per pixel (spp {spp} now; against photographs the pixel integration error alone can exceed the noise)"
+            )
+    tips.append("another model")
+    return "try " + ", or ".join(tips)

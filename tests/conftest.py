@@ -1,6 +1,8 @@
 """Test configuration: float64 everywhere (finite-difference checks need it), test data paths."""
 
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import jax
@@ -10,6 +12,37 @@ jax.config.update("jax_enable_x64", True)
 # The CLI's persistent compilation cache stays off in tests (in-process and subprocess runs alike),
 # so that no test writes to the user's cache folder; tests/test_cli_cache.py turns it on in a tmp dir.
 os.environ.setdefault("DIFFENV_NO_CACHE", "1")
+# XLA compilation dominates the test run: the tests compile with LLVM's cheap pipeline (set before
+# the backend starts, and inherited by the CLI subprocesses). Only speed and rounding (e.g. FMA
+# contraction) differ from a user's default build, and every check is stated up to rounding.
+# DIFFENV_TEST_FULL_OPT=1 tests the default pipeline instead.
+if os.environ.get("DIFFENV_TEST_FULL_OPT") != "1":
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+    ).strip()
+# One persistent compilation cache for the whole run: the two xdist workers and the CLI
+# subprocesses compile many of the same programs (the shipped fits, the same small scenes).
+# A fresh temporary folder per run, never the user's cache folder: made by the first process
+# (pytest itself, before it starts the xdist workers, which inherit its environment) and
+# removed by it at the end. DIFFENV_TEST_NO_SHARED_CACHE=1 turns it off.
+_OWN_CACHE = False
+if os.environ.get("DIFFENV_TEST_NO_SHARED_CACHE") != "1" and not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+    if not os.environ.get("_DIFFENV_TEST_CACHE"):
+        os.environ["_DIFFENV_TEST_CACHE"] = tempfile.mkdtemp(prefix="diffenv-test-jax-cache-")
+        _OWN_CACHE = True
+    for _k, _v in {
+        "jax_compilation_cache_dir": os.environ["_DIFFENV_TEST_CACHE"],
+        "jax_persistent_cache_min_compile_time_secs": 0.1,
+        "jax_persistent_cache_min_entry_size_bytes": 0,
+    }.items():
+        jax.config.update(_k, _v)
+        os.environ[_k.upper()] = str(_v)  # the CLI subprocesses
+
+
+def pytest_unconfigure(config):
+    if _OWN_CACHE:
+        shutil.rmtree(os.environ["_DIFFENV_TEST_CACHE"], ignore_errors=True)
+
 
 # Small synthetic data that ships with the tests (made by tests/data/make_test_data.py; see its README).
 DATA = Path(__file__).resolve().parent / "data"

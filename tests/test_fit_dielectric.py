@@ -121,10 +121,11 @@ def test_auto_candidates_add_two_interface_models_for_closed_objects(exit_scene)
     from fitting.selection import auto_candidates
 
     labels = [c.label for c in auto_candidates([exit_scene])]  # a sphere, set up with 2 interfaces already
-    assert labels == ["glass", "fresnel", "dispersion", "dielectric, 2 interfaces"]
+    assert labels == ["glass", "fresnel", "dispersion", "dielectric, 2 interfaces", "dielectric (RGB), 2 interfaces"]
+    assert [c.rgb for c in auto_candidates([exit_scene])] == [False] * 4 + [True]
     one = [dataclasses.replace(exit_scene, interfaces=1, exit="transmit")]
     cands = auto_candidates(one)
-    assert [c.label for c in cands][3:] == ["dispersion, 2 interfaces", "dielectric, 2 interfaces"]
+    assert [c.label for c in cands][3:] == ["dispersion, 2 interfaces", "dielectric, 2 interfaces", "dielectric (RGB), 2 interfaces"]
     assert all(s.interfaces == 2 for s in cands[4].scenes(one)) and cands[0].scenes(one)[0].interfaces == 1
     flat = [dataclasses.replace(one[0], geometry=diffenv.Plane((0.0, -1.0, 0.0), (0.0, 1.0, 0.0)))]
     assert [c.label for c in auto_candidates(flat)] == ["glass", "fresnel", "dispersion"]  # open: no path through it
@@ -132,7 +133,7 @@ def test_auto_candidates_add_two_interface_models_for_closed_objects(exit_scene)
 
 @pytest.mark.slow
 def test_auto_picks_a_two_interface_model_for_a_dielectric_sphere():
-    # About 60 s: five fits. Images of a real glass sphere (the dielectric, light through both
+    # About 70 s: six fits. Images of a real glass sphere (the dielectric, light through both
     # interfaces), noisy; the scene as a user would set it up (one interface).
     truth = _dielectric_scene(12, 2, max_bounces=2)
     img = np.asarray(eqx.filter_jit(diffenv.render)(truth, diffenv.Dielectric(ETA)))
@@ -143,5 +144,7 @@ def test_auto_picks_a_two_interface_model_for_a_dielectric_sphere():
     print(sel["reason"], bics)  # the README's BIC figures come from this line
     assert sel["chosen"] == "dielectric, 2 interfaces" and sel["interfaces"] == 2, sel["reason"]
     assert sel["reason"].startswith(sel["chosen"] + " has the lowest BIC")
-    assert min(bics, key=bics.get) == sel["chosen"] and len(bics) == 5
+    assert min(bics, key=bics.get) == sel["chosen"] and len(bics) == 6
+    # A scalar truth: the RGB dielectric fits no better, and its two extra parameters cost it.
+    assert bics["dielectric (RGB), 2 interfaces"] > bics["dielectric, 2 interfaces"]
     assert res.model == "dielectric" and abs(res.params_dict["eta"] - ETA) < 5e-3

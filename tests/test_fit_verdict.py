@@ -1,5 +1,7 @@
 """The verdict on a fit (fitting.verdict): the images' noise estimate, and the flag for a model that does not explain them."""
 
+import dataclasses
+
 import equinox as eqx
 import numpy as np
 import pytest
@@ -56,6 +58,17 @@ def test_model_verdict_threshold_and_floor():
     ratio, flag = model_verdict(1e-9, 1e-12)
     assert ratio == pytest.approx(1e-9 / NOISE_FLOOR) and flag is None
     assert RATIO_THRESHOLD == 3.0
+    assert model_verdict(0.05, 0.01)[1].endswith("try another model")  # no scenes: nothing more specific to advise
+    # The advice fits the scenes: a closed object with one interface, few samples per pixel.
+    one = _sphere("studio", 8, "glass")
+    _, flag = model_verdict(0.05, 0.01, [one])
+    assert "interfaces=2" in flag and "spp 1 now" in flag and flag.endswith("another model")
+    two = dataclasses.replace(one, interfaces=2, camera=one.camera.with_spp(16))
+    _, flag = model_verdict(0.05, 0.01, [two])
+    assert "interfaces=2" not in flag and "spp" not in flag
+    flat = dataclasses.replace(one, geometry=diffenv.Plane((0.0, -1.0, 0.0), (0.0, 1.0, 0.0)), camera=one.camera.with_spp(4))
+    _, flag = model_verdict(0.05, 0.01, [flat])
+    assert "interfaces=2" not in flag and "spp 4 now" in flag
     with pytest.raises(diffenv.InputError, match="noise"):
         fitting.fit(_sphere("studio", 8, "glass"), np.zeros((8, 8, 3)), noise=-1.0)
 

@@ -120,6 +120,7 @@ def test_recovers_dispersion(disp_target, start):
 
 
 @pytest.mark.parametrize("start", range(3))
+@pytest.mark.slow  # fresnel fits stay in the default run via test_solvers and test_free_restricts
 def test_recovers_fresnel(fresnel_target, start):
     res = fitting.fit(scene("fresnel"), fresnel_target, init=FRESNEL_STARTS[start])
     assert_recovered(res, FRESNEL_TRUTH, what=f"fresnel from start {start}")
@@ -212,6 +213,7 @@ def test_free_unknown_name_raises():
 
 
 # -- identifiability -----------------------------------------------------------------------------
+@pytest.mark.slow  # identifiability flags stay in the default run via test_eta_flagged_when_bias_fixed_at_one
 def test_power_flagged_when_scale_fixed_at_zero(fresnel_target):
     res = fitting.fit(scene("fresnel"), fresnel_target, init=FRESNEL_STARTS[2], fixed={"scale": 0.0}, strategy="local")
     assert "power" in res.flags, res.flags
@@ -367,7 +369,7 @@ def test_nan_target_raises(disp_target):
     "solver,loss",
     [
         ("lm", "l2"),
-        ("gn", "l2"),
+        pytest.param("gn", "l2", marks=pytest.mark.slow),
         pytest.param("dogleg", "l2", marks=pytest.mark.slow),
         ("bfgs", "l2"),
         pytest.param("bfgs", "huber", marks=pytest.mark.slow),
@@ -441,7 +443,14 @@ def test_auto_picks_fresnel_for_scalar_eta():
     assert res.selection["chosen"] == "fresnel"
     assert "fresnel" in res.selection["reason"] and "BIC" in res.selection["reason"]
     # A sphere is closed: the two physical two-interface paths are candidates too (fitting.selection).
-    assert set(res.selection["candidates"]) == {"glass", "fresnel", "dispersion", "dispersion, 2 interfaces", "dielectric, 2 interfaces"}
+    assert set(res.selection["candidates"]) == {
+        "glass",
+        "fresnel",
+        "dispersion",
+        "dispersion, 2 interfaces",
+        "dielectric, 2 interfaces",
+        "dielectric (RGB), 2 interfaces",
+    }
 
 
 @pytest.mark.slow
