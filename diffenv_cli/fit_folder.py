@@ -7,11 +7,17 @@ translucent targets are refused, and every error names the file and field.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import NamedTuple
 
-__all__ = ["TARGET_NAMES", "FitFolder", "load_folder"]
+__all__ = ["PHOTO_SPP", "TARGET_NAMES", "FitFolder", "load_folder"]
+
+# Samples per pixel for the cameras of a photograph fit (``"targets": {"encoding": "srgb"}``)
+# whose scene file gives no ``spp``: a photo integrates over each pixel, and a point-sampled fit
+# of it is biased. Chosen from benchmarks/spp_bias.py (README, "Photographs").
+PHOTO_SPP = 16
 
 TARGET_NAMES = ("target.png", "target.exr", "target.hdr", "target.npy", "target.jpg")
 _CHANNEL_NAMES = {1: "grey", 2: "grey and alpha", 4: "RGBA"}
@@ -83,7 +89,8 @@ def load_folder(folder: Path) -> FitFolder:
     """Read a fit folder: ``scene.json`` plus one target image per camera (and optional masks).
 
     Layout: ``scene.json`` with ``"cameras": [{..., "image": "view0.png", "mask": "mask0.png"}]``,
-    or with one ``"camera"`` and a ``target.png`` (or .exr/.hdr/.npy) beside it.
+    or with one ``"camera"`` and a ``target.png`` (or .exr/.hdr/.npy) beside it. With sRGB
+    targets (photographs) the cameras that give no ``spp`` get :data:`PHOTO_SPP`.
 
     Raises :class:`diffenv.InputError` naming the file (and field) for: a target that is not RGB
     (grey, grey+alpha, an RGBA image whose alpha is not opaque everywhere: give a mask instead),
@@ -138,4 +145,12 @@ def load_folder(folder: Path) -> FitFolder:
         except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise InputError(f"invalid JSON ({getattr(e, 'msg', None) or e.reason})", path=tp) from None
         _check_truth(tp, truth)
+    if sf.target_encoding == "srgb" and sf.spp_given is not None:
+        # Photographs integrate over each pixel: cameras that give no spp are rendered with
+        # PHOTO_SPP samples (README, "Photographs": the bias of 1, 4 and 16 spp fits).
+        scenes = [
+            s if given else dataclasses.replace(s, camera=s.camera.with_spp(PHOTO_SPP))
+            for s, given in zip(sf.scenes, sf.spp_given, strict=True)
+        ]
+        sf = dataclasses.replace(sf, scenes=scenes)
     return FitFolder(sf, images, targets, masks, truth)

@@ -33,3 +33,18 @@ def test_srgb_targets_are_decoded_and_linear_ones_are_not(tmp_path):
         np.testing.assert_allclose(ff.targets[0], expected, rtol=1e-12, atol=1e-15)
     # A mid grey code 128 is 0.2158605 in linear light (the published value of the curve).
     np.testing.assert_allclose(_srgb_to_linear(np.array(128 / 255.0)), 0.2158605, atol=1e-7)
+
+
+def test_photo_fits_sample_each_pixel_unless_the_file_says(tmp_path):
+    """sRGB targets are photographs: cameras without ``spp`` get PHOTO_SPP; a given spp, and
+    linear targets, keep the file's (1 by default)."""
+    from diffenv_cli.fit_folder import PHOTO_SPP
+
+    iio.imwrite(tmp_path / "view0.png", np.zeros((3, 4, 3), np.uint8))
+    iio.imwrite(tmp_path / "view1.png", np.zeros((3, 4, 3), np.uint8))
+    cams = [SCENE["cameras"][0], dict(SCENE["cameras"][0], image="view1.png", spp=2)]
+    for encoding, expected in (("srgb", [PHOTO_SPP, 2]), ("linear", [1, 2])):
+        (tmp_path / "scene.json").write_text(json.dumps(dict(SCENE, cameras=cams, targets={"encoding": encoding})))
+        ff = load_folder(tmp_path)
+        assert [s.camera.spp for s in ff.scene_file.scenes] == expected, encoding
+    assert PHOTO_SPP > 1
