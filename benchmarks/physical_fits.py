@@ -13,7 +13,7 @@ nuisance parameters (exposure and pose free, ``--mask object``).
 
 Run from the repository root (float64, as the CLI)::
 
-    .venv/bin/python benchmarks/physical_fits.py [--only sphere_glass] [--json rows.json]
+    .venv/bin/python benchmarks/physical_fits.py [--only sphere_glass] [--fit "pose free"] [--json rows.json]
 """
 
 from __future__ import annotations
@@ -57,13 +57,15 @@ def configs(name: str, sf) -> list[tuple[str, dict, int | None]]:
     return out
 
 
-def run(name: str) -> list[dict]:
+def run(name: str, only_fit: str | None = None) -> list[dict]:
     folder = ROOT / name
     ff = load_folder(folder)
     truth = json.loads((folder / "truth.json").read_text())
     eta_true = np.asarray(truth["params"]["eta"], dtype=float)
     rows = []
     for label, kwargs, interfaces in configs(name, ff.scene_file):
+        if only_fit and only_fit not in label:
+            continue
         scenes = ff.scene_file.scenes
         if interfaces is not None:
             scenes = [dataclasses.replace(s, interfaces=interfaces, exit="transmit") for s in scenes]
@@ -99,10 +101,11 @@ def run(name: str) -> list[dict]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--only", default=None, help="one dataset of data/physical")
+    ap.add_argument("--fit", default=None, help="only the fits whose label contains this text (e.g. 'pose free')")
     ap.add_argument("--json", default=None, help="also write the rows as JSON")
     args = ap.parse_args()
     names = [args.only] if args.only else ["sphere_glass", "mesh_glass", "sphere_photo"]
-    rows = [r for n in names for r in run(n)]
+    rows = [r for n in names for r in run(n, args.fit)]
     header = ["dataset", "fit", "1/n fitted (R, G, B)", "truth", "max error", "2-sigma", "within 2 sigma", "model flag", "rmse/noise", "s"]
     table = [
         [

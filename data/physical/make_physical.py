@@ -287,17 +287,13 @@ def sphere_shape(center, radius):
 # -- datasets ----------------------------------------------------------------------------------
 
 
-def _camera(eye, image):
-    return {
-        "eye": list(map(float, eye)),
-        "target": [0, 0, 0],
-        "up": [0, 1, 0],
-        "fov_y": FOV,
-        "width": SIZE,
-        "height": SIZE,
-        "spp": CAMERA_SPP,
-        "image": image,
-    }
+def _camera(eye, image, spp=CAMERA_SPP):
+    """A scene.json camera; ``spp`` ``None`` leaves it out (a photo fit's own default applies)."""
+    cam = {"eye": list(map(float, eye)), "target": [0, 0, 0], "up": [0, 1, 0], "fov_y": FOV, "width": SIZE, "height": SIZE}
+    if spp is not None:
+        cam["spp"] = spp
+    cam["image"] = image
+    return cam
 
 
 def _object_mask(dgeom, eye):
@@ -341,7 +337,8 @@ def _dataset(mi, env, name, shape, geometry, dgeom, *, photo=False, extra=None, 
         "geometry": geometry,
         "envmap": {"equirect": f"../env/{ENV_FILE}", "size": CUBE_SIZE},
         "render": {**RENDER, **(render or {})},
-        "cameras": [_camera(eye, f"view{i}.{ext}") for i, eye in enumerate(EYES)],
+        # The photo's cameras give no spp: `diffenv fit` renders photographs at PHOTO_SPP.
+        "cameras": [_camera(eye, f"view{i}.{ext}", None if photo else CAMERA_SPP) for i, eye in enumerate(EYES)],
     }
     if photo:
         scene["targets"] = {"encoding": "srgb"}
