@@ -2,7 +2,9 @@
 
 import os
 import shutil
+import signal
 import tempfile
+import warnings
 from pathlib import Path
 
 import jax
@@ -37,6 +39,19 @@ if os.environ.get("DIFFENV_TEST_NO_SHARED_CACHE") != "1" and not os.environ.get(
     }.items():
         jax.config.update(_k, _v)
         os.environ[_k.upper()] = str(_v)  # the CLI subprocesses
+
+
+@pytest.fixture(autouse=True)
+def _sigint_handler_kept(request):
+    """Every test leaves the SIGINT handler as it found it. A test that changes it breaks the
+    Ctrl-C tests that run after it in the same worker (``_thread.interrupt_main`` does nothing
+    unless Python handles SIGINT): the handler is put back, with a warning naming that test."""
+    before = signal.getsignal(signal.SIGINT)
+    yield
+    after = signal.getsignal(signal.SIGINT)
+    if after is not before:
+        signal.signal(signal.SIGINT, before if before is not None else signal.default_int_handler)
+        warnings.warn(f"{request.node.nodeid} left the SIGINT handler as {after!r}; restored {before!r}", stacklevel=1)
 
 
 def pytest_unconfigure(config):
