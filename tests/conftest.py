@@ -22,13 +22,14 @@ if os.environ.get("DIFFENV_TEST_FULL_OPT") != "1":
     os.environ["XLA_FLAGS"] = (
         os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
     ).strip()
-# One persistent compilation cache for the whole run: the two xdist workers and the CLI
-# subprocesses compile many of the same programs (the shipped fits, the same small scenes).
-# A fresh temporary folder per run, never the user's cache folder: made by the first process
-# (pytest itself, before it starts the xdist workers, which inherit its environment) and
-# removed by it at the end. DIFFENV_TEST_NO_SHARED_CACHE=1 turns it off.
+# DIFFENV_TEST_SHARED_CACHE=1: one persistent compilation cache for the whole run (the two xdist
+# workers and the CLI subprocesses compile many of the same programs; about 2 minutes less on 2
+# cores). A fresh temporary folder per run, never the user's cache folder: made by the first
+# process (pytest itself, before it starts the xdist workers, which inherit its environment) and
+# removed by it at the end. Off by default: with it, every Ctrl-C test of one xdist worker lost
+# its interrupt in two clean-clone runs (the fits ran to the end; not understood yet).
 _OWN_CACHE = False
-if os.environ.get("DIFFENV_TEST_NO_SHARED_CACHE") != "1" and not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+if os.environ.get("DIFFENV_TEST_SHARED_CACHE") == "1" and not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
     if not os.environ.get("_DIFFENV_TEST_CACHE"):
         os.environ["_DIFFENV_TEST_CACHE"] = tempfile.mkdtemp(prefix="diffenv-test-jax-cache-")
         _OWN_CACHE = True

@@ -120,7 +120,6 @@ def _check_close(name, measured):
     assert measured <= TOL, f"{name}: max |sharded - per-view render| = {measured:.3g} > {TOL:.0e} (excess {measured / TOL:.3g}x)"
 
 
-@pytest.mark.slow  # 2 emulated devices: a 30 s subprocess; the one-device tests stay in the default run
 def test_views_padded_3_on_2_devices_equal_per_view_renders(two_devices):
     r = two_devices["views3"]
     print(f"3 views on 2 devices: max abs diff {r['diff']:.3g}")
@@ -131,7 +130,6 @@ def test_views_padded_3_on_2_devices_equal_per_view_renders(two_devices):
     assert r["devices"] == [0, 1] and r["replicated"]
 
 
-@pytest.mark.slow  # 2 emulated devices: a 30 s subprocess; the one-device tests stay in the default run
 def test_views_4_on_2_devices_are_sharded_by_view(two_devices):
     r = two_devices["views4"]
     print(f"4 views on 2 devices: max abs diff {r['diff']:.3g}")
@@ -140,14 +138,12 @@ def test_views_4_on_2_devices_are_sharded_by_view(two_devices):
     assert r["shards"] == [[0, [2, 20, 24, 3]], [1, [2, 20, 24, 3]]]
 
 
-@pytest.mark.slow  # 2 emulated devices: a 30 s subprocess; the one-device tests stay in the default run
 def test_views_grad_on_2_devices_equals_sum_of_per_view_grads(two_devices):
     r = two_devices["grad"]
     err = abs(r["grad"] - r["ref"])
     assert err <= 1e-10 * max(1.0, abs(r["ref"])), f"d sum / d eta: sharded {r['grad']!r}, per-view {r['ref']!r}, diff {err:.3g}"
 
 
-@pytest.mark.slow  # 2 emulated devices: a 30 s subprocess; the one-device tests stay in the default run
 def test_tiled_21_rows_on_2_devices_equal_render(two_devices):
     r = two_devices["tiled21"]
     print(f"21 rows on 2 devices (trilinear footprint): max abs diff {r['diff']:.3g}")
@@ -156,7 +152,6 @@ def test_tiled_21_rows_on_2_devices_equal_render(two_devices):
     assert r["shape"] == [21, 24, 3] and r["devices"] == [0, 1] and r["replicated"]
 
 
-@pytest.mark.slow  # 2 emulated devices: a 30 s subprocess; the one-device tests stay in the default run
 def test_tiled_20_rows_on_2_devices_are_sharded_by_row(two_devices):
     r = two_devices["tiled20_pass"]
     print(f"20 rows on 2 devices (dispersion, precomputed pass): max abs diff {r['diff']:.3g}")
