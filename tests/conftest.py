@@ -14,11 +14,11 @@ jax.config.update("jax_enable_x64", True)
 # The CLI's persistent compilation cache stays off in tests (in-process and subprocess runs alike),
 # so that no test writes to the user's cache folder; tests/test_cli_cache.py turns it on in a tmp dir.
 os.environ.setdefault("DIFFENV_NO_CACHE", "1")
-# XLA compilation dominates the test run: the tests compile with LLVM's cheap pipeline (set before
-# the backend starts, and inherited by the CLI subprocesses). Only speed and rounding (e.g. FMA
-# contraction) differ from a user's default build, and every check is stated up to rounding.
-# DIFFENV_TEST_FULL_OPT=1 tests the default pipeline instead.
-if os.environ.get("DIFFENV_TEST_FULL_OPT") != "1":
+# DIFFENV_TEST_FAST_COMPILE=1: compile the test programs with LLVM's cheap pipeline (set before
+# the backend starts, inherited by the CLI subprocesses; about 8% less time). Off by default: in
+# four clean-clone runs with it on, every Ctrl-C test of one xdist worker lost its interrupt (the
+# fits ran to the end; not understood yet).
+if os.environ.get("DIFFENV_TEST_FAST_COMPILE") == "1":
     os.environ["XLA_FLAGS"] = (
         os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
     ).strip()
