@@ -70,7 +70,14 @@ def main() -> None:
             ]
         )
         print(f"spp {spp}: bias {bias}, stderr at sigma {args.sigma}: {se}")
-    header = ["spp", "bias: fitted 1/n minus truth, absolute (R, G, B)", f"stderr at sigma {args.sigma} (R, G, B)", "bias < stderr", "rmse", "fit s"]
+    header = [
+        "spp",
+        "bias: fitted 1/n minus truth, absolute (R, G, B)",
+        f"stderr at sigma {args.sigma} (R, G, B)",
+        "bias < stderr",
+        "rmse",
+        "fit s",
+    ]
     print()
     print(markdown_table(header, rows))
 

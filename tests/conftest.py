@@ -1,9 +1,7 @@
 """Test configuration: float64 everywhere (finite-difference checks need it), test data paths."""
 
 import os
-import shutil
 import signal
-import tempfile
 import warnings
 from pathlib import Path
 
@@ -14,32 +12,6 @@ jax.config.update("jax_enable_x64", True)
 # The CLI's persistent compilation cache stays off in tests (in-process and subprocess runs alike),
 # so that no test writes to the user's cache folder; tests/test_cli_cache.py turns it on in a tmp dir.
 os.environ.setdefault("DIFFENV_NO_CACHE", "1")
-# DIFFENV_TEST_FAST_COMPILE=1: compile the test programs with LLVM's cheap pipeline (set before
-# the backend starts, inherited by the CLI subprocesses; about 8% less time). Off by default: in
-# four clean-clone runs with it on, every Ctrl-C test of one xdist worker lost its interrupt (the
-# fits ran to the end; not understood yet).
-if os.environ.get("DIFFENV_TEST_FAST_COMPILE") == "1":
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
-    ).strip()
-# DIFFENV_TEST_SHARED_CACHE=1: one persistent compilation cache for the whole run (the two xdist
-# workers and the CLI subprocesses compile many of the same programs; about 2 minutes less on 2
-# cores). A fresh temporary folder per run, never the user's cache folder: made by the first
-# process (pytest itself, before it starts the xdist workers, which inherit its environment) and
-# removed by it at the end. Off by default: with it, every Ctrl-C test of one xdist worker lost
-# its interrupt in two clean-clone runs (the fits ran to the end; not understood yet).
-_OWN_CACHE = False
-if os.environ.get("DIFFENV_TEST_SHARED_CACHE") == "1" and not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-    if not os.environ.get("_DIFFENV_TEST_CACHE"):
-        os.environ["_DIFFENV_TEST_CACHE"] = tempfile.mkdtemp(prefix="diffenv-test-jax-cache-")
-        _OWN_CACHE = True
-    for _k, _v in {
-        "jax_compilation_cache_dir": os.environ["_DIFFENV_TEST_CACHE"],
-        "jax_persistent_cache_min_compile_time_secs": 0.1,
-        "jax_persistent_cache_min_entry_size_bytes": 0,
-    }.items():
-        jax.config.update(_k, _v)
-        os.environ[_k.upper()] = str(_v)  # the CLI subprocesses
 
 
 @pytest.fixture(autouse=True)
@@ -53,11 +25,6 @@ def _sigint_handler_kept(request):
     if after is not before:
         signal.signal(signal.SIGINT, before if before is not None else signal.default_int_handler)
         warnings.warn(f"{request.node.nodeid} left the SIGINT handler as {after!r}; restored {before!r}", stacklevel=1)
-
-
-def pytest_unconfigure(config):
-    if _OWN_CACHE:
-        shutil.rmtree(os.environ["_DIFFENV_TEST_CACHE"], ignore_errors=True)
 
 
 # Small synthetic data that ships with the tests (made by tests/data/make_test_data.py; see its README).

@@ -46,8 +46,7 @@ def _space_and_point():
     return space, space.theta_to_z(theta), lambda zz: space.material(space.z_to_theta(zz), fixed)
 
 
-@pytest.mark.parametrize("per_channel", [False, True])
-def test_normal_equations_equal_jacobian_products(per_channel):
+def test_normal_equations_equal_jacobian_products():
     # Independent computation: the full residual vector and its jacfwd (all views at once).
     scenes, targets = _views()
     problem = Problem.build(scenes, targets)
@@ -62,10 +61,11 @@ def test_normal_equations_equal_jacobian_products(per_channel):
     J = jax.jit(jax.jacfwd(resid))(u)
     views = stack_views(problem)
     assert len(views.groups) == 2  # two image sizes: two stacked groups
-    c, g, H = jax.jit(lambda zz, vw: normal_equations(material, zz, vw, per_channel))(z, views)
-    np.testing.assert_allclose(c, 0.5 * r @ r, rtol=1e-12)
-    np.testing.assert_allclose(g, J.T @ r, rtol=1e-10, atol=1e-12 * float(jnp.abs(J.T @ r).max()))
-    np.testing.assert_allclose(H, J.T @ J, rtol=1e-10, atol=1e-12 * float(jnp.abs(J.T @ J).max()))
+    for per_channel in (False, True):  # one Jacobian J for both (it is the expensive part)
+        c, g, H = jax.jit(lambda zz, vw, pc=per_channel: normal_equations(material, zz, vw, pc))(z, views)
+        np.testing.assert_allclose(c, 0.5 * r @ r, rtol=1e-12)
+        np.testing.assert_allclose(g, J.T @ r, rtol=1e-10, atol=1e-12 * float(jnp.abs(J.T @ r).max()))
+        np.testing.assert_allclose(H, J.T @ J, rtol=1e-10, atol=1e-12 * float(jnp.abs(J.T @ J).max()))
 
 
 def test_zero_weight_padding_adds_nothing():
