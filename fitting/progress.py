@@ -5,7 +5,8 @@ Jitted solves report every residual evaluation through ``jax.debug.callback(reco
 forwards to the :class:`Recorder` of the fit in progress, set by :func:`recording`.
 
 Ctrl-C: :func:`interruptible` runs the solve in a worker thread so that the main thread can take
-the ``KeyboardInterrupt`` while XLA computes; it then marks the recorder stopped, and the next
+the Ctrl-C while XLA computes (a SIGINT handler that sets a flag while the main thread waits, and
+``KeyboardInterrupt`` as well); it then marks the recorder stopped, and the next
 residual evaluation raises :class:`Stopped` inside the callback, which aborts the XLA computation
 and ends the worker. jax logs a failed callback with a traceback; while a fit runs,
 :func:`recording` installs a logging filter that drops that log record when the failure is our
@@ -23,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import signal
 import threading
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -185,10 +187,50 @@ def recording(recorder: Recorder) -> Iterator[Recorder]:
         logger.removeFilter(quiet)
 
 
+@contextlib.contextmanager
+def _sigint_flag() -> Iterator[threading.Event | None]:
+    """While the block runs, Ctrl-C (SIGINT) sets the yielded event instead of raising.
+
+    Python raises ``KeyboardInterrupt`` wherever the main thread happens to be when the handler
+    runs, and one raised inside a finalizer or a callback that the garbage collector or a C
+    extension runs there is reported as "ignored" and lost: the fit then missed the Ctrl-C. A
+    flag cannot be lost that way. Installed only in the main thread and only over Python's
+    default handler (a program's own SIGINT handler, or SIGINT ignored, is left alone; then
+    ``None`` is yielded and ``KeyboardInterrupt`` is the only signal).
+    """
+    flag = threading.Event()
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        yield None
+        return
+
+    def handler(signum, frame):
+        flag.set()
+
+    old = signal.signal(signal.SIGINT, handler)
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+def _wait(done: threading.Event, flag: threading.Event | None) -> bool:
+    """Wait for ``done``; ``True`` when Ctrl-C came first (the flag, or ``KeyboardInterrupt``,
+    which the CLI's SIGTERM handler also raises)."""
+    try:
+        while not done.wait(0.05):
+            if flag is not None and flag.is_set():
+                flag.clear()
+                return True
+    except KeyboardInterrupt:
+        return True
+    return False
+
+
 def interruptible(fn: Callable[[], Any], on_interrupt: Callable[[], None], stopped: Callable[[], bool]) -> tuple[Any, bool]:
     """Run ``fn`` in a worker thread so Ctrl-C reaches Python while XLA computes.
 
     Returns ``(value, interrupted)``; ``value`` is ``None`` when interrupted. On interrupt
+    (Ctrl-C, or a ``KeyboardInterrupt`` raised in the main thread, e.g. by a SIGTERM handler)
     ``on_interrupt()`` is called (it makes the worker's computation stop at its next residual
     evaluation) and the worker is waited for; a second Ctrl-C stops waiting and leaves it to
     finish in the background. An exception raised by ``fn`` is re-raised in the caller's thread,
@@ -209,22 +251,16 @@ def interruptible(fn: Callable[[], Any], on_interrupt: Callable[[], None], stopp
         finally:
             done.set()
 
-    t = threading.Thread(target=work, daemon=True)
-    t.start()
-    try:
-        while not done.wait(0.05):
-            pass
-    except KeyboardInterrupt:
-        # Fix (fitting tests): stop the worker and wait for it instead of abandoning it inside XLA
-        # (a daemon thread still in XLA at interpreter exit aborted the process: "FATAL: exception
-        # not rethrown", exit status -6).
-        on_interrupt()
-        try:
-            while not done.wait(0.05):
-                pass
-        except KeyboardInterrupt:
-            pass
-        return None, True
+    with _sigint_flag() as flag:
+        t = threading.Thread(target=work, daemon=True)
+        t.start()
+        if _wait(done, flag):
+            # Fix (fitting tests): stop the worker and wait for it instead of abandoning it inside
+            # XLA (a daemon thread still in XLA at interpreter exit aborted the process: "FATAL:
+            # exception not rethrown", exit status -6). A second Ctrl-C stops the wait.
+            on_interrupt()
+            _wait(done, flag)
+            return None, True
     if "error" in box:
         if stopped():
             return None, True

@@ -212,3 +212,64 @@ def test_progress_keyboard_interrupt_stops_cleanly(target):
     assert {k: float(v) for k, v in res.params_dict.items()} == pytest.approx(START)  # the one evaluation was the start
     again = fitting.fit(scene(), target, init=START, strategy="local", max_steps=2)
     assert not again.interrupted
+
+
+# -- the main thread's Ctrl-C flag (fitting.progress._sigint_flag) --------------------------------
+def test_sigint_during_the_wait_sets_the_flag_and_the_handler_comes_back():
+    """While a fit waits for its worker, SIGINT sets a flag (which no finalizer or C callback
+    running in the main thread can swallow, unlike a KeyboardInterrupt) and raises nothing; the
+    default handler is back afterwards."""
+    import signal
+
+    from fitting.progress import _sigint_flag
+
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    with _sigint_flag() as flag:
+        assert flag is not None and not flag.is_set()
+        signal.raise_signal(signal.SIGINT)  # the handler runs here, in the main thread
+        for _ in range(100):  # at the next bytecode boundaries
+            if flag.is_set():
+                break
+            time.sleep(0.001)
+        assert flag.is_set()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_a_programs_own_sigint_handler_is_left_alone():
+    """A program that handles SIGINT itself (or ignores it) keeps its handler during a fit."""
+    import signal
+
+    from fitting.progress import _sigint_flag
+
+    calls = []
+
+    def mine(signum, frame):
+        calls.append(signum)
+
+    old = signal.signal(signal.SIGINT, mine)
+    try:
+        with _sigint_flag() as flag:
+            assert flag is None and signal.getsignal(signal.SIGINT) is mine
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        with _sigint_flag() as flag:
+            assert flag is None and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, old)
+    assert calls == []
+
+
+def test_the_wait_takes_the_flag_or_a_keyboard_interrupt():
+    """_wait returns True at the flag (cleared, so a second Ctrl-C can be seen) and at a
+    KeyboardInterrupt in the main thread (the CLI's SIGTERM handler raises one); False when the
+    worker finishes first."""
+    import threading
+
+    from fitting.progress import _wait
+
+    done, flag = threading.Event(), threading.Event()
+    flag.set()
+    assert _wait(done, flag) is True and not flag.is_set()
+    threading.Timer(0.1, _thread.interrupt_main).start()
+    assert _wait(done, None) is True
+    threading.Timer(0.1, done.set).start()
+    assert _wait(done, flag) is False
