@@ -172,6 +172,7 @@ def test_plot_returns_a_png_and_needs_matplotlib(monkeypatch):
 
 
 # -- a small render sweep ----------------------------------------------------------------------
+@pytest.mark.slow  # a render sweep; the bench tables themselves are benchmarks/ scripts
 def test_small_render_sweep_errors_are_finite_and_ordered():
     """Three configurations of the quick setup (32x32): base, nearest filtering, reference-like.
 

@@ -355,6 +355,7 @@ def test_sphere_rgb_eta_derivatives_match_finite_differences():
     _check_eta(sc, [(0.62, 0.667, 0.71)], "sphere rgb")
 
 
+@pytest.mark.slow  # mesh eta derivatives stay in the default run in test_interfaces
 def test_glass_box_eta_derivatives_with_internal_tir():
     # Flat faces: the value jumps only where a path crosses a box edge (none within the FD step
     # at these pixels); rays entering the top and meeting a side are totally reflected there.
@@ -377,7 +378,7 @@ def test_torus_eta_derivatives_with_internal_tir():
     _check_eta(sc, [0.667, 0.999], "torus")
 
 
-@pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.parametrize("dtype", ["float64", pytest.param("float32", marks=pytest.mark.slow)])
 def test_eta_derivatives_finite_at_grazing_and_tir_onset(dtype):
     # A wide view of a sphere: silhouette (grazing) pixels; eta = 1.5 is a less dense sphere
     # whose rim totally reflects on entry, with its onset inside the image; eta = 1 exactly.

@@ -66,7 +66,7 @@ ETA_RGB = [0.6613, 0.6718, 0.6839]
 @pytest.mark.parametrize(
     "interfaces, eta, init",
     [
-        (1, ETA, None),
+        pytest.param(1, ETA, None, marks=pytest.mark.slow),  # the RGB case below covers the one-interface fit
         (1, ETA_RGB, {"eta": [0.72] * 3}),
         pytest.param(2, ETA, None, marks=pytest.mark.slow),  # about 15 s (the internal chain compiles slowly)
         pytest.param(2, ETA_RGB, {"eta": [0.72] * 3}, marks=pytest.mark.slow),  # about 30 s

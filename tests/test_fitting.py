@@ -120,12 +120,14 @@ def test_recovers_dispersion(disp_target, start):
 
 
 @pytest.mark.parametrize("start", range(3))
+@pytest.mark.slow  # fresnel fits stay in the default run via test_solvers and test_free_restricts
 def test_recovers_fresnel(fresnel_target, start):
     res = fitting.fit(scene("fresnel"), fresnel_target, init=FRESNEL_STARTS[start])
     assert_recovered(res, FRESNEL_TRUTH, what=f"fresnel from start {start}")
     assert np.shape(res.params.eta) == ()  # a fresnel scene fits one scalar eta
 
 
+@pytest.mark.slow  # glass fits stay in the default run via test_fit_verdict
 def test_recovers_glass_eta_only():
     img = target("glass", GLASS_TRUTH)
     for s in FRESNEL_STARTS:
@@ -187,6 +189,7 @@ def test_mirror_rejects_eta(kw):
     assert "eta" in str(e.value)
 
 
+@pytest.mark.slow  # held parameters stay in the default run via test_free_restricts_and_holds_the_rest_at_init
 def test_fixed_parameters_stay_exact(fresnel_target):
     res = fitting.fit(scene("fresnel"), fresnel_target, init=NEAR, fixed={"power": 3.0}, strategy="local")
     assert float(res.params.power) == 3.0  # exactly: a fixed value is never transformed
@@ -212,6 +215,7 @@ def test_free_unknown_name_raises():
 
 
 # -- identifiability -----------------------------------------------------------------------------
+@pytest.mark.slow  # identifiability flags stay in the default run via test_eta_flagged_when_bias_fixed_at_one
 def test_power_flagged_when_scale_fixed_at_zero(fresnel_target):
     res = fitting.fit(scene("fresnel"), fresnel_target, init=FRESNEL_STARTS[2], fixed={"scale": 0.0}, strategy="local")
     assert "power" in res.flags, res.flags
@@ -219,6 +223,7 @@ def test_power_flagged_when_scale_fixed_at_zero(fresnel_target):
     assert res.stderr["power"] == math.inf
 
 
+@pytest.mark.slow  # identifiability flags stay in the default run via test_eta_flagged_when_bias_fixed_at_one
 def test_power_flagged_when_scale_fitted_to_zero():
     img = target("fresnel", {"eta": 0.7137, "bias": 0.2, "scale": 0.0, "power": 3.0})
     res = fitting.fit(scene("fresnel"), img, init={"eta": 0.70, "bias": 0.1, "scale": 1.0, "power": 2.5}, strategy="local")
@@ -367,9 +372,9 @@ def test_nan_target_raises(disp_target):
     "solver,loss",
     [
         ("lm", "l2"),
-        ("gn", "l2"),
+        pytest.param("gn", "l2", marks=pytest.mark.slow),
         pytest.param("dogleg", "l2", marks=pytest.mark.slow),
-        ("bfgs", "l2"),
+        pytest.param("bfgs", "l2", marks=pytest.mark.slow),
         pytest.param("bfgs", "huber", marks=pytest.mark.slow),
     ],
 )

@@ -231,7 +231,7 @@ def test_render_grads_match_fd(model):
     check_render_grads(render_fn(model), default_args(model), basis=BASIS[model], name=f"render[{model}]")
 
 
-@pytest.mark.parametrize("model", ["glass", "fresnel", "dispersion"])
+@pytest.mark.parametrize("model", ["glass", "fresnel", pytest.param("dispersion", marks=pytest.mark.slow)])
 def test_render_tir_onset_each_side(model):
     """eta = 1.35 from outside (a denser outer medium): pixels past the critical angle undergo
     TIR and take the reflected colour. TIR onset pixels are the only ones excluded; on both sides
@@ -304,6 +304,7 @@ def test_render_scene_scale(scale):
     assert_close(r["jv"][k], r1["jv"][k], rtol=1e-6, atol=1e-8, what=f"d render/d radius at scale {scale}, times the scale")
 
 
+@pytest.mark.slow  # jacfwd == jacrev, 3 channels; dispersion eta derivatives stay in the default run (test_fast_path)
 def test_render_dispersion_jacobian_forward_equals_reverse():
     """The full Jacobian with respect to the 6 dispersion parameters (eta RGB, bias, scale, power):
     jax.jacfwd == the stacked JVPs along the 6 axes == jax.jacrev, and all finite."""

@@ -88,7 +88,9 @@ def test_sample_grad_wrt_texels_matches_fd(filter, edges):
     assert_close(ones, expect, rtol=0, atol=1e-12, what=f"sample[{filter}, {edges}] texel weights sum to 1")
 
 
-@pytest.mark.parametrize("filter,edges", SMOOTH_MODES)
+@pytest.mark.parametrize(
+    "filter,edges", [pytest.param(f, e, marks=pytest.mark.slow) if (f, e) == ("trilinear", "clamp") else (f, e) for f, e in SMOOTH_MODES]
+)
 def test_sample_grad_wrt_directions_matches_fd(filter, edges):
     rng = np.random.default_rng(1)
     lod = rng.uniform(0.1, 2.9, NDIR)

@@ -68,6 +68,7 @@ def test_normal_equations_equal_jacobian_products():
         np.testing.assert_allclose(H, J.T @ J, rtol=1e-10, atol=1e-12 * float(jnp.abs(J.T @ J).max()))
 
 
+@pytest.mark.slow  # padding matters only on several devices (the sharded test is slow too)
 def test_zero_weight_padding_adds_nothing():
     scenes, targets = _views(((16, 12),) * 3)
     problem = Problem.build(scenes, targets)
@@ -187,6 +188,7 @@ def test_filter_cond_rejects_branches_with_different_static_outputs():
         filter_cond(jnp.asarray(True), lambda x: (x, "a"), lambda x: (x, "b"), jnp.array(1.0))
 
 
+@pytest.mark.slow  # two full fits; every default fit runs the accumulated path
 def test_fit_accumulated_equals_full_residual_lm():
     scenes, targets = _views(((12, 10), (12, 10)))
     kw = dict(init=dict(eta=[0.67, 0.67, 0.67], bias=0.1, scale=0.9, power=2.0), strategy="local")

@@ -93,7 +93,7 @@ def test_exposure_scales_each_channel():
     "geometry, name, value",
     [
         (diffenv.Sphere((0.0, 0.0, 0.0), 1.0), "geometry.radius", 1.0),
-        (diffenv.Sphere((0.0, 0.0, 0.0), 1.0), "geometry.center", (0.02, -0.01, 0.03)),
+        pytest.param(diffenv.Sphere((0.0, 0.0, 0.0), 1.0), "geometry.center", (0.02, -0.01, 0.03), marks=pytest.mark.slow),
     ],
 )
 def test_pose_derivatives_match_central_differences(geometry, name, value):
@@ -148,6 +148,7 @@ def test_fit_recovers_exposure_and_pose(posed_targets):
     assert rmse_plain > 1e3 * max(res.rmse, 1e-12)
 
 
+@pytest.mark.slow  # the exact-recovery nuisance fit stays in the default run
 def test_noisy_fit_truth_within_three_standard_errors(posed_targets):
     scenes, targets, truth = posed_targets
     rng = np.random.default_rng(3)
@@ -217,6 +218,7 @@ def test_erode_by_a_disk():
     assert erode(m, 0).sum() == 49
 
 
+@pytest.mark.slow  # the API nuisance fit and the --free/--mask parsing (test_bad_input) stay in the default run
 def test_cli_free_and_mask_object(tmp_path, capsys):
     """``diffenv fit --free eta,exposure --mask object``: the exposure is recovered and written under
     ``nuisance`` in result.json; the background (here deliberately wrong) is ignored."""

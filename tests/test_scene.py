@@ -336,6 +336,7 @@ def _dispersion_scene():
     return diffenv.Scene(cam, diffenv.Sphere((0, 0, 0), 1.0), diffenv.procedural_envmap(8), "dispersion")
 
 
+@pytest.mark.slow  # tracers through scene dicts; the Scene-pytree gradient tests stay in the default run
 def test_grad_and_jvp_through_a_dict_with_a_list_of_tracers():
     import jax
     import jax.numpy as jnp
