@@ -23,6 +23,7 @@ from .limits import (
     check_count,
     show_value,
 )
+from .safemath import sum_last
 
 __all__ = ["Camera"]
 
@@ -208,5 +209,5 @@ class Camera(eqx.Module):
         y = (1.0 - 2.0 * (row + off[..., 1]) / H) * th
         r, u, b = self.basis
         d = x[..., None] * r + y[..., None] * u - b
-        d = d / jnp.linalg.norm(d, axis=-1, keepdims=True)  # never zero: the -b term has length 1
+        d = d / jnp.sqrt(sum_last(d * d, keepdims=True))  # never zero: the -b term has length 1
         return jnp.broadcast_to(self.eye, d.shape), d

@@ -13,9 +13,23 @@ from jaxtyping import Array, ArrayLike, Float
 __all__ = ["dot", "safe_div", "safe_norm", "safe_normalize", "safe_pow", "safe_sqrt"]
 
 
+def sum_last(v: Float[ArrayLike, "*batch n"], keepdims: bool = False) -> Float[Array, "*batch"]:
+    """Sum over the last axis; for 3-vectors written as ``v0 + v1 + v2`` (elementwise, in that order).
+
+    Speed, not semantics: XLA's CPU backend (jax 0.10) hands a reduction over a size-3 minor axis
+    to its YNNPACK fusions, which took ~10x the elementwise sum for ray-sized batches (a sphere's
+    primary hits: 25 ms against 2.3 ms at 512x512).
+    """
+    v = jnp.asarray(v)
+    if v.ndim and v.shape[-1] == 3:
+        out = v[..., 0] + v[..., 1] + v[..., 2]
+        return out[..., None] if keepdims else out
+    return jnp.sum(v, axis=-1, keepdims=keepdims)
+
+
 def dot(a: Float[ArrayLike, "*batch 3"], b: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*batch"]:
     """Dot product over the last axis, broadcasting the leading ones."""
-    return jnp.sum(jnp.asarray(a) * jnp.asarray(b), axis=-1)
+    return sum_last(jnp.asarray(a) * jnp.asarray(b))
 
 
 def safe_sqrt(x: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch"]:
@@ -33,14 +47,14 @@ def safe_sqrt(x: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch"]:
 def safe_norm(v: Float[ArrayLike, "*batch n"]) -> Float[Array, "*batch"]:
     """Euclidean norm over the last axis with a zero gradient at the zero vector."""
     v = jnp.asarray(v)
-    sq = jnp.sum(v * v, axis=-1)
+    sq = sum_last(v * v)
     return safe_sqrt(sq)
 
 
 def safe_normalize(v: Float[ArrayLike, "*batch n"]) -> Float[Array, "*batch n"]:
     """``v / |v|`` over the last axis; the zero vector maps to the zero vector with zero gradient."""
     v = jnp.asarray(v)
-    sq = jnp.sum(v * v, axis=-1, keepdims=True)
+    sq = sum_last(v * v, keepdims=True)
     pos = sq > 0
     # 1/sqrt(1) on the zero vector: finite, and the outer where discards it.
     inv = jnp.where(pos, 1.0 / jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)

@@ -113,13 +113,17 @@ def pad_faces(faces: Float[Array, "6 S S C"], edges: str) -> Float[Array, "6 S+2
 
 
 class Texture(eqx.Module):
-    """A cube map prepared for lookups: padded levels, flattened channel-planar ``(C, N)``.
+    """A cube map prepared for lookups: padded levels, flattened texel-major ``(N, C)``.
+
+    Texel-major is the padded faces' own memory order (a reshape, no copy): a channel-planar
+    ``(C, N)`` table was a transpose that XLA folded into every gather of the render program,
+    an integer division per tap (about 35 ms of a 512x512 render from a 512^2 cube map).
 
     Build it once with :func:`prepare` and use it for many :func:`lookup` calls (the renderer does
     this per render); it is a pytree, so derivatives reach the original texels.
     """
 
-    table: Float[Array, "C N"]
+    table: Float[Array, "N C"]
     sizes: tuple[int, ...] = eqx.field(static=True)
     offsets: tuple[int, ...] = eqx.field(static=True)
     filter: str = eqx.field(static=True)
@@ -135,13 +139,13 @@ def prepare(cubemap: CubeMap, filter: str = "bilinear", edges: str = "clamp") ->
     padded = [pad_faces(lv, edges) for lv in levels]
     sizes = tuple(int(lv.shape[1]) for lv in levels)
     offsets = tuple(int(x) for x in np.cumsum([0] + [6 * (s + 2) ** 2 for s in sizes[:-1]]))
-    table = jnp.concatenate([p.reshape(-1, p.shape[-1]).T for p in padded], axis=1)
+    table = jnp.concatenate([p.reshape(-1, p.shape[-1]) for p in padded], axis=0)
     return Texture(table, sizes, offsets, filter)
 
 
 def _bilinear(table, face, s, t, size, offset, gather=None):
     """Bilinear tap of padded face ``face`` at ``(s, t)``; ``gather(i)`` reads texels at flat index ``i``
-    (default: every channel of ``table``, giving ``(C, *batch)``)."""
+    (default: every channel of ``table``, giving ``(*batch, C)``; a custom gather gives ``(*batch)``)."""
     P = size + 2
     u = s * size - 0.5
     v = t * size - 0.5
@@ -153,7 +157,11 @@ def _bilinear(table, face, s, t, size, offset, gather=None):
     c0 = fu0.astype(jnp.int32) + 1
     r0 = fv0.astype(jnp.int32) + 1
     base = offset + (face * P + r0) * P + c0
-    g = gather or (lambda i: table[:, i])
+    if gather is None:
+        au, av = au[..., None], av[..., None]
+        g = lambda i: table[i]  # noqa: E731 ((*batch, C): the C channels of a texel are contiguous)
+    else:
+        g = gather
     top = g(base) * (1 - au) + g(base + 1) * au
     bot = g(base + P) * (1 - au) + g(base + P + 1) * au
     return top * (1 - av) + bot * av
@@ -163,7 +171,7 @@ def _nearest(table, face, s, t, size, offset, gather=None):
     P = size + 2
     c = jnp.clip(jnp.floor(s * size), 0, size - 1).astype(jnp.int32) + 1
     r = jnp.clip(jnp.floor(t * size), 0, size - 1).astype(jnp.int32) + 1
-    g = gather or (lambda i: table[:, i])
+    g = gather or (lambda i: table[i])
     return g(offset + (face * P + r) * P + c)
 
 
@@ -178,10 +186,10 @@ def lookup_channel(tex: "Texture", x, y, z, channel) -> Array:
     if tex.filter == "trilinear":
         raise ValueError("lookup_channel supports the nearest and bilinear filters only")
     face, s, t = face_st_xyz(jnp, x, y, z)
-    n = tex.table.shape[1]
+    nc = tex.table.shape[1]
     flat = tex.table.reshape(-1)
-    cbase = jnp.asarray(channel, jnp.int32) * n
-    g = lambda i: flat[cbase + i]  # noqa: E731 (one gather per tap, one channel per element)
+    ch = jnp.asarray(channel, jnp.int32)
+    g = lambda i: flat[i * nc + ch]  # noqa: E731 (one gather per tap, one channel per element)
     tap = _nearest if tex.filter == "nearest" else _bilinear
     out = tap(None, face, s, t, tex.sizes[0], 0, gather=g)
     nonzero = (x != 0) | (y != 0) | (z != 0)
@@ -220,7 +228,7 @@ def lookup(
 ) -> Float[Array, "*batch C"]:
     """Look up a prepared :class:`Texture`; ``channel`` restricts the gather to one channel ``(*batch, 1)``."""
     d = jnp.asarray(directions)
-    table = tex.table if channel is None else tex.table[channel : channel + 1]
+    table = tex.table if channel is None else tex.table[:, channel : channel + 1]
     face, s, t = face_st(jnp, d)
     if tex.filter == "nearest":
         out = _nearest(table, face, s, t, tex.sizes[0], 0)
@@ -239,10 +247,10 @@ def lookup(
         offs = jnp.asarray(tex.offsets, jnp.int32)
         a = _bilinear(table, face, s, t, sizes[l0], offs[l0])
         b = _bilinear(table, face, s, t, sizes[l1], offs[l1])
-        out = a * (1 - frac) + b * frac
+        out = a * (1 - frac[..., None]) + b * frac[..., None]
     # A zero direction samples to 0 with zero gradient.
-    nonzero = jnp.any(d != 0, axis=-1)
-    return jnp.moveaxis(jnp.where(nonzero, out, 0.0), 0, -1)
+    nonzero = (d[..., 0] != 0) | (d[..., 1] != 0) | (d[..., 2] != 0)
+    return jnp.where(nonzero[..., None], out, 0.0)
 
 
 def sample(

@@ -6,6 +6,8 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from ..safemath import dot
+
 __all__ = ["Hits", "EPS_T"]
 
 # Relative offset for a new ray leaving a surface: hits closer than EPS_T * scene scale are ignored.
@@ -40,7 +42,7 @@ class Hits(eqx.Module):
         pos = origins + t_safe[..., None] * directions
         z = jnp.zeros_like(normal).at[..., 2].set(1.0)
         n = jnp.where(mask[..., None], normal, z)
-        inside = mask & (jnp.sum(directions * n, axis=-1) > 0)
+        inside = mask & (dot(directions, n) > 0)
         if prim is None:
             prim = jnp.full(mask.shape, -1, jnp.int32)
         return Hits(mask, jnp.where(mask, t, inf), pos, n, inside, prim)
