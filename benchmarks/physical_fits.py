@@ -4,7 +4,9 @@ For each dataset and fit configuration: the fitted eta per channel (eta = 1/n fo
 against the truth in ``truth.json``, the largest error, the reported standard errors, whether the
 truth lies inside the 2-sigma interval of every channel, the model flag (``flags["model"]``: the
 residual is several times the noise), the residual over the noise, and the wall time of the fit
-(compilation included; each configuration is a new set of compiled programs).
+(compilation included; each configuration is a new set of compiled programs), and with
+``--steady`` the wall time of the same fit called again in the same process (compiled programs
+reused: the steady state, the issue-12 target of at most 10 s).
 
 Configurations: the lecture's single-interface ``dispersion``; ``dispersion`` with two interfaces;
 ``dielectric`` (RGB eta, two interfaces); ``auto``; and on the photo-like variant (sphere 1% off in
@@ -57,7 +59,7 @@ def configs(name: str, sf) -> list[tuple[str, dict, int | None]]:
     return out
 
 
-def run(name: str, only_fit: str | None = None) -> list[dict]:
+def run(name: str, only_fit: str | None = None, steady: bool = False) -> list[dict]:
     folder = ROOT / name
     ff = load_folder(folder)
     truth = json.loads((folder / "truth.json").read_text())
@@ -73,6 +75,11 @@ def run(name: str, only_fit: str | None = None) -> list[dict]:
         t0 = time.perf_counter()
         res = fitting.fit(scenes, ff.targets, masks=masks, **kwargs)
         seconds = time.perf_counter() - t0
+        steady_s = None
+        if steady:
+            t1 = time.perf_counter()
+            fitting.fit(scenes, ff.targets, masks=masks, **kwargs)
+            steady_s = time.perf_counter() - t1
         eta = np.broadcast_to(np.asarray(res.params_dict["eta"], dtype=float), (3,))
         se = np.broadcast_to(np.asarray(res.stderr.get("eta", np.nan), dtype=float), (3,))
         err = np.abs(eta - eta_true)
@@ -89,6 +96,7 @@ def run(name: str, only_fit: str | None = None) -> list[dict]:
                 "residual_ratio": res.residual_ratio,
                 "nuisance": {k: d["value"] for k, d in res.nuisance.items()},
                 "seconds": seconds,
+                "steady_seconds": steady_s,
             }
         )
         r = rows[-1]
@@ -103,10 +111,12 @@ def main() -> None:
     ap.add_argument("--only", default=None, help="one dataset of data/physical")
     ap.add_argument("--fit", default=None, help="only the fits whose label contains this text (e.g. 'pose free')")
     ap.add_argument("--json", default=None, help="also write the rows as JSON")
+    ap.add_argument("--steady", action="store_true", help="also time each fit called again (compiled programs reused)")
     args = ap.parse_args()
     names = [args.only] if args.only else ["sphere_glass", "mesh_glass", "sphere_photo"]
-    rows = [r for n in names for r in run(n, args.fit)]
+    rows = [r for n in names for r in run(n, args.fit, args.steady)]
     header = ["dataset", "fit", "1/n fitted (R, G, B)", "truth", "max error", "2-sigma", "within 2 sigma", "model flag", "rmse/noise", "s"]
+    header += ["steady s"] if args.steady else []
     table = [
         [
             r["dataset"],
@@ -120,6 +130,7 @@ def main() -> None:
             fmt(r["residual_ratio"], ".2f"),
             f"{r['seconds']:.1f}",
         ]
+        + ([f"{r['steady_seconds']:.1f}"] if args.steady else [])
         for r in rows
     ]
     print()

@@ -121,7 +121,9 @@ class FitOptions:
         strategy: one of :data:`STRATEGIES`.
         loss: one of :data:`LOSSES`; loss_scale: the robust loss's scale ``delta``.
         max_steps, rtol, atol: solver controls (resolved: no ``None``).
-        eta_range, n_grid: the global strategy's eta grid; scan_size: its scans' resolution.
+        eta_range, n_grid: the global strategy's eta grid; scan_size: its scans' resolution;
+            scan_spp: their samples per pixel (cameras with more are scanned at this many: the
+            scans only find the basin, which the joint solve at the cameras' own spp refines).
         progress: ``callable(evaluation, cost)`` after each residual evaluation, or ``None``.
         accumulate: per-view normal equations (``None``: whenever they apply).
         devices: devices to split the views over with ``accumulate`` (``None``: all, for 2+ views).
@@ -149,6 +151,7 @@ class FitOptions:
     eta_range: tuple[float, float] = DEFAULT_ETA_RANGE
     n_grid: int = 60
     scan_size: int = 128
+    scan_spp: int = 1
     progress: Callable[[int, float], Any] | None = None
     accumulate: bool | None = None
     devices: int | None = None

@@ -173,19 +173,23 @@ class Problem(eqx.Module):
             out.append(tuple(sw * (pl - t[..., c]) for c, pl in enumerate(planes)))
         return tuple(out)
 
-    def downsample(self, factor: int) -> "Problem":
+    def downsample(self, factor: int, spp: int | None = None) -> "Problem":
         """The same problem at ``1/factor`` resolution (box-filtered targets and masks, new passes).
 
         Each camera becomes ``(H // factor, W // factor)`` (a remainder of rows or columns is
         dropped); a coarse pixel's weight is the minimum of its fine pixels' (a pixel touching the
-        masked region is masked). ``factor == 1`` returns ``self``.
+        masked region is masked). ``spp`` (if given) caps every camera's samples per pixel (same
+        seed). ``factor == 1`` with no camera above ``spp`` returns ``self``.
         """
-        if factor == 1:
+        if factor == 1 and (spp is None or all(s.camera.spp <= spp for s in self.scenes)):
             return self
         scenes, tg, wt = [], [], []
         for s, t, w in zip(self.scenes, self.targets, self.weights, strict=True):
             H, W = s.camera.height // factor, s.camera.width // factor
-            scenes.append(dataclasses.replace(s, camera=s.camera.with_size(W, H)))
+            cam = s.camera.with_size(W, H) if factor > 1 else s.camera
+            if spp is not None and cam.spp > spp:
+                cam = cam.with_spp(spp)
+            scenes.append(dataclasses.replace(s, camera=cam))
             tt = np.asarray(t)[: H * factor, : W * factor].reshape(H, factor, W, factor, 3).mean(axis=(1, 3))
             ww = np.asarray(w)[: H * factor, : W * factor].reshape(H, factor, W, factor, 1).min(axis=(1, 3))
             tg.append(jnp.asarray(tt, t.dtype))

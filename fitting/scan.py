@@ -107,8 +107,10 @@ def global_scan(
 
     ``views`` (the fit's stacked views) selects the normal-equations path for stage 2. The eta
     grid is ``options.n_grid`` values over ``options.eta_range``. The eta scans run on the
-    problem box-filtered down to about ``options.scan_size`` pixels (an integer factor): they
-    only have to find the basin, which the joint solve at full resolution refines. Appends a
+    problem box-filtered down to about ``options.scan_size`` pixels (an integer factor) and at
+    ``options.scan_spp`` samples per pixel: they only have to find the basin, which the joint
+    solve at full resolution and the cameras' spp refines (measured on data/physical/sphere_glass,
+    2 views of 96x96 at 4 spp: the scans' steady time 13.8 s -> 2.7 s, the same fitted eta). Appends a
     line per stage to ``log``. Raises :class:`fitting.progress.Stopped` when interrupted.
     """
     solver = make_solver("lm", options.rtol, options.atol)
@@ -120,11 +122,15 @@ def global_scan(
     W = max(s.camera.width for s in problem.scenes)
     smallest = min(min(s.camera.height for s in problem.scenes), min(s.camera.width for s in problem.scenes))
     factor = max(1, min(max(H, W) // max(int(options.scan_size), 1), smallest))
+    spp = max(s.camera.spp for s in problem.scenes)
+    problem = problem.downsample(factor, options.scan_spp)
     if factor > 1:
-        problem = problem.downsample(factor)
         log.append(f"scans on the views downsampled {factor}x ({problem.scenes[0].camera.width}x{problem.scenes[0].camera.height})")
-    # At factor 1 the fit's own stacked views serve (its per-view passes may have been dropped).
-    scan_views = views if (factor == 1 and views is not None) else stack_views(problem, views.devices if views is not None else 1)
+    if problem is not full_problem and spp > options.scan_spp:
+        log.append(f"scans at {options.scan_spp} spp (the cameras' {spp}: they only find the basin)")
+    # Unchanged views: the fit's own stacked views serve (its per-view passes may have been dropped).
+    devices = views.devices if views is not None else 1
+    scan_views = views if (problem is full_problem and views is not None) else stack_views(problem, devices)
     # The Fresnel-only stage only seeds the eta scan: looser tolerances than the joint solve.
     tol = (jnp.asarray(1e-5), jnp.asarray(1e-7))
     has_fresnel = space.model in ("fresnel", "dispersion")

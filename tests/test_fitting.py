@@ -636,3 +636,23 @@ def test_interrupt_returns_best_so_far_and_stops_the_worker(fresnel_target):
     again = fitting.fit(scene("fresnel"), fresnel_target, init=FRESNEL_STARTS[1])
     assert not again.interrupted
     assert_recovered(again, FRESNEL_TRUTH, what="after an interrupted fit")
+
+
+# -- the scans' samples per pixel ----------------------------------------------------------------
+def test_scans_cap_the_samples_per_pixel_and_keep_the_targets():
+    """Problem.downsample(1, spp=1), what the global scans use on 4-spp cameras: the same targets and
+    masks, cameras at 1 spp (same size and seed), new geometry passes of that many samples; a
+    problem already at or below the cap is returned as it is."""
+    from fitting.problem import Problem
+
+    cam = diffenv.Camera.look_at([0.0, 0.5, 4.0], [0, 0, 0], [0, 1, 0], 38.0, 10, 8, spp=4, seed=3)
+    sc = diffenv.Scene(cam, diffenv.Sphere(), diffenv.procedural_envmap(8, "studio"), "glass")
+    target = np.linspace(0.0, 1.0, 8 * 10 * 3).reshape(8, 10, 3)
+    problem = Problem.build(sc, target)
+    scan = problem.downsample(1, spp=1)
+    c = scan.scenes[0].camera
+    assert (c.spp, c.width, c.height, c.seed) == (1, 10, 8, 3)
+    assert scan.passes[0].directions.shape == (1, 8, 10, 3)
+    np.testing.assert_array_equal(np.asarray(scan.targets[0]), np.asarray(problem.targets[0]))
+    np.testing.assert_array_equal(np.asarray(scan.weights[0]), np.asarray(problem.weights[0]))
+    assert scan.downsample(1, spp=1) is scan and problem.downsample(1, spp=4) is problem and problem.downsample(1) is problem
