@@ -122,7 +122,8 @@ def view_terms(
     ``eta[c]``) the Jacobian is formed by groups: one tangent per channel through that channel's
     refraction only, and the other parameters' tangents with ``eta`` held constant (their
     tangents then skip the refraction lookups entirely). The dense form pushes all ``p``
-    tangents through everything (about twice the cost for dispersion).
+    tangents through everything (about twice the cost for dispersion with one interface); it
+    is used for two interfaces whatever ``per_channel_eta`` says (cheaper there).
     """
     scene, (gp, tex, t, w), unravel = view
     sw = jnp.sqrt(w[..., 0])
@@ -135,6 +136,11 @@ def view_terms(
 
     p = u.shape[0]
     z0 = unravel(u)
+    # Two interfaces: the three single-channel eta tangents each trace their own exit, which
+    # costs more than pushing all p tangents through one trace (measured on data/physical's
+    # sphere, 2 views of 96x96 at 4 spp, float64, interleaved: 809 ms by blocks, 668 ms dense).
+    if scene.interfaces == 2:
+        per_channel_eta = False
     if not per_channel_eta:
         # p forward-mode tangents at once; the primal is shared (not batched).
         r, J = jax.vmap(lambda e: jax.jvp(lambda v: res_z(unravel(v)), (u,), (e,)), out_axes=(None, 0))(jnp.eye(p, dtype=u.dtype))
