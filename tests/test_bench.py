@@ -163,6 +163,21 @@ def test_format_table_of_fit_rows():
     assert lines[2] == "| base | base | 9.00 | 0.250 | 0.200..0.300 | 1.00 | 1.00e-03 | 2.00e-02 | 12 |  |"
 
 
+def test_format_physical_tables():
+    """``diffenv bench --what physical``: the fits' table (first, steady, spread, eta error) and the
+    renders' table (ms and the ratio to one interface), each row as given."""
+    fits = [
+        {"name": "dielectric 2-interface fit", "first_s": 73.5, "median_s": 6.25, "min_s": 6.0, "max_s": 6.5, "eta_error": 2.2e-16}
+        | {"rmse": 2.5e-14, "steps": 5, "evaluations": 5}
+    ]
+    renders = [{"name": "dispersion interfaces=2", "compile_s": 2.67, "median_s": 0.037, "min_s": 0.0299, "max_s": 0.0383, "ratio": 4.7}]
+    text = harness.format_physical(fits, renders).splitlines()
+    assert "steady s" in text[0] and "max eta error" in text[0]
+    assert text[2] == "| dielectric 2-interface fit | 73.5 | 6.25 | 6.00..6.50 | 2.2e-16 | 2.5e-14 | 5 | 5 |"
+    assert text[-1] == "| dispersion interfaces=2 | 2.67 | 37.0 | 29.9..38.3 | 4.70 |"
+    assert harness.format_physical(None, None) == ""
+
+
 def test_plot_returns_a_png_and_needs_matplotlib(monkeypatch):
     pytest.importorskip("matplotlib")
     assert harness.plot(_fake_render_rows()).startswith(PNG_MAGIC)
@@ -295,8 +310,18 @@ def _no_sweep(*args, **kwargs):
         (["--json", "{t}/afile/rows.json"], ["afile/rows.json", "afile is a file, not a folder"]),
         (["--json", "{t}/nodir/rows.json"], ["nodir/rows.json: folder", "does not exist"]),
         (["--plot", "{t}"], ["is a folder"]),
+        (["--what", "physical", "--plot", "{t}/p.png"], ["--plot: the plot draws the render and fit sweeps: use --what render"]),
     ],
-    ids=["size-0", "repeats-0", "plot-suffix", "json-suffix", "json-parent-is-a-file", "json-no-parent", "plot-is-a-folder"],
+    ids=[
+        "size-0",
+        "repeats-0",
+        "plot-suffix",
+        "json-suffix",
+        "json-parent-is-a-file",
+        "json-no-parent",
+        "plot-is-a-folder",
+        "plot-physical",
+    ],
 )
 def test_cli_bad_input_is_refused_before_measuring(tmp_path, monkeypatch, argv, fragments):
     monkeypatch.setattr(harness, "render_sweep", _no_sweep)

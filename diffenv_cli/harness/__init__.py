@@ -5,7 +5,8 @@
 with compilation, apart from the steady-state median and spread); :mod:`.tables` makes the
 markdown tables and the Pareto front; :mod:`.renders` (:func:`render_sweep`) and :mod:`.fits`
 (:func:`fit_sweep`) measure speed against accuracy one knob at a time (:mod:`.sweep` holds what
-the two share); :mod:`.figure` (:func:`plot`) draws them. The render half imports :mod:`diffenv`
+the two share); :mod:`.figure` (:func:`plot`) draws them; :mod:`.physical` times the two-interface
+dispersion and dielectric fits (:func:`physical_fit_rows`) and their forward renders. The render half imports :mod:`diffenv`
 only; :mod:`.fits` also imports :mod:`fitting`. (No module is named like a function it exports:
 importing the module would replace the function on the package.)
 
@@ -47,6 +48,13 @@ _EXPORTS = {
     "fit_configs": ".fits",
     "fit_sweep": ".fits",
     "plot": ".figure",
+    "PHYSICAL_TRUTH": ".physical",
+    "PhysicalSetup": ".physical",
+    "format_physical": ".physical",
+    "physical_fit_rows": ".physical",
+    "physical_render_rows": ".physical",
+    "physical_scenes": ".physical",
+    "physical_targets": ".physical",
 }
 
 __all__ = sorted(_EXPORTS)
