@@ -116,6 +116,7 @@ def test_fit_writes_result_and_images(folder, capsys):
     assert_near_truth(json.loads((out / "result.json").read_text())["params"])
 
 
+@pytest.mark.slow  # --fix, --out in the default run via test_fit_resume, test_fit_faults, test_bad_input; solvers via test_fitting
 def test_out_fix_init_solver(folder, tmp_path):
     out = tmp_path / "elsewhere"
     argv = ["fit", str(folder), "-q", "--out", str(out), "--fix", "power=2.0", "--init", "eta=0.65,0.68,0.69", "--init", "bias=0.15"]

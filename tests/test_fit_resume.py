@@ -46,6 +46,7 @@ def reference(tmp_path_factory):
     return json.loads((f / "fit" / "result.json").read_text())
 
 
+@pytest.mark.slow  # two full CLI fits; --resume stays in the default run via test_resume_keeps_the_previous_fixed_parameters
 def test_resume_reaches_the_uninterrupted_fit(tmp_path, monkeypatch, reference, capsys):
     f = make_folder(tmp_path / "data")
     with monkeypatch.context() as m:
