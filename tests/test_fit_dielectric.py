@@ -131,6 +131,23 @@ def test_auto_candidates_add_two_interface_models_for_closed_objects(exit_scene)
     assert [c.label for c in auto_candidates(flat)] == ["glass", "fresnel", "dispersion"]  # open: no path through it
 
 
+def test_auto_candidate_starts_keep_an_rgb_eta_for_the_rgb_dielectric():
+    """The RGB dielectric candidate starts from the given eta per channel (not their mean three
+    times); the scalar-eta candidates start from the mean; dispersion keeps the RGB start; a
+    scalar start is copied to the three channels; a fixed eta is left to ``fixed``."""
+    from fitting.options import FitOptions
+    from fitting.selection import candidate_options
+
+    rgb = FitOptions("auto", init={"eta": [0.6, 0.65, 0.7], "bias": 0.1})
+    assert candidate_options(rgb, "dielectric", rgb=True).init == {"eta": [0.6, 0.65, 0.7]}
+    assert candidate_options(rgb, "dielectric").init["eta"] == pytest.approx(0.65, abs=1e-15)
+    assert candidate_options(rgb, "fresnel").init == {"eta": pytest.approx(0.65, abs=1e-15), "bias": 0.1}
+    assert candidate_options(rgb, "dispersion").init["eta"] == [0.6, 0.65, 0.7]
+    assert candidate_options(FitOptions("auto", init={"eta": 0.62}), "dielectric", rgb=True).init == {"eta": [0.62] * 3}
+    held = candidate_options(FitOptions("auto", fixed={"eta": 0.62}), "dielectric", rgb=True)
+    assert "eta" not in held.init and held.fixed == {"eta": 0.62}
+
+
 @pytest.mark.slow
 def test_auto_picks_a_two_interface_model_for_a_dielectric_sphere():
     # About 70 s: six fits. Images of a real glass sphere (the dielectric, light through both
