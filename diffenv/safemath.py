@@ -17,8 +17,9 @@ def sum_last(v: Float[ArrayLike, "*batch n"], keepdims: bool = False) -> Float[A
     """Sum over the last axis; for 3-vectors written as ``v0 + v1 + v2`` (elementwise, in that order).
 
     Speed, not semantics: XLA's CPU backend (jax 0.10) hands a reduction over a size-3 minor axis
-    to its YNNPACK fusions, which took ~10x the elementwise sum for ray-sized batches (a sphere's
-    primary hits: 25 ms against 2.3 ms at 512x512).
+    to its YNNPACK fusions, which took ~10x the elementwise sum for ray-sized batches (measured on
+    2026-12-17, jax 0.10.2: a sphere's primary hits at 512x512 took 25 ms with ``jnp.sum``, 2.3 ms
+    without YNNPACK; ``benchmarks/render_speed.py`` prints the geometry pass's time).
     """
     v = jnp.asarray(v)
     if v.ndim and v.shape[-1] == 3:

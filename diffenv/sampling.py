@@ -116,8 +116,8 @@ class Texture(eqx.Module):
     """A cube map prepared for lookups: padded levels, flattened texel-major ``(N, C)``.
 
     Texel-major is the padded faces' own memory order (a reshape, no copy): a channel-planar
-    ``(C, N)`` table was a transpose that XLA folded into every gather of the render program,
-    an integer division per tap (about 35 ms of a 512x512 render from a 512^2 cube map).
+    ``(C, N)`` table was a transpose that XLA folded into every gather of the render program
+    (index arithmetic per tap).
 
     Build it once with :func:`prepare` and use it for many :func:`lookup` calls (the renderer does
     this per render); it is a pytree, so derivatives reach the original texels.

@@ -139,9 +139,8 @@ def view_terms(
     # Two interfaces: the three single-channel eta tangents each trace their own exit, which
     # costs more than pushing all p tangents through one trace (measured on data/physical's
     # sphere, 2 views of 96x96 at 4 spp, float64, interleaved: 809 ms by blocks, 668 ms dense).
-    if scene.interfaces == 2:
-        per_channel_eta = False
-    if not per_channel_eta:
+    blocks = per_channel_eta and scene.interfaces == 1
+    if not blocks:
         # p forward-mode tangents at once; the primal is shared (not batched).
         r, J = jax.vmap(lambda e: jax.jvp(lambda v: res_z(unravel(v)), (u,), (e,)), out_axes=(None, 0))(jnp.eye(p, dtype=u.dtype))
     else:

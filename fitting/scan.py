@@ -126,7 +126,7 @@ def global_scan(
     problem = problem.downsample(factor, options.scan_spp)
     if factor > 1:
         log.append(f"scans on the views downsampled {factor}x ({problem.scenes[0].camera.width}x{problem.scenes[0].camera.height})")
-    if problem is not full_problem and spp > options.scan_spp:
+    if spp > options.scan_spp:
         log.append(f"scans at {options.scan_spp} spp (the cameras' {spp}: they only find the basin)")
     # Unchanged views: the fit's own stacked views serve (its per-view passes may have been dropped).
     devices = views.devices if views is not None else 1

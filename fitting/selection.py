@@ -87,14 +87,11 @@ def candidate_options(options: FitOptions, model: str, rgb: bool = False) -> Fit
     nuisance = set(options.nuisance or {})
     mi = {k: v for k, v in (options.init or {}).items() if k in names or k in nuisance}
     mf = {k: v for k, v in (options.fixed or {}).items() if k in names or k in nuisance}
-    if "eta" in mi:
-        given = np.ravel(as_value("eta", mi["eta"], material_shapes("eta"), "init"))
-        if rgb and "eta" not in mf:
-            mi["eta"] = [float(x) for x in np.broadcast_to(given, (3,))]  # an RGB start is kept as given
-        elif model != "dispersion":
-            mi["eta"] = float(np.mean(given))
-    elif rgb and "eta" not in mf:
-        mi["eta"] = [float(DEFAULT_INIT["eta"])] * 3
+    if rgb and "eta" not in mf:  # one start per channel: an RGB start as given, a number copied
+        given = as_value("eta", mi.get("eta", DEFAULT_INIT["eta"]), material_shapes("eta"), "init")
+        mi["eta"] = np.broadcast_to(given, (3,)).tolist()
+    elif model != "dispersion" and "eta" in mi:
+        mi["eta"] = float(np.mean(as_value("eta", mi["eta"], material_shapes("eta"), "init")))
     # Every material parameter free, plus the nuisance parameters ``free`` names.
     extra = [n for n in (options.free or []) if n in nuisance and n not in mf]
     free = [n for n in names if n not in mf] + extra if extra else None

@@ -73,7 +73,7 @@ def test_fit_with_a_schedule_runs_coarse_then_fine():
     np.testing.assert_allclose(np.asarray(r.params.eta), [0.66, 0.67, 0.68], atol=1e-6)
 
 
-@pytest.mark.slow  # a CLI render in a fresh process; the in-process preset tests stay in the default run
+@pytest.mark.slow  # a CLI render of examples/sphere.json; apply_preset and the fit presets stay in the default run
 def test_render_cli_preset_and_explicit_option_wins(tmp_path, capsys):
     scene = "examples/sphere.json"
     out = tmp_path / "a.npy"
