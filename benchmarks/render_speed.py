@@ -6,7 +6,9 @@ Prints a markdown table: per model, compile seconds, steady-state median and spr
 ``(H, W, 3)`` render and of the three channel planes (``render_planes``), and the ratio to the
 mirror render; then the 6-parameter forward-mode Jacobian as the fit computes it (planes plus six
 tangents) and ``jacfwd`` of the image, relative to one forward render (the issue-6 target is
-<= 3x). The geometry pass and the padded cube map are prepared once, outside the timings; the
+<= 3x); last, round-robin, what one uncached ``render(scene, params)`` pays for: ``camera.rays()``,
+the geometry pass and the cube-map padding, each as its own jitted call. Elsewhere the geometry
+pass and the padded cube map are prepared once, outside the timings; the
 timings come from the harness's one timing loop (``diffenv_cli.harness.timing.time_call``).
 """
 
@@ -18,7 +20,7 @@ import jax
 import jax.flatten_util
 
 from diffenv_cli.harness.tables import markdown_table
-from diffenv_cli.harness.timing import time_call
+from diffenv_cli.harness.timing import time_call, time_calls
 
 
 def main():
@@ -134,6 +136,24 @@ def main():
         body.append([what, f"{c:.2f}", f"{m * 1e3:.1f}", f"{m / mf:.2f}"])
     print()
     print(markdown_table(["what", "compile s", "median ms", "ratio to the forward planes"], body))
+
+    # What one uncached render call pays for, timed round-robin against the README call itself.
+    params = models["dispersion"]
+    readme = eqx.filter_jit(diffenv.render)
+    rays = eqx.filter_jit(lambda c: c.rays())
+    trace = eqx.filter_jit(diffenv.geometry_pass)
+    pad = eqx.filter_jit(diffenv.prepare_texture)
+    parts = {
+        "the README call, render(scene, params)": lambda: readme(scene, params),
+        "camera.rays()": lambda: rays(scene.camera),
+        "geometry_pass(scene)": lambda: trace(scene),
+        "prepare_texture(scene)": lambda: pad(scene),
+    }
+    timings = time_calls(parts, args.repeats)
+    ref = timings["the README call, render(scene, params)"].median_s
+    body = [[k, f"{t.first_s:.2f}", f"{t.median_s * 1e3:.1f}", f"{t.median_s / ref:.2f}"] for k, t in timings.items()]
+    print()
+    print(markdown_table(["per call (dispersion, nothing cached)", "compile s", "median ms", "ratio to the README call"], body))
 
 
 if __name__ == "__main__":
