@@ -47,50 +47,37 @@ def mip_chain(faces: Float[Array, "6 S S C"]) -> list[Array]:
 
 
 @functools.lru_cache(maxsize=32)
-def _seam_table(size: int) -> tuple[np.ndarray, np.ndarray]:
-    """Gather indices ``(6, S+2, S+2, 3)`` into the flat ``(6*S*S)`` texels, and weights, for seamless padding."""
-    S = size
-    P = S + 2
-    idx = np.zeros((6, P, P, 3), np.int64)
-    wts = np.zeros((6, P, P, 3), np.float64)
+def _seam_border(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Seamless padding's border: flat positions ``(K,)`` in the padded ``(6, S+2, S+2)`` faces,
+    gather indices ``(K, 3)`` into the flat ``(6*S*S)`` texels, and their weights ``(K, 3)``.
+
+    On an edge of a padded face the entry is the texel of the neighbouring face that the border
+    texel's centre, re-projected, falls in (weights ``(1, 0, 0)``, the index repeated); at a
+    corner, the mean of the three texels that exist there (conventions.md §2.7).
+    """
+    S, P = size, size + 2
+    border = np.ones((6, P, P), bool)
+    border[:, 1:-1, 1:-1] = False
+    pos = np.nonzero(border.reshape(-1))[0]
+    f, pr, pc = np.unravel_index(pos, (6, P, P))
+    r, c = pr - 1, pc - 1
+    rc, cc = np.clip(r, 0, S - 1), np.clip(c, 0, S - 1)
 
     def own(f, r, c):
         return (f * S + r) * S + c
 
     def across(f, r, c):
         # Texel centre of (r, c) past the edge of face f, re-projected onto the face it lies on.
-        d = face_st_to_direction(np.array(f), np.array((c + 0.5) / S), np.array((r + 0.5) / S))
-        g, s, t = face_st(np, d[None])
-        g, s, t = int(g[0]), float(s[0]), float(t[0])
-        return own(g, min(max(int(np.floor(t * S)), 0), S - 1), min(max(int(np.floor(s * S)), 0), S - 1))
+        d = face_st_to_direction(f, (c + 0.5) / S, (r + 0.5) / S)
+        g, s, t = face_st(np, d)
+        row, col = (np.clip(np.floor(x * S).astype(np.int64), 0, S - 1) for x in (t, s))
+        return own(g.astype(np.int64), row, col)
 
-    for f in range(6):
-        for pr in range(P):
-            for pc in range(P):
-                r, c = pr - 1, pc - 1
-                r_in, c_in = 0 <= r < S, 0 <= c < S
-                rc, cc = min(max(r, 0), S - 1), min(max(c, 0), S - 1)
-                if r_in and c_in:
-                    idx[f, pr, pc] = own(f, r, c)
-                    wts[f, pr, pc] = (1, 0, 0)
-                elif r_in or c_in:
-                    idx[f, pr, pc] = across(f, r, c)
-                    wts[f, pr, pc] = (1, 0, 0)
-                else:
-                    # Corner: the missing texel is the average of the three that exist.
-                    idx[f, pr, pc] = (own(f, rc, cc), across(f, rc, c), across(f, r, cc))
-                    wts[f, pr, pc] = 1.0 / 3.0
-    return idx, wts
-
-
-@functools.lru_cache(maxsize=32)
-def _seam_border(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The border entries of :func:`_seam_table`: flat padded positions ``(K,)``, indices and weights ``(K, 3)``."""
-    idx, wts = _seam_table(size)
-    P = size + 2
-    border = np.ones((6, P, P), bool)
-    border[:, 1:-1, 1:-1] = False
-    return np.nonzero(border.reshape(-1))[0], idx.reshape(-1, 3)[border.reshape(-1)], wts.reshape(-1, 3)[border.reshape(-1)]
+    corner = ((r < 0) | (r >= S)) & ((c < 0) | (c >= S))
+    first = np.where(corner, own(f, rc, cc), across(f, r, c))
+    idx = np.stack([first, np.where(corner, across(f, rc, c), first), np.where(corner, across(f, r, cc), first)], axis=-1)
+    wts = np.where(corner[:, None], np.full(3, 1.0 / 3.0), np.array([1.0, 0.0, 0.0]))
+    return pos, idx.astype(np.int64), wts
 
 
 def pad_faces(faces: Float[Array, "6 S S C"], edges: str) -> Float[Array, "6 S+2 S+2 C"]:

@@ -89,9 +89,17 @@ def _normal_fn(space: ParamSpace):
         views_, fx, mask_, unravel = args
         c, g, H = normal_equations(lambda z: space.split(space.z_to_theta(z), fx), unravel(u), views_, per_channel_eta(space))
         g, H = masked(g, H, mask_)
+        c, g, H = (x.astype(u.dtype) for x in (c, g, H))  # the structure _normal_structs promises
         return c, (g, H, c)
 
     return fn
+
+
+def _normal_structs(u0: Float[Array, " p"]):
+    """``(f_struct, aux_struct)`` of :func:`_normal_fn`'s objective at ``u0``, without tracing it."""
+    p, dt = u0.shape[0], u0.dtype
+    scalar = jax.ShapeDtypeStruct((), dt)
+    return scalar, (jax.ShapeDtypeStruct((p,), dt), jax.ShapeDtypeStruct((p, p), dt), scalar)
 
 
 _TAGS = frozenset()
@@ -101,7 +109,7 @@ _TAGS = frozenset()
 def _normal_init(views, z0, fixed, space, mask, rtol, atol):
     u0, unravel = jax.flatten_util.ravel_pytree(z0)
     fn, args = _normal_fn(space), (views, fixed, mask, unravel)
-    f_struct, aux_struct = eqx.filter_eval_shape(fn, u0, args)
+    f_struct, aux_struct = _normal_structs(u0)
     return u0, NormalLM(rtol=rtol, atol=atol).init(fn, u0, args, {}, f_struct, aux_struct, _TAGS)
 
 

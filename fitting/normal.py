@@ -177,41 +177,38 @@ def view_terms(
     return cost, g, H
 
 
-def _scan_group(view_fn, batched, shared, length, init):
-    def body(carry, b):
-        out = view_fn(eqx.combine(b, shared))
-        return jax.tree.map(jnp.add, carry, out), None
-
-    # A leaf that is None in `batched` is shared; scan only over the stacked leaves.
-    total, _ = jax.lax.scan(body, init, batched, length=length)
-    return total
+def _scan_group(view_fn, batched, shared, length):
+    # A leaf that is None in `batched` is shared; scan only over the stacked leaves. The terms
+    # are stacked and summed after the scan, so the carry needs no zeros of their shapes (which
+    # would cost a second trace of view_fn through eval_shape); they are small per view.
+    _, terms = jax.lax.scan(lambda carry, b: (carry, view_fn(eqx.combine(b, shared))), None, batched, length=length)
+    return jax.tree.map(lambda x: jnp.sum(x, axis=0), terms)
 
 
 def sum_over_views(view_fn: Callable[[tuple], PyTree], views: Views) -> PyTree:
     """``sum_v view_fn(view_v)`` over every view, one view at a time (a scan per group).
 
     ``view_fn`` takes one view ``(scene, (pass, texture, target, weight))`` and returns a pytree
-    of arrays. With ``views.devices > 1`` each device scans its share of every group
+    of arrays, small ones (terms such as ``(cost, g, H)``, not images): a group's outputs are
+    stacked over its views and then summed. With ``views.devices > 1`` each device scans its share of every group
     (``jax.shard_map`` over the ``"views"`` axis) and ``psum`` adds the shares.
     """
     total = None
     for (batched, shared), count in zip(views.groups, views.counts, strict=True):
-        first = jax.tree.map(lambda x: x[0], batched)
-        init = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), eqx.filter_eval_shape(view_fn, eqx.combine(first, shared)))
         if views.devices > 1:
             n = views.devices
             mesh = diffenv.device_mesh(jax.devices()[:n], "views")
             leaves, treedef = jax.tree.flatten(batched)
 
-            def local(leaves_, init_, treedef=treedef, shared=shared, count=count, n=n):
+            def local(leaves_, treedef=treedef, shared=shared, count=count, n=n):
                 # Each device scans its own count/n views; psum adds the devices' terms.
-                part = _scan_group(view_fn, jax.tree.unflatten(treedef, leaves_), shared, count // n, init_)
+                part = _scan_group(view_fn, jax.tree.unflatten(treedef, leaves_), shared, count // n)
                 return jax.lax.psum(part, "views")
 
             specs = [P("views")] * len(leaves)
-            terms = jax.shard_map(local, mesh=mesh, in_specs=(specs, P()), out_specs=P(), check_vma=False)(leaves, init)
+            terms = jax.shard_map(local, mesh=mesh, in_specs=(specs,), out_specs=P(), check_vma=False)(leaves)
         else:
-            terms = _scan_group(view_fn, batched, shared, count, init)
+            terms = _scan_group(view_fn, batched, shared, count)
         total = terms if total is None else jax.tree.map(jnp.add, total, terms)
     return total
 
@@ -341,7 +338,9 @@ class NormalLM(optx.AbstractMinimiser):
     search: optx.ClassicalTrustRegion = optx.ClassicalTrustRegion()
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
-        f_info_struct, _ = eqx.filter_eval_shape(_info, fn, y, args)
+        # The function information's structure from f_struct and aux_struct alone: tracing fn
+        # again (eval_shape) would cost a whole trace of the normal equations.
+        f_info_struct = jax.eval_shape(lambda f, aux: _info(lambda _y, _a: (f, aux), y, args)[0], f_struct, aux_struct)
         return _NormalState(
             first_step=jnp.array(True),
             y_eval=y,

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
 
 from ..errors import InputError
+
+if TYPE_CHECKING:  # trimesh is imported where a mesh is cleaned (importing it costs about a second)
+    import trimesh
 
 __all__ = ["DEGENERATE_REL", "MERGE_REL", "OFFSET_MAX", "clean_mesh", "load_failure_reason", "mesh_size"]
 
@@ -52,7 +55,9 @@ def clean_mesh(mesh: trimesh.Trimesh, source) -> trimesh.Trimesh:
     # Rounding to 10**-digits, between 0.1x and 1x the relative tolerance.
     mesh.merge_vertices(digits_vertex=int(np.ceil(-np.log10(MERGE_REL * size))))
     area = mesh.area_faces
-    good = trimesh.triangles.nondegenerate(mesh.triangles, areas=area, height=DEGENERATE_REL * size) & (area > 0)
+    from trimesh.triangles import nondegenerate
+
+    good = nondegenerate(mesh.triangles, areas=area, height=DEGENERATE_REL * size) & (area > 0)
     if not np.all(good):
         warnings.warn(f"{source}: dropped {int((~good).sum())} degenerate triangle(s)", stacklevel=3)
         mesh.update_faces(good)

@@ -8,13 +8,12 @@ import threading
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import trimesh
 from jaxtyping import Array, Float, Int
 
 from ..errors import InputError
@@ -23,12 +22,16 @@ from ..safemath import cross, dot, safe_div, safe_normalize
 from .cleaning import clean_mesh, load_failure_reason, mesh_size
 from .hits import Hits
 
+if TYPE_CHECKING:  # imported where a mesh is loaded or converted: importing trimesh costs about a second
+    import trimesh
+
 __all__ = ["Mesh", "embree_available"]
 
 
 def embree_available() -> bool:
     """Whether trimesh's Embree-backed ray queries (the ``embreex`` package) can be used."""
     try:
+        import trimesh.ray
         from trimesh.ray import ray_pyembree  # noqa: F401
     except Exception:
         return False
@@ -224,6 +227,8 @@ class Mesh(eqx.Module):
         if translate.shape != (3,):
             raise InputError(f"expected 3 numbers, got shape {translate.shape}", field="mesh.translate")
         check_coords(translate, "mesh.translate")
+        import trimesh
+
         if not isinstance(mesh, trimesh.Trimesh):
             raise InputError(f"expected a trimesh.Trimesh, got {type(mesh).__name__}", path=source)
         mesh = clean_mesh(mesh, source)
@@ -269,6 +274,8 @@ class Mesh(eqx.Module):
         path = Path(path)
         if not path.is_file():
             raise InputError("mesh file not found", path=path)
+        import trimesh
+
         try:
             loaded = trimesh.load(path, force="mesh", process=False)
         except Exception as exc:  # trimesh's readers raise anything from KeyError to ImportError on bad bytes
@@ -283,6 +290,8 @@ class Mesh(eqx.Module):
         return cls.from_trimesh(loaded, smooth=smooth, backend=backend, scale=scale, translate=translate, source=path)
 
     def to_trimesh(self) -> trimesh.Trimesh:
+        import trimesh
+
         return trimesh.Trimesh(np.asarray(self.vertices), np.asarray(self.faces), process=False)
 
     # -- hit search (no gradients) -------------------------------------------------------------
