@@ -118,9 +118,10 @@ def split_views(items: list):
             if any(isinstance(x, jax.core.Tracer) for x in vals):
                 batched.append(jnp.stack(vals))
             else:
-                # Concrete leaves are stacked on the host: jnp.stack would compile one small XLA
-                # program per leaf shape (a dozen per fit, ~0.1 s each on 2 cores).
-                batched.append(jnp.asarray(np.stack([np.asarray(x) for x in vals])))
+                # Concrete leaves are stacked on the host and put on the device as they are:
+                # jnp.stack, and jnp.asarray of a numpy array too (jax 0.10), compile one small
+                # XLA program per leaf shape (a dozen per fit, 10-100 ms each on 2 cores).
+                batched.append(jax.device_put(np.stack([np.asarray(x) for x in vals])))
             shared.append(None)
     return jax.tree.unflatten(treedef, batched), jax.tree.unflatten(treedef, shared)
 

@@ -175,16 +175,25 @@ def normal_in_flat(space: ParamSpace, z: dict, H_u: Float[ArrayLike, "p p"]) -> 
     ``J_flat = J_u A^-1`` with ``A = d flat / d u`` (the reparametrisation, invertible), so
     ``H_flat = A^-T H_u A^-1``.
     """
-    u, unravel = jax.flatten_util.ravel_pytree(z)
-    A = np.asarray(jax.jacfwd(lambda v: space.theta_to_flat(space.z_to_theta(unravel(v))))(u))
+    A = np.asarray(_reparam_jacobian(space, z))
     Ainv = np.linalg.inv(A)
     return Ainv.T @ np.asarray(H_u) @ Ainv
 
 
+@eqx.filter_jit
+def _reparam_jacobian(space: ParamSpace, z: dict) -> Float[Array, "p p"]:
+    """``d flat / d u`` at ``z`` (one compiled program: eagerly, jacfwd runs a dozen small ones)."""
+    u, unravel = jax.flatten_util.ravel_pytree(z)
+    return jax.jacfwd(lambda v: space.theta_to_flat(space.z_to_theta(unravel(v))))(u)
+
+
 def free_mask(space: ParamSpace, names) -> Bool[Array, " p"]:
-    """Boolean mask over the solver's flat ``u`` (ravel order) that is True for ``names``."""
-    marks = {n: jnp.full(space.shapes[n], n in names) for n in space.free}
-    return jax.flatten_util.ravel_pytree(marks)[0].astype(bool)
+    """Boolean mask over the solver's flat ``u`` (ravel order: names sorted) that is True for ``names``.
+
+    Built on the host (no small XLA programs): ``ravel_pytree`` orders a dict's keys sorted.
+    """
+    marks = [np.full(int(np.prod(space.shapes[n])), n in names) for n in sorted(space.free)]
+    return jax.device_put(np.concatenate(marks) if marks else np.zeros(0, bool))
 
 
 def num_steps(sol) -> int:

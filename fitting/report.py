@@ -163,6 +163,23 @@ def _residual_and_jacobian(problem, space, flat, fixed):
     return resid(flat), jax.jacfwd(resid)(flat)
 
 
+@eqx.filter_jit
+def _material_jacobian(space, flat, fixed):
+    """The material's free entries at ``flat``: their names and shapes (static) and
+    ``d m / d flat`` ``(q, p)`` (one compiled program: eagerly, jacfwd runs a dozen small ones)."""
+
+    def entries(f):
+        m = space.material_dict(space.flat_to_theta(f), fixed)
+        return [(n, m[n]) for n in diffenv.MODELS[space.model].names if n in m and n not in space.fixed]
+
+    def vec(f):
+        # (only nuisance parameters free: no material entry, an empty vector)
+        return jnp.concatenate([jnp.ravel(v) for _, v in entries(f)] or [jnp.zeros((0,), f.dtype)])
+
+    found = entries(flat)
+    return tuple(n for n, _ in found), tuple(tuple(np.shape(v)) for _, v in found), jax.jacfwd(vec)(flat)
+
+
 def uncertainty(
     problem: Problem, space: ParamSpace, theta: dict, normal: tuple[float, Float[ArrayLike, "p p"]] | None = None
 ) -> tuple[dict, Float[np.ndarray, "p p"], dict, float, int, float]:
@@ -182,13 +199,6 @@ def uncertainty(
     """
     fixed = space.fixed_arrays()
     flat0 = space.theta_to_flat(theta)
-
-    def mat_flat(flat):
-        m = space.material_dict(space.flat_to_theta(flat), fixed)
-        names = [n for n in diffenv.MODELS[space.model].names if n in m and n not in space.fixed]
-        # (only nuisance parameters free: no material entry, an empty vector)
-        return jnp.concatenate([jnp.ravel(m[n]) for n in names] or [jnp.zeros((0,), flat.dtype)]), names
-
     if normal is None:
         r, J = _residual_and_jacobian(problem, space, flat0, fixed)
         r = np.asarray(r)
@@ -247,19 +257,18 @@ def uncertainty(
         elif se[i] > max(abs(theta_vals[i]), 1e-12) and not additive(lab):
             flags[lab] = f"poorly determined: standard error {se[i]:.3g} exceeds the value {theta_vals[i]:.3g}"
     # Delta method to the material's own parameters.
-    (mvals, names) = mat_flat(flat0)
-    G = np.asarray(jax.jacfwd(lambda f: mat_flat(f)[0])(flat0))
+    names, m_shapes, G = _material_jacobian(space, flat0, fixed)
+    G = np.asarray(G)
     finite = np.isfinite(se)
     cov_f = np.where(np.outer(finite, finite), cov, 0.0)
     var_m = np.einsum("ij,jk,ik->i", G, cov_f, G)
     inf_m = (np.abs(G[:, ~finite]) > 0).any(axis=1) if (~finite).any() else np.zeros(G.shape[0], bool)
     se_m = np.where(inf_m, np.inf, np.sqrt(np.maximum(var_m, 0.0)))
     stderr, i = {}, 0
-    m_shapes = {n: np.shape(np.asarray(space.material_dict(space.flat_to_theta(flat0), fixed)[n])) for n in names}
-    for n in names:
-        k = int(np.prod(m_shapes[n]))
+    for n, shape in zip(names, m_shapes, strict=True):
+        k = int(np.prod(shape))
         vals = se_m[i : i + k]
-        stderr[n] = float(vals[0]) if m_shapes[n] == () else vals.tolist()
+        stderr[n] = float(vals[0]) if shape == () else vals.tolist()
         i += k
     i = 0
     for n in space.free:  # nuisance parameters are natural parameters themselves

@@ -141,7 +141,7 @@ def global_scan(
     fresnel_free = [n for n in ("bias", "scale", "power") if n in space.free]
     # Stage 1: profile scan over a common eta (Fresnel weight solved per pixel).
     if has_fresnel and fresnel_free:
-        prof = np.asarray(profile_batch(scan_views, jnp.asarray(grid)))
+        prof = np.asarray(profile_batch(scan_views, jax.device_put(grid)))
         g0 = float(grid[int(np.argmin(prof))])
         log.append(f"profile scan over eta in [{grid[0]:.3f}, {grid[-1]:.3f}] ({n_grid} values): best common eta {g0:.4f}")
         # The scan's per-pixel weights are no parameters: its best parameter set is eta at g0
@@ -178,7 +178,7 @@ def global_scan(
         space.model, free=[n for n in space.free if n in base], fixed={k: v for k, v in space.fixed.items() if not is_nuisance(k)}
     )
     etas = np.repeat(grid[:, None], 3, axis=1) if rgb else grid
-    sse = np.asarray(sse_batch(scan_views, scan_space, base, fixed, jnp.asarray(etas)))
+    sse = np.asarray(sse_batch(scan_views, scan_space, base, fixed, jax.device_put(etas)))
     if rgb:
         best = grid[np.argmin(sse, axis=0)]
     else:
@@ -190,7 +190,7 @@ def global_scan(
     fine = np.linspace(-1.5 * h, 1.5 * h, 13)
     fine = np.concatenate([fine, np.full(max(len(grid) - len(fine), 0), fine[-1])])
     etas2 = best[None, :] + fine[:, None] if rgb else best + fine
-    sse2 = np.asarray(sse_batch(scan_views, scan_space, base, fixed, jnp.asarray(etas2)))
+    sse2 = np.asarray(sse_batch(scan_views, scan_space, base, fixed, jax.device_put(etas2)))
     if rgb:
         best = etas2[np.argmin(sse2, axis=0), np.arange(3)]
     else:
