@@ -132,10 +132,11 @@ def trace(scene: Scene) -> GeometryPass:
     return geometry_pass(scene)
 
 
-def _shade(scene: Scene, params, given_pass, texture, planes: bool):
+def _shade(scene: Scene, params, given_pass, texture, planes: bool, channels: tuple[int, ...] = (0, 1, 2)):
     """The one implementation behind :func:`render` and :func:`render_planes`.
 
-    Returns ``(H, W, 3)`` or, with ``planes``, three ``(H, W)`` planes. Where the component-wise
+    Returns ``(H, W, 3)`` or, with ``planes``, three ``(H, W)`` planes (``None`` for a channel not
+    in ``channels``). Where the component-wise
     fast path applies (one interface, nearest or bilinear, no Phong lights) every channel is
     computed without interleaving; otherwise the general ``(..., 3)`` shading runs.
     """
@@ -161,9 +162,12 @@ def _shade(scene: Scene, params, given_pass, texture, planes: bool):
             ),
             axis=0,
         )
-        return tuple(img[..., c] for c in range(3)) if planes else img
+        return tuple(img[..., c] if c in channels else None for c in range(3)) if planes else img
     if planes:
-        return tuple(jnp.mean(shade_channel(params, tex, gp.directions, gp.hits, c, tir=scene.tir), axis=0) for c in range(3))
+        return tuple(
+            jnp.mean(shade_channel(params, tex, gp.directions, gp.hits, c, tir=scene.tir), axis=0) if c in channels else None
+            for c in range(3)
+        )
     # Channel-first with the channel as a broadcast index: XLA computes each output element
     # once (interleaving three separately computed planes instead costs ~1.5x more).
     ch = jnp.arange(3, dtype=jnp.int32).reshape((3,) + (1,) * (gp.directions.ndim - 1))
@@ -193,13 +197,20 @@ def render(scene: Scene, params=None, geometry_pass: GeometryPass | None = None,
 
 
 def render_planes(
-    scene: Scene, params=None, geometry_pass: GeometryPass | None = None, texture: Texture | None = None
-) -> tuple[Float[Array, "H W"], Float[Array, "H W"], Float[Array, "H W"]]:
+    scene: Scene,
+    params=None,
+    geometry_pass: GeometryPass | None = None,
+    texture: Texture | None = None,
+    *,
+    channels: tuple[int, ...] = (0, 1, 2),
+) -> tuple[Float[Array, "H W"] | None, Float[Array, "H W"] | None, Float[Array, "H W"] | None]:
     """:func:`render` as three channel planes ``(R, G, B)``, each ``(H, W)``; same arguments.
 
     Equal to ``render(...)[..., c]`` up to float rounding. For one interface with the nearest or
     bilinear filter (and no Phong lights) each plane is computed on vector components without
     ever interleaving channels, which XLA runs several times faster than the ``(H, W, 3)`` image;
-    the fits use it for their residuals.
+    the fits use it for their residuals. ``channels`` (static) names the planes wanted; the others
+    are ``None``, and on that component-wise path they are not computed (nor traced), which a
+    derivative of one channel's plane uses.
     """
-    return _shade(scene, params, geometry_pass, texture, planes=True)
+    return _shade(scene, params, geometry_pass, texture, planes=True, channels=tuple(channels))

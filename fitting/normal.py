@@ -128,11 +128,11 @@ def view_terms(
     scene, (gp, tex, t, w), unravel = view
     sw = jnp.sqrt(w[..., 0])
 
-    def res_z(z):
+    def res_z(z, channels=(0, 1, 2)):
         out = material_fn(z)
         material, nuisance = out if isinstance(out, tuple) else (out, None)
-        planes = render_planes(scene, material, nuisance, gp, tex)
-        return tuple(sw * (pl - t[..., c]) for c, pl in enumerate(planes))
+        planes = render_planes(scene, material, nuisance, gp, tex, channels)
+        return tuple(None if pl is None else sw * (pl - t[..., c]) for c, pl in enumerate(planes))
 
     p = u.shape[0]
     z0 = unravel(u)
@@ -165,8 +165,10 @@ def view_terms(
             idx_o = np.concatenate([np.arange(start[n], start[n] + sizes[names.index(n)]) for n in others])
         J = []
         for c in range(3):
-            # Channel c's eta alone: the other channels' planes are not asked for (dead code).
-            Jc_eta = jax.jvp(lambda x, c=c: res_z({**z0, "eta": z0["eta"].at[c].set(x)})[c], (z0["eta"][c],), (jnp.ones((), u.dtype),))[1]
+            # Channel c's eta alone: only channel c's plane is rendered (and traced).
+            Jc_eta = jax.jvp(
+                lambda x, c=c: res_z({**z0, "eta": z0["eta"].at[c].set(x)}, (c,))[c], (z0["eta"][c],), (jnp.ones((), u.dtype),)
+            )[1]
             Jc = jnp.zeros((p,) + r[c].shape, u.dtype).at[start["eta"] + c].set(Jc_eta)
             if others:
                 Jc = Jc.at[idx_o].set(Jo[c])

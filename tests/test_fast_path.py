@@ -95,6 +95,10 @@ def test_render_planes_equal_render(model, kw):
     planes = diffenv.render_planes(scene, MODELS[model])
     assert all(p.shape == (20, 24) for p in planes)
     np.testing.assert_allclose(jnp.stack(planes, -1), img, rtol=0, atol=1e-12)
+    # Asking for one channel gives that plane and None for the others, on both paths.
+    only = diffenv.render_planes(scene, MODELS[model], channels=(1,))
+    assert only[0] is None and only[2] is None
+    np.testing.assert_allclose(only[1], img[..., 1], rtol=0, atol=1e-12)
 
 
 def test_prepared_texture_gives_the_same_image_and_gradient():
