@@ -223,13 +223,30 @@ def check_grads(
     return y0
 
 
+_OUT_STRUCTS: dict = {}
+
+
+def _out_struct(f, args):
+    """``f``'s output leaves as shapes and dtypes: one trace per function and input structure.
+
+    A render traced by ``eval_shape`` costs about as much as tracing it for compilation, and a
+    gradient test asks for the size and the dtype at every point it checks. The cache keeps
+    ``f`` alive (its key holds it), so an ``id`` is never reused for another function.
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(args)
+    key = (f, treedef, tuple((np.shape(x), jnp.result_type(x), getattr(x, "weak_type", False)) for x in leaves))
+    if key not in _OUT_STRUCTS:
+        _OUT_STRUCTS[key] = jax.tree_util.tree_leaves(jax.eval_shape(f, *args))
+    return _OUT_STRUCTS[key]
+
+
 def _out_size(f, args):
     # Shape only (no compilation): the size of the flattened output.
-    return sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(jax.eval_shape(f, *args)))
+    return sum(int(np.prod(x.shape)) for x in _out_struct(f, args))
 
 
 def _out_dtype(f, args):
-    return jnp.result_type(*jax.tree_util.tree_leaves(jax.eval_shape(f, *args)))
+    return jnp.result_type(*_out_struct(f, args))
 
 
 def one_sided_fds(f, args, tangents, eps: float, k: int = 3):

@@ -16,7 +16,7 @@ import pytest
 
 import diffenv
 import fitting
-from fitting.normal import NormalLM, Views, cauchy_converged, filter_cond, masked, normal_equations, stack_views
+from fitting.normal import NormalLM, Views, cauchy_converged, filter_cond, masked, normal_equations, stack_views, sum_over_views
 from fitting.params import ParamSpace
 from fitting.problem import Problem
 
@@ -48,7 +48,9 @@ def _space_and_point():
 
 def test_normal_equations_equal_jacobian_products():
     # Independent computation: the full residual vector and its jacfwd (all views at once).
-    scenes, targets = _views()
+    # Three views of one size: one stacked group, scanned (the sum over several groups is
+    # test_sum_over_views_adds_every_group's, without the renders' compile per group).
+    scenes, targets = _views(((20, 16),) * 3)
     problem = Problem.build(scenes, targets)
     space, z, material = _space_and_point()
     u, unravel = jax.flatten_util.ravel_pytree(z)
@@ -60,12 +62,34 @@ def test_normal_equations_equal_jacobian_products():
     r = jax.jit(resid)(u)
     J = jax.jit(jax.jacfwd(resid))(u)
     views = stack_views(problem)
-    assert len(views.groups) == 2  # two image sizes: two stacked groups
+    assert views.counts == (3,)  # one group of three stacked views
     for per_channel in (False, True):  # one Jacobian J for both (it is the expensive part)
         c, g, H = jax.jit(lambda zz, vw, pc=per_channel: normal_equations(material, zz, vw, pc))(z, views)
         np.testing.assert_allclose(c, 0.5 * r @ r, rtol=1e-12)
         np.testing.assert_allclose(g, J.T @ r, rtol=1e-10, atol=1e-12 * float(jnp.abs(J.T @ r).max()))
         np.testing.assert_allclose(H, J.T @ J, rtol=1e-10, atol=1e-12 * float(jnp.abs(J.T @ J).max()))
+
+
+def test_sum_over_views_adds_every_group():
+    # Two image sizes: two groups, each scanned; the sum must cover every view of both, with
+    # each view's own leaves (a term per view that names its target and weight sums).
+    scenes, targets = _views()
+    problem = Problem.build(scenes, targets)
+    views = stack_views(problem)
+    assert views.counts == (2, 1)
+
+    def terms(view):
+        _, (_, _, t, w) = view
+        return jnp.sum(t), jnp.sum(w * t[..., :1]), jnp.array([jnp.sum(t[..., 0]), t.size])
+
+    got = sum_over_views(terms, views)
+    want = (
+        sum(float(np.sum(t)) for t in problem.targets),
+        sum(float(np.sum(np.asarray(w) * np.asarray(t)[..., :1])) for t, w in zip(problem.targets, problem.weights, strict=True)),
+        np.array([sum(float(np.sum(np.asarray(t)[..., 0])) for t in problem.targets), sum(np.size(t) for t in problem.targets)]),
+    )
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12)
 
 
 @pytest.mark.slow  # padding matters only on several devices (the sharded test is slow too)
