@@ -44,10 +44,12 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3, help="rounds (each: cold, warm, no cache, imports)")
     ap.add_argument("--dataset", default="data/synthetic/sphere_dispersion", help="a fit folder (relative to the repository)")
     args = ap.parse_args()
-    exe = shutil.which("diffenv", path=str(Path(sys.executable).parent)) or shutil.which("diffenv")
+    exe = shutil.which("diffenv", path=str(Path(sys.executable).parent))
     if exe is None:
-        sys.exit("no `diffenv` command in this environment: pip install -e . first")
-    base = {k: v for k, v in os.environ.items() if not k.startswith(("DIFFENV_", "JAX_"))}
+        sys.exit(f"no `diffenv` command beside {sys.executable}: pip install -e . in this environment first")
+    # The command's own settings only: no cache, cache folder or JAX/XLA options from this shell.
+    dropped = ("DIFFENV_CACHE_DIR", "DIFFENV_NO_CACHE")
+    base = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_")) and k not in dropped}
     rows: dict[str, list[float]] = {k: [] for k in ("cold", "warm", "no cache", "imports", "python")}
     with tempfile.TemporaryDirectory() as tmp:
         out = str(Path(tmp) / "out")
@@ -68,7 +70,7 @@ def main() -> None:
         bar = targets.get(name)
         met = "-" if bar is None else ("yes" if med <= bar else "no")
         body.append([name, f"{med:.2f}", f"{max(ts) - min(ts):.2f}", "-" if bar is None else f"<= {bar:g}", met])
-    print(f"`diffenv fit {args.dataset} --force`, whole process, {args.repeats} rounds, {os.cpu_count()} CPU cores\n")
+    print(f"`diffenv fit {args.dataset} --force` ({exe}), whole process, {args.repeats} rounds, {os.cpu_count()} CPU cores\n")
     print(markdown_table(["run", "median s", "spread s", "target", "met"], body))
 
 

@@ -15,7 +15,10 @@ nuisance parameters (exposure and pose free, ``--mask object``).
 
 Run from the repository root (float64, as the CLI)::
 
-    .venv/bin/python benchmarks/physical_fits.py [--only sphere_glass] [--fit "pose free"] [--json rows.json]
+    .venv/bin/python benchmarks/physical_fits.py [--only sphere_glass] [--fit "pose free"] [--steady] [--spp 16] [--json rows.json]
+
+``--spp`` sets every camera's samples per pixel (default: the scene files'), to measure the
+pixel-sampling bias of the fitted eta.
 """
 
 from __future__ import annotations
@@ -59,7 +62,7 @@ def configs(name: str, sf) -> list[tuple[str, dict, int | None]]:
     return out
 
 
-def run(name: str, only_fit: str | None = None, steady: bool = False) -> list[dict]:
+def run(name: str, only_fit: str | None = None, steady: bool = False, spp: int | None = None) -> list[dict]:
     folder = ROOT / name
     ff = load_folder(folder)
     truth = json.loads((folder / "truth.json").read_text())
@@ -71,6 +74,8 @@ def run(name: str, only_fit: str | None = None, steady: bool = False) -> list[di
         scenes = ff.scene_file.scenes
         if interfaces is not None:
             scenes = [dataclasses.replace(s, interfaces=interfaces, exit="transmit") for s in scenes]
+        if spp is not None:
+            scenes = [dataclasses.replace(s, camera=s.camera.with_spp(spp)) for s in scenes]
         masks = kwargs.pop("masks", ff.masks)
         t0 = time.perf_counter()
         res = fitting.fit(scenes, ff.targets, masks=masks, **kwargs)
@@ -112,9 +117,10 @@ def main() -> None:
     ap.add_argument("--fit", default=None, help="only the fits whose label contains this text (e.g. 'pose free')")
     ap.add_argument("--json", default=None, help="also write the rows as JSON")
     ap.add_argument("--steady", action="store_true", help="also time each fit called again (compiled programs reused)")
+    ap.add_argument("--spp", type=int, default=None, help="samples per pixel of every camera (default: the scene files')")
     args = ap.parse_args()
     names = [args.only] if args.only else ["sphere_glass", "mesh_glass", "sphere_photo"]
-    rows = [r for n in names for r in run(n, args.fit, args.steady)]
+    rows = [r for n in names for r in run(n, args.fit, args.steady, args.spp)]
     header = ["dataset", "fit", "1/n fitted (R, G, B)", "truth", "max error", "2-sigma", "within 2 sigma", "model flag", "rmse/noise", "s"]
     header += ["steady s"] if args.steady else []
     table = [

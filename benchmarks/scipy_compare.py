@@ -180,8 +180,13 @@ print(json.dumps([dict(seconds=t1 - t_launch, setup=t0 - t_launch, x=res.x.tolis
 
 
 def run_child(code, *args):
-    """Run ``code`` in a fresh interpreter; its last stdout line is a JSON list of rows."""
-    out = subprocess.run([sys.executable, "-c", code, *args[:1], repr(time.time()), *args[1:]], capture_output=True, text=True)
+    """Run ``code`` in a fresh interpreter; its last stdout line is a JSON list of rows.
+
+    The JAX and XLA settings of this environment are left out (``JAX_COMPILATION_CACHE_DIR``
+    alone would turn JAX's persistent cache on, and later repeats would not compile).
+    """
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_"))}
+    out = subprocess.run([sys.executable, "-c", code, *args[:1], repr(time.time()), *args[1:]], capture_output=True, text=True, env=env)
     if out.returncode != 0:
         sys.exit(f"child failed:\n{out.stderr[-3000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -219,14 +224,20 @@ def main():
     jax.config.update("jax_enable_x64", True)
     import diffenv
     from diffenv_cli.harness.tables import markdown_table
+    from fitting.params import BOUNDS, DEFAULT_INIT
 
+    # The children do not import fitting (it would add JAX's import to scipy's time): its
+    # constants are copied above, and checked here.
+    assert DEFAULT_START.tolist() == [DEFAULT_INIT["eta"]] * 3 + [DEFAULT_INIT[k] for k in ("bias", "scale", "power")]
+    assert [list(BOUNDS[k]) for k in ("eta", "bias", "scale", "power")] == [[LOWER[i], UPPER[i]] for i in (0, 3, 4, 5)]
     faces, note = load_environment(args)
     env = diffenv.CubeMap.from_faces(faces)
     truth = diffenv.Dispersion(eta=tuple(TRUTH[:3]), bias=TRUTH[3], scale=TRUTH[4], power=TRUTH[5])
     targets, diffs = [], []
     for e in EYES:
         cam = diffenv.Camera.look_at(e, (0, 0, 0), (0, 1, 0), FOV, SIZE, SIZE)
-        target = np.asarray(diffenv.render(diffenv.Scene(cam, diffenv.Sphere(), env, "dispersion", edges="clamp"), truth))
+        scene = diffenv.Scene(cam, diffenv.Sphere(), env, "dispersion", filter="bilinear", edges="clamp")
+        target = np.asarray(diffenv.render(scene, truth))
         diffs.append(float(np.max(np.abs(render(prepare_view(faces, e), TRUTH) - target))))
         targets.append(target)
     print(f"environment: {note}", flush=True)

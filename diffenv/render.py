@@ -135,8 +135,8 @@ def trace(scene: Scene) -> GeometryPass:
 def _shade(scene: Scene, params, given_pass, texture, planes: bool, channels: tuple[int, ...] = (0, 1, 2)):
     """The one implementation behind :func:`render` and :func:`render_planes`.
 
-    Returns ``(H, W, 3)`` or, with ``planes``, three ``(H, W)`` planes (``None`` for a channel not
-    in ``channels``). Where the component-wise
+    Returns ``(H, W, 3)`` or, with ``planes``, three ``(H, W)`` planes (``None`` for a channel
+    not in ``channels``). Where the component-wise
     fast path applies (one interface, nearest or bilinear, no Phong lights) every channel is
     computed without interleaving; otherwise the general ``(..., 3)`` shading runs.
     """
@@ -213,4 +213,7 @@ def render_planes(
     are ``None``, and on that component-wise path they are not computed (nor traced), which a
     derivative of one channel's plane uses.
     """
-    return _shade(scene, params, geometry_pass, texture, planes=True, channels=tuple(channels))
+    channels = tuple(channels)
+    if not channels or any(c not in (0, 1, 2) for c in channels):
+        raise InputError(f"channels must name planes among 0, 1, 2, got {channels!r}", field="channels")
+    return _shade(scene, params, geometry_pass, texture, planes=True, channels=channels)

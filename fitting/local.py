@@ -89,7 +89,9 @@ def _normal_fn(space: ParamSpace):
         views_, fx, mask_, unravel = args
         c, g, H = normal_equations(lambda z: space.split(space.z_to_theta(z), fx), unravel(u), views_, per_channel_eta(space))
         g, H = masked(g, H, mask_)
-        c, g, H = (x.astype(u.dtype) for x in (c, g, H))  # the structure _normal_structs promises
+        # The structure _normal_structs promises: u, the targets and the weights are all of dtype
+        # float (fitting.problem, fitting.params), so this cast changes nothing today; it pins it.
+        c, g, H = (x.astype(u.dtype) for x in (c, g, H))
         return c, (g, H, c)
 
     return fn

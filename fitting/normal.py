@@ -181,10 +181,15 @@ def view_terms(
 
 def _scan_group(view_fn, batched, shared, length):
     # A leaf that is None in `batched` is shared; scan only over the stacked leaves. The terms
-    # are stacked and summed after the scan, so the carry needs no zeros of their shapes (which
-    # would cost a second trace of view_fn through eval_shape); they are small per view.
+    # are stacked (small per view), then added view after view by a second, cheap scan whose
+    # zeros come from the stacked arrays: a carry through the first scan would need zeros of
+    # view_fn's output, a second trace of it through eval_shape. Adding in view order (not a
+    # jnp.sum, which XLA's CPU backend reduces as a tree past 32 entries) keeps the rounding
+    # and the dtypes of one sequential sum.
     _, terms = jax.lax.scan(lambda carry, b: (carry, view_fn(eqx.combine(b, shared))), None, batched, length=length)
-    return jax.tree.map(lambda x: jnp.sum(x, axis=0), terms)
+    zeros = jax.tree.map(lambda y: jnp.zeros(y.shape[1:], y.dtype), terms)
+    total, _ = jax.lax.scan(lambda acc, y: (jax.tree.map(jnp.add, acc, y), None), zeros, terms)
+    return total
 
 
 def sum_over_views(view_fn: Callable[[tuple], PyTree], views: Views) -> PyTree:
@@ -342,7 +347,7 @@ class NormalLM(optx.AbstractMinimiser):
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
         # The function information's structure from f_struct and aux_struct alone: tracing fn
         # again (eval_shape) would cost a whole trace of the normal equations.
-        f_info_struct = jax.eval_shape(lambda f, aux: _info(lambda _y, _a: (f, aux), y, args)[0], f_struct, aux_struct)
+        f_info_struct = eqx.filter_eval_shape(lambda f, aux: _info(lambda _y, _a: (f, aux), y, args)[0], f_struct, aux_struct)
         return _NormalState(
             first_step=jnp.array(True),
             y_eval=y,

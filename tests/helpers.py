@@ -234,7 +234,7 @@ def _out_struct(f, args):
     ``f`` alive (its key holds it), so an ``id`` is never reused for another function.
     """
     leaves, treedef = jax.tree_util.tree_flatten(args)
-    key = (f, treedef, tuple((np.shape(x), jnp.result_type(x), getattr(x, "weak_type", False)) for x in leaves))
+    key = (f, treedef, tuple(jax.typeof(x) for x in leaves))  # shape, dtype and weak type (Python scalars too)
     if key not in _OUT_STRUCTS:
         _OUT_STRUCTS[key] = jax.tree_util.tree_leaves(jax.eval_shape(f, *args))
     return _OUT_STRUCTS[key]

@@ -101,6 +101,12 @@ def test_render_planes_equal_render(model, kw):
     np.testing.assert_allclose(only[1], img[..., 1], rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize("channels", [(), (3,), (0, -1)])
+def test_render_planes_rejects_channels_outside_rgb(channels):
+    with pytest.raises(diffenv.InputError, match="channels must name planes among 0, 1, 2"):
+        diffenv.render_planes(_scene("mirror"), MODELS["mirror"], channels=channels)
+
+
 def test_prepared_texture_gives_the_same_image_and_gradient():
     scene = _scene("dispersion", edges="seamless")
     tex = diffenv.prepare_texture(scene)

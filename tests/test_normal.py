@@ -74,7 +74,9 @@ def test_sum_over_views_adds_every_group():
     # Two image sizes: two groups, each scanned; the sum must cover every view of both, with
     # each view's own leaves (a term per view that names its target and weight sums).
     scenes, targets = _views()
-    problem = Problem.build(scenes, targets)
+    # Distinct weights per view and pixel: a weight paired with another view's target shows.
+    masks = [0.5 + 0.5 * np.cos(np.arange(t.shape[0] * t.shape[1]) * (k + 1)).reshape(t.shape[:2]) for k, t in enumerate(targets)]
+    problem = Problem.build(scenes, targets, masks)
     views = stack_views(problem)
     assert views.counts == (2, 1)
 
