@@ -183,13 +183,19 @@ def _cmd_fit(args) -> int:
     # The first evaluation waits for XLA to compile the fit's programs (seconds): on a terminal, say
     # so, so that the start is not silent; the evaluation lines then overwrite this one, and an
     # error erases it (errors stay one line).
-    compiling = not quiet and sys.stderr.isatty()
+    tty = sys.stderr.isatty()
+    compiling = not quiet and tty
     if compiling:
         print(f"  compiling the fit for {len(targets)} view(s) ...", end="", file=sys.stderr, flush=True)
 
     def progress(i, cost):
-        if not quiet:
+        # On a terminal one line, rewritten; in a log (not a terminal) a line per evaluation.
+        if quiet:
+            return
+        if tty:
             print(f"\r  evaluation {i:4d}  cost {cost:.6e}" + " " * 24, end="", file=sys.stderr, flush=True)
+        else:
+            print(f"  evaluation {i:4d}  cost {cost:.6e}", file=sys.stderr, flush=True)
 
     # SIGTERM stops the fit as Ctrl-C does (the best parameters so far are written); before this
     # point it ends the process, which has written nothing yet.
@@ -217,8 +223,8 @@ def _cmd_fit(args) -> int:
             if isinstance(e, InputError):
                 raise _for_cli(e, sf.path, images, mask_files) from None
             raise
-        if not quiet:
-            print(file=sys.stderr)
+        if not quiet and tty:
+            print(file=sys.stderr)  # end the rewritten line
         # An interrupted resumed fit replaces the previous result only if it improved on it (beyond
         # the rounding of re-evaluating the same parameters).
         if previous is not None and res.interrupted and not res.cost < _number(previous.get("cost"), np.inf) * (1 - 1e-9):

@@ -252,3 +252,11 @@ def test_a_line_says_the_fit_is_compiling_before_the_first_evaluation(folder, tm
     assert err.index("compiling the fit for") < err.index("evaluation")
     assert main(["fit", str(folder), "-q", "--out", str(tmp_path / "quiet"), "--strategy", "local", "--max-steps", "3"]) == 0
     assert "compiling" not in capsys.readouterr().err
+    # Not a terminal (a log file): a line per evaluation, nothing rewritten in place.
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: False)
+    args = ["fit", str(folder), "--out", str(tmp_path / "log"), "--strategy", "local", "--init", "eta=0.66,0.67,0.68", "--max-steps", "3"]
+    assert main(args) == 0
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.split("\n") if "evaluation" in ln]
+    assert len(lines) >= 2 and "\r" not in err and "compiling" not in err
+    assert all(ln.strip().startswith("evaluation") for ln in lines)
