@@ -15,10 +15,11 @@ nuisance parameters (exposure and pose free, ``--mask object``).
 
 Run from the repository root (float64, as the CLI)::
 
-    .venv/bin/python benchmarks/physical_fits.py [--only sphere_glass] [--fit "pose free"] [--steady] [--spp 16] [--json rows.json]
+    .venv/bin/python benchmarks/physical_fits.py [--only sphere_glass] [--fit "pose free"] [--steady] [--spp 16] [--f32]
+        [--json rows.json]
 
-``--spp`` sets every camera's samples per pixel (default: the scene files'), to measure the
-pixel-sampling bias of the fitted eta.
+``--f32`` fits in float32 (as ``diffenv fit --f32``). ``--spp`` sets every camera's samples per
+pixel (default: the scene files'), to measure the pixel-sampling bias of the fitted eta.
 """
 
 from __future__ import annotations
@@ -26,12 +27,14 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
 
 import jax
 
-jax.config.update("jax_enable_x64", True)
+# float64 as the CLI, unless --f32 (the CLI's --f32); decided before anything makes an array.
+jax.config.update("jax_enable_x64", "--f32" not in sys.argv[1:])
 
 import numpy as np  # noqa: E402
 
@@ -118,6 +121,7 @@ def main() -> None:
     ap.add_argument("--json", default=None, help="also write the rows as JSON")
     ap.add_argument("--steady", action="store_true", help="also time each fit called again (compiled programs reused)")
     ap.add_argument("--spp", type=int, default=None, help="samples per pixel of every camera (default: the scene files')")
+    ap.add_argument("--f32", action="store_true", help="float32 (as diffenv fit --f32); default float64")
     args = ap.parse_args()
     names = [args.only] if args.only else ["sphere_glass", "mesh_glass", "sphere_photo"]
     rows = [r for n in names for r in run(n, args.fit, args.steady, args.spp)]
