@@ -14,10 +14,10 @@ jax.config.update("jax_enable_x64", True)
 os.environ.setdefault("DIFFENV_NO_CACHE", "1")
 # The test programs are compiled with LLVM's cheap pipeline (set before the backend starts, and
 # inherited by the CLI subprocesses): most of the run is XLA compilation of small programs.
-# Measured: 960 -> 886 s in the dev tree (2026-12-17, session 2); on the noisier machine of
-# session 3, clean clones took 556 s without it and 574-694 s with it, so the gain is within the
-# noise there. XLA's HLO passes still run; only speed and rounding (e.g. FMA contraction) can
-# differ from a user's default build, and every check is stated up to rounding.
+# Measured on 2026-12-17: 960 -> 886 s in the dev tree; later that day, on a noisier machine,
+# clean clones took 556 s without it and 574-694 s with it, so the gain is within the noise there.
+# XLA's HLO passes still run; only speed and rounding (e.g. FMA contraction) can differ from a
+# user's default build, and every check is stated up to rounding.
 # DIFFENV_TEST_FULL_OPT=1 tests the default pipeline instead.
 if os.environ.get("DIFFENV_TEST_FULL_OPT") != "1":
     os.environ["XLA_FLAGS"] = (

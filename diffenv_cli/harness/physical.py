@@ -137,7 +137,6 @@ def physical_fit_rows(setup: PhysicalSetup | None = None, progress=None, on_eval
             return fitting.fit(scenes, targets, init=PHYSICAL_INIT[model], progress=counted)
 
         timing = time_call(fit, repeats=setup.repeats)
-        evals = counts
         res = timing.result
         rows.append(
             {
@@ -148,7 +147,7 @@ def physical_fit_rows(setup: PhysicalSetup | None = None, progress=None, on_eval
                 "eta_error": _eta_error(res, model),
                 "rmse": float(res.rmse),
                 "steps": int(res.steps),
-                "evaluations": evals[0],
+                "evaluations": counts[0],
                 "result": res.result,
             }
         )
@@ -175,7 +174,7 @@ def physical_render_rows(setup: PhysicalSetup | None = None) -> list[dict]:
         params = diffenv.make_params(model, PHYSICAL_TRUTH[model])
         gp = block(eqx.filter_jit(diffenv.geometry_pass)(scene))
         tex = block(eqx.filter_jit(diffenv.prepare_texture)(scene))
-        f = eqx.filter_jit(lambda s, p, g, t: diffenv.render_planes(s, p, g, t))
+        f = eqx.filter_jit(diffenv.render_planes)  # one wrapper per case: its first call is that case's compile
         fns[name] = lambda f=f, a=(scene, params, gp, tex): f(*a)
     timings = time_calls(fns, setup.render_repeats)
     base = timings["dispersion interfaces=1"].median_s
