@@ -12,14 +12,13 @@ and no absorption). With ``interfaces=1`` the transmitted ray goes straight to t
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .geometry import Hits
-from .inside import inner_hit
+from .inside import HitRays, chain_xyz, lookup_xyz, normalize_xyz
 from .materials import Dielectric
-from .optics import eta_for_side, fresnel_dielectric, reflect, refract
+from .optics import dot_xyz, eta_for_side, fresnel_dielectric, fresnel_dielectric_cos, reflect, refract, refract_xyz
 from .safemath import safe_div, safe_normalize
 from .sampling import Texture, lookup
 
@@ -65,36 +64,25 @@ def dielectric_chain(
         the weights, the rays, the texels and the analytic geometry.
     """
     inv_eta = safe_div(1.0, jnp.asarray(eta), fill=1.0)
+    out = chain_xyz(
+        geometry,
+        tex,
+        _split(origin),
+        _split(direction),
+        jnp.asarray(weight),
+        inv_eta,
+        tir=tir,
+        max_bounces=max_bounces,
+        lod=lod,
+        rel_eps=rel_eps,
+        channel=channel,
+    )
+    return out[..., None] if channel is not None else jnp.moveaxis(out, 0, -1)
 
-    def hit(w, pos, cur):
-        h, N = inner_hit(geometry, pos, cur, rel_eps)
-        lost = ~h.mask
-        F = fresnel_dielectric(cur, N, inv_eta)
-        # At TIR refract is the zero vector (looked up as 0) and 1 - F is 0: no exit term.
-        T = safe_normalize(refract(cur, N, inv_eta))
-        exit_dir = jnp.where(lost[..., None], cur, T)
-        exit_w = jnp.where(lost, w, w * (1.0 - F))
-        term = exit_w[..., None] * lookup(tex, exit_dir, lod, channel=channel)
-        w = jnp.where(lost, 0.0, w * F)
-        pos = jnp.where(lost[..., None], pos, h.position)
-        cur = jnp.where(lost[..., None], cur, reflect(cur, N))
-        return term, w, pos, cur
 
-    # The first hit outside the loop (it fixes the shape of the sum), the other max_bounces in a
-    # lax.scan: one compiled hit however many bounces are followed (an unrolled chain grows the
-    # program, its compile time and its derivative's memory with max_bounces).
-    out, w, pos, cur = hit(jnp.asarray(weight), origin, direction)
-
-    def step(carry, _):
-        out, w, pos, cur = carry
-        term, w, pos, cur = hit(w, pos, cur)
-        return (out + term, w, pos, cur), None
-
-    if max_bounces > 0:
-        (out, w, pos, cur), _ = jax.lax.scan(step, (out, w, pos, cur), None, length=max_bounces)
-    if tir == "reflect":
-        out = out + w[..., None] * lookup(tex, cur, lod, channel=channel)
-    return out
+def _split(v) -> tuple:
+    v = jnp.asarray(v)
+    return tuple(v[..., i] for i in range(3))
 
 
 def shade_dielectric(
@@ -129,34 +117,57 @@ def shade_dielectric(
     """
     I = directions
     hit, inside = hits.mask, hits.inside
-    N = jnp.where(inside[..., None], -hits.normal, hits.normal)
-    R = reflect(I, N)
     eta = jnp.asarray(params.eta)
     etas = [eta] if eta.ndim == 0 else [eta[c] for c in range(3)]
-    # interfaces=1: one lookup serves the background (misses) and the reflection of every channel.
-    A = lookup(tex, jnp.where(hit[..., None], R, I), lod) if interfaces == 1 else None
+    if interfaces == 1:
+        N = jnp.where(inside[..., None], -hits.normal, hits.normal)
+        R = reflect(I, N)
+        # One lookup serves the background (misses) and the reflection of every channel.
+        A = lookup(tex, jnp.where(hit[..., None], R, I), lod)
+        channels = []
+        for c, e in enumerate(etas):
+            ch = None if len(etas) == 1 else c
+            e_side = eta_for_side(e, inside)
+            F = fresnel_dielectric(I, N, e_side)
+            # Zero at TIR, where 1 - F = 0: no transmitted term.
+            T = safe_normalize(refract(I, N, e_side))
+            a = A if ch is None else A[..., c : c + 1]
+            channels.append(jnp.where(hit[..., None], F[..., None] * a + (1.0 - F)[..., None] * lookup(tex, T, lod, channel=ch), a))
+        return channels[0] if len(etas) == 1 else jnp.concatenate(channels, axis=-1)
+    # interfaces=2, on components. From outside the reflection leaves and the refraction enters;
+    # from inside the refraction leaves and the reflection stays in. One lookup for what leaves
+    # (and for the background of misses); the chain, for the hit rays only, for what stays.
+    Iv = _split(I)
+    sgn = jnp.where(inside, -1.0, 1.0).astype(I.dtype)
+    Nv = tuple(n * sgn for n in _split(hits.normal))  # the facing normal (negation is exact)
+    d = dot_xyz(Nv, Iv)
+    R = tuple(i - 2.0 * d * n for i, n in zip(Iv, Nv, strict=True))
+
+    def split_light(e, I_, N_, d_, R_, inside_):
+        e_side = eta_for_side(e, inside_)
+        F = fresnel_dielectric_cos(d_, e_side)
+        T = normalize_xyz(refract_xyz(I_, N_, e_side, d_)[0])
+        stay = tuple(jnp.where(inside_, r, t) for r, t in zip(R_, T, strict=True))
+        return F, T, stay
+
+    xs = (Iv, Nv, d, R, _split(hits.position), inside, hit)
+    rays = HitRays(hit, xs, compact=tex.filter != "trilinear" or lod is not None)
     channels = []
     for c, e in enumerate(etas):
         ch = None if len(etas) == 1 else c
-        e_side = eta_for_side(e, inside)
-        F = fresnel_dielectric(I, N, e_side)
-        # Zero at TIR, where 1 - F = 0: no transmitted term.
-        T = safe_normalize(refract(I, N, e_side))
-        if interfaces == 1:
-            a = A if ch is None else A[..., c : c + 1]
-            col = jnp.where(hit[..., None], F[..., None] * a + (1.0 - F)[..., None] * lookup(tex, T, lod, channel=ch), a)
-        else:
-            # From outside the reflection leaves and the refraction enters; from inside the
-            # refraction leaves and the reflection stays in. One lookup for what leaves (and
-            # for the background of misses), the chain for what stays.
-            leave_dir = jnp.where(hit[..., None], jnp.where(inside[..., None], T, R), I)
-            leave_w = jnp.where(hit, jnp.where(inside, 1.0 - F, F), 1.0)
-            stay_dir = jnp.where(inside[..., None], R, T)
-            stay_w = jnp.where(hit, jnp.where(inside, F, 1.0 - F), 0.0)
-            col = leave_w[..., None] * lookup(tex, leave_dir, lod, channel=ch)
+        F, T, _ = split_light(e, Iv, Nv, d, R, inside)
+        leave_dir = tuple(jnp.where(hit, jnp.where(inside, t, r), i) for t, r, i in zip(T, R, Iv, strict=True))
+        leave_w = jnp.where(hit, jnp.where(inside, 1.0 - F, F), 1.0)
+        col = leave_w * lookup_xyz(tex, leave_dir, lod, ch)
+
+        def chain(x, e=e, ch=ch):
+            I_, N_, d_, R_, pos, inside_, hit_ = x
+            F_, _, stay = split_light(e, I_, N_, d_, R_, inside_)
+            stay_w = jnp.where(hit_, jnp.where(inside_, F_, 1.0 - F_), 0.0)
             # The chain's ratio is the one a ray inside sees: 1/eta (eta is the object's ratio).
-            col = col + dielectric_chain(
-                geometry, tex, hits.position, stay_dir, stay_w, e, tir=tir, max_bounces=max_bounces, lod=lod, rel_eps=rel_eps, channel=ch
-            )
-        channels.append(col)
+            inv = safe_div(1.0, jnp.asarray(e), fill=1.0)
+            return chain_xyz(geometry, tex, pos, stay, stay_w, inv, tir=tir, max_bounces=max_bounces, lod=lod, rel_eps=rel_eps, channel=ch)
+
+        col = col + rays.map(chain)
+        channels.append(col[..., None] if ch is not None else jnp.moveaxis(col, 0, -1))
     return channels[0] if len(etas) == 1 else jnp.concatenate(channels, axis=-1)

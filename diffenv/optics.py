@@ -16,15 +16,23 @@ from .safemath import dot, safe_div, safe_normalize, safe_pow, safe_sqrt
 
 __all__ = [
     "Light",
+    "dot_xyz",
     "eta_for_side",
     "fresnel_dielectric",
+    "fresnel_dielectric_cos",
     "fresnel_from_base",
     "fresnel_weight",
     "phong",
     "reflect",
     "refract",
+    "refract_xyz",
     "tir_mask",
 ]
+
+
+def dot_xyz(a: tuple, b: tuple):
+    """Dot product of two vectors given as 3-tuples of component arrays (the component-wise paths)."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
 def reflect(I: Float[ArrayLike, "*batch 3"], N: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 3"]:
@@ -79,6 +87,20 @@ def refract(I: Float[ArrayLike, "*batch 3"], N: Float[ArrayLike, "*batch 3"], et
 def tir_mask(I: Float[ArrayLike, "*batch 3"], N: Float[ArrayLike, "*batch 3"], eta: Float[ArrayLike, "*batch"]) -> Array:
     """Boolean ``(*batch)`` mask, true where ``refract(I, N, eta)`` is total internal reflection."""
     return _refract_k(jnp.asarray(I), jnp.asarray(N), jnp.asarray(eta))[1] < 0
+
+
+def refract_xyz(I: tuple, N: tuple, eta, d=None) -> tuple[tuple, Array]:
+    """:func:`refract` on separate components: ``I``, ``N`` are 3-tuples of ``(*batch)`` arrays.
+
+    ``d`` is ``dot(N, I)`` when the caller has it. Returns ``(T, tir)``: the refracted direction
+    as a 3-tuple (zeros at TIR) and the TIR mask (:func:`tir_mask`); same formulas and guards.
+    """
+    if d is None:
+        d = dot_xyz(N, I)
+    k = 1.0 - eta * eta * (1.0 - d * d)
+    tir = k < 0
+    f = eta * d + safe_sqrt(k)
+    return tuple(jnp.where(tir, 0.0, eta * i - f * n) for i, n in zip(I, N, strict=True)), tir
 
 
 def fresnel_weight(
@@ -160,10 +182,13 @@ def fresnel_dielectric(
     analytic one is infinite: ``F`` approaches 1 like ``sqrt(cos_t^2)``, so just below the
     critical angle the derivatives are large, though finite); inside TIR they are 0.
     """
-    I = jnp.asarray(I)
-    N = jnp.asarray(N)
+    return fresnel_dielectric_cos(dot(jnp.asarray(N), jnp.asarray(I)), eta)
+
+
+def fresnel_dielectric_cos(d: Float[ArrayLike, "*batch"], eta: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch"]:
+    """:func:`fresnel_dielectric` from ``d = dot(N, I)`` (the component-wise paths share the dot product)."""
     eta = jnp.asarray(eta)
-    c = jnp.abs(dot(N, I))
+    c = jnp.abs(jnp.asarray(d))
     # where rather than minimum: jnp.minimum splits the derivative in half at a tie (c = 1 exactly).
     c = jnp.where(c > 1, 1.0, c)
     # (1 - c)(1 + c): no cancellation in 1 - c^2 near normal incidence.

@@ -4,16 +4,15 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
 from .dielectric import shade_dielectric
 from .geometry import Hits
-from .inside import inner_hit
+from .inside import HitRays, lookup_xyz, normalize_xyz, through_xyz
 from .materials import Dielectric, Fresnel, Glass, Glossy, Mirror, Skybox
-from .optics import Light, eta_for_side, fresnel_from_base, fresnel_weight, phong, reflect, refract, tir_mask
-from .safemath import safe_div, safe_normalize, safe_sqrt
+from .optics import Light, eta_for_side, fresnel_from_base, fresnel_weight, phong, reflect, refract, refract_xyz, tir_mask
+from .safemath import safe_div, safe_sqrt
 from .sampling import Texture, lookup, lookup_channel
 
 __all__ = ["shade", "shade_channel", "has_fast_path", "trace_through", "Through", "TIR_POLICIES", "EXIT_MODES"]
@@ -22,8 +21,8 @@ TIR_POLICIES = ("reflect", "black")
 EXIT_MODES = ("transmit", "fresnel")
 
 
-# interfaces=2: the exit trace. `_through` (what `shade` calls) is a thin wrapper over the public
-# `trace_through`, which also reports the exit point, masks and bounce counts for tests and fits.
+# interfaces=2: the exit trace. `trace_through` (the exit point, masks and bounce counts, for tests
+# and fits) and `shade` (through `_two_interfaces`) share its component-wise core `through_xyz`.
 class Through(NamedTuple):
     """What :func:`trace_through` found for each ray (all arrays share the ray batch shape).
 
@@ -88,61 +87,57 @@ def trace_through(
         A :class:`Through`. Differentiable (forward and reverse) in ``eta``, the params, the rays
         and the analytic geometry; the masks are piecewise constant.
     """
-    eta = jnp.asarray(eta)
-    inv_eta = safe_div(1.0, eta, fill=1.0)
-    batch = direction.shape[:-1]
-    weight = jnp.ones(batch, direction.dtype)
-    out = direction
-    exit_pos = origin
-    exited = jnp.zeros(batch, bool)
-    lost = jnp.zeros(batch, bool)
-    bounces = jnp.zeros(batch, jnp.int32)
-    prim = jnp.full(batch, -1, jnp.int32)
-    pos, cur = origin, direction
-
-    def step(carry, _):
-        weight, out, exit_pos, exited, lost, bounces, prim, pos, cur = carry
-        done = exited | lost
-        h, N = inner_hit(geometry, pos, cur, rel_eps)
-        T = refract(cur, N, inv_eta)
-        tir_here = tir_mask(cur, N, inv_eta)
-        leave = h.mask & ~tir_here & ~done
-        bounce = h.mask & tir_here & ~done
-        # A ray that finds no exit (numerically grazing, or a zero direction) leaves unbent.
-        lost_here = ~h.mask & ~done
-        if exit_mode == "fresnel" and isinstance(params, Fresnel):
-            w = fresnel_weight(cur, N, params.bias, params.scale, params.power)
-            weight = jnp.where(leave, weight * (1.0 - w), weight)
-        out = jnp.where(leave[..., None], safe_normalize(T), out)
-        out = jnp.where(lost_here[..., None], cur, out)
-        exit_pos = jnp.where(leave[..., None], h.position, exit_pos)
-        prim = jnp.where(leave | bounce, h.prim, prim)
-        exited = exited | leave
-        lost = lost | lost_here
-        bounces = bounces + bounce.astype(jnp.int32)
-        # Trapped rays reflect internally and continue from the hit; finished rays stay put.
-        pos = jnp.where(bounce[..., None], h.position, pos)
-        cur = jnp.where(bounce[..., None], reflect(cur, N), cur)
-        return (weight, out, exit_pos, exited, lost, bounces, prim, pos, cur), None
-
-    # One compiled hit in a lax.scan however many bounces are followed (an unrolled loop grows
-    # the program, its compile time and its derivative's memory with max_bounces).
-    carry = (weight, out, exit_pos, exited, lost, bounces, prim, pos, cur)
-    carry, _ = jax.lax.scan(step, carry, None, length=max_bounces + 1)
-    weight, out, exit_pos, exited, lost, bounces, prim, pos, cur = carry
-    # Still trapped after max_bounces internal reflections: the TIR policy decides.
-    trapped = ~(exited | lost)
-    out = jnp.where(trapped[..., None], cur, out)
-    exit_pos = jnp.where(trapped[..., None], pos, exit_pos)
-    if tir == "black":
-        weight = jnp.where(trapped, 0.0, weight)
-    return Through(out, weight, exit_pos, exited, lost, trapped, bounces, prim)
+    inv_eta = safe_div(1.0, jnp.asarray(eta), fill=1.0)
+    fresnel = (params.bias, params.scale, params.power) if exit_mode == "fresnel" and isinstance(params, Fresnel) else None
+    th = through_xyz(
+        geometry, _split(origin), _split(direction), inv_eta, fresnel=fresnel, tir=tir, max_bounces=max_bounces, rel_eps=rel_eps
+    )
+    return Through(jnp.stack(th.direction, -1), th.weight, jnp.stack(th.position, -1), th.exited, th.lost, th.trapped, th.bounces, th.prim)
 
 
-def _through(geometry, origin, d, eta, params, tir, max_bounces, exit_mode, rel_eps):
-    """``(outgoing direction, weight)`` of :func:`trace_through`, as :func:`shade` uses them."""
-    th = trace_through(geometry, origin, d, eta, params=params, tir=tir, max_bounces=max_bounces, exit_mode=exit_mode, rel_eps=rel_eps)
-    return th.direction, th.weight
+def _split(v) -> tuple:
+    v = jnp.asarray(v)
+    return tuple(v[..., i] for i in range(3))
+
+
+def _two_interfaces(params, tex, I, hits, N, etas, *, geometry, tir, max_bounces, exit_mode, lod, rel_eps):
+    """Per channel ``(colour, tir)`` of the refracted light with ``interfaces=2`` (before the TIR policy).
+
+    The colour is ``(*batch, 1)`` (``(*batch, 3)`` for one scalar eta): the lookup along the exit
+    direction of :func:`through_xyz`, times its weight; a ray arriving from inside has just
+    left and looks up its refraction. Computed for the hit rays only (:class:`HitRays`; zero
+    for the misses, whose colour is the environment).
+    """
+    fresnel = (params.bias, params.scale, params.power) if exit_mode == "fresnel" and isinstance(params, Fresnel) else None
+    xs = (_split(I), _split(N), _split(hits.position), hits.inside)
+    rays = HitRays(hits.mask, xs, compact=tex.filter != "trilinear" or lod is not None)
+    out = []
+    for c, e in enumerate(etas):
+        ch = None if len(etas) == 1 else c
+
+        def fn(x, e=e, ch=ch):
+            i, n, pos, inside = x
+            e_side = eta_for_side(e, inside)
+            T, tirm = refract_xyz(i, n, e_side)
+            th = through_xyz(
+                geometry,
+                pos,
+                normalize_xyz(T),
+                safe_div(1.0, e_side, fill=1.0),
+                fresnel=fresnel,
+                tir=tir,
+                max_bounces=max_bounces,
+                rel_eps=rel_eps,
+            )
+            # A ray that arrived from inside (camera inside the object) has just left it: it is
+            # not traced through again.
+            T = tuple(jnp.where(inside, a, b) for a, b in zip(T, th.direction, strict=True))
+            weight = jnp.where(inside, 1.0, th.weight)
+            return lookup_xyz(tex, T, lod, ch) * weight, tirm
+
+        col, tirm = rays.map(fn)
+        out.append((col[..., None] if ch is not None else jnp.moveaxis(col, 0, -1), tirm))
+    return out
 
 
 def shade(
@@ -165,7 +160,7 @@ def shade(
     Misses show the environment along the ray. Refraction uses the facing normal and, for rays
     arriving from inside, ``1/eta``. TIR: ``"reflect"`` takes the reflected direction's colour,
     ``"black"`` gives 0. With ``interfaces=2`` the refracted ray is traced through ``geometry``
-    (a closed object) to its exit (see :func:`_through`). A :class:`~diffenv.Dielectric` is shaded
+    (a closed object) to its exit (see :func:`trace_through`). A :class:`~diffenv.Dielectric` is shaded
     by :func:`diffenv.dielectric.shade_dielectric` (its own Fresnel weights; ``exit_mode`` unused).
     """
     I = directions
@@ -188,19 +183,18 @@ def shade(
         raise TypeError(f"unknown material {type(params).__name__}")
     eta = jnp.asarray(params.eta)
     etas = [eta] if eta.ndim == 0 else [eta[c] for c in range(3)]
+    if interfaces == 2:
+        opts = dict(geometry=geometry, tir=tir, max_bounces=max_bounces, exit_mode=exit_mode, lod=lod, rel_eps=rel_eps)
+        refracted = _two_interfaces(params, tex, I, hits, N, etas, **opts)
     channels = []
     for c, e in enumerate(etas):
-        e_side = eta_for_side(e, hits.inside)
-        T = refract(I, N, e_side)
-        tirm = tir_mask(I, N, e_side)
-        weight = jnp.ones(hit.shape, I.dtype)
         if interfaces == 2:
-            T_out, w_out = _through(geometry, hits.position, safe_normalize(T), e_side, params, tir, max_bounces, exit_mode, rel_eps)
-            # A ray that arrived from inside (camera inside the object) has just left it: it is
-            # not traced through again.
-            T = jnp.where(hits.inside[..., None], T, T_out)
-            weight = jnp.where(hits.inside, weight, w_out)
-        col = lookup(tex, T, lod, channel=None if len(etas) == 1 else c) * weight[..., None]
+            col, tirm = refracted[c]
+        else:
+            e_side = eta_for_side(e, hits.inside)
+            T = refract(I, N, e_side)
+            tirm = tir_mask(I, N, e_side)
+            col = lookup(tex, T, lod, channel=None if len(etas) == 1 else c)
         fallback = A if len(etas) == 1 else A[..., c : c + 1]
         if tir == "reflect":
             col = jnp.where(tirm[..., None], fallback, col)

@@ -6,7 +6,8 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ..safemath import dot, safe_div, safe_sqrt
+from ..optics import dot_xyz
+from ..safemath import safe_div, safe_sqrt
 from .checks import concrete_positive, concrete_vec3
 from .hits import Hits
 
@@ -45,13 +46,26 @@ class Sphere(eqx.Module):
         (Ray Tracing Gems, ch. 7). A tangent ray (discriminant exactly 0) counts as a hit; the
         sqrt's derivative there is taken as 0 (the analytic one is infinite).
         """
-        oc = origins - self.center
-        b = dot(oc, directions)
-        perp = oc - b[..., None] * directions
+        o = tuple(origins[..., i] for i in range(3))
+        d = tuple(directions[..., i] for i in range(3))
+        mask, t, _, n = self.intersect_xyz(o, d, t_min)
+        return Hits.build(mask, t, origins, directions, jnp.stack(n, axis=-1))
+
+    def intersect_xyz(self, origins: tuple, directions: tuple, t_min: float | Array = 0.0) -> tuple:
+        """:meth:`intersect` on separate components (3-tuples of ``(*batch)`` arrays), the same formulas.
+
+        Returns ``(mask, t, position, normal)``: ``t`` is the hit distance (not yet replaced by
+        ``inf`` where missed); ``position`` the hit point (the origin where missed) and ``normal``
+        the unit outward normal (``(0, 0, 1)`` where missed), as 3-tuples: what
+        :meth:`~diffenv.geometry.Hits.build` makes of them.
+        """
+        oc = tuple(o - self.center[i] for i, o in enumerate(origins))
+        b = dot_xyz(oc, directions)
+        perp = tuple(x - b * di for x, di in zip(oc, directions, strict=True))
         r2 = self.radius * self.radius
-        disc = r2 - dot(perp, perp)
+        disc = r2 - dot_xyz(perp, perp)
         sq = safe_sqrt(disc)
-        c = dot(oc, oc) - r2
+        c = dot_xyz(oc, oc) - r2
         q = -b - jnp.where(b >= 0, 1.0, -1.0) * sq  # no cancellation between -b and sq
         ta = safe_div(c, q)
         tb = q
@@ -60,5 +74,6 @@ class Sphere(eqx.Module):
         mask = (disc >= 0) & (t1 > t_min)
         t = jnp.where(t0 > t_min, t0, t1)
         tt = jnp.where(mask, t, 0.0)
-        n = (origins + tt[..., None] * directions - self.center) / self.radius
-        return Hits.build(mask, t, origins, directions, n)
+        pos = tuple(o + tt * di for o, di in zip(origins, directions, strict=True))
+        n = tuple(jnp.where(mask, (p - self.center[i]) / self.radius, 1.0 if i == 2 else 0.0) for i, p in enumerate(pos))
+        return mask, t, pos, n
