@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .geometry import Hits
-from .inside import HitRays, chain_xyz, lookup_xyz, normalize_xyz
+from .inside import HitRays, chain_xyz, compactable, lookup_xyz, normalize_xyz
 from .materials import Dielectric
 from .optics import dot_xyz, eta_for_side, fresnel_dielectric, fresnel_dielectric_cos, reflect, refract, refract_xyz
 from .safemath import safe_div, safe_normalize
@@ -151,7 +151,7 @@ def shade_dielectric(
         return F, T, stay
 
     xs = (Iv, Nv, d, R, _split(hits.position), inside, hit)
-    rays = HitRays(hit, xs, compact=tex.filter != "trilinear" or lod is not None)
+    rays = HitRays(hit, xs, compact=compactable(tex, lod))
     channels = []
     for c, e in enumerate(etas):
         ch = None if len(etas) == 1 else c

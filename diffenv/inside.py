@@ -3,14 +3,15 @@
 The internal paths work on vectors given as 3-tuples of component arrays (``xyz`` form). XLA
 fuses each component's arithmetic into loops over the rays; with ``(..., 3)`` arrays a fused loop
 over the three components recomputes each ray's shared work (dot products, square roots,
-intersections) once per component, bounce after bounce (benchmarks/physical_speed.py measures
-the difference). :func:`through_xyz` (behind :func:`diffenv.shading.trace_through`) and
+intersections) once per component, bounce after bounce. :func:`through_xyz` (behind :func:`diffenv.shading.trace_through`) and
 :func:`chain_xyz` (behind :func:`diffenv.dielectric.dielectric_chain`) are the one implementation
 of each path; the public functions stack their results.
 
 :class:`HitRays` runs such a path on the rays that hit the object only: they are gathered to the
-front of the batch and processed in chunks, a chunk of misses is skipped (``lax.cond``), and the
-results are scattered back, zero for the misses (whose colour never uses them).
+front of the batch and processed in chunks, a chunk holding no hit ray is skipped (``lax.cond``),
+and the results are scattered back. A miss's value is whatever its chunk gave (zero in a skipped
+chunk): the colour of a miss never uses it. Under ``vmap`` over images (a batched mask) the
+condition is batched and becomes a select: every chunk runs, the result is the same.
 """
 
 from __future__ import annotations
@@ -25,10 +26,22 @@ from .geometry import Hits
 from .optics import dot_xyz, fresnel_dielectric_cos, fresnel_from_base, refract_xyz
 from .sampling import lookup, lookup_channel
 
-__all__ = ["CHUNK_RAYS", "HitRays", "ThroughXYZ", "chain_xyz", "inner_hit", "inner_hit_xyz", "lookup_xyz", "normalize_xyz", "through_xyz"]
+__all__ = [
+    "CHUNK_RAYS",
+    "HitRays",
+    "compactable",
+    "ThroughXYZ",
+    "chain_xyz",
+    "inner_hit",
+    "inner_hit_xyz",
+    "lookup_xyz",
+    "normalize_xyz",
+    "through_xyz",
+]
 
-# Rays per chunk of HitRays (at most MAX_CHUNKS chunks): small enough that the chunks of misses
-# skipped save most of their work, large enough that each chunk's loops stay long.
+# Rays per chunk of HitRays, and at most MAX_CHUNKS chunks (a larger batch gets larger chunks: at
+# 512^2 rays a chunk holds 16384, so the skip works in sixteenths of the batch): small enough that
+# the skipped chunks save most of the misses' work, large enough that each chunk's loops stay long.
 CHUNK_RAYS = 4096
 MAX_CHUNKS = 16
 
@@ -127,9 +140,9 @@ def through_xyz(
     the whole batch; a pass in which every ray has finished changes nothing).
     """
     batch = jnp.broadcast_shapes(*(jnp.shape(x) for x in (*origin, *direction)), jnp.shape(inv_eta))
-    dtype = jnp.result_type(*direction)
+    dtype = jnp.result_type(*origin, *direction)  # one dtype for the loop's carry (no silent downcast)
     origin = tuple(jnp.broadcast_to(x, batch).astype(dtype) for x in origin)
-    direction = tuple(jnp.broadcast_to(x, batch) for x in direction)
+    direction = tuple(jnp.broadcast_to(x, batch).astype(dtype) for x in direction)
     no = jnp.zeros(batch, bool)
     # State: out, weight, exit_pos, exited, lost, bounces, prim, pos, cur.
     state = (
@@ -227,6 +240,15 @@ def chain_xyz(
     return out
 
 
+def compactable(tex, lod) -> bool:
+    """Whether the internal paths may run on the hit rays only (:class:`HitRays`' ``compact``):
+    not with the trilinear filter's footprint level of detail (``lod=None``: it needs each ray's
+    neighbours) nor with a per-ray ``lod`` array (it has the batch's shape, not a chunk's)."""
+    if lod is None:
+        return tex.filter != "trilinear"
+    return jnp.ndim(lod) == 0
+
+
 class HitRays:
     """The rays of a batch where ``mask`` holds, for paths that only they need (the internal ones).
 
@@ -247,17 +269,18 @@ class HitRays:
     """
 
     def __init__(self, mask, xs, compact: bool = True, chunk_rays: int | None = None):
-        self.mask, self.xs, self.compact = mask, xs, compact
-        if not compact:
+        # An empty batch has nothing to gather: fn runs on it as it is.
+        self.mask, self.xs, self.compact = mask, xs, compact and mask.size > 0
+        if not self.compact:
             return
         self.shape = mask.shape
-        n = max(int(mask.size), 1)
+        n = int(mask.size)
         size = max(1, chunk_rays or CHUNK_RAYS)
         self.chunks = max(1, min(MAX_CHUNKS, -(-n // size)))
         self.size = -(-n // self.chunks)
         m = mask.reshape(-1)
         csum = jnp.cumsum(m.astype(jnp.int32))
-        self.count = csum[-1] if m.size else jnp.zeros((), jnp.int32)
+        self.count = csum[-1]
         idx = jnp.arange(m.size, dtype=jnp.int32)
         # Slot of each ray: the selected ones first, both parts in ray order.
         self.slot = jnp.where(m, csum - 1, self.count + idx - csum)
@@ -282,14 +305,20 @@ class HitRays:
             return fn(self.xs)
         xs = jax.tree.map(self._gather, self.xs)
         one = jax.tree.map(lambda x: x[0], xs)
-        struct = jax.eval_shape(fn, one)
+        # fn is traced once, for one chunk; the output structure and the scan's branch replay
+        # that trace (tracing fn again would cost as much as the first time).
+        conv, consts = jax.closure_convert(fn, one)
+        struct = jax.eval_shape(conv, one, *consts)
 
-        def zeros(_):
+        def run(x, consts):
+            return conv(x, *consts)
+
+        def zeros(x, consts):
             return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), struct)
 
         def body(_, kx):
             k, x = kx
-            return None, jax.lax.cond(k * self.size < self.count, fn, zeros, x)
+            return None, jax.lax.cond(k * self.size < self.count, run, zeros, x, consts)
 
         _, ys = jax.lax.scan(body, None, (jnp.arange(self.chunks, dtype=jnp.int32), xs))
         return jax.tree.map(self._scatter, ys)

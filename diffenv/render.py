@@ -71,7 +71,7 @@ class Scene(eqx.Module):
             bad("exit", self.exit, EXIT_MODES)
         if self.interfaces not in (1, 2):
             bad("interfaces", self.interfaces, (1, 2))
-        # The internal bounces are unrolled in the compiled program: cap them (diffenv.limits).
+        # Each internal bounce costs compile time and derivative memory: cap them (diffenv.limits).
         if isinstance(self.max_bounces, bool) or not isinstance(self.max_bounces, int) or not 0 <= self.max_bounces <= BOUNCES_MAX:
             raise InputError(f"must be an integer in [0, {BOUNCES_MAX}], got {self.max_bounces!r}", field="scene.max_bounces")
         if self.exit == "fresnel" and self.model not in ("fresnel", "dispersion"):

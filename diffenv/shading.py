@@ -9,7 +9,7 @@ from jaxtyping import Array
 
 from .dielectric import shade_dielectric
 from .geometry import Hits
-from .inside import HitRays, lookup_xyz, normalize_xyz, through_xyz
+from .inside import HitRays, compactable, lookup_xyz, normalize_xyz, through_xyz
 from .materials import Dielectric, Fresnel, Glass, Glossy, Mirror, Skybox
 from .optics import Light, eta_for_side, fresnel_from_base, fresnel_weight, phong, reflect, refract, refract_xyz, tir_mask
 from .safemath import safe_div, safe_sqrt
@@ -105,12 +105,12 @@ def _two_interfaces(params, tex, I, hits, N, etas, *, geometry, tir, max_bounces
 
     The colour is ``(*batch, 1)`` (``(*batch, 3)`` for one scalar eta): the lookup along the exit
     direction of :func:`through_xyz`, times its weight; a ray arriving from inside has just
-    left and looks up its refraction. Computed for the hit rays only (:class:`HitRays`; zero
-    for the misses, whose colour is the environment).
+    left and looks up its refraction. Computed for the hit rays only (:class:`HitRays`: a miss
+    gets its chunk's value or zero, never used, its colour being the environment).
     """
     fresnel = (params.bias, params.scale, params.power) if exit_mode == "fresnel" and isinstance(params, Fresnel) else None
     xs = (_split(I), _split(N), _split(hits.position), hits.inside)
-    rays = HitRays(hits.mask, xs, compact=tex.filter != "trilinear" or lod is not None)
+    rays = HitRays(hits.mask, xs, compact=compactable(tex, lod))
     out = []
     for c, e in enumerate(etas):
         ch = None if len(etas) == 1 else c

@@ -167,8 +167,9 @@ def normal_at(views: Views, z: dict, fixed: dict, space: ParamSpace) -> tuple[Fl
 
 
 def per_channel_eta(space: ParamSpace) -> bool:
-    """Dispersion with a free RGB eta: channel c depends on eta[c] only (the Jacobian's blocks)."""
-    return space.model == "dispersion" and not space.ordered and space.shapes.get("eta") == (3,)
+    """Dispersion or a dielectric with a free RGB eta: channel c depends on eta[c] only (the
+    Jacobian's blocks, :func:`fitting.normal.view_terms`)."""
+    return space.model in ("dispersion", "dielectric") and not space.ordered and space.shapes.get("eta") == (3,) and "eta" in space.free
 
 
 def normal_in_flat(space: ParamSpace, z: dict, H_u: Float[ArrayLike, "p p"]) -> Float[np.ndarray, "p p"]:

@@ -118,12 +118,13 @@ def view_terms(
     ``material_fn`` takes the parameter dict ``z`` (``u`` is ``ravel_pytree(z)``, keys sorted) and
     returns the material, or ``(material, nuisance)`` with the exposure and pose of
     :mod:`fitting.nuisance` (a pose recomputes the view's geometry pass).
-    With ``per_channel_eta`` (dispersion with a free RGB ``eta``: channel ``c`` depends only on
-    ``eta[c]``) the Jacobian is formed by groups: one tangent per channel through that channel's
-    refraction only, and the other parameters' tangents with ``eta`` held constant (their
-    tangents then skip the refraction lookups entirely). The dense form pushes all ``p``
-    tangents through everything (about twice the cost for dispersion with one interface); it
-    is used for two interfaces whatever ``per_channel_eta`` says (cheaper there).
+    With ``per_channel_eta`` (dispersion or a dielectric with a free RGB ``eta``: channel ``c``
+    depends only on ``eta[c]``) and one interface the Jacobian is formed by groups: one tangent
+    per channel through that channel's refraction only, and the other parameters' tangents with
+    ``eta`` held constant (their tangents then skip the refraction lookups entirely). With two
+    interfaces all tangents go through one trace (cheaper there than a trace per channel), the
+    three eta entries as one tangent: its derivative in plane ``c`` is plane ``c``'s eta column.
+    Without ``per_channel_eta`` the dense form pushes all ``p`` tangents through everything.
     """
     scene, (gp, tex, t, w), unravel = view
     sw = jnp.sqrt(w[..., 0])
@@ -140,13 +141,27 @@ def view_terms(
     # costs more than pushing all p tangents through one trace (measured on data/physical's
     # sphere, 2 views of 96x96 at 4 spp, float64, interleaved: 809 ms by blocks, 668 ms dense).
     blocks = per_channel_eta and scene.interfaces == 1
-    if not blocks:
+    names = sorted(z0)  # the order of ravel_pytree(z0), i.e. of u
+    sizes = [int(np.prod(np.shape(z0[n]))) for n in names]
+    start = dict(zip(names, np.cumsum([0] + sizes[:-1]).tolist(), strict=True))
+    if not blocks and per_channel_eta:
+        # Channel c depends on eta[c] only, so one tangent along all three eta entries at once
+        # gives each plane its own eta column (d plane_c / d eta_c): the eta block costs one
+        # forward tangent instead of three (each of which is zero in two of the planes).
+        # The other parameters keep one tangent each; the primal is shared (not batched).
+        eta_idx = np.arange(start["eta"], start["eta"] + 3)
+        other_idx = np.setdiff1d(np.arange(p), eta_idx)
+        eye = np.eye(p)
+        E = jnp.asarray(np.concatenate([eye[eta_idx].sum(axis=0, keepdims=True), eye[other_idx]]), u.dtype)
+        r, Jq = jax.vmap(lambda e: jax.jvp(lambda v: res_z(unravel(v)), (u,), (e,)), out_axes=(None, 0))(E)
+        J = []
+        for c in range(3):
+            Jc = jnp.zeros((p,) + r[c].shape, u.dtype).at[eta_idx[c]].set(Jq[c][0])
+            J.append(Jc.at[other_idx].set(Jq[c][1:]) if other_idx.size else Jc)
+    elif not blocks:
         # p forward-mode tangents at once; the primal is shared (not batched).
         r, J = jax.vmap(lambda e: jax.jvp(lambda v: res_z(unravel(v)), (u,), (e,)), out_axes=(None, 0))(jnp.eye(p, dtype=u.dtype))
     else:
-        names = sorted(z0)
-        sizes = [int(np.prod(np.shape(z0[n]))) for n in names]
-        start = dict(zip(names, np.cumsum([0] + sizes[:-1]).tolist(), strict=True))
         others = [n for n in names if n != "eta"]
         r = res_z(z0)
         # Tangents of the parameters other than eta, eta held constant.

@@ -178,19 +178,17 @@ def global_scan(
         space.model, free=[n for n in space.free if n in base], fixed={k: v for k, v in space.fixed.items() if not is_nuisance(k)}
     )
     etas = np.repeat(grid[:, None], 3, axis=1) if rgb else grid
-    sse = np.asarray(sse_batch(scan_views, scan_space, base, fixed, jax.device_put(etas)))
+    sse = _sse_grid(scan_views, scan_space, base, fixed, etas, recorder)
+    done = grid[: len(sse)]  # all of it unless interrupted
     if rgb:
-        best = grid[np.argmin(sse, axis=0)]
+        best = done[np.argmin(sse, axis=0)]
     else:
-        best = grid[int(np.argmin(sse.sum(axis=-1)))]
+        best = done[int(np.argmin(sse.sum(axis=-1)))]
     recorder.offer("eta scan", with_eta(space, {**nuis, **base}, best))
     recorder.check()  # interrupted during the coarse scan
-    # The fine grid is padded to the coarse grid's length (repeating its last value) so that
-    # both scans share one compiled function; the padding never wins the argmin (ties go first).
-    fine = np.linspace(-1.5 * h, 1.5 * h, 13)
-    fine = np.concatenate([fine, np.full(max(len(grid) - len(fine), 0), fine[-1])])
+    fine = np.linspace(-1.5 * h, 1.5 * h, SCAN_BATCH)
     etas2 = best[None, :] + fine[:, None] if rgb else best + fine
-    sse2 = np.asarray(sse_batch(scan_views, scan_space, base, fixed, jax.device_put(etas2)))
+    sse2 = _sse_grid(scan_views, scan_space, base, fixed, etas2, recorder)
     if rgb:
         best = etas2[np.argmin(sse2, axis=0), np.arange(3)]
     else:
@@ -199,6 +197,32 @@ def global_scan(
     out = with_eta(space, {**nuis, **base}, best)
     recorder.offer("refined eta scan", out)
     return out
+
+
+# The eta scans evaluate their grids SCAN_BATCH values per call of one compiled sse_batch: the
+# fine grid is one batch, the coarse grid (n_grid values) a few (the last one padded).
+SCAN_BATCH = 13
+
+
+def _sse_grid(views: Views, space: ParamSpace, theta: dict, fixed: dict, etas: np.ndarray, recorder: Recorder) -> np.ndarray:
+    """:func:`sse_batch` over ``etas`` ``(G,)`` or ``(G, 3)``, in batches of :data:`SCAN_BATCH` values.
+
+    Every batch has the same shape (the last is padded by repeating its last value, and the
+    padding is dropped), so all of them, the fine grid's included, share one compiled program;
+    each value's SSE is computed on its own, so the result equals one call over the whole grid.
+    Interrupted (``recorder.stopped``), it returns the SSEs of the batches done so far (at least
+    one): the caller keeps that part's best and stops at its next check.
+    """
+    out = []
+    for i in range(0, len(etas), SCAN_BATCH):
+        chunk = etas[i : i + SCAN_BATCH]
+        pad = SCAN_BATCH - len(chunk)
+        if pad:
+            chunk = np.concatenate([chunk, np.repeat(chunk[-1:], pad, axis=0)])
+        out.append(np.asarray(sse_batch(views, space, theta, fixed, jax.device_put(chunk)))[: SCAN_BATCH - pad])
+        if recorder.stopped:
+            break
+    return np.concatenate(out)
 
 
 def with_eta(space: ParamSpace, theta: dict, eta) -> dict:

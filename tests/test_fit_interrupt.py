@@ -144,15 +144,20 @@ def test_interrupt_in_the_fresnel_solve(target, cost_of, offered):
     assert float(res.params_dict["eta"]) == pytest.approx(offered[0][1]["eta"], abs=1e-12)
 
 
+# The coarse eta scan evaluates the default 60 values in batches of SCAN_BATCH; the refined scan is one batch.
+COARSE_BATCHES = -(-60 // fitting.scan.SCAN_BATCH)
+
+
 def test_interrupt_in_the_eta_scan(target, cost_of, offered, monkeypatch):
-    interrupt_in(monkeypatch, fitting.scan, "sse_batch")  # the coarse scan
+    results = interrupt_in(monkeypatch, fitting.scan, "sse_batch")  # the coarse scan's first batch
     res = fitting.fit(scene(), target, init=START)
+    assert len(results) == 1, "the scan must stop after the batch it was interrupted in"
     assert [label for label, _ in offered] == ["profile scan", "Fresnel solve", "eta scan"]
     check_no_worse(res, cost_of, offered)
 
 
 def test_interrupt_in_the_refined_eta_scan(target, cost_of, offered, monkeypatch):
-    interrupt_in(monkeypatch, fitting.scan, "sse_batch", call=2)
+    interrupt_in(monkeypatch, fitting.scan, "sse_batch", call=COARSE_BATCHES + 1)
     res = fitting.fit(scene(), target, init=START)
     assert [label for label, _ in offered] == ["profile scan", "Fresnel solve", "eta scan", "refined eta scan"]
     check_no_worse(res, cost_of, offered)

@@ -7,6 +7,7 @@ forward and reverse derivatives, on small images split into many chunks, and che
 render does not depend on the chunking.
 """
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -27,7 +28,8 @@ def _rays(n_side=13, spp=2, seed=0):
 
 
 @pytest.mark.parametrize("chunk_rays", [1, 7, 64, 10_000])
-def test_hit_rays_equals_the_whole_batch_where_selected(chunk_rays):
+def test_hit_rays_equals_the_whole_batch_where_selected(monkeypatch, chunk_rays):
+    monkeypatch.setattr(inside, "MAX_CHUNKS", 10_000)  # chunk_rays=1: one chunk per ray
     mask, x = _rays()
 
     def fn(xs):
@@ -44,7 +46,22 @@ def test_hit_rays_equals_the_whole_batch_where_selected(chunk_rays):
         assert g.shape == w.shape and g.dtype == w.dtype
         # the same formulas, compiled apart: equal to rounding (XLA may vectorise sin differently)
         np.testing.assert_allclose(np.asarray(g)[..., m], np.asarray(w)[..., m], rtol=1e-14, atol=1e-15)
-    assert HitRays(mask, xs, compact=False).map(fn) is not None
+    for g, w in zip(HitRays(mask, xs, compact=False).map(fn), want, strict=True):
+        np.testing.assert_array_equal(np.asarray(g), np.asarray(w))  # fn on the batch as given
+
+
+def test_hit_rays_traces_fn_once():
+    # The output structure and the scan's branch replay one trace of fn (the internal paths are
+    # long to trace: a second trace would cost a first fit as much again).
+    mask, x = _rays()
+    traces = []
+
+    def fn(a):
+        traces.append(a.shape)
+        return jnp.sin(a[..., 0])
+
+    jax.jit(lambda x: HitRays(mask, x, chunk_rays=16).map(fn))(x)
+    assert len(traces) == 1, traces
 
 
 def test_hit_rays_with_no_hit_and_all_hits():
@@ -101,7 +118,16 @@ def _scenes():
     return out
 
 
-@pytest.mark.parametrize("name,scene,params", _scenes(), ids=[n for n, _, _ in _scenes()])
+# In the default run: a sphere seen from inside (the dielectric chain; the exit path with a
+# Fresnel exit and TIR black) and a mesh's glass path (primitive indices, internal reflections);
+# the others (the torus, every model on every shape) compile for minutes in all: -m slow.
+_DEFAULT = ("sphere, camera inside dielectric scalar", "sphere, camera inside dispersion", "icosphere glass")
+
+
+@pytest.mark.parametrize(
+    "name,scene,params",
+    [pytest.param(*s, id=s[0], marks=() if s[0] in _DEFAULT else pytest.mark.slow) for s in _scenes()],
+)
 def test_renders_do_not_depend_on_the_chunking(monkeypatch, name, scene, params):
     render = lambda: np.asarray(jax.jit(lambda p: diffenv.render(scene, p))(params))
     monkeypatch.setattr(inside, "CHUNK_RAYS", 37)  # many chunks, the last one partly padded
@@ -175,15 +201,51 @@ def test_forward_derivatives_through_the_chunks_match_the_whole_batch(monkeypatc
     cam = diffenv.Camera.look_at((0.3, 0.5, 3.5), (0, 0, 0), (0, 1, 0), 40, 12, 12)
 
     def planes(eta, radius):
-        sc = diffenv.Scene(cam, diffenv.Sphere((0.0, 0.0, 0.0), radius), env, "dispersion", interfaces=2, max_bounces=1)
+        # One scalar eta (the fresnel model): one internal path serves the three planes (the
+        # per-channel paths are the same code, three times: the slow tests run them).
+        sc = diffenv.Scene(cam, diffenv.Sphere((0.0, 0.0, 0.0), radius), env, "fresnel", interfaces=2, max_bounces=1)
         return diffenv.render_planes(sc, {"eta": eta, "bias": 0.05, "scale": 0.9, "power": 3.0})
 
-    tangents = (jnp.asarray([1.0, -0.5, 2.0]), jnp.asarray(0.3))
-    f = lambda: jax.jit(lambda e, r: jax.jvp(planes, (e, r), tangents))(jnp.asarray([0.64, 0.66, 0.69]), 1.0)
+    tangents = (jnp.asarray(1.0), jnp.asarray(0.3))
+    f = lambda: jax.jit(lambda e, r: jax.jvp(planes, (e, r), tangents))(jnp.asarray(0.66), 1.0)
     monkeypatch.setattr(inside, "CHUNK_RAYS", 29)
     (p1, t1) = f()
     monkeypatch.setattr(shading, "HitRays", _Whole)
     (p0, t0) = f()
     for a, b in zip((*p1, *t1), (*p0, *t0), strict=True):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-14)
     assert all(float(jnp.max(jnp.abs(t))) > 0 for t in t1)
+
+
+def test_an_explicit_lod_scalar_or_per_ray():
+    """A scalar ``lod`` runs the chain on the hit rays only; a per-ray ``lod`` (the batch's
+    shape, which a chunk does not have) on the whole batch. Both give the same colours."""
+    env = diffenv.procedural_envmap(16, "studio")
+    cam = diffenv.Camera.look_at((0.3, 0.5, 3.5), (0, 0, 0), (0, 1, 0), 40, 9, 8)
+    scene = diffenv.Scene(cam, diffenv.Sphere(), env, "dielectric", filter="trilinear", interfaces=2, max_bounces=1)
+    gp, tex = diffenv.geometry_pass(scene), diffenv.prepare_texture(scene)
+    params = diffenv.Dielectric(jnp.asarray(0.66))
+    batch = gp.directions.shape[:-1]
+
+    @jax.jit
+    def both(lod_scalar, lod_rays):
+        kw = dict(interfaces=2, geometry=scene.geometry, max_bounces=1)
+        return (
+            shading.shade(params, tex, gp.directions, gp.hits, lod=lod_scalar, **kw),
+            shading.shade(params, tex, gp.directions, gp.hits, lod=lod_rays, **kw),
+        )
+
+    assert inside.compactable(tex, 1.5) and not inside.compactable(tex, jnp.full(batch, 1.5))
+    a, b = both(jnp.asarray(1.5), jnp.full(batch, 1.5))
+    assert np.asarray(gp.hits.mask).any()
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=1e-15)
+
+
+def test_an_image_without_a_hit_shows_the_environment():
+    # Every chunk skipped: the misses' colour is the environment along the primary rays.
+    env = diffenv.procedural_envmap(16, "studio")
+    cam = diffenv.Camera.look_at((0.0, 0.0, 3.5), (0.0, 0.0, 10.0), (0, 1, 0), 40, 8, 6)  # looking away
+    glass = diffenv.Scene(cam, diffenv.Sphere(), env, "dielectric", interfaces=2, max_bounces=0)
+    sky = diffenv.Scene(cam, None, env, "skybox")
+    got = np.asarray(eqx.filter_jit(diffenv.render)(glass, diffenv.Dielectric(jnp.asarray(0.66))))
+    np.testing.assert_array_equal(got, np.asarray(diffenv.render(sky, diffenv.Skybox())))

@@ -16,6 +16,7 @@ import pytest
 
 import diffenv
 import fitting
+import fitting.local
 from fitting.normal import NormalLM, Views, cauchy_converged, filter_cond, masked, normal_equations, stack_views, sum_over_views
 from fitting.params import ParamSpace
 from fitting.problem import Problem
@@ -68,6 +69,38 @@ def test_normal_equations_equal_jacobian_products():
         np.testing.assert_allclose(c, 0.5 * r @ r, rtol=1e-12)
         np.testing.assert_allclose(g, J.T @ r, rtol=1e-10, atol=1e-12 * float(jnp.abs(J.T @ r).max()))
         np.testing.assert_allclose(H, J.T @ J, rtol=1e-10, atol=1e-12 * float(jnp.abs(J.T @ J).max()))
+
+
+@pytest.mark.parametrize("model", ["dielectric", pytest.param("dispersion", marks=pytest.mark.slow)])
+def test_two_interface_normal_equations_with_one_eta_tangent_equal_jacobian_products(model):
+    # Two interfaces and a free RGB eta: the three eta entries go through the trace as one
+    # tangent (channel c depends on eta[c] only). Checked against the jacfwd of the residuals,
+    # which pushes each entry on its own; a channel that depended on another's eta would show.
+    env = diffenv.procedural_envmap(16, "checker")
+    cam = diffenv.Camera.look_at((0.4, 0.3, 3.5), (0, 0, 0), (0, 1, 0), 35, 12, 10)
+    # No internal reflection (max_bounces=0): the channels' independence does not need any.
+    scene = diffenv.Scene(cam, diffenv.Sphere(), env, model, interfaces=2, max_bounces=0)
+    init = {"eta": [0.7, 0.69, 0.71]} if model == "dielectric" else dict(eta=[0.7, 0.69, 0.71], bias=0.12, scale=0.8, power=1.7)
+    space = ParamSpace.build(model, rgb=model == "dielectric")
+    assert fitting.local.per_channel_eta(space)
+    theta = space.init_theta(init)
+    fixed = space.fixed_arrays()
+    z = space.theta_to_z(theta)
+    material = lambda zz: space.material(space.z_to_theta(zz), fixed)
+    target = 0.5 + 0.3 * np.sin(np.arange(12 * 10 * 3)).reshape(10, 12, 3)  # any image: r and J are checked, not a fit
+    problem = Problem.build([scene], [target])
+    u, unravel = jax.flatten_util.ravel_pytree(z)
+
+    def resid(v):
+        return jnp.concatenate([jnp.ravel(r) for r in jax.tree.leaves(problem.residuals(material(unravel(v))))])
+
+    r = jax.jit(resid)(u)
+    J = jax.jit(jax.jacfwd(resid))(u)
+    assert np.count_nonzero(np.asarray(J)) > 0
+    c, g, H = jax.jit(lambda zz, vw: normal_equations(material, zz, vw, True))(z, stack_views(problem))
+    np.testing.assert_allclose(c, 0.5 * r @ r, rtol=1e-12)
+    np.testing.assert_allclose(g, J.T @ r, rtol=1e-10, atol=1e-12 * float(jnp.abs(J.T @ r).max()))
+    np.testing.assert_allclose(H, J.T @ J, rtol=1e-10, atol=1e-12 * float(jnp.abs(J.T @ J).max()))
 
 
 def test_sum_over_views_adds_every_group():

@@ -46,6 +46,7 @@ class Sphere(eqx.Module):
         (Ray Tracing Gems, ch. 7). A tangent ray (discriminant exactly 0) counts as a hit; the
         sqrt's derivative there is taken as 0 (the analytic one is infinite).
         """
+        origins, directions = jnp.asarray(origins), jnp.asarray(directions)
         o = tuple(origins[..., i] for i in range(3))
         d = tuple(directions[..., i] for i in range(3))
         mask, t, _, n = self.intersect_xyz(o, d, t_min)
