@@ -44,6 +44,7 @@ import math
 from pathlib import Path
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -88,9 +89,19 @@ def _interior(scene):
     return binary_erosion(hit, iterations=1, border_value=1)
 
 
+# These renders run for seconds (tens of thousands of rays through two interfaces), unlike most
+# of the suite's programs: they are compiled with XLA's full CPU pipeline, not the cheap one that
+# conftest.py sets for the rest (measured: 8x faster to run, about as fast to compile).
+_FULL_OPT = {"xla_backend_optimization_level": 3, "xla_llvm_disable_expensive_passes": False}
+_RENDERS: dict = {}
+
+
 def _rgb(scene, eta):
-    """The RGB render with one scalar eta per channel (channel c of the render at eta[c])."""
-    return np.stack([np.asarray(render(scene, Dielectric(jnp.asarray(float(eta[c])))))[..., c] for c in range(3)], -1)
+    """The render at the RGB ``eta`` (channel c refracts with eta[c]: the same as channel c of a
+    render at the scalar eta[c], tests/test_dielectric.py), one compiled program per scene."""
+    if id(scene) not in _RENDERS:  # the entry keeps the scene alive: its id is not reused
+        _RENDERS[id(scene)] = (scene, jax.jit(lambda e: render(scene, Dielectric(e)), compiler_options=_FULL_OPT))
+    return np.asarray(_RENDERS[id(scene)][1](jnp.asarray(np.asarray(eta, dtype=float))))
 
 
 def _quantisation_sigma(target_linear):
