@@ -12,6 +12,7 @@ The library's errors are reworded for the command line: ``init.eta`` becomes ``-
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -126,6 +127,13 @@ def _cmd_fit(args) -> int:
     from fitting.options import DEFAULT_ETA_RANGE, FitOptions, check_scan_start
 
     sf, images, targets, masks, truth = load_folder(folder)
+    preset = args.preset
+    if args.spp is not None:
+        # Every camera at --spp samples per pixel: the fit, the object masks and the written
+        # renders alike; with --preset, the preset's own spp gives way to it.
+        sf = dataclasses.replace(sf, scenes=[dataclasses.replace(s, camera=s.camera.with_spp(args.spp)) for s in sf.scenes])
+        if preset is not None:
+            preset = dataclasses.replace(diffenv.get_preset(preset), spp=args.spp)
     model = args.model or sf.model
     names = set(diffenv.MODELS[model].names) if model != "auto" else {"eta", "bias", "scale", "power"}
     nuisance = nuisance_spec(sf.scene.geometry)
@@ -214,7 +222,7 @@ def _cmd_fit(args) -> int:
                 ordered=args.ordered,
                 max_steps=args.max_steps,
                 progress=progress,
-                preset=args.preset,
+                preset=preset,
                 noise=args.noise,
             )
         except BaseException as e:
@@ -255,8 +263,6 @@ def _number(v, default: float) -> float:
 
 def _write_files(tmp: Path, data: dict, res, sf, targets, masks) -> None:
     """result.json, the fitted renders and residuals of every view, and the cost plot, into ``tmp``."""
-    import dataclasses
-
     import equinox as eqx
     import numpy as np
 
@@ -323,6 +329,14 @@ def register(sub) -> None:
         choices=["fast", "balanced", "accurate"],
         default=None,
         help="speed/accuracy preset (filter, edges, spp, cube size, dtype, coarse-to-fine schedule)",
+    )
+    p.add_argument(
+        "--spp",
+        type=positive_int,
+        default=None,
+        metavar="N",
+        help="samples per pixel of every camera, over the scene file's and the preset's (default: the scene file's; "
+        "cameras of sRGB photo targets that give none take 16)",
     )
     p.add_argument("--strategy", choices=["scan", "local"], default="scan", help="global eta scan first (default) or local only")
     p.add_argument("--ordered", action="store_true", help="physically ordered dispersion eta_r >= eta_g >= eta_b")

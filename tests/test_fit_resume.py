@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from test_fit_cli import TRUTH, assert_near_truth, make_folder, one_line_error
 
+import diffenv
 import fitting
 from diffenv_cli.main import main
 
@@ -143,3 +144,33 @@ def test_resume_errors(tmp_path, capsys, monkeypatch, setup, argv, fragments):
     for frag in fragments:
         assert frag in line, (frag, line)
     assert {p: p.read_bytes() for p in f.rglob("*") if p.is_file()} == before
+
+
+def test_spp_sets_every_camera_and_wins_over_the_preset(tmp_path, monkeypatch, capsys):
+    f = make_folder(tmp_path / "data", views=([0.0, 0.5, 4.0], [0.5, 0.5, 4.0]))
+    calls = []
+
+    class Stop(Exception):
+        pass
+
+    def spy(scenes, targets, **kw):
+        calls.append((scenes, kw))
+        raise Stop
+
+    monkeypatch.setattr(fitting, "fit", spy)
+    for argv in ([], ["--preset", "fast"]):
+        with pytest.raises(Stop):
+            main(["fit", str(f), "-q", "--spp", "3", *argv])
+    (plain, kw_plain), (preset_scenes, kw_preset) = calls
+    assert [s.camera.spp for s in plain + preset_scenes] == [3] * 4
+    assert kw_plain["preset"] is None
+    # The preset keeps its other settings; its spp gives way, also where fitting.fit applies it.
+    p, fast = diffenv.get_preset(kw_preset["preset"]), diffenv.get_preset("fast")
+    assert p.spp == 3 and (p.filter, p.edges, p.dtype, p.schedule) == (fast.filter, fast.edges, fast.dtype, fast.schedule)
+    assert diffenv.apply_preset(preset_scenes[0], kw_preset["preset"]).camera.spp == 3
+    monkeypatch.setattr(fitting, "fit", lambda *a, **k: pytest.fail("fitting.fit was called"))
+    with pytest.raises(SystemExit) as exit_:  # argparse's own exit, after its one line
+        main(["fit", str(f), "-q", "--spp", "0"])
+    assert exit_.value.code == 2
+    line = one_line_error(capsys.readouterr().err)
+    assert "--spp" in line and "positive integer" in line, line
