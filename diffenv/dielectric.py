@@ -18,7 +18,7 @@ from jaxtyping import Array, Float
 from .geometry import Hits
 from .inside import HitRays, chain_xyz, compactable, lookup_xyz, normalize_xyz
 from .materials import Dielectric
-from .optics import dot_xyz, eta_for_side, fresnel_dielectric, fresnel_dielectric_cos, reflect, refract, refract_xyz
+from .optics import dot_xyz, eta_for_side, fresnel_dielectric, fresnel_dielectric_cos, reflect, reflect_xyz, refract, refract_xyz, split_xyz
 from .safemath import safe_div, safe_normalize
 from .sampling import Texture, lookup
 
@@ -67,8 +67,8 @@ def dielectric_chain(
     out = chain_xyz(
         geometry,
         tex,
-        _split(origin),
-        _split(direction),
+        split_xyz(origin),
+        split_xyz(direction),
         jnp.asarray(weight),
         inv_eta,
         tir=tir,
@@ -78,11 +78,6 @@ def dielectric_chain(
         channel=channel,
     )
     return out[..., None] if channel is not None else jnp.moveaxis(out, 0, -1)
-
-
-def _split(v) -> tuple:
-    v = jnp.asarray(v)
-    return tuple(v[..., i] for i in range(3))
 
 
 def shade_dielectric(
@@ -137,11 +132,11 @@ def shade_dielectric(
     # interfaces=2, on components. From outside the reflection leaves and the refraction enters;
     # from inside the refraction leaves and the reflection stays in. One lookup for what leaves
     # (and for the background of misses); the chain, for the hit rays only, for what stays.
-    Iv = _split(I)
+    Iv = split_xyz(I)
     sgn = jnp.where(inside, -1.0, 1.0).astype(I.dtype)
-    Nv = tuple(n * sgn for n in _split(hits.normal))  # the facing normal (negation is exact)
+    Nv = tuple(n * sgn for n in split_xyz(hits.normal))  # the facing normal (negation is exact)
     d = dot_xyz(Nv, Iv)
-    R = tuple(i - 2.0 * d * n for i, n in zip(Iv, Nv, strict=True))
+    R = reflect_xyz(Iv, Nv, d)
 
     def split_light(e, I_, N_, d_, R_, inside_):
         e_side = eta_for_side(e, inside_)
@@ -150,7 +145,7 @@ def shade_dielectric(
         stay = tuple(jnp.where(inside_, r, t) for r, t in zip(R_, T, strict=True))
         return F, T, stay
 
-    xs = (Iv, Nv, d, R, _split(hits.position), inside, hit)
+    xs = (Iv, Nv, d, R, split_xyz(hits.position), inside, hit)
     rays = HitRays(hit, xs, compact=compactable(tex, lod))
     channels = []
     for c, e in enumerate(etas):

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from jaxtyping import Array
 
 from .geometry import Hits
-from .optics import dot_xyz, fresnel_dielectric_cos, fresnel_from_base, refract_xyz
+from .optics import dot_xyz, fresnel_dielectric_cos, fresnel_from_base, reflect_xyz, refract_xyz, split_xyz
 from .sampling import lookup, lookup_channel
 
 __all__ = [
@@ -85,8 +85,7 @@ def inner_hit_xyz(geometry, origin: tuple, direction: tuple, rel_eps: float = 1e
     else:
         h = geometry.intersect(_stack(origin), _stack(direction), t_min)
         mask, prim = h.mask, h.prim
-        pos = tuple(h.position[..., i] for i in range(3))
-        n = tuple(h.normal[..., i] for i in range(3))
+        pos, n = split_xyz(h.position), split_xyz(h.normal)
     return mask, pos, tuple(-x for x in n), prim
 
 
@@ -96,11 +95,6 @@ def normalize_xyz(v: tuple) -> tuple:
     pos = sq > 0
     inv = jnp.where(pos, 1.0 / jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
     return tuple(x * inv for x in v)
-
-
-def reflect_xyz(I: tuple, N: tuple, d) -> tuple:
-    """GLSL ``reflect`` on components, given ``d = dot(N, I)``."""
-    return tuple(i - 2.0 * d * n for i, n in zip(I, N, strict=True))
 
 
 def lookup_xyz(tex, d: tuple, lod, channel: int | None) -> Array:
@@ -270,7 +264,7 @@ class HitRays:
 
     def __init__(self, mask, xs, compact: bool = True, chunk_rays: int | None = None):
         # An empty batch has nothing to gather: fn runs on it as it is.
-        self.mask, self.xs, self.compact = mask, xs, compact and mask.size > 0
+        self.xs, self.compact = xs, compact and mask.size > 0
         if not self.compact:
             return
         self.shape = mask.shape
@@ -286,12 +280,13 @@ class HitRays:
         self.slot = jnp.where(m, csum - 1, self.count + idx - csum)
         # Ray at each slot; the padding slots (past n) repeat ray 0 and are never read back.
         order = jnp.zeros(self.chunks * self.size, jnp.int32).at[self.slot].set(idx)
-        self.order = order
+        # The inputs in chunks, gathered once for every map (a caller maps one path per channel).
+        self.chunked = jax.tree.map(lambda x: self._gather(x, order), xs)
 
-    def _gather(self, x):
+    def _gather(self, x, order):
         rest = x.shape[len(self.shape) :]
         flat = jnp.broadcast_to(x, self.shape + rest).reshape((-1,) + rest)
-        return flat[self.order].reshape((self.chunks, self.size) + rest)
+        return flat[order].reshape((self.chunks, self.size) + rest)
 
     def _scatter(self, y):
         # y: (chunks, *lead, size), the chunks' outputs -> (*lead, *batch).
@@ -303,7 +298,7 @@ class HitRays:
         """``fn`` on the selected rays (see the class docstring for the others)."""
         if not self.compact:
             return fn(self.xs)
-        xs = jax.tree.map(self._gather, self.xs)
+        xs = self.chunked
         one = jax.tree.map(lambda x: x[0], xs)
         # fn is traced once, for one chunk; the output structure and the scan's branch replay
         # that trace (tracing fn again would cost as much as the first time).

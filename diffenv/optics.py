@@ -25,7 +25,9 @@ __all__ = [
     "phong",
     "reflect",
     "refract",
+    "reflect_xyz",
     "refract_xyz",
+    "split_xyz",
     "tir_mask",
 ]
 
@@ -33,6 +35,17 @@ __all__ = [
 def dot_xyz(a: tuple, b: tuple):
     """Dot product of two vectors given as 3-tuples of component arrays (the component-wise paths)."""
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def split_xyz(v: Float[ArrayLike, "*batch 3"]) -> tuple:
+    """``(*batch, 3)`` vectors as the 3-tuple of their ``(*batch)`` components (the component-wise paths' form)."""
+    v = jnp.asarray(v)
+    return tuple(v[..., i] for i in range(3))
+
+
+def reflect_xyz(I: tuple, N: tuple, d) -> tuple:
+    """GLSL ``reflect`` on components, given ``d = dot(N, I)``."""
+    return tuple(i - 2.0 * d * n for i, n in zip(I, N, strict=True))
 
 
 def reflect(I: Float[ArrayLike, "*batch 3"], N: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 3"]:

@@ -11,8 +11,21 @@ from .dielectric import shade_dielectric
 from .geometry import Hits
 from .inside import HitRays, compactable, lookup_xyz, normalize_xyz, through_xyz
 from .materials import Dielectric, Fresnel, Glass, Glossy, Mirror, Skybox
-from .optics import Light, eta_for_side, fresnel_from_base, fresnel_weight, phong, reflect, refract, refract_xyz, tir_mask
-from .safemath import safe_div, safe_sqrt
+from .optics import (
+    Light,
+    dot_xyz,
+    eta_for_side,
+    fresnel_from_base,
+    fresnel_weight,
+    phong,
+    reflect,
+    reflect_xyz,
+    refract,
+    refract_xyz,
+    split_xyz,
+    tir_mask,
+)
+from .safemath import safe_div
 from .sampling import Texture, lookup, lookup_channel
 
 __all__ = ["shade", "shade_channel", "has_fast_path", "trace_through", "Through", "TIR_POLICIES", "EXIT_MODES"]
@@ -90,14 +103,9 @@ def trace_through(
     inv_eta = safe_div(1.0, jnp.asarray(eta), fill=1.0)
     fresnel = (params.bias, params.scale, params.power) if exit_mode == "fresnel" and isinstance(params, Fresnel) else None
     th = through_xyz(
-        geometry, _split(origin), _split(direction), inv_eta, fresnel=fresnel, tir=tir, max_bounces=max_bounces, rel_eps=rel_eps
+        geometry, split_xyz(origin), split_xyz(direction), inv_eta, fresnel=fresnel, tir=tir, max_bounces=max_bounces, rel_eps=rel_eps
     )
     return Through(jnp.stack(th.direction, -1), th.weight, jnp.stack(th.position, -1), th.exited, th.lost, th.trapped, th.bounces, th.prim)
-
-
-def _split(v) -> tuple:
-    v = jnp.asarray(v)
-    return tuple(v[..., i] for i in range(3))
 
 
 def _two_interfaces(params, tex, I, hits, N, etas, *, geometry, tir, max_bounces, exit_mode, lod, rel_eps):
@@ -109,7 +117,7 @@ def _two_interfaces(params, tex, I, hits, N, etas, *, geometry, tir, max_bounces
     gets its chunk's value or zero, never used, its colour being the environment).
     """
     fresnel = (params.bias, params.scale, params.power) if exit_mode == "fresnel" and isinstance(params, Fresnel) else None
-    xs = (_split(I), _split(N), _split(hits.position), hits.inside)
+    xs = (split_xyz(I), split_xyz(N), split_xyz(hits.position), hits.inside)
     rays = HitRays(hits.mask, xs, compact=compactable(tex, lod))
     out = []
     for c, e in enumerate(etas):
@@ -235,14 +243,14 @@ def shade_channel(params, tex: Texture, directions, hits: Hits, channel, *, tir:
     facing normal, ``1/eta`` from inside, GLSL refract with the zero vector at TIR, the clamped
     Fresnel weight with its overflow guard, zero directions sampling to 0).
     """
-    I = [directions[..., i] for i in range(3)]
+    I = split_xyz(directions)
     if isinstance(params, Skybox):
         return lookup_channel(tex, *I, channel)
     hit, inside = hits.mask, hits.inside
     sgn = jnp.where(inside, -1.0, 1.0).astype(directions.dtype)
-    N = [hits.normal[..., i] * sgn for i in range(3)]  # the facing normal (negation is exact)
-    d = N[0] * I[0] + N[1] * I[1] + N[2] * I[2]
-    R = [i - 2.0 * d * n for i, n in zip(I, N, strict=True)]
+    N = tuple(n * sgn for n in split_xyz(hits.normal))  # the facing normal (negation is exact)
+    d = dot_xyz(N, I)
+    R = reflect_xyz(I, N, d)
     # One lookup serves the background (misses) and the reflection (hits).
     A = lookup_channel(tex, *[jnp.where(hit, r, i) for r, i in zip(R, I, strict=True)], channel)
     if isinstance(params, Mirror):
@@ -250,11 +258,7 @@ def shade_channel(params, tex: Texture, directions, hits: Hits, channel, *, tir:
     eta = jnp.asarray(params.eta)
     e = eta if eta.ndim == 0 else eta[jnp.asarray(channel)]
     e = eta_for_side(e, inside)
-    k = 1.0 - e * e * (1.0 - d * d)
-    tirm = k < 0
-    # safe_sqrt: finite derivatives at k <= 0; GLSL's zero vector where k < 0.
-    f = e * d + safe_sqrt(k)
-    T = [jnp.where(tirm, 0.0, e * i - f * n) for i, n in zip(I, N, strict=True)]
+    T, tirm = refract_xyz(I, N, e, d)  # GLSL's zero vector at TIR, finite derivatives there
     col = lookup_channel(tex, *T, channel)
     col = jnp.where(tirm, A if tir == "reflect" else 0.0, col)
     if isinstance(params, Fresnel):

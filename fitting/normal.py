@@ -144,23 +144,21 @@ def view_terms(
     names = sorted(z0)  # the order of ravel_pytree(z0), i.e. of u
     sizes = [int(np.prod(np.shape(z0[n]))) for n in names]
     start = dict(zip(names, np.cumsum([0] + sizes[:-1]).tolist(), strict=True))
-    if not blocks and per_channel_eta:
-        # Channel c depends on eta[c] only, so one tangent along all three eta entries at once
-        # gives each plane its own eta column (d plane_c / d eta_c): the eta block costs one
-        # forward tangent instead of three (each of which is zero in two of the planes).
-        # The other parameters keep one tangent each; the primal is shared (not batched).
-        eta_idx = np.arange(start["eta"], start["eta"] + 3)
-        other_idx = np.setdiff1d(np.arange(p), eta_idx)
+    if not blocks:
+        # Forward-mode tangents at once, the primal shared (not batched): one per parameter, or
+        # with per_channel_eta one along all three eta entries at once, since channel c depends
+        # on eta[c] only: it gives each plane its own eta column (d plane_c / d eta_c), so the eta
+        # block costs one tangent instead of three (each of which is zero in two of the planes).
         eye = np.eye(p)
-        E = jnp.asarray(np.concatenate([eye[eta_idx].sum(axis=0, keepdims=True), eye[other_idx]]), u.dtype)
-        r, Jq = jax.vmap(lambda e: jax.jvp(lambda v: res_z(unravel(v)), (u,), (e,)), out_axes=(None, 0))(E)
-        J = []
-        for c in range(3):
-            Jc = jnp.zeros((p,) + r[c].shape, u.dtype).at[eta_idx[c]].set(Jq[c][0])
-            J.append(Jc.at[other_idx].set(Jq[c][1:]) if other_idx.size else Jc)
-    elif not blocks:
-        # p forward-mode tangents at once; the primal is shared (not batched).
-        r, J = jax.vmap(lambda e: jax.jvp(lambda v: res_z(unravel(v)), (u,), (e,)), out_axes=(None, 0))(jnp.eye(p, dtype=u.dtype))
+        if per_channel_eta:
+            eta_idx = np.arange(start["eta"], start["eta"] + 3)
+            other_idx = np.setdiff1d(np.arange(p), eta_idx)
+            eye = np.concatenate([eye[eta_idx].sum(axis=0, keepdims=True), eye[other_idx]])
+        r, J = jax.vmap(lambda e: jax.jvp(lambda v: res_z(unravel(v)), (u,), (e,)), out_axes=(None, 0))(jnp.asarray(eye, u.dtype))
+        if per_channel_eta:
+            # Back to one row per parameter: plane c's eta row is its own eta[c] column.
+            rows = [np.concatenate([[eta_idx[c]], other_idx]) for c in range(3)]
+            J = tuple(jnp.zeros((p,) + r[c].shape, u.dtype).at[rows[c]].set(J[c]) for c in range(3))
     else:
         others = [n for n in names if n != "eta"]
         r = res_z(z0)

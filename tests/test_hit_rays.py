@@ -173,7 +173,8 @@ def test_derivatives_through_the_chunks_match_the_whole_batch(monkeypatch, model
 
 
 def test_trace_through_skips_no_needed_bounce():
-    """The passes after the first run only while a ray is still inside. In an icosahedron of a
+    """The passes after the first run only while a ray is still inside: none that a ray needs is
+    skipped (whether idle passes are skipped is not visible in the result). In an icosahedron of a
     high index (critical angle 25 degrees) rays leave after 0 to 6 internal reflections: with
     fewer allowed, every ray that left within them leaves the same way, and the others are trapped."""
     ico = diffenv.Mesh.from_trimesh(trimesh.creation.icosphere(subdivisions=0, radius=1.0), smooth=False)

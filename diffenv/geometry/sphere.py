@@ -6,7 +6,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ..optics import dot_xyz
+from ..optics import dot_xyz, split_xyz
 from ..safemath import safe_div, safe_sqrt
 from .checks import concrete_positive, concrete_vec3
 from .hits import Hits
@@ -47,9 +47,7 @@ class Sphere(eqx.Module):
         sqrt's derivative there is taken as 0 (the analytic one is infinite).
         """
         origins, directions = jnp.asarray(origins), jnp.asarray(directions)
-        o = tuple(origins[..., i] for i in range(3))
-        d = tuple(directions[..., i] for i in range(3))
-        mask, t, _, n = self.intersect_xyz(o, d, t_min)
+        mask, t, _, n = self.intersect_xyz(split_xyz(origins), split_xyz(directions), t_min)
         return Hits.build(mask, t, origins, directions, jnp.stack(n, axis=-1))
 
     def intersect_xyz(self, origins: tuple, directions: tuple, t_min: float | Array = 0.0) -> tuple:
