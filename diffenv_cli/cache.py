@@ -6,6 +6,10 @@ XLA programs; with the cache, a later run of the same shapes loads them instead.
 ``--no-cache`` on any subcommand, or ``DIFFENV_NO_CACHE=1``, turns it off; a
 ``JAX_COMPILATION_CACHE_DIR`` the user set already is respected as it is. The library never
 turns the cache on by itself: this is the command line's choice.
+
+Beside it, in ``FOLDER/exported``, the command line keeps the exported programs of
+:mod:`diffenv.exported` (the fit's large programs, stored before tracing, so that a warm run
+neither traces nor lowers them); the same switches turn both off.
 """
 
 from __future__ import annotations
@@ -14,10 +18,11 @@ import os
 import sys
 from pathlib import Path
 
-__all__ = ["ENV_DIR", "ENV_OFF", "cache_dir", "enable"]
+__all__ = ["ENV_DIR", "ENV_OFF", "EXPORTED", "cache_dir", "enable"]
 
 ENV_OFF = "DIFFENV_NO_CACHE"
 ENV_DIR = "DIFFENV_CACHE_DIR"
+EXPORTED = "exported"  # the subfolder of diffenv.exported's programs
 # Programs that compile faster than this are not worth a file (JAX's default is 1 s, which
 # leaves out most of a small fit's programs, each 0.1-1 s).
 MIN_COMPILE_SECONDS = 0.1
@@ -42,13 +47,16 @@ def enable(no_cache: bool = False) -> Path | None:
     (the command still runs, only without the cache).
     """
     if no_cache or _off():
+        _exported(None)
         return None
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        _exported(cache_dir() / EXPORTED)
         return Path(os.environ["JAX_COMPILATION_CACHE_DIR"])
     folder = cache_dir()
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError:
+        _exported(None)
         return None
     settings = {
         "jax_compilation_cache_dir": str(folder),
@@ -60,7 +68,15 @@ def enable(no_cache: bool = False) -> Path | None:
 
         for k, v in settings.items():
             jax.config.update(k, v)
-    else:  # read by JAX when the command imports it
+    else:  # read by JAX when the command imports it (below)
         for k, v in settings.items():
             os.environ[k.upper()] = str(v)
+    _exported(folder / EXPORTED)
     return folder
+
+
+def _exported(path: Path | None) -> None:
+    """Point (or not) :mod:`diffenv.exported` at ``path``; imports JAX, so call it after the settings above."""
+    from diffenv import exported
+
+    exported.enable(path)

@@ -13,6 +13,7 @@ The library's errors are reworded for the command line: ``init.eta`` becomes ``-
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import sys
 from pathlib import Path
@@ -261,9 +262,22 @@ def _number(v, default: float) -> float:
     return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else default
 
 
+def _fitted_renders(problem, params: dict, nuisance: dict):
+    """Every view's render at the fitted parameters (``Problem.renders``)."""
+    return problem.renders(params, nuisance)
+
+
+@functools.cache
+def _renders_program():
+    """:func:`_fitted_renders` as one compiled program, kept by :mod:`diffenv.exported` (made at
+    first use: importing it imports JAX)."""
+    from diffenv import exported
+
+    return exported.filter_jit(_fitted_renders)
+
+
 def _write_files(tmp: Path, data: dict, res, sf, targets, masks) -> None:
     """result.json, the fitted renders and residuals of every view, and the cost plot, into ``tmp``."""
-    import equinox as eqx
     import numpy as np
 
     import fitting
@@ -276,7 +290,7 @@ def _write_files(tmp: Path, data: dict, res, sf, targets, masks) -> None:
         scenes = [dataclasses.replace(s, interfaces=res.selection["interfaces"]) for s in scenes]
     problem = fitting.Problem.build(scenes, targets, masks, model=res.model)
     nuisance = {k: np.asarray(d["value"], dtype=float) for k, d in res.nuisance.items()}
-    renders = eqx.filter_jit(lambda pr, p, nu: pr.renders(p, nu))(problem, res.params, nuisance)
+    renders = _renders_program()(problem, res.params, nuisance)
     for i, (img, t) in enumerate(zip(renders, targets, strict=True)):
         img = np.asarray(img)
         write_image(tmp / f"fit_view{i}.png", img)

@@ -10,10 +10,10 @@ __all__ = ["register"]
 
 
 def _cmd_render(args) -> int:
-    import equinox as eqx
     import numpy as np
 
     import diffenv
+    from diffenv import exported
     from diffenv.images import check_image_path, write_image
 
     # Every check that costs nothing comes before the scene is loaded and rendered.
@@ -42,7 +42,7 @@ def _cmd_render(args) -> int:
         scene = dataclasses.replace(scene, filter=args.filter)
     if args.edges:
         scene = dataclasses.replace(scene, edges=args.edges)
-    img = eqx.filter_jit(diffenv.render)(scene, sf.params)
+    img = exported.filter_jit(diffenv.render)(scene, sf.params)
     write_image(out, np.asarray(img), force=args.force)
     if not args.quiet:
         print(f"wrote {out} ({img.shape[1]}x{img.shape[0]}, model {sf.model})")

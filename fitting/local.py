@@ -24,6 +24,7 @@ import optimistix as optx
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 import diffenv
+from diffenv import exported
 
 from .normal import NormalLM, Views, masked, normal_equations
 from .options import check_solver
@@ -107,7 +108,7 @@ def _normal_structs(u0: Float[Array, " p"]):
 _TAGS = frozenset()
 
 
-@eqx.filter_jit
+@exported.filter_jit
 def _normal_init(views, z0, fixed, space, mask, rtol, atol):
     u0, unravel = jax.flatten_util.ravel_pytree(z0)
     fn, args = _normal_fn(space), (views, fixed, mask, unravel)
@@ -115,7 +116,7 @@ def _normal_init(views, z0, fixed, space, mask, rtol, atol):
     return u0, NormalLM(rtol=rtol, atol=atol).init(fn, u0, args, {}, f_struct, aux_struct, _TAGS)
 
 
-@eqx.filter_jit
+@exported.filter_jit
 def _normal_step(views, z0, u, state, fixed, space, mask, rtol, atol):
     """One Levenberg-Marquardt step: ``(u, state, aux, done, result)``."""
     unravel = jax.flatten_util.ravel_pytree(z0)[1]
@@ -153,14 +154,14 @@ def _solve_normal(views, z0, fixed, space, mask, max_steps, rtol, atol, recorder
     return optx.Solution(value=u, result=result, aux=aux, stats={"num_steps": jnp.asarray(steps), "max_steps": max_steps}, state=state)
 
 
-@eqx.filter_jit
+@exported.filter_jit
 def cost_at(problem: Problem, z: dict, fixed: dict, space: ParamSpace) -> Float[Array, ""]:
     """``0.5 * sum(residual^2)`` at the unconstrained point ``z`` (the problem's per-view passes)."""
     res = problem.residuals(*space.split(space.z_to_theta(z), fixed))
     return 0.5 * sum(jnp.sum(r * r) for r in jax.tree.leaves(res))
 
 
-@eqx.filter_jit
+@exported.filter_jit
 def normal_at(views: Views, z: dict, fixed: dict, space: ParamSpace) -> tuple[Float[Array, ""], Float[Array, " p"], Float[Array, "p p"]]:
     """``(cost, g, H)`` at ``z`` in the solver's ravelled ``u`` (see :func:`fitting.normal.normal_equations`)."""
     return normal_equations(lambda z_: space.split(space.z_to_theta(z_), fixed), z, views, per_channel_eta(space))
@@ -183,7 +184,7 @@ def normal_in_flat(space: ParamSpace, z: dict, H_u: Float[ArrayLike, "p p"]) -> 
     return Ainv.T @ np.asarray(H_u) @ Ainv
 
 
-@eqx.filter_jit
+@exported.filter_jit
 def _reparam_jacobian(space: ParamSpace, z: dict) -> Float[Array, "p p"]:
     """``d flat / d u`` at ``z`` (one compiled program: eagerly, jacfwd runs a dozen small ones)."""
     u, unravel = jax.flatten_util.ravel_pytree(z)

@@ -11,7 +11,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 import diffenv
-from diffenv import InputError
+from diffenv import InputError, exported
 
 from .masks import object_mask
 from .nuisance import render_planes
@@ -208,5 +208,5 @@ def _textures(scenes) -> tuple:
     return tuple(out)
 
 
-_geometry_pass = eqx.filter_jit(diffenv.geometry_pass)
-_prepare = eqx.filter_jit(diffenv.prepare_texture)
+_geometry_pass = exported.filter_jit(diffenv.geometry_pass)
+_prepare = exported.filter_jit(diffenv.prepare_texture)

@@ -5,13 +5,13 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Float
 
 import diffenv
+from diffenv import exported
 
 from .nuisance import is_nuisance
 from .params import ParamSpace
@@ -154,7 +154,7 @@ class FitResult:
         return "\n".join(lines)
 
 
-@eqx.filter_jit
+@exported.filter_jit
 def _residual_and_jacobian(problem, space, flat, fixed):
     def resid(f):
         th = space.flat_to_theta(f)
@@ -163,7 +163,7 @@ def _residual_and_jacobian(problem, space, flat, fixed):
     return resid(flat), jax.jacfwd(resid)(flat)
 
 
-@eqx.filter_jit
+@exported.filter_jit
 def _material_jacobian(space, flat, fixed):
     """The material's free entries at ``flat``: their names and shapes (static) and
     ``d m / d flat`` ``(q, p)`` (one compiled program: eagerly, jacfwd runs a dozen small ones)."""

@@ -21,13 +21,13 @@ from __future__ import annotations
 
 import dataclasses
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
 import diffenv
+from diffenv import exported
 
 from .local import local_solve, make_solver, num_steps
 from .normal import Views, stack_views, sum_over_views
@@ -40,7 +40,7 @@ from .progress import Recorder
 __all__ = ["global_scan", "profile_batch", "sse_batch", "with_eta"]
 
 
-@eqx.filter_jit
+@exported.filter_jit
 def sse_batch(
     views: Views, space: ParamSpace, theta: dict, fixed: dict, etas: Float[Array, " G"] | Float[Array, "G 3"]
 ) -> Float[Array, "G 3"]:
@@ -64,7 +64,7 @@ def sse_batch(
     return sum_over_views(view_sse, views)
 
 
-@eqx.filter_jit
+@exported.filter_jit
 def profile_batch(views: Views, grid: Float[Array, " G"]) -> Float[Array, " G"]:
     """Cost with the Fresnel weight solved per pixel, for each common eta in ``grid`` ``(G,)``.
 

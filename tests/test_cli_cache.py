@@ -39,13 +39,17 @@ def test_the_environment_variable_turns_it_off(monkeypatch, tmp_path, value, on)
     monkeypatch.setenv("DIFFENV_CACHE_DIR", str(tmp_path / "c"))
     import jax
 
-    before = jax.config.jax_compilation_cache_dir
+    from diffenv import exported
+
+    before, before_exported = jax.config.jax_compilation_cache_dir, exported.folder()
     try:
         got = cache.enable()
         assert (got == tmp_path / "c") is on
         assert (tmp_path / "c").is_dir() is on
+        assert exported.folder() == (tmp_path / "c" / cache.EXPORTED if on else None)
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
+        exported.enable(before_exported)
 
 
 def test_the_default_folder_is_under_the_user_cache(monkeypatch, tmp_path):

@@ -1,0 +1,177 @@
+"""diffenv.exported: programs kept across processes, keyed safely, and the same results as equinox.filter_jit.
+
+A "later process" is simulated by a fresh wrapper of the same function (its in-process memo
+empty), which must load the files the first one wrote; the command-line test at the end runs two
+real processes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from diffenv import exported
+
+ROOT = Path(__file__).resolve().parents[1]
+TRACES = {"n": 0}
+
+
+class Box(eqx.Module):
+    """An output with a static field (equinox keeps its ``Missing`` marker in the tree's data)."""
+
+    value: jax.Array
+    label: str = eqx.field(static=True)
+
+
+def _poly(x, coeffs, power, label):
+    """Counts its traces; ``power`` (an int) and ``label`` (a str) are static."""
+    TRACES["n"] += 1
+    y = sum(c * x**k for k, c in enumerate(coeffs)) ** power
+    return Box(y, label), {"sum": jnp.sum(y), "note": label.upper(), "k": power}
+
+
+@pytest.fixture
+def folder(tmp_path):
+    prev = exported.folder()
+    assert exported.enable(tmp_path / "exp") == tmp_path / "exp"
+    yield tmp_path / "exp"
+    exported.enable(prev)
+
+
+def _args(n=5):
+    x = jnp.linspace(-1.0, 1.0, n)
+    return x, [jnp.asarray(0.5), jnp.asarray(-2.0), jnp.asarray(1.5)]
+
+
+def _same(a, b):
+    la, ta = jax.tree.flatten(a)
+    lb, tb = jax.tree.flatten(b)
+    assert ta == tb
+    for u, v in zip(la, lb, strict=True):
+        if eqx.is_array(u):
+            np.testing.assert_array_equal(np.asarray(u), np.asarray(v))  # the same program: bit for bit
+        else:
+            assert u == v
+
+
+def test_a_later_process_loads_the_program_without_tracing_and_gets_the_same_result(folder):
+    x, c = _args()
+    ref = eqx.filter_jit(_poly)(x, c, 3, "abc")
+    TRACES["n"] = 0
+    first = exported.filter_jit(_poly)(x, c, 3, "abc")
+    assert TRACES["n"] == 1
+    assert sorted(p.suffix for p in folder.iterdir()) == [".jaxexport", ".out"]
+    later = exported.filter_jit(_poly)
+    got = later(x, c, 3, "abc")
+    got2 = later(x + 1.0, c, 3, "abc")  # new values, same structure: the same program
+    assert TRACES["n"] == 1, "the later wrapper traced the function"
+    _same(first, ref)
+    _same(got, ref)
+    _same(got2, eqx.filter_jit(_poly)(x + 1.0, c, 3, "abc"))
+    assert isinstance(got[0], Box) and got[0].label == "abc" and got[1]["note"] == "ABC"
+
+
+def test_the_key_separates_static_values_shapes_and_dtypes(folder):
+    x, c = _args()
+    f = exported.filter_jit(_poly)
+    calls = [(x, c, 3, "abc"), (x, c, 2, "abc"), (x, c, 3, "abd"), (jnp.linspace(0, 1, 7), c, 3, "abc"), (x, c[:2], 3, "abc")]
+    calls.append((x.astype(jnp.int32), c, 3, "abc"))
+    for args in calls:
+        _same(f(*args), eqx.filter_jit(_poly)(*args))
+    assert len(list(folder.glob("*.jaxexport"))) == len(calls)
+
+
+def test_a_value_without_an_exact_text_form_runs_uncached(folder):
+    x, c = _args()
+    scale = 2.0
+    fn = exported.filter_jit(lambda x, f: f(x))
+    got = fn(x, lambda v: scale * v)  # a closure: its repr names a memory address
+    np.testing.assert_array_equal(np.asarray(got), 2.0 * np.asarray(x))
+    assert not list(folder.iterdir())
+
+
+def test_an_unreadable_file_is_a_miss(folder):
+    x, c = _args()
+    exported.filter_jit(_poly)(x, c, 3, "abc")
+    for p in folder.iterdir():
+        p.write_bytes(b"not a program")
+    TRACES["n"] = 0
+    got = exported.filter_jit(_poly)(x, c, 3, "abc")
+    assert TRACES["n"] == 1  # exported again ...
+    _same(got, eqx.filter_jit(_poly)(x, c, 3, "abc"))
+    TRACES["n"] = 0
+    exported.filter_jit(_poly)(x, c, 3, "abc")
+    assert TRACES["n"] == 0  # ... and rewritten
+
+
+def test_off_by_default_and_inside_transformations_it_is_filter_jit(tmp_path, folder):
+    x, c = _args()
+    exported.enable(None)
+    _same(exported.filter_jit(_poly)(x, c, 3, "abc"), eqx.filter_jit(_poly)(x, c, 3, "abc"))
+    exported.enable(folder)
+
+    def loss(v):
+        return exported.filter_jit(_poly)(v, c, 2, "g")[1]["sum"]
+
+    g = jax.grad(loss)(x)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(jax.grad(lambda v: eqx.filter_jit(_poly)(v, c, 2, "g")[1]["sum"])(x)))
+    assert not list(folder.iterdir())  # under grad the arguments are tracers: not exported
+
+
+def test_a_program_that_cannot_be_exported_still_runs(folder):
+    def with_callback(x):
+        jax.debug.callback(lambda v: None, x)
+        return x * 2
+
+    got = exported.filter_jit(with_callback)(jnp.arange(3.0))
+    np.testing.assert_array_equal(np.asarray(got), [0.0, 2.0, 4.0])
+    assert not list(folder.iterdir())
+
+
+@dataclasses.dataclass(frozen=True)
+class _Config:
+    name: str
+    sizes: dict
+
+
+def test_canonical_forms_are_exact_and_independent_of_set_order():
+    canon = exported._canon
+    assert canon(frozenset({"a", "b", "c"})) == canon(frozenset({"c", "b", "a"}))
+    assert canon({"x": 1, "y": 2}) == canon({"y": 2, "x": 1})
+    distinct = [1, 1.0, True, "1", (1,), [1], np.int64(1), np.float32(1), np.array([1]), np.array([1.0]), None, "None"]
+    forms = [canon(v) for v in distinct]
+    assert len(set(map(repr, forms))) == len(distinct)
+    assert canon(0.1 + 0.2) != canon(0.3)  # floats by their exact repr
+    assert canon(_Config("a", {"k": (1, 2)})) != canon(_Config("a", {"k": (1, 3)}))
+    assert canon(np.add) == ("name", "numpy:add")
+    for bad in (lambda: 0, object(), np.zeros(1 << 18)):  # a closure, a default repr, a large array
+        with pytest.raises(exported._Uncacheable):
+            canon(bad)
+
+
+def _render(tmp_path, cache_dir, name):
+    env = {k: v for k, v in os.environ.items() if k not in ("DIFFENV_NO_CACHE", "JAX_COMPILATION_CACHE_DIR")}
+    env.update(DIFFENV_CACHE_DIR=str(cache_dir), JAX_LOG_COMPILES="1")
+    out = tmp_path / name
+    cmd = [sys.executable, "-m", "diffenv_cli", "render", str(ROOT / "examples" / "sphere.json"), "-o", str(out), "--size", "12x10"]
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    return np.load(out), r.stderr
+
+
+def test_the_command_line_keeps_its_render_program_for_the_next_process(tmp_path):
+    first, log1 = _render(tmp_path, tmp_path / "cache", "a.npy")
+    assert list((tmp_path / "cache" / "exported").glob("*.jaxexport"))
+    second, log2 = _render(tmp_path, tmp_path / "cache", "b.npy")
+    np.testing.assert_array_equal(first, second)
+    assert "tracing render for jit" in log1
+    assert "tracing render for jit" not in log2
