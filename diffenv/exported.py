@@ -331,7 +331,7 @@ class _ExportedJit:
             exp = jax.export.deserialize(bytearray(blob))
         except Exception:  # missing, half-written by an older run, or from another format: a miss
             return None
-        return _Program(jax.jit(exp.call), out_tree, out_static)
+        return _Program(self._jit_call(exp), out_tree, out_static)
 
     def _export(self, root: Path, key: str, treedef, leaves: list) -> _Program | None:
         is_array = [eqx.is_array(x) for x in leaves]
@@ -368,7 +368,16 @@ class _ExportedJit:
             _atomic_write(root / f"{key}.out", meta)
         except OSError:  # a read-only or full folder: this process still uses what it exported
             pass
-        return _Program(jax.jit(exp.call), *box["out"])
+        return _Program(self._jit_call(exp), *box["out"])
+
+    def _jit_call(self, exp) -> Callable:
+        """``jax.jit(exp.call)``, named after the function (JAX's logs, its cache's file names)."""
+
+        def call(*dyn):
+            return exp.call(*dyn)
+
+        call.__name__ = call.__qualname__ = getattr(self._fn, "__name__", "fn")
+        return jax.jit(call)
 
 
 def filter_jit(fn: Callable) -> Callable:

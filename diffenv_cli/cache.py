@@ -23,9 +23,11 @@ __all__ = ["ENV_DIR", "ENV_OFF", "EXPORTED", "cache_dir", "enable"]
 ENV_OFF = "DIFFENV_NO_CACHE"
 ENV_DIR = "DIFFENV_CACHE_DIR"
 EXPORTED = "exported"  # the subfolder of diffenv.exported's programs
-# Programs that compile faster than this are not worth a file (JAX's default is 1 s, which
-# leaves out most of a small fit's programs, each 0.1-1 s).
-MIN_COMPILE_SECONDS = 0.1
+# Programs that compile faster than this get no file. JAX's default, 1 s, leaves out most of a
+# small fit's programs (0.1-3 s each); 0 keeps the thirty-odd small ones too (10-70 ms each to
+# compile, a few ms to load): the warm README fit took 2.7-2.9 s with 0 against 3.5-3.8 s with
+# 0.1 (diffenv.exported on, 2026-12-17), for about 30 more files of a few kB.
+MIN_COMPILE_SECONDS = 0.0
 
 
 def cache_dir() -> Path:
