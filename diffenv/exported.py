@@ -249,10 +249,14 @@ class _Program:
     out_tree: Any
     out_static: tuple  # the output leaves: None where an array goes, else the value
 
+    checked: list = dataclasses.field(default_factory=lambda: [False])  # set after a first call that worked
+
     def __call__(self, dyn: list):
         arrays = iter(self.call(*dyn))
         leaves = [next(arrays) if s is None else s[0] for s in self.out_static]
-        return jax.tree.unflatten(self.out_tree, leaves)
+        out = jax.tree.unflatten(self.out_tree, leaves)
+        self.checked[0] = True
+        return out
 
 
 _PLAIN = (type(None), bool, int, float, complex, str, bytes, tuple, list, dict, set, frozenset, type)
@@ -308,7 +312,9 @@ class _ExportedJit:
 
     def __call__(self, *args, **kwargs):
         root = _FOLDER
-        if root is None or jax.config.jax_disable_jit:
+        # One device only: an exported program's outputs are committed to their device, which a
+        # later program sharded over several devices (shard_map) refuses as an input.
+        if root is None or jax.config.jax_disable_jit or jax.device_count() != 1:
             return self._jit(*args, **kwargs)
         leaves, treedef = jax.tree.flatten((args, kwargs))
         if any(isinstance(x, jax.core.Tracer) for x in leaves):  # inside another transformation
@@ -322,7 +328,16 @@ class _ExportedJit:
             program = self._programs[key]
         if program is None:
             return self._jit(*args, **kwargs)
-        return program([x for x in leaves if eqx.is_array(x)])
+        try:
+            return program([x for x in leaves if eqx.is_array(x)])
+        except Exception:
+            if program.checked[0]:
+                raise
+            # The first call of a loaded or exported program failed (a call JAX's export rules
+            # reject): this key runs uncached from now on; a genuine error is raised again below.
+            with _LOCK:
+                self._programs[key] = None
+            return self._jit(*args, **kwargs)
 
     def _load(self, root: Path, key: str) -> _Program | None:
         try:
@@ -330,6 +345,8 @@ class _ExportedJit:
             out_tree, out_static = _loads((root / f"{key}.out").read_bytes())
             exp = jax.export.deserialize(bytearray(blob))
         except Exception:  # missing, half-written by an older run, or from another format: a miss
+            return None
+        if exp.nr_devices != 1:
             return None
         return _Program(self._jit_call(exp), out_tree, out_static)
 
@@ -363,6 +380,8 @@ class _ExportedJit:
             exp = jax.export.deserialize(blob)
         except Exception:  # not exportable (a host callback, an unknown custom call, an unpicklable output)
             return None
+        if exp.nr_devices != 1:  # a program over several devices (shard_map): JAX calls it only in that context
+            return None
         try:
             _atomic_write(root / f"{key}.jaxexport", bytes(blob))
             _atomic_write(root / f"{key}.out", meta)
@@ -371,12 +390,12 @@ class _ExportedJit:
         return _Program(self._jit_call(exp), *box["out"])
 
     def _jit_call(self, exp) -> Callable:
-        """``jax.jit(exp.call)``, named after the function (JAX's logs, its cache's file names)."""
+        """``jax.jit(exp.call)``, named ``NAME_exported`` after the function (JAX's logs, its cache's file names)."""
 
         def call(*dyn):
             return exp.call(*dyn)
 
-        call.__name__ = call.__qualname__ = getattr(self._fn, "__name__", "fn")
+        call.__name__ = call.__qualname__ = getattr(self._fn, "__name__", "fn") + "_exported"
         return jax.jit(call)
 
 

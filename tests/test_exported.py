@@ -175,3 +175,34 @@ def test_the_command_line_keeps_its_render_program_for_the_next_process(tmp_path
     np.testing.assert_array_equal(first, second)
     assert "tracing render for jit" in log1
     assert "tracing render for jit" not in log2
+
+
+def test_a_program_whose_first_call_fails_runs_uncached_from_then_on(folder, monkeypatch):
+    x, c = _args()
+    exported.filter_jit(_poly)(x, c, 3, "abc")
+    later = exported.filter_jit(_poly)
+
+    def broken(self, exp):
+        def call(*dyn):
+            raise ValueError("refused")
+
+        return call
+
+    monkeypatch.setattr(exported._ExportedJit, "_jit_call", broken)
+    _same(later(x, c, 3, "abc"), eqx.filter_jit(_poly)(x, c, 3, "abc"))
+    assert list(later._programs.values()) == [None]
+
+
+def test_with_several_devices_it_is_filter_jit(tmp_path):
+    code = (
+        "import jax, jax.numpy as jnp, sys\n"
+        "from diffenv import exported\n"
+        "exported.enable(sys.argv[1])\n"
+        "assert jax.device_count() == 2\n"
+        "print(float(exported.filter_jit(lambda x: 2 * x)(jnp.ones(3)).sum()))\n"
+    )
+    env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"}
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path / "exp")], env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "6.0"
+    assert not list((tmp_path / "exp").iterdir())
