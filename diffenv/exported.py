@@ -11,31 +11,43 @@ process that meets the same key loads it and calls it without tracing the Python
 (compiling it goes through JAX's persistent cache as usual). With no folder set (the library's
 default) a wrapped function is exactly ``equinox.filter_jit`` of it.
 
-The key (a SHA-256) is built from what decides the program, and only from values whose text
-form is known to be exact:
+Only what can be keyed exactly is cached; everything else runs through ``equinox.filter_jit``
+as if no folder were set, so that a key never stands for two programs:
 
-* the function's module and qualified name, the source of the ``diffenv``, ``fitting`` and
-  ``diffenv_cli`` packages (a hash of every ``.py`` file), the versions of Python, jax, jaxlib,
-  equinox, optimistix, lineax and numpy, the JAX options that change programs (x64, matmul
-  precision, rank promotion, debug NaNs/Infs), ``XLA_FLAGS`` and the device;
-* the arguments' tree structure, with every node type by module and name and its auxiliary
-  data; for each array leaf its shape, dtype and weak type; every other leaf by value.
+* the function: a module-level function without a closure, of a module in one of the
+  :data:`PACKAGES` whose source is hashed (``diffenv``, ``fitting``, ``diffenv_cli``); anything
+  else (a lambda, a closure, a ``functools.partial``, a user's function) is plain
+  ``equinox.filter_jit``;
+* the call: one CPU device, no tracer among the arguments (not inside another transformation),
+  not under ``jax.disable_jit``, hashable static arguments (else equinox raises its own error);
+* the key (a SHA-256): the function's module and name; the source of the packages; the versions
+  of Python, jax, jaxlib, equinox, optimistix, lineax and numpy; every JAX option
+  (``jax.config.values``); every ``JAX_*``, ``XLA_*`` and ``EQX_*`` environment variable;
+  whether ``embreex`` is installed (the mesh search's ``auto`` backend is chosen while tracing);
+  the arguments' tree structure, each node type by module and name with its auxiliary data; for
+  each array leaf its shape, dtype and weak type; every other leaf by value (:func:`_canon`).
 
-Values are written out by :func:`_canon`, which accepts ``None``, booleans, numbers, strings,
-bytes, tuples, lists, dicts, sets, enums, numpy scalars and arrays (by their bytes), dataclass
-instances (field by field), and objects importable by module and name (classes, module-level
-functions, module-level singletons such as equinox's ``Missing``). Anything else (a lambda, a
-closure, an object with only a default ``repr``) makes the call *uncacheable*: it runs through
-``equinox.filter_jit`` as if no folder were set, so a key never stands for two programs.
-A program that cannot be exported (a host callback, say) is remembered as uncacheable for the
-process and run the same way. A file that cannot be read or deserialised is a miss (exported
-again and rewritten). Files are written to a temporary name and renamed, so concurrent
-processes never read half a file.
+:func:`_canon` accepts ``None``, ``bool``, ``int``, ``float``, ``complex``, ``str``, ``bytes``
+(exact types, no subclasses), tuples, lists and dicts (in order), sets of at most one element
+(a larger set's iteration order, which a traced program may follow, depends on the process's hash
+seed), enums, numpy scalars and plain ``ndarray``s (by their bytes, up to 1 MiB), dataclass
+instances (field by field, no other attributes), and classes, functions and module-level
+instances (equinox's ``Missing``, lineax tags) of the hashed or versioned packages, by name.
+Anything else makes the call uncacheable.
 
-The folder holds, per key, ``KEY.jaxexport`` (``Exported.serialize()``) and ``KEY.out`` (a
-pickle of the outputs' tree structure and their non-array leaves). Reading a pickle runs code
-named in it: the folder must be as private as the compilation cache beside it (whose compiled
-programs run as native code anyway). Old keys are never deleted; removing the folder is safe.
+A program that cannot be exported (a host callback, as in the Embree mesh search), runs on
+several devices, or returns a weakly typed array, is recorded as such (``KEY.none``) and runs
+through ``equinox.filter_jit``; so does a loaded program whose first call fails. A file that
+cannot be read, does not match its recorded SHA-256 or cannot be deserialised is a miss
+(exported again and rewritten). Files are written to a temporary name and renamed, so
+concurrent processes never read half a file.
+
+The folder (created private, mode 0700) holds, per key, ``KEY.jaxexport``
+(``Exported.serialize()``) and ``KEY.out`` (a pickle of the file's SHA-256, the outputs' tree
+structure and their non-array leaves). Reading a pickle runs code named in it: the folder must
+be as private as the compilation cache beside it (whose compiled programs run as native code
+anyway). Nothing is ever deleted: each change of the source or of the versions starts new keys;
+removing the folder is always safe.
 """
 
 from __future__ import annotations
@@ -45,12 +57,14 @@ import enum
 import functools
 import hashlib
 import importlib
+import importlib.util
 import io
 import os
 import pickle
 import sys
 import tempfile
 import threading
+import types
 from pathlib import Path
 from typing import Any, Callable
 
@@ -58,12 +72,14 @@ import equinox as eqx
 import jax
 import numpy as np
 
-__all__ = ["enable", "filter_jit", "folder"]
+__all__ = ["PACKAGES", "enable", "filter_jit", "folder"]
 
+PACKAGES = ("diffenv", "fitting", "diffenv_cli")
+_VERSIONED = ("jax", "jaxlib", "equinox", "optimistix", "lineax", "numpy")
+_NAMED = frozenset({"builtins", "jaxtyping", *_VERSIONED})  # packages whose names may appear in a key
 _FOLDER: Path | None = None
-_LOCK = threading.Lock()
-_VERSION = "diffenv-exported-1"
-_PACKAGES = ("diffenv", "fitting", "diffenv_cli")
+_LOCK = threading.RLock()  # re-entrant: an exported function may call another one while it is exported
+_FORMAT = "diffenv-exported-2"
 _MAX_ARRAY_BYTES = 1 << 20
 # CPU linear algebra targets (LAPACK through jaxlib) that jax.export does not list as stable
 # across jaxlib versions; the key holds jaxlib's version, so a file is only read by the jaxlib
@@ -83,7 +99,7 @@ class _Uncacheable(Exception):
 
 
 def enable(path: str | os.PathLike | None) -> Path | None:
-    """Keep exported programs in ``path`` (created if needed); ``None`` turns it off.
+    """Keep exported programs in ``path`` (created if needed, mode 0700); ``None`` turns it off.
 
     Returns the folder, or ``None`` when off or when the folder cannot be created (the wrapped
     functions then behave as ``equinox.filter_jit``).
@@ -94,7 +110,7 @@ def enable(path: str | os.PathLike | None) -> Path | None:
         return None
     p = Path(path)
     try:
-        p.mkdir(parents=True, exist_ok=True)
+        p.mkdir(mode=0o700, parents=True, exist_ok=True)
     except OSError:
         _FOLDER = None
         return None
@@ -110,10 +126,16 @@ def folder() -> Path | None:
 # --- the key -------------------------------------------------------------------------------
 
 
+def _top(module: str) -> str:
+    return module.partition(".")[0]
+
+
 def _importable(x: Any) -> str | None:
-    """``module:qualname`` when importing it gives ``x`` itself, else ``None``."""
+    """``module:qualname`` when ``x`` is reached by that name in a hashed or versioned package."""
     mod, qual = getattr(x, "__module__", None), getattr(x, "__qualname__", None)
     if not isinstance(mod, str) or not isinstance(qual, str) or "<" in qual:
+        return None
+    if _top(mod) not in _NAMED and _top(mod) not in PACKAGES:
         return None
     if mod == "builtins" and isinstance(x, type):  # NoneType and the like are not attributes of builtins
         return f"builtins:{qual}"
@@ -124,47 +146,61 @@ def _importable(x: Any) -> str | None:
 
 
 def _singleton(x: Any) -> str | None:
-    """``module:name`` of a module-level instance (``Missing``, a lineax tag), else ``None``."""
-    mod = sys.modules.get(type(x).__module__)
+    """``module:name`` of a module-level instance of a hashed or versioned package, else ``None``."""
+    modname = type(x).__module__
+    if _top(modname) not in _NAMED and _top(modname) not in PACKAGES:
+        return None
+    mod = sys.modules.get(modname)
     if mod is None:
         return None
-    for name, v in vars(mod).items():
+    for name, v in list(vars(mod).items()):
         if v is x:
             return f"{mod.__name__}:{name}"
     return None
 
 
+_SCALARS = (type(None), bool, int, float, complex, str, bytes)
+
+
 def _canon(x: Any) -> Any:
     """An exact, process-independent text form of ``x`` (nested tuples of strings), or raise
     :class:`_Uncacheable`. Each form starts with a tag, so values of different kinds never meet."""
-    if x is None or isinstance(x, (bool, int, float, complex, str, bytes)):
-        return (type(x).__name__, repr(x))
+    t = type(x)
+    if t in _SCALARS:
+        return (t.__name__, repr(x))
     if isinstance(x, enum.Enum):
-        return ("enum", _canon(type(x)), x.name)
-    if isinstance(x, np.generic):
+        name = _importable(t)
+        if name is None:
+            raise _Uncacheable(t.__qualname__)
+        return ("enum", name, x.name)
+    if isinstance(x, np.generic) and t.__module__ == "numpy":
         return ("np", str(x.dtype), x.tobytes().hex())
-    if isinstance(x, np.ndarray):
-        if x.nbytes > _MAX_ARRAY_BYTES or x.dtype == object:
+    if t is np.ndarray:
+        if x.nbytes > _MAX_ARRAY_BYTES or x.dtype.hasobject:
             raise _Uncacheable("array")
         return ("ndarray", str(x.dtype), x.shape, hashlib.sha256(np.ascontiguousarray(x).tobytes()).hexdigest())
-    if isinstance(x, (tuple, list)):
-        return (type(x).__name__, tuple(_canon(v) for v in x))
-    if isinstance(x, (set, frozenset)):
-        return (type(x).__name__, tuple(sorted((_canon(v) for v in x), key=repr)))
-    if isinstance(x, dict):
-        return ("dict", tuple(sorted(((_canon(k), _canon(v)) for k, v in x.items()), key=repr)))
+    if t in (tuple, list):
+        return (t.__name__, tuple(_canon(v) for v in x))
+    if t in (set, frozenset):
+        if len(x) > 1:
+            raise _Uncacheable("set")
+        return (t.__name__, tuple(_canon(v) for v in x))
+    if t is dict:
+        return ("dict", tuple((_canon(k), _canon(v)) for k, v in x.items()))
     name = _importable(x)
     if name is not None:
         return ("name", name)
     if dataclasses.is_dataclass(x) and not isinstance(x, type):
-        cls = _importable(type(x))
-        if cls is None:
-            raise _Uncacheable(type(x).__qualname__)
-        return ("dataclass", cls, tuple((f.name, _canon(getattr(x, f.name))) for f in dataclasses.fields(x)))
+        cls = _importable(t)
+        fields = dataclasses.fields(x)
+        extra = set(getattr(x, "__dict__", {})) - {f.name for f in fields}
+        if cls is None or extra:
+            raise _Uncacheable(t.__qualname__)
+        return ("dataclass", cls, tuple((f.name, _canon(getattr(x, f.name))) for f in fields))
     name = _singleton(x)
     if name is not None:
         return ("singleton", name)
-    raise _Uncacheable(type(x).__qualname__)
+    raise _Uncacheable(t.__qualname__)
 
 
 def _treedef_canon(td) -> Any:
@@ -179,22 +215,34 @@ def _treedef_canon(td) -> Any:
 
 
 @functools.cache
-def _source_hash() -> str:
+def _source_hash(packages: tuple[str, ...]) -> str:
+    """SHA-256 over every ``.py`` file of ``packages`` (a module or a package folder), path and
+    contents with their lengths; raises :class:`_Uncacheable` when one cannot be read."""
     h = hashlib.sha256()
-    here = Path(__file__).resolve().parent
-    for pkg in _PACKAGES:  # installed side by side (one distribution)
-        root = here.parent / pkg
-        for f in sorted(root.rglob("*.py")):
-            h.update(str(f.relative_to(root)).encode())
-            h.update(f.read_bytes())
+    for pkg in packages:
+        spec = importlib.util.find_spec(pkg)
+        if spec is None or spec.origin is None:
+            raise _Uncacheable(pkg)
+        origin = Path(spec.origin)
+        root = origin.parent if spec.submodule_search_locations else None
+        files = sorted(p for p in root.rglob("*.py") if p.is_file() and not p.name.startswith(".")) if root else [origin]
+        for f in files:
+            name = str(f.relative_to(root) if root else f.name).encode()
+            try:
+                data = f.read_bytes()
+            except OSError as e:
+                raise _Uncacheable(str(f)) from e
+            h.update(b"%d:%s%d:" % (len(name), name, len(data)))
+            h.update(data)
     return h.hexdigest()
 
 
+@functools.cache
 def _versions() -> tuple:
     import importlib.metadata as md
 
-    out = [sys.version]
-    for dist in ("jax", "jaxlib", "equinox", "optimistix", "lineax", "numpy"):
+    out = [sys.version, ("embreex", importlib.util.find_spec("embreex") is not None)]
+    for dist in _VERSIONED:
         try:
             out.append((dist, md.version(dist)))
         except md.PackageNotFoundError:
@@ -202,27 +250,11 @@ def _versions() -> tuple:
     return tuple(out)
 
 
-_STATIC_VERSIONS: tuple | None = None
-
-
 def _environment() -> tuple:
-    global _STATIC_VERSIONS
-    if _STATIC_VERSIONS is None:
-        _STATIC_VERSIONS = _versions()
-    cfg = jax.config
+    options = tuple(sorted((k, repr(v)) for k, v in jax.config.values.items()))
+    env = tuple(sorted((k, v) for k, v in os.environ.items() if k.startswith(("JAX_", "XLA_", "EQX_"))))
     dev = jax.devices()[0]
-    names = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_rank_promotion", "jax_numpy_dtype_promotion")
-    options = tuple((k, str(getattr(cfg, k, None))) for k in (*names, "jax_debug_nans", "jax_debug_infs"))
-    return (
-        _VERSION,
-        _source_hash(),
-        _STATIC_VERSIONS,
-        options,
-        os.environ.get("XLA_FLAGS", ""),
-        dev.platform,
-        dev.device_kind,
-        jax.device_count(),
-    )
+    return (_FORMAT, _source_hash(PACKAGES), _versions(), options, env, dev.platform, dev.device_kind)
 
 
 def _leaf_canon(x: Any) -> Any:
@@ -235,29 +267,12 @@ def _leaf_canon(x: Any) -> Any:
 def _key(name: str, treedef, leaves: list) -> str | None:
     try:
         form = (_environment(), name, _treedef_canon(treedef), tuple(_leaf_canon(x) for x in leaves))
-    except _Uncacheable:
+    except Exception:  # _Uncacheable, or a value that even refuses to be looked at (a PRNG key's dtype, an unset field)
         return None
     return hashlib.sha256(repr(form).encode()).hexdigest()
 
 
-# --- the wrapper ---------------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class _Program:
-    call: Callable  # jax.jit(Exported.call): the array leaves in, the output's array leaves out
-    out_tree: Any
-    out_static: tuple  # the output leaves: None where an array goes, else the value
-
-    checked: list = dataclasses.field(default_factory=lambda: [False])  # set after a first call that worked
-
-    def __call__(self, dyn: list):
-        arrays = iter(self.call(*dyn))
-        leaves = [next(arrays) if s is None else s[0] for s in self.out_static]
-        out = jax.tree.unflatten(self.out_tree, leaves)
-        self.checked[0] = True
-        return out
-
+# --- files ---------------------------------------------------------------------------------
 
 _PLAIN = (type(None), bool, int, float, complex, str, bytes, tuple, list, dict, set, frozenset, type)
 
@@ -302,6 +317,24 @@ def _atomic_write(path: Path, data: bytes) -> None:
         raise
 
 
+# --- the wrapper ---------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class _Program:
+    call: Callable  # jax.jit(Exported.call): the array leaves in, the output's array leaves out
+    out_tree: Any
+    out_static: tuple  # the output leaves: None where an array goes, else (value,)
+    checked: bool = False  # a first call worked
+
+    def __call__(self, dyn: list):
+        arrays = iter(self.call(*dyn))
+        leaves = [next(arrays) if s is None else s[0] for s in self.out_static]
+        out = jax.tree.unflatten(self.out_tree, leaves)
+        self.checked = True
+        return out
+
+
 class _ExportedJit:
     def __init__(self, fn: Callable):
         self._fn = fn
@@ -310,14 +343,21 @@ class _ExportedJit:
         self._programs: dict[str, _Program | None] = {}
         functools.update_wrapper(self, fn)
 
+    def __get__(self, instance, owner=None):  # as a method: the instance is the first argument, as in equinox
+        return self if instance is None else functools.partial(self, instance)
+
     def __call__(self, *args, **kwargs):
         root = _FOLDER
-        # One device only: an exported program's outputs are committed to their device, which a
-        # later program sharded over several devices (shard_map) refuses as an input.
-        if root is None or jax.config.jax_disable_jit or jax.device_count() != 1:
+        if root is None or jax.config.jax_disable_jit or jax.device_count() != 1 or jax.default_backend() != "cpu":
             return self._jit(*args, **kwargs)
         leaves, treedef = jax.tree.flatten((args, kwargs))
         if any(isinstance(x, jax.core.Tracer) for x in leaves):  # inside another transformation
+            return self._jit(*args, **kwargs)
+        try:
+            for x in leaves:
+                if not eqx.is_array(x):
+                    hash(x)
+        except TypeError:  # equinox refuses unhashable static arguments: let it say so
             return self._jit(*args, **kwargs)
         key = _key(self._name, treedef, leaves)
         if key is None:
@@ -331,7 +371,7 @@ class _ExportedJit:
         try:
             return program([x for x in leaves if eqx.is_array(x)])
         except Exception:
-            if program.checked[0]:
+            if program.checked:
                 raise
             # The first call of a loaded or exported program failed (a call JAX's export rules
             # reject): this key runs uncached from now on; a genuine error is raised again below.
@@ -340,17 +380,24 @@ class _ExportedJit:
             return self._jit(*args, **kwargs)
 
     def _load(self, root: Path, key: str) -> _Program | None:
+        """The stored program; ``None`` for a miss or a key recorded as not exportable."""
+        if (root / f"{key}.none").exists():
+            return None
         try:
+            digest, out_tree, out_static = _loads((root / f"{key}.out").read_bytes())
             blob = (root / f"{key}.jaxexport").read_bytes()
-            out_tree, out_static = _loads((root / f"{key}.out").read_bytes())
+            if hashlib.sha256(blob).hexdigest() != digest:
+                return None
             exp = jax.export.deserialize(bytearray(blob))
-        except Exception:  # missing, half-written by an older run, or from another format: a miss
+        except Exception:  # missing, half-written by an older run, from another format, damaged: a miss
             return None
         if exp.nr_devices != 1:
             return None
         return _Program(self._jit_call(exp), out_tree, out_static)
 
     def _export(self, root: Path, key: str, treedef, leaves: list) -> _Program | None:
+        if (root / f"{key}.none").exists():
+            return None
         is_array = [eqx.is_array(x) for x in leaves]
         box: dict = {}
 
@@ -360,34 +407,51 @@ class _ExportedJit:
             args, kwargs = jax.tree.unflatten(treedef, full)
             out_leaves, out_tree = jax.tree.flatten(self._fn(*args, **kwargs))
             box["out"] = (out_tree, tuple(None if eqx.is_array(v) else (v,) for v in out_leaves))
+            box["weak"] = any(eqx.is_array(v) and getattr(v, "weak_type", False) for v in out_leaves)
             return [v for v in out_leaves if eqx.is_array(v)]
 
-        flat.__name__ = flat.__qualname__ = getattr(self._fn, "__name__", "fn")  # JAX's logs and program names
-
-        specs = [
-            jax.ShapeDtypeStruct(x.shape, jax.dtypes.canonicalize_dtype(x.dtype), weak_type=bool(getattr(x, "weak_type", False)))
-            for x, a in zip(leaves, is_array, strict=True)
-            if a
-        ]
-        checks = [jax.export.DisabledSafetyCheck.custom_call(t) for t in _LAPACK]
+        flat.__name__ = flat.__qualname__ = self._fn.__name__  # JAX's logs and program names
         try:
+            specs = [
+                jax.ShapeDtypeStruct(x.shape, jax.dtypes.canonicalize_dtype(x.dtype), weak_type=bool(getattr(x, "weak_type", False)))
+                for x, a in zip(leaves, is_array, strict=True)
+                if a
+            ]
+            checks = [jax.export.DisabledSafetyCheck.custom_call(t) for t in _LAPACK]
             exp = jax.export.export(jax.jit(flat), disabled_checks=checks)(*specs)
-            blob = exp.serialize()
-            meta = _dumps(box["out"])
-            # Run what a later process will load (the round trip drops what the module carries
-            # beyond its text, e.g. locations), so that both compile the same program and JAX's
-            # persistent cache serves the later one.
-            exp = jax.export.deserialize(blob)
-        except Exception:  # not exportable (a host callback, an unknown custom call, an unpicklable output)
-            return None
-        if exp.nr_devices != 1:  # a program over several devices (shard_map): JAX calls it only in that context
+        except Exception:  # not exportable (a host callback, an unknown custom call) or an error in the function
+            if "out" in box:  # traced to the end: the program itself cannot be exported; remember it
+                self._mark(root, key)
+            return None  # a genuine error is raised again by equinox.filter_jit
+        # Several devices (shard_map): JAX calls it only in that context. A weakly typed output
+        # would come back strongly typed (and promote differently).
+        if exp.nr_devices != 1 or box["weak"]:
+            self._mark(root, key)
             return None
         try:
-            _atomic_write(root / f"{key}.jaxexport", bytes(blob))
+            blob = bytes(exp.serialize())
+            meta = _dumps((hashlib.sha256(blob).hexdigest(), *box["out"]))
+        except Exception:  # an output leaf that cannot be pickled
+            self._mark(root, key)
+            return None
+        # Run what a later process will load (the round trip drops what the module carries beyond
+        # its text, e.g. locations), so that both compile the same program and JAX's persistent
+        # cache serves the later one.
+        exp = jax.export.deserialize(bytearray(blob))
+        try:
+            _atomic_write(root / f"{key}.jaxexport", blob)
             _atomic_write(root / f"{key}.out", meta)
         except OSError:  # a read-only or full folder: this process still uses what it exported
             pass
         return _Program(self._jit_call(exp), *box["out"])
+
+    @staticmethod
+    def _mark(root: Path, key: str) -> None:
+        """Record ``key`` as not exportable, so that later processes trace it once, not twice."""
+        try:
+            _atomic_write(root / f"{key}.none", b"")
+        except OSError:
+            pass
 
     def _jit_call(self, exp) -> Callable:
         """``jax.jit(exp.call)``, named ``NAME_exported`` after the function (JAX's logs, its cache's file names)."""
@@ -395,16 +459,27 @@ class _ExportedJit:
         def call(*dyn):
             return exp.call(*dyn)
 
-        call.__name__ = call.__qualname__ = getattr(self._fn, "__name__", "fn") + "_exported"
+        call.__name__ = call.__qualname__ = self._fn.__name__ + "_exported"
         return jax.jit(call)
+
+
+def _cacheable(fn: Any) -> bool:
+    """A module-level function without a closure, of a module in :data:`PACKAGES`."""
+    return (
+        isinstance(fn, types.FunctionType) and not fn.__closure__ and _top(fn.__module__ or "") in PACKAGES and "<" not in fn.__qualname__
+    )
 
 
 def filter_jit(fn: Callable) -> Callable:
     """``equinox.filter_jit(fn)``, whose programs are kept in :func:`folder` when one is set.
 
     Same calling convention as ``equinox.filter_jit``: array leaves of the arguments are traced,
-    every other leaf is static, and non-array outputs come back as they were. Called inside
-    another JAX transformation (a tracer among the arguments), or with ``jax.disable_jit``, it is
-    plain ``equinox.filter_jit``.
+    every other leaf is static, and non-array outputs come back as they were. Only a
+    module-level function of the :data:`PACKAGES` is cached (see the module docstring); anything
+    else is returned as ``equinox.filter_jit(fn)``. Called inside another JAX transformation (a
+    tracer among the arguments), under ``jax.disable_jit``, or with several devices, it is plain
+    ``equinox.filter_jit``.
     """
+    if not _cacheable(fn):
+        return eqx.filter_jit(fn)
     return _ExportedJit(fn)

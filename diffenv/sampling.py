@@ -87,16 +87,19 @@ def pad_faces(faces: Float[Array, "6 S S C"], edges: str) -> Float[Array, "6 S+2
     border from the neighbouring face, and each corner is the mean of the three texels that meet
     there (conventions.md §2.7). Differentiable in ``faces``.
     """
-    clamp = jnp.pad(faces, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="edge")
     if edges == "clamp":
-        return clamp
-    # Seamless: only the one-texel border differs from clamp-to-edge; gather just those
-    # 24*(S+1) texels from the neighbouring faces (a full-table gather cost 15x more).
+        return jnp.pad(faces, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="edge")
+    # Seamless: gather just the 24*(S+1) border texels from the neighbouring faces (a full-table
+    # gather cost 15x more) and concatenate them around the faces: one pass writing the padded
+    # faces (a clamp pad with the border scattered over it cost twice as long at 512^2).
     S, C = faces.shape[1], faces.shape[-1]
-    pos, idx, wts = _seam_border(S)
+    P = S + 2
+    _, idx, wts = _seam_border(S)  # border texels in row-major order per face: top row, (left, right) per row, bottom row
     flat = faces.reshape(6 * S * S, C)
-    vals = jnp.einsum("kj,kjc->kc", jnp.asarray(wts, faces.dtype), flat[jnp.asarray(idx)])
-    return clamp.reshape(-1, C).at[jnp.asarray(pos)].set(vals).reshape(clamp.shape)
+    vals = jnp.einsum("kj,kjc->kc", jnp.asarray(wts, faces.dtype), flat[jnp.asarray(idx)]).reshape(6, 2 * P + 2 * S, C)
+    top, sides, bottom = vals[:, :P], vals[:, P : P + 2 * S].reshape(6, S, 2, C), vals[:, P + 2 * S :]
+    middle = jnp.concatenate([sides[:, :, :1], faces, sides[:, :, 1:]], axis=2)
+    return jnp.concatenate([top[:, None], middle, bottom[:, None]], axis=1)
 
 
 class Texture(eqx.Module):

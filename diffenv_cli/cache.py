@@ -78,7 +78,12 @@ def enable(no_cache: bool = False) -> Path | None:
 
 
 def _exported(path: Path | None) -> None:
-    """Point (or not) :mod:`diffenv.exported` at ``path``; imports JAX, so call it after the settings above."""
+    """Point (or not) :mod:`diffenv.exported` at ``path``; imports JAX, so call it after the settings above.
+
+    Turning it off does not import it (``--no-cache`` costs no import): never enabled, it is off.
+    """
+    if path is None and "diffenv.exported" not in sys.modules:
+        return
     from diffenv import exported
 
     exported.enable(path)

@@ -108,12 +108,19 @@ def _normal_structs(u0: Float[Array, " p"]):
 _TAGS = frozenset()
 
 
+def _strong(tree):
+    """``tree`` with every weakly typed array (optimistix's ``jnp.array(1.0)`` step sizes) made
+    strongly typed, same dtype and value: the solver state then has one type on every step, and
+    :mod:`diffenv.exported` can keep the programs (it does not keep weakly typed outputs)."""
+    return jax.tree.map(lambda v: jnp.asarray(v, dtype=v.dtype) if getattr(v, "weak_type", False) else v, tree)
+
+
 @exported.filter_jit
 def _normal_init(views, z0, fixed, space, mask, rtol, atol):
     u0, unravel = jax.flatten_util.ravel_pytree(z0)
     fn, args = _normal_fn(space), (views, fixed, mask, unravel)
     f_struct, aux_struct = _normal_structs(u0)
-    return u0, NormalLM(rtol=rtol, atol=atol).init(fn, u0, args, {}, f_struct, aux_struct, _TAGS)
+    return u0, _strong(NormalLM(rtol=rtol, atol=atol).init(fn, u0, args, {}, f_struct, aux_struct, _TAGS))
 
 
 @exported.filter_jit
@@ -124,7 +131,7 @@ def _normal_step(views, z0, u, state, fixed, space, mask, rtol, atol):
     solver = NormalLM(rtol=rtol, atol=atol)
     u, state, aux = solver.step(fn, u, args, {}, state, _TAGS)
     done, result = solver.terminate(fn, u, args, {}, state, _TAGS)
-    return u, state, aux, done, result
+    return _strong((u, state, aux, done, result))
 
 
 def _solve_normal(views, z0, fixed, space, mask, max_steps, rtol, atol, recorder: Recorder | None = None) -> optx.Solution:

@@ -8,6 +8,7 @@ real processes.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import subprocess
 import sys
@@ -40,7 +41,9 @@ def _poly(x, coeffs, power, label):
 
 
 @pytest.fixture
-def folder(tmp_path):
+def folder(tmp_path, monkeypatch):
+    """An enabled folder; this test module counts as one of the hashed packages (its functions are cached)."""
+    monkeypatch.setattr(exported, "PACKAGES", (*exported.PACKAGES, __name__.partition(".")[0]))
     prev = exported.folder()
     assert exported.enable(tmp_path / "exp") == tmp_path / "exp"
     yield tmp_path / "exp"
@@ -49,7 +52,7 @@ def folder(tmp_path):
 
 def _args(n=5):
     x = jnp.linspace(-1.0, 1.0, n)
-    return x, [jnp.asarray(0.5), jnp.asarray(-2.0), jnp.asarray(1.5)]
+    return x, list(jnp.array([0.5, -2.0, 1.5]))  # strongly typed (a weakly typed output is not cached)
 
 
 def _same(a, b):
@@ -90,13 +93,100 @@ def test_the_key_separates_static_values_shapes_and_dtypes(folder):
     assert len(list(folder.glob("*.jaxexport"))) == len(calls)
 
 
+def _apply(x, f):
+    return f(x)
+
+
 def test_a_value_without_an_exact_text_form_runs_uncached(folder):
     x, c = _args()
     scale = 2.0
-    fn = exported.filter_jit(lambda x, f: f(x))
-    got = fn(x, lambda v: scale * v)  # a closure: its repr names a memory address
+    fn = exported.filter_jit(_apply)
+    got = fn(x, lambda v: scale * v)  # a closure: no exact text form
     np.testing.assert_array_equal(np.asarray(got), 2.0 * np.asarray(x))
     assert not list(folder.iterdir())
+
+
+def test_only_module_level_functions_of_the_hashed_packages_are_cached(folder, monkeypatch):
+    factor = 3.0
+    for fn in (lambda x: 2 * x, lambda x: factor * x, functools.partial(_poly, power=1, label="p")):
+        assert not isinstance(exported.filter_jit(fn), exported._ExportedJit)
+    assert isinstance(exported.filter_jit(_poly), exported._ExportedJit)
+    monkeypatch.setattr(exported, "PACKAGES", ("diffenv",))  # a user's module: its source is not hashed
+    assert not isinstance(exported.filter_jit(_poly), exported._ExportedJit)
+    # Two lambdas used to share a key (same module and name): now each is plain filter_jit.
+    np.testing.assert_array_equal(np.asarray(exported.filter_jit(lambda x: 3 * x)(jnp.arange(3.0))), [0.0, 3.0, 6.0])
+
+
+def test_the_key_holds_jax_options_and_equinox_switches(folder, monkeypatch):
+    x, c = _args()
+    leaves, td = jax.tree.flatten(((x, c, 3, "abc"), {}))
+    base = exported._key("k", td, leaves)
+    monkeypatch.setenv("EQX_ON_ERROR", "nan")
+    assert exported._key("k", td, leaves) != base
+    monkeypatch.delenv("EQX_ON_ERROR")
+    with jax.numpy_rank_promotion("warn"):
+        assert exported._key("k", td, leaves) != base
+    assert exported._key("k", td, leaves) == base
+
+
+@dataclasses.dataclass
+class _Unhashable:
+    k: int
+
+
+def _scaled(x, cfg):
+    return x * cfg.k
+
+
+def test_an_unhashable_static_argument_fails_as_with_equinox(folder):
+    with pytest.raises(Exception) as plain:
+        eqx.filter_jit(_scaled)(jnp.ones(2), _Unhashable(2))
+    with pytest.raises(type(plain.value)):
+        exported.filter_jit(_scaled)(jnp.ones(2), _Unhashable(2))
+
+
+def _inner(x):
+    return x + 1.0
+
+
+def _outer(x):
+    return exported.filter_jit(_inner)(np.ones(2)) * x  # an exported call while this one is exported
+
+
+def test_an_exported_function_may_call_another(folder):
+    np.testing.assert_array_equal(np.asarray(exported.filter_jit(_outer)(jnp.full(2, 3.0))), [6.0, 6.0])
+
+
+def _weak(x):
+    return x * 2, jnp.asarray(1.5)  # the second output is weakly typed
+
+
+def test_a_weakly_typed_output_is_not_cached(folder):
+    ref = eqx.filter_jit(_weak)(jnp.ones(2))
+    got = exported.filter_jit(_weak)(jnp.ones(2))
+    assert ref[1].weak_type and got[1].weak_type
+    assert [p.suffix for p in folder.iterdir()] == [".none"]
+
+
+def _keyed(key, x):
+    return jax.random.normal(key, x.shape) + x
+
+
+def test_a_prng_key_argument_runs(folder):
+    key = jax.random.key(0)
+    np.testing.assert_array_equal(np.asarray(exported.filter_jit(_keyed)(key, jnp.zeros(3))), np.asarray(_keyed(key, jnp.zeros(3))))
+
+
+def test_a_damaged_program_file_is_a_miss(folder):
+    x, c = _args()
+    exported.filter_jit(_poly)(x, c, 3, "abc")
+    (blob,) = folder.glob("*.jaxexport")
+    data = bytearray(blob.read_bytes())
+    data[-1] ^= 1
+    blob.write_bytes(bytes(data))
+    TRACES["n"] = 0
+    _same(exported.filter_jit(_poly)(x, c, 3, "abc"), eqx.filter_jit(_poly)(x, c, 3, "abc"))
+    assert TRACES["n"] == 1  # its recorded SHA-256 no longer matched: exported again
 
 
 def test_an_unreadable_file_is_a_miss(folder):
@@ -113,7 +203,7 @@ def test_an_unreadable_file_is_a_miss(folder):
     assert TRACES["n"] == 0  # ... and rewritten
 
 
-def test_off_by_default_and_inside_transformations_it_is_filter_jit(tmp_path, folder):
+def test_off_by_default_and_inside_transformations_it_is_filter_jit(folder):
     x, c = _args()
     exported.enable(None)
     _same(exported.filter_jit(_poly)(x, c, 3, "abc"), eqx.filter_jit(_poly)(x, c, 3, "abc"))
@@ -127,14 +217,21 @@ def test_off_by_default_and_inside_transformations_it_is_filter_jit(tmp_path, fo
     assert not list(folder.iterdir())  # under grad the arguments are tracers: not exported
 
 
-def test_a_program_that_cannot_be_exported_still_runs(folder):
-    def with_callback(x):
-        jax.debug.callback(lambda v: None, x)
-        return x * 2
+def _with_callback(x):
+    TRACES["n"] += 1
+    jax.debug.callback(lambda v: None, x)
+    return x * 2
 
-    got = exported.filter_jit(with_callback)(jnp.arange(3.0))
+
+def test_a_program_that_cannot_be_exported_runs_and_is_recorded(folder):
+    TRACES["n"] = 0
+    got = exported.filter_jit(_with_callback)(jnp.arange(3.0))
     np.testing.assert_array_equal(np.asarray(got), [0.0, 2.0, 4.0])
-    assert not list(folder.iterdir())
+    assert [p.suffix for p in folder.iterdir()] == [".none"]
+    assert TRACES["n"] == 2  # the failed export's trace, then equinox's
+    TRACES["n"] = 0
+    exported.filter_jit(_with_callback)(jnp.arange(3.0))
+    assert TRACES["n"] <= 1  # the record is read: no export's trace (equinox's own in-process cache may serve the rest)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,17 +240,24 @@ class _Config:
     sizes: dict
 
 
-def test_canonical_forms_are_exact_and_independent_of_set_order():
+def test_canonical_forms_are_exact(monkeypatch):
     canon = exported._canon
-    assert canon(frozenset({"a", "b", "c"})) == canon(frozenset({"c", "b", "a"}))
-    assert canon({"x": 1, "y": 2}) == canon({"y": 2, "x": 1})
+    with pytest.raises(exported._Uncacheable):  # a dataclass of a package whose source is not hashed
+        canon(_Config("a", {}))
+    monkeypatch.setattr(exported, "PACKAGES", (*exported.PACKAGES, __name__.partition(".")[0]))
+    assert canon(frozenset({"a"})) == ("frozenset", (("str", "'a'"),))
+    assert canon({"x": 1, "y": 2}) != canon({"y": 2, "x": 1})  # insertion order kept: a traced loop may follow it
     distinct = [1, 1.0, True, "1", (1,), [1], np.int64(1), np.float32(1), np.array([1]), np.array([1.0]), None, "None"]
     forms = [canon(v) for v in distinct]
     assert len(set(map(repr, forms))) == len(distinct)
     assert canon(0.1 + 0.2) != canon(0.3)  # floats by their exact repr
     assert canon(_Config("a", {"k": (1, 2)})) != canon(_Config("a", {"k": (1, 3)}))
     assert canon(np.add) == ("name", "numpy:add")
-    for bad in (lambda: 0, object(), np.zeros(1 << 18)):  # a closure, a default repr, a large array
+    class Sub(int):
+        pass
+
+    # a lambda, a default repr, a large array, a set whose order follows the hash seed, a subclass
+    for bad in (lambda: 0, object(), np.zeros(1 << 18), frozenset({"a", "b"}), Sub(1), np.ma.masked_array([1.0])):
         with pytest.raises(exported._Uncacheable):
             canon(bad)
 
@@ -196,13 +300,16 @@ def test_a_program_whose_first_call_fails_runs_uncached_from_then_on(folder, mon
 def test_with_several_devices_it_is_filter_jit(tmp_path):
     code = (
         "import jax, jax.numpy as jnp, sys\n"
+        "import diffenv\n"
         "from diffenv import exported\n"
         "exported.enable(sys.argv[1])\n"
-        "assert jax.device_count() == 2\n"
-        "print(float(exported.filter_jit(lambda x: 2 * x)(jnp.ones(3)).sum()))\n"
+        "print(jax.device_count(), float(exported.filter_jit(diffenv.safe_sqrt)(jnp.full(3, 4.0)).sum()))\n"
     )
-    env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"}
-    r = subprocess.run([sys.executable, "-c", code, str(tmp_path / "exp")], env=env, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
-    assert r.stdout.strip() == "6.0"
-    assert not list((tmp_path / "exp").iterdir())
+    flags = os.environ.get("XLA_FLAGS", "")
+    for devices, files in ((2, False), (1, True)):  # the one-device run shows the function is cacheable
+        env = {**os.environ, "XLA_FLAGS": flags + f" --xla_force_host_platform_device_count={devices}"}
+        out = tmp_path / f"exp{devices}"
+        r = subprocess.run([sys.executable, "-c", code, str(out)], env=env, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        assert r.stdout.split() == [str(devices), "6.0"]
+        assert bool(list(out.iterdir())) is files
