@@ -253,6 +253,7 @@ def test_canonical_forms_are_exact(monkeypatch):
     assert canon(0.1 + 0.2) != canon(0.3)  # floats by their exact repr
     assert canon(_Config("a", {"k": (1, 2)})) != canon(_Config("a", {"k": (1, 3)}))
     assert canon(np.add) == ("name", "numpy:add")
+
     class Sub(int):
         pass
 

@@ -318,3 +318,20 @@ def test_sharded_normal_equations_and_fit_equal_one_device():
     out = subprocess.run([sys.executable, "-c", SHARDED], capture_output=True, text=True, env=env, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     assert "SHARDED OK" in out.stdout
+
+
+def test_the_solver_state_is_strongly_typed_so_the_command_line_keeps_its_programs():
+    """diffenv.exported does not keep a program with a weakly typed output (it would come back
+    strongly typed): the normal-equations init and step must return none, or a warm ``diffenv fit``
+    traces its largest program again."""
+    from fitting import local
+
+    scenes, targets = _views(((12, 10),))
+    views = stack_views(Problem.build(scenes, targets, model="dispersion"), 1)
+    space, z, _ = _space_and_point()
+    args = (space.fixed_arrays(), space, local.free_mask(space, space.free), jnp.asarray(1e-6), jnp.asarray(1e-8))
+    u, state = local._normal_init(views, z, *args)
+    step = eqx.filter_eval_shape(local._normal_step.__wrapped__, views, z, u, state, *args)
+    for name, out in (("init", (u, state)), ("step", step)):
+        weak = [jax.tree_util.keystr(p) for p, v in jax.tree_util.tree_leaves_with_path(out) if getattr(v, "weak_type", False)]
+        assert not weak, f"{name}: weakly typed {weak}"
