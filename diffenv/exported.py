@@ -15,7 +15,7 @@ Only what can be keyed exactly is cached; everything else runs through ``equinox
 as if no folder were set, so that a key never stands for two programs:
 
 * the function: a module-level function without a closure, of a module in one of the
-  :data:`PACKAGES` whose source is hashed (``diffenv``, ``fitting``, ``diffenv_cli``); anything
+  :data:`~diffenv.exportkey.PACKAGES` whose source is hashed (``diffenv``, ``fitting``, ``diffenv_cli``); anything
   else (a lambda, a closure, a ``functools.partial``, a user's function) is plain
   ``equinox.filter_jit``;
 * the call: one CPU device, no tracer among the arguments (not inside another transformation),
@@ -25,9 +25,9 @@ as if no folder were set, so that a key never stands for two programs:
   (``jax.config.values``); every ``JAX_*``, ``XLA_*`` and ``EQX_*`` environment variable;
   whether ``embreex`` is installed (the mesh search's ``auto`` backend is chosen while tracing);
   the arguments' tree structure, each node type by module and name with its auxiliary data; for
-  each array leaf its shape, dtype and weak type; every other leaf by value (:func:`_canon`).
+  each array leaf its shape, dtype and weak type; every other leaf by value (:func:`diffenv.exportkey.canon`).
 
-:func:`_canon` accepts ``None``, ``bool``, ``int``, ``float``, ``complex``, ``str``, ``bytes``
+:func:`~diffenv.exportkey.canon` accepts ``None``, ``bool``, ``int``, ``float``, ``complex``, ``str``, ``bytes``
 (exact types, no subclasses), tuples, lists and dicts (in order), sets of at most one element
 (a larger set's iteration order, which a traced program may follow, depends on the process's hash
 seed), enums, numpy scalars and plain ``ndarray``s (by their bytes, up to 1 MiB), dataclass
@@ -53,7 +53,6 @@ removing the folder is always safe.
 from __future__ import annotations
 
 import dataclasses
-import enum
 import functools
 import hashlib
 import importlib
@@ -61,7 +60,6 @@ import importlib.util
 import io
 import os
 import pickle
-import sys
 import tempfile
 import threading
 import types
@@ -70,17 +68,13 @@ from typing import Any, Callable
 
 import equinox as eqx
 import jax
-import numpy as np
 
-__all__ = ["PACKAGES", "enable", "filter_jit", "folder"]
+from . import exportkey
 
-PACKAGES = ("diffenv", "fitting", "diffenv_cli")
-_VERSIONED = ("jax", "jaxlib", "equinox", "optimistix", "lineax", "numpy")
-_NAMED = frozenset({"builtins", "jaxtyping", *_VERSIONED})  # packages whose names may appear in a key
+__all__ = ["enable", "filter_jit", "folder"]
+
 _FOLDER: Path | None = None
 _LOCK = threading.RLock()  # re-entrant: an exported function may call another one while it is exported
-_FORMAT = "diffenv-exported-2"
-_MAX_ARRAY_BYTES = 1 << 20
 # CPU linear algebra targets (LAPACK through jaxlib) that jax.export does not list as stable
 # across jaxlib versions; the key holds jaxlib's version, so a file is only read by the jaxlib
 # that wrote it.
@@ -92,10 +86,6 @@ _LAPACK = tuple(
         *("geev", "gees", "gehrd", "sytrd", "hetrd", "gtsv", "trsm", "trtri", "tridiagonal", "tridiagonal_solve"),
     )
 )
-
-
-class _Uncacheable(Exception):
-    """A value whose text form is not known to be exact."""
 
 
 def enable(path: str | os.PathLike | None) -> Path | None:
@@ -123,155 +113,6 @@ def folder() -> Path | None:
     return _FOLDER
 
 
-# --- the key -------------------------------------------------------------------------------
-
-
-def _top(module: str) -> str:
-    return module.partition(".")[0]
-
-
-def _importable(x: Any) -> str | None:
-    """``module:qualname`` when ``x`` is reached by that name in a hashed or versioned package."""
-    mod, qual = getattr(x, "__module__", None), getattr(x, "__qualname__", None)
-    if not isinstance(mod, str) or not isinstance(qual, str) or "<" in qual:
-        return None
-    if _top(mod) not in _NAMED and _top(mod) not in PACKAGES:
-        return None
-    if mod == "builtins" and isinstance(x, type):  # NoneType and the like are not attributes of builtins
-        return f"builtins:{qual}"
-    obj = sys.modules.get(mod)
-    for part in qual.split("."):
-        obj = getattr(obj, part, None)
-    return f"{mod}:{qual}" if obj is x else None
-
-
-def _singleton(x: Any) -> str | None:
-    """``module:name`` of a module-level instance of a hashed or versioned package, else ``None``."""
-    modname = type(x).__module__
-    if _top(modname) not in _NAMED and _top(modname) not in PACKAGES:
-        return None
-    mod = sys.modules.get(modname)
-    if mod is None:
-        return None
-    for name, v in list(vars(mod).items()):
-        if v is x:
-            return f"{mod.__name__}:{name}"
-    return None
-
-
-_SCALARS = (type(None), bool, int, float, complex, str, bytes)
-
-
-def _canon(x: Any) -> Any:
-    """An exact, process-independent text form of ``x`` (nested tuples of strings), or raise
-    :class:`_Uncacheable`. Each form starts with a tag, so values of different kinds never meet."""
-    t = type(x)
-    if t in _SCALARS:
-        return (t.__name__, repr(x))
-    if isinstance(x, enum.Enum):
-        name = _importable(t)
-        if name is None:
-            raise _Uncacheable(t.__qualname__)
-        return ("enum", name, x.name)
-    if isinstance(x, np.generic) and t.__module__ == "numpy":
-        return ("np", str(x.dtype), x.tobytes().hex())
-    if t is np.ndarray:
-        if x.nbytes > _MAX_ARRAY_BYTES or x.dtype.hasobject:
-            raise _Uncacheable("array")
-        return ("ndarray", str(x.dtype), x.shape, hashlib.sha256(np.ascontiguousarray(x).tobytes()).hexdigest())
-    if t in (tuple, list):
-        return (t.__name__, tuple(_canon(v) for v in x))
-    if t in (set, frozenset):
-        if len(x) > 1:
-            raise _Uncacheable("set")
-        return (t.__name__, tuple(_canon(v) for v in x))
-    if t is dict:
-        return ("dict", tuple((_canon(k), _canon(v)) for k, v in x.items()))
-    name = _importable(x)
-    if name is not None:
-        return ("name", name)
-    if dataclasses.is_dataclass(x) and not isinstance(x, type):
-        cls = _importable(t)
-        fields = dataclasses.fields(x)
-        extra = set(getattr(x, "__dict__", {})) - {f.name for f in fields}
-        if cls is None or extra:
-            raise _Uncacheable(t.__qualname__)
-        return ("dataclass", cls, tuple((f.name, _canon(getattr(x, f.name))) for f in fields))
-    name = _singleton(x)
-    if name is not None:
-        return ("singleton", name)
-    raise _Uncacheable(t.__qualname__)
-
-
-def _treedef_canon(td) -> Any:
-    data = td.node_data()
-    if data is None:
-        return "*"
-    typ, aux = data
-    cls = _importable(typ)
-    if cls is None:
-        raise _Uncacheable(typ.__qualname__)
-    return (cls, _canon(aux), tuple(_treedef_canon(c) for c in td.children()))
-
-
-@functools.cache
-def _source_hash(packages: tuple[str, ...]) -> str:
-    """SHA-256 over every ``.py`` file of ``packages`` (a module or a package folder), path and
-    contents with their lengths; raises :class:`_Uncacheable` when one cannot be read."""
-    h = hashlib.sha256()
-    for pkg in packages:
-        spec = importlib.util.find_spec(pkg)
-        if spec is None or spec.origin is None:
-            raise _Uncacheable(pkg)
-        origin = Path(spec.origin)
-        root = origin.parent if spec.submodule_search_locations else None
-        files = sorted(p for p in root.rglob("*.py") if p.is_file() and not p.name.startswith(".")) if root else [origin]
-        for f in files:
-            name = str(f.relative_to(root) if root else f.name).encode()
-            try:
-                data = f.read_bytes()
-            except OSError as e:
-                raise _Uncacheable(str(f)) from e
-            h.update(b"%d:%s%d:" % (len(name), name, len(data)))
-            h.update(data)
-    return h.hexdigest()
-
-
-@functools.cache
-def _versions() -> tuple:
-    import importlib.metadata as md
-
-    out = [sys.version, ("embreex", importlib.util.find_spec("embreex") is not None)]
-    for dist in _VERSIONED:
-        try:
-            out.append((dist, md.version(dist)))
-        except md.PackageNotFoundError:
-            out.append((dist, None))
-    return tuple(out)
-
-
-def _environment() -> tuple:
-    options = tuple(sorted((k, repr(v)) for k, v in jax.config.values.items()))
-    env = tuple(sorted((k, v) for k, v in os.environ.items() if k.startswith(("JAX_", "XLA_", "EQX_"))))
-    dev = jax.devices()[0]
-    return (_FORMAT, _source_hash(PACKAGES), _versions(), options, env, dev.platform, dev.device_kind)
-
-
-def _leaf_canon(x: Any) -> Any:
-    if eqx.is_array(x):
-        dtype = jax.dtypes.canonicalize_dtype(x.dtype)
-        return ("array", tuple(x.shape), str(dtype), bool(getattr(x, "weak_type", False)))
-    return ("static", _canon(x))
-
-
-def _key(name: str, treedef, leaves: list) -> str | None:
-    try:
-        form = (_environment(), name, _treedef_canon(treedef), tuple(_leaf_canon(x) for x in leaves))
-    except Exception:  # _Uncacheable, or a value that even refuses to be looked at (a PRNG key's dtype, an unset field)
-        return None
-    return hashlib.sha256(repr(form).encode()).hexdigest()
-
-
 # --- files ---------------------------------------------------------------------------------
 
 _PLAIN = (type(None), bool, int, float, complex, str, bytes, tuple, list, dict, set, frozenset, type)
@@ -284,7 +125,7 @@ class _Pickler(pickle.Pickler):
     def persistent_id(self, obj):
         if isinstance(obj, _PLAIN) or callable(obj):
             return None
-        return _singleton(obj)
+        return exportkey.singleton(obj)
 
 
 class _Unpickler(pickle.Unpickler):
@@ -359,7 +200,7 @@ class _ExportedJit:
                     hash(x)
         except TypeError:  # equinox refuses unhashable static arguments: let it say so
             return self._jit(*args, **kwargs)
-        key = _key(self._name, treedef, leaves)
+        key = exportkey.key(self._name, treedef, leaves)
         if key is None:
             return self._jit(*args, **kwargs)
         with _LOCK:
@@ -464,10 +305,9 @@ class _ExportedJit:
 
 
 def _cacheable(fn: Any) -> bool:
-    """A module-level function without a closure, of a module in :data:`PACKAGES`."""
-    return (
-        isinstance(fn, types.FunctionType) and not fn.__closure__ and _top(fn.__module__ or "") in PACKAGES and "<" not in fn.__qualname__
-    )
+    """A module-level function without a closure, of a module in :data:`diffenv.exportkey.PACKAGES`."""
+    in_packages = exportkey.top(fn.__module__ or "") in exportkey.PACKAGES if isinstance(fn, types.FunctionType) else False
+    return in_packages and not fn.__closure__ and "<" not in fn.__qualname__
 
 
 def filter_jit(fn: Callable) -> Callable:
@@ -475,7 +315,7 @@ def filter_jit(fn: Callable) -> Callable:
 
     Same calling convention as ``equinox.filter_jit``: array leaves of the arguments are traced,
     every other leaf is static, and non-array outputs come back as they were. Only a
-    module-level function of the :data:`PACKAGES` is cached (see the module docstring); anything
+    module-level function of the :data:`~diffenv.exportkey.PACKAGES` is cached (see the module docstring); anything
     else is returned as ``equinox.filter_jit(fn)``. Called inside another JAX transformation (a
     tracer among the arguments), under ``jax.disable_jit``, or with several devices, it is plain
     ``equinox.filter_jit``.

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from diffenv import exported
+from diffenv import exported, exportkey
 
 ROOT = Path(__file__).resolve().parents[1]
 TRACES = {"n": 0}
@@ -43,7 +43,7 @@ def _poly(x, coeffs, power, label):
 @pytest.fixture
 def folder(tmp_path, monkeypatch):
     """An enabled folder; this test module counts as one of the hashed packages (its functions are cached)."""
-    monkeypatch.setattr(exported, "PACKAGES", (*exported.PACKAGES, __name__.partition(".")[0]))
+    monkeypatch.setattr(exportkey, "PACKAGES", (*exportkey.PACKAGES, __name__.partition(".")[0]))
     prev = exported.folder()
     assert exported.enable(tmp_path / "exp") == tmp_path / "exp"
     yield tmp_path / "exp"
@@ -111,7 +111,7 @@ def test_only_module_level_functions_of_the_hashed_packages_are_cached(folder, m
     for fn in (lambda x: 2 * x, lambda x: factor * x, functools.partial(_poly, power=1, label="p")):
         assert not isinstance(exported.filter_jit(fn), exported._ExportedJit)
     assert isinstance(exported.filter_jit(_poly), exported._ExportedJit)
-    monkeypatch.setattr(exported, "PACKAGES", ("diffenv",))  # a user's module: its source is not hashed
+    monkeypatch.setattr(exportkey, "PACKAGES", ("diffenv",))  # a user's module: its source is not hashed
     assert not isinstance(exported.filter_jit(_poly), exported._ExportedJit)
     # Two lambdas used to share a key (same module and name): now each is plain filter_jit.
     np.testing.assert_array_equal(np.asarray(exported.filter_jit(lambda x: 3 * x)(jnp.arange(3.0))), [0.0, 3.0, 6.0])
@@ -120,13 +120,13 @@ def test_only_module_level_functions_of_the_hashed_packages_are_cached(folder, m
 def test_the_key_holds_jax_options_and_equinox_switches(folder, monkeypatch):
     x, c = _args()
     leaves, td = jax.tree.flatten(((x, c, 3, "abc"), {}))
-    base = exported._key("k", td, leaves)
+    base = exportkey.key("k", td, leaves)
     monkeypatch.setenv("EQX_ON_ERROR", "nan")
-    assert exported._key("k", td, leaves) != base
+    assert exportkey.key("k", td, leaves) != base
     monkeypatch.delenv("EQX_ON_ERROR")
     with jax.numpy_rank_promotion("warn"):
-        assert exported._key("k", td, leaves) != base
-    assert exported._key("k", td, leaves) == base
+        assert exportkey.key("k", td, leaves) != base
+    assert exportkey.key("k", td, leaves) == base
 
 
 @dataclasses.dataclass
@@ -241,10 +241,10 @@ class _Config:
 
 
 def test_canonical_forms_are_exact(monkeypatch):
-    canon = exported._canon
-    with pytest.raises(exported._Uncacheable):  # a dataclass of a package whose source is not hashed
+    canon = exportkey.canon
+    with pytest.raises(exportkey.Uncacheable):  # a dataclass of a package whose source is not hashed
         canon(_Config("a", {}))
-    monkeypatch.setattr(exported, "PACKAGES", (*exported.PACKAGES, __name__.partition(".")[0]))
+    monkeypatch.setattr(exportkey, "PACKAGES", (*exportkey.PACKAGES, __name__.partition(".")[0]))
     assert canon(frozenset({"a"})) == ("frozenset", (("str", "'a'"),))
     assert canon({"x": 1, "y": 2}) != canon({"y": 2, "x": 1})  # insertion order kept: a traced loop may follow it
     distinct = [1, 1.0, True, "1", (1,), [1], np.int64(1), np.float32(1), np.array([1]), np.array([1.0]), None, "None"]
@@ -259,7 +259,7 @@ def test_canonical_forms_are_exact(monkeypatch):
 
     # a lambda, a default repr, a large array, a set whose order follows the hash seed, a subclass
     for bad in (lambda: 0, object(), np.zeros(1 << 18), frozenset({"a", "b"}), Sub(1), np.ma.masked_array([1.0])):
-        with pytest.raises(exported._Uncacheable):
+        with pytest.raises(exportkey.Uncacheable):
             canon(bad)
 
 
