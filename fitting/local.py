@@ -15,6 +15,8 @@ cost to :func:`fitting.progress.record`.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import equinox as eqx
 import jax
 import jax.flatten_util
@@ -28,11 +30,22 @@ from diffenv import exported
 
 from .normal import NormalLM, Views, masked, normal_equations
 from .options import check_solver
-from .params import ParamSpace
+from .params import ParamSpace, theta_at
 from .problem import Problem
 from .progress import Recorder, record
 
-__all__ = ["cost_at", "free_mask", "local_solve", "make_solver", "normal_at", "normal_in_flat", "num_steps", "per_channel_eta", "robust"]
+__all__ = [
+    "cost_at",
+    "free_mask",
+    "host_unravel",
+    "local_solve",
+    "make_solver",
+    "normal_at",
+    "normal_in_flat",
+    "num_steps",
+    "per_channel_eta",
+    "robust",
+]
 
 
 def make_solver(name: str, rtol: float, atol: float):
@@ -143,7 +156,7 @@ def _solve_normal(views, z0, fixed, space, mask, max_steps, rtol, atol, recorder
     with callbacks). ``recorder`` raises :class:`fitting.progress.Stopped` after an interrupt.
     """
     u, state = _normal_init(views, z0, fixed, space, mask, rtol, atol)
-    unravel = jax.flatten_util.ravel_pytree(z0)[1]
+    unravel = host_unravel(z0)
     aux, result, steps = None, optx.RESULTS.nonlinear_max_steps_reached, 0
     while steps < max_steps:
         if recorder is not None:
@@ -246,9 +259,23 @@ def local_solve(
     if views is not None:
         mask = free_mask(space, space.free if names is None else names)
         sol = _solve_normal(views, z0, space.fixed_arrays(), space, mask, max_steps, rtol, atol, recorder)
-        z = jax.flatten_util.ravel_pytree(z0)[1](sol.value)
+        z = host_unravel(z0)(sol.value)
     else:
         sol = _solve(problem, z0, space.fixed_arrays(), space, solver, max_steps, loss, delta)
         z = sol.value
-    theta = {k: np.asarray(v) for k, v in space.z_to_theta(z).items()}
-    return theta, sol
+    return theta_at(space, z), sol
+
+
+def host_unravel(z: dict) -> Callable[[ArrayLike], dict]:
+    """``u -> z``: the inverse of ``ravel_pytree(z)`` on the host (numpy, no XLA program): the
+    solver's flat ``u`` back to ``{name: array}``, in ``ravel_pytree``'s order (keys sorted)."""
+    leaves, treedef = jax.tree.flatten(z)
+    shapes = [np.shape(x) for x in leaves]
+    ends = np.cumsum([int(np.prod(sh)) for sh in shapes])[:-1]
+
+    def unravel(u):
+        parts = np.split(np.asarray(u), ends)
+        return jax.tree.unflatten(treedef, [p.reshape(sh) for p, sh in zip(parts, shapes, strict=True)])
+
+    return unravel
+

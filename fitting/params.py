@@ -33,11 +33,21 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 import diffenv
-from diffenv import InputError
+from diffenv import InputError, exported
 
 from .nuisance import NUISANCE_BOUNDS, is_nuisance
 
-__all__ = ["BOUNDS", "DEFAULT_INIT", "PLAUSIBLE", "ParamSpace", "as_value", "check_in_bounds", "material_shapes", "ordered_eta_theta"]
+__all__ = [
+    "BOUNDS",
+    "DEFAULT_INIT",
+    "PLAUSIBLE",
+    "ParamSpace",
+    "as_value",
+    "check_in_bounds",
+    "material_shapes",
+    "ordered_eta_theta",
+    "theta_at",
+]
 
 BOUNDS = {
     "eta": (0.0, np.inf),
@@ -340,3 +350,14 @@ class ParamSpace:
             check_in_bounds(n, v, "init")
             theta[n] = np.array(v)
         return theta
+
+
+def theta_at(space: ParamSpace, z: dict) -> dict:
+    """``space.z_to_theta(z)`` as numpy arrays, computed by one compiled program (eagerly, the
+    reparametrisation's few operations compile a small program each)."""
+    return {k: np.asarray(v) for k, v in _z_to_theta(space, z).items()}
+
+
+@exported.filter_jit
+def _z_to_theta(space: ParamSpace, z: dict) -> dict:
+    return space.z_to_theta(z)

@@ -32,7 +32,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from .params import ParamSpace, ordered_eta_theta
+from .params import ParamSpace, ordered_eta_theta, theta_at
 
 __all__ = ["Recorder", "Stopped", "interruptible", "record", "recording"]
 
@@ -131,8 +131,8 @@ class Recorder:
         ``None`` when ``stage`` lacks a parameter of ``space`` (a stage that never moved it).
         """
         if stage is space:
-            return {k: np.asarray(v) for k, v in space.z_to_theta(z).items()}
-        m = {k: np.asarray(v) for k, v in stage.material_dict(stage.z_to_theta(z)).items()}
+            return theta_at(space, z)
+        m = {k: np.asarray(v) for k, v in stage.material_dict(theta_at(stage, z)).items()}
         th = {}
         for n in space.free:
             if n in ("eta_base", "eta_spread"):
