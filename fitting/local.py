@@ -278,4 +278,3 @@ def host_unravel(z: dict) -> Callable[[ArrayLike], dict]:
         return jax.tree.unflatten(treedef, [p.reshape(sh) for p, sh in zip(parts, shapes, strict=True)])
 
     return unravel
-
