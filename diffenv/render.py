@@ -5,6 +5,7 @@ from __future__ import annotations
 import warnings
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -132,6 +133,21 @@ def trace(scene: Scene) -> GeometryPass:
     return geometry_pass(scene)
 
 
+def _unfused(fn, scene: Scene):
+    """``fn(scene)`` computed once, as its own step, before the shading reads it.
+
+    Inside one program XLA's CPU backend fuses the geometry pass's and the padding's elementwise
+    work into the shading's loop over ``(H, W, 3)`` and so computes it again for every channel
+    and texel tap (an optimization barrier does not stop it there): the README's
+    ``render(scene, params)`` took 77-80 ms against 53 ms with a precomputed pass and texture
+    (512x512, 512^2 cube map, float32, 2026-12-18). A conditional is a boundary XLA does not fuse
+    across; both branches are ``fn``, so the predicate (whether the camera's position is finite)
+    changes nothing, and under ``vmap`` (which turns it into a select of two equal values) XLA
+    folds it back to one ``fn``. With it the call takes 56 ms.
+    """
+    return jax.lax.cond(jnp.isfinite(scene.camera.eye[0]), fn, fn, scene)
+
+
 def _shade(scene: Scene, params, given_pass, texture, planes: bool, channels: tuple[int, ...] = (0, 1, 2)):
     """The one implementation behind :func:`render` and :func:`render_planes`.
 
@@ -141,8 +157,8 @@ def _shade(scene: Scene, params, given_pass, texture, planes: bool, channels: tu
     computed without interleaving; otherwise the general ``(..., 3)`` shading runs.
     """
     params = make_params(scene.model, params)
-    gp = geometry_pass(scene) if given_pass is None else given_pass
-    tex = prepare_texture(scene) if texture is None else texture
+    gp = _unfused(geometry_pass, scene) if given_pass is None else given_pass
+    tex = _unfused(prepare_texture, scene) if texture is None else texture
     if tex.filter != scene.filter:
         raise InputError(f"texture was prepared for filter {tex.filter!r}, the scene uses {scene.filter!r}", field="texture")
     if not has_fast_path(params, tex, scene.interfaces, tuple(scene.lights)):
