@@ -112,9 +112,9 @@ def main():
     target = jnp.zeros((args.size, args.size, 3), dt)
     weight = jnp.ones((args.size, args.size, 1), dt)
 
-    def fit_terms(u, g, t, blocks):
+    def fit_terms(u, g, t, per_channel_eta):
         # One view's (cost, J^T r, J^T J) exactly as fitting.normal computes it per view.
-        return view_terms(lambda zz: diffenv.Dispersion(**zz), u, (scene, (g, t, target, weight), unravel), blocks)
+        return view_terms(lambda zz: diffenv.Dispersion(**zz), u, (scene, (g, t, target, weight), unravel), per_channel_eta)
 
     theta = jnp.asarray([0.65, 0.66, 0.67, 0.1, 0.9, 2.0], dtype=dt)
     _, mf, _ = timed(jax.jit(planes), theta, gp, tex)
@@ -130,7 +130,7 @@ def main():
     for what, c, m in [
         ("planes + 6 forward tangents (no accumulation)", cj, mj),
         ("jacfwd of the (H, W, 3) image over 6 parameters", ch, mh),
-        ("fit's per-view normal equations, Jacobian in blocks (per-channel eta; the default)", cb, mb),
+        ("fit's per-view normal equations, the three eta entries as one tangent (per-channel eta; the default)", cb, mb),
         ("fit's per-view normal equations, dense Jacobian (6 tangents)", cd, md),
     ]:
         body.append([what, f"{c:.2f}", f"{m * 1e3:.1f}", f"{m / mf:.2f}"])

@@ -118,74 +118,39 @@ def view_terms(
     ``material_fn`` takes the parameter dict ``z`` (``u`` is ``ravel_pytree(z)``, keys sorted) and
     returns the material, or ``(material, nuisance)`` with the exposure and pose of
     :mod:`fitting.nuisance` (a pose recomputes the view's geometry pass).
-    With ``per_channel_eta`` (dispersion or a dielectric with a free RGB ``eta``: channel ``c``
-    depends only on ``eta[c]``) and one interface the Jacobian is formed by groups: one tangent
-    per channel through that channel's refraction only, and the other parameters' tangents with
-    ``eta`` held constant (their tangents then skip the refraction lookups entirely). With two
-    interfaces all tangents go through one trace (cheaper there than a trace per channel), the
-    three eta entries as one tangent: its derivative in plane ``c`` is plane ``c``'s eta column.
-    Without ``per_channel_eta`` the dense form pushes all ``p`` tangents through everything.
+    All tangents go forward at once, the primal shared. With ``per_channel_eta`` (dispersion or a
+    dielectric with a free RGB ``eta``: channel ``c`` depends only on ``eta[c]``) the three eta
+    entries are one tangent, whose derivative in plane ``c`` is plane ``c``'s eta column (``p - 2``
+    tangents instead of ``p``). Measured on one 256x256 dispersion view (float32, one interface):
+    26.5-27.4 ms and 3.1-3.2 s of compilation, against 30.2-31.1 ms and 3.4-3.5 s for the blocks
+    formerly used with one interface (a tangent per channel through that channel's refraction
+    only, the others with ``eta`` constant), same ``g`` and ``H``; with two interfaces the blocks
+    cost more still. Without ``per_channel_eta`` all ``p`` tangents go through everything.
     """
     scene, (gp, tex, t, w), unravel = view
     sw = jnp.sqrt(w[..., 0])
 
-    def res_z(z, channels=(0, 1, 2)):
+    def res_z(z):
         out = material_fn(z)
         material, nuisance = out if isinstance(out, tuple) else (out, None)
-        planes = render_planes(scene, material, nuisance, gp, tex, channels)
+        planes = render_planes(scene, material, nuisance, gp, tex)
         return tuple(None if pl is None else sw * (pl - t[..., c]) for c, pl in enumerate(planes))
 
     p = u.shape[0]
     z0 = unravel(u)
-    # Two interfaces: the three single-channel eta tangents each trace their own exit, which
-    # costs more than pushing all p tangents through one trace (measured on data/physical's
-    # sphere, 2 views of 96x96 at 4 spp, float64, interleaved: 809 ms by blocks, 668 ms dense).
-    blocks = per_channel_eta and scene.interfaces == 1
     names = sorted(z0)  # the order of ravel_pytree(z0), i.e. of u
     sizes = [int(np.prod(np.shape(z0[n]))) for n in names]
     start = dict(zip(names, np.cumsum([0] + sizes[:-1]).tolist(), strict=True))
-    if not blocks:
-        # Forward-mode tangents at once, the primal shared (not batched): one per parameter, or
-        # with per_channel_eta one along all three eta entries at once, since channel c depends
-        # on eta[c] only: it gives each plane its own eta column (d plane_c / d eta_c), so the eta
-        # block costs one tangent instead of three (each of which is zero in two of the planes).
-        eye = np.eye(p)
-        if per_channel_eta:
-            eta_idx = np.arange(start["eta"], start["eta"] + 3)
-            other_idx = np.setdiff1d(np.arange(p), eta_idx)
-            eye = np.concatenate([eye[eta_idx].sum(axis=0, keepdims=True), eye[other_idx]])
-        r, J = jax.vmap(lambda e: jax.jvp(lambda v: res_z(unravel(v)), (u,), (e,)), out_axes=(None, 0))(jnp.asarray(eye, u.dtype))
-        if per_channel_eta:
-            # Back to one row per parameter: plane c's eta row is its own eta[c] column.
-            rows = [np.concatenate([[eta_idx[c]], other_idx]) for c in range(3)]
-            J = tuple(jnp.zeros((p,) + r[c].shape, u.dtype).at[rows[c]].set(J[c]) for c in range(3))
-    else:
-        others = [n for n in names if n != "eta"]
-        r = res_z(z0)
-        # Tangents of the parameters other than eta, eta held constant.
-        if others:
-            basis = jnp.eye(sum(sizes[names.index(m)] for m in others), dtype=u.dtype)
-
-            def push(e):
-                i, zt = 0, {}
-                for n in others:
-                    k = sizes[names.index(n)]
-                    zt[n] = e[i : i + k].reshape(np.shape(z0[n]))
-                    i += k
-                return jax.jvp(lambda zo: res_z({**z0, **zo}), ({n: z0[n] for n in others},), (zt,))[1]
-
-            Jo = jax.vmap(push)(basis)  # per plane (q, H, W)
-            idx_o = np.concatenate([np.arange(start[n], start[n] + sizes[names.index(n)]) for n in others])
-        J = []
-        for c in range(3):
-            # Channel c's eta alone: only channel c's plane is rendered (and traced).
-            Jc_eta = jax.jvp(
-                lambda x, c=c: res_z({**z0, "eta": z0["eta"].at[c].set(x)}, (c,))[c], (z0["eta"][c],), (jnp.ones((), u.dtype),)
-            )[1]
-            Jc = jnp.zeros((p,) + r[c].shape, u.dtype).at[start["eta"] + c].set(Jc_eta)
-            if others:
-                Jc = Jc.at[idx_o].set(Jo[c])
-            J.append(Jc)
+    eye = np.eye(p)
+    if per_channel_eta:
+        eta_idx = np.arange(start["eta"], start["eta"] + 3)
+        other_idx = np.setdiff1d(np.arange(p), eta_idx)
+        eye = np.concatenate([eye[eta_idx].sum(axis=0, keepdims=True), eye[other_idx]])
+    r, J = jax.vmap(lambda e: jax.jvp(lambda v: res_z(unravel(v)), (u,), (e,)), out_axes=(None, 0))(jnp.asarray(eye, u.dtype))
+    if per_channel_eta:
+        # Back to one row per parameter: plane c's eta row is its own eta[c] column.
+        rows = [np.concatenate([[eta_idx[c]], other_idx]) for c in range(3)]
+        J = tuple(jnp.zeros((p,) + r[c].shape, u.dtype).at[rows[c]].set(J[c]) for c in range(3))
     cost = 0.5 * sum(jnp.sum(x * x) for x in r)
     g = sum(jnp.einsum("phw,hw->p", Jc, rc) for Jc, rc in zip(J, r, strict=True))
     H = sum(jnp.einsum("phw,qhw->pq", Jc, Jc) for Jc in J)
