@@ -189,7 +189,7 @@ def normal_at(views: Views, z: dict, fixed: dict, space: ParamSpace) -> tuple[Fl
 
 def per_channel_eta(space: ParamSpace) -> bool:
     """Dispersion or a dielectric with a free RGB eta: channel c depends on eta[c] only (the
-    Jacobian's blocks, :func:`fitting.normal.view_terms`)."""
+    one forward tangent for the three eta entries, :func:`fitting.normal.view_terms`)."""
     return space.model in ("dispersion", "dielectric") and not space.ordered and space.shapes.get("eta") == (3,) and "eta" in space.free
 
 
