@@ -171,7 +171,7 @@ def _solve_normal(views, z0, fixed, space, mask, max_steps, rtol, atol, recorder
     if aux is None:  # max_steps 0: the start's terms
         c, g, H = normal_at(views, z0, fixed, space)
         aux = (*masked(g, H, mask), c)
-    return optx.Solution(value=u, result=result, aux=aux, stats={"num_steps": jnp.asarray(steps), "max_steps": max_steps}, state=state)
+    return optx.Solution(value=u, result=result, aux=aux, stats={"num_steps": np.asarray(steps), "max_steps": max_steps}, state=state)
 
 
 @exported.filter_jit

@@ -282,7 +282,9 @@ class ParamSpace:
 
     def theta_to_z(self, theta: dict) -> dict:
         """The unconstrained ``z`` of natural parameters strictly inside their ranges (NaN or inf outside)."""
-        return {n: jnp.asarray(_to_z(n, theta[n]), dtype=float).reshape(self.shapes[n]) for n in self.free}
+        # On the host, then one transfer each (eagerly, jnp.asarray and reshape compile a program per shape).
+        dt = jax.dtypes.canonicalize_dtype(np.float64)
+        return {n: jax.device_put(np.asarray(_to_z(n, theta[n]), dtype=dt).reshape(self.shapes[n])) for n in self.free}
 
     def material_dict(self, theta: dict, fixed: dict | None = None) -> dict:
         """Material parameter dict (``eta``, ``bias``, ...) from natural parameters plus the fixed ones.

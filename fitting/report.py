@@ -198,7 +198,10 @@ def uncertainty(
     standard error and a flag saying why.
     """
     fixed = space.fixed_arrays()
-    flat0 = space.theta_to_flat(theta)
+    # space.theta_to_flat on the host (eagerly, its ravels and concatenation compile a program each).
+    dt = jax.dtypes.canonicalize_dtype(np.float64)
+    parts = [np.ravel(np.asarray(theta[n], dtype=dt)) for n in space.free]
+    flat0 = jax.device_put(np.concatenate(parts) if parts else np.zeros((0,), dt))
     if normal is None:
         r, J = _residual_and_jacobian(problem, space, flat0, fixed)
         r = np.asarray(r)
