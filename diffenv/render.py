@@ -112,12 +112,17 @@ def geometry_pass(scene: Scene) -> GeometryPass:
     Pass the result to :func:`render` as ``geometry_pass`` to skip the hit search when the same
     scene is shaded with many parameter sets (the fits do this).
     """
-    origins, directions = scene.camera.rays()
-    if scene.geometry is None:
+    return _first_hits((scene.camera, scene.geometry))
+
+
+def _first_hits(camera_geometry) -> GeometryPass:
+    camera, geometry = camera_geometry
+    origins, directions = camera.rays()
+    if geometry is None:
         z = jnp.zeros(directions.shape[:-1], bool)
         hits = Hits.build(z, jnp.zeros(z.shape, directions.dtype), origins, directions, jnp.zeros_like(directions))
     else:
-        hits = scene.geometry.intersect(origins, directions)
+        hits = geometry.intersect(origins, directions)
     return GeometryPass(directions, hits)
 
 
@@ -133,19 +138,35 @@ def trace(scene: Scene) -> GeometryPass:
     return geometry_pass(scene)
 
 
-def _unfused(fn, scene: Scene):
-    """``fn(scene)`` computed once, as its own step, before the shading reads it.
+def _once(fn, operand, probe):
+    """``fn(operand)`` computed once, as its own step, before the shading reads it.
 
     Inside one program XLA's CPU backend fuses the geometry pass's and the padding's elementwise
     work into the shading's loop over ``(H, W, 3)`` and so computes it again for every channel
     and texel tap (an optimization barrier does not stop it there): the README's
     ``render(scene, params)`` took 77-80 ms against 53 ms with a precomputed pass and texture
     (512x512, 512^2 cube map, float32, 2026-12-18). A conditional is a boundary XLA does not fuse
-    across; both branches are ``fn``, so the predicate (whether the camera's position is finite)
-    changes nothing, and under ``vmap`` (which turns it into a select of two equal values) XLA
-    folds it back to one ``fn``. With it the call takes 56 ms.
+    across; both branches are ``fn``, so the predicate (whether ``probe``, one value of
+    ``operand``, is finite) changes nothing. Each conditional takes only its own operand and
+    probes it: under ``vmap`` over cameras the cube map's predicate stays unbatched (a batched one
+    turns the conditional into a select and broadcasts its operands, one padded cube map per
+    view: ``render_views`` took 4.5x as long).
     """
-    return jax.lax.cond(jnp.isfinite(scene.camera.eye[0]), fn, fn, scene)
+    return jax.lax.cond(jnp.isfinite(probe), fn, fn, operand)
+
+
+def _geometry_once(scene: Scene) -> GeometryPass:
+    """:func:`geometry_pass` through :func:`_once`, on the camera and the geometry only; probed on
+    the geometry's first array value (the camera's position when it has none)."""
+    leaves = [x for x in jax.tree.leaves(scene.geometry) if eqx.is_array(x) and x.size]
+    probe = leaves[0].reshape(-1)[0] if leaves else scene.camera.eye[0]
+    return _once(_first_hits, (scene.camera, scene.geometry), probe)
+
+
+def _texture_once(scene: Scene) -> Texture:
+    """:func:`prepare_texture` through :func:`_once`, on the cube map only."""
+    env = scene.envmap
+    return _once(lambda e: prepare(e, scene.filter, scene.edges), env, env.faces.reshape(-1)[0])
 
 
 def _shade(scene: Scene, params, given_pass, texture, planes: bool, channels: tuple[int, ...] = (0, 1, 2)):
@@ -157,8 +178,8 @@ def _shade(scene: Scene, params, given_pass, texture, planes: bool, channels: tu
     computed without interleaving; otherwise the general ``(..., 3)`` shading runs.
     """
     params = make_params(scene.model, params)
-    gp = _unfused(geometry_pass, scene) if given_pass is None else given_pass
-    tex = _unfused(prepare_texture, scene) if texture is None else texture
+    gp = _geometry_once(scene) if given_pass is None else given_pass
+    tex = _texture_once(scene) if texture is None else texture
     if tex.filter != scene.filter:
         raise InputError(f"texture was prepared for filter {tex.filter!r}, the scene uses {scene.filter!r}", field="texture")
     if not has_fast_path(params, tex, scene.interfaces, tuple(scene.lights)):

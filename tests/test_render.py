@@ -399,3 +399,36 @@ def test_trace_is_a_deprecated_alias_of_geometry_pass():
         old = diffenv.trace(scene)
     new = diffenv.geometry_pass(scene)
     assert all(bool(jnp.array_equal(a, b)) for a, b in zip(jax.tree.leaves(old), jax.tree.leaves(new), strict=True))
+
+
+def _shapes(jaxpr):
+    """Every variable shape in a (closed) jaxpr and its sub-jaxprs."""
+    out = []
+    for eqn in jaxpr.eqns:
+        out += [tuple(v.aval.shape) for v in eqn.outvars]
+        for p in eqn.params.values():
+            for sub in p if isinstance(p, (tuple, list)) else [p]:
+                if hasattr(sub, "jaxpr"):
+                    out += _shapes(sub.jaxpr if hasattr(sub.jaxpr, "eqns") else sub.jaxpr.jaxpr)
+    return out
+
+
+def test_render_computes_the_pass_and_texture_once_and_vmap_over_cameras_pads_the_cube_map_once(cam, env):
+    """render() computes the geometry pass and the padded cube map as their own steps (a
+    conditional each, so that XLA does not fuse them into the shading); under vmap over cameras the
+    cube map's conditional must stay unbatched: a batched one becomes a select over operands
+    broadcast to the batch, one padded cube map per view."""
+    scene = Scene(cam, Sphere(), env, "fresnel", edges="seamless")
+    params = diffenv.Fresnel()
+    tex = diffenv.prepare_texture(scene)
+    eyes = jnp.stack([cam.eye, cam.eye + jnp.asarray([0.2, 0.0, 0.0], cam.eye.dtype)])
+
+    def one(eye):
+        return diffenv.render(eqx.tree_at(lambda s: s.camera.eye, scene, eye), params)
+
+    closed = jax.make_jaxpr(jax.vmap(one))(eyes)
+    assert sum(e.primitive.name == "cond" for e in closed.jaxpr.eqns) >= 1
+    shapes = _shapes(closed.jaxpr)
+    assert tex.table.shape in shapes  # padded once ...
+    assert (2, *tex.table.shape) not in shapes  # ... not per view
+    np.testing.assert_allclose(np.asarray(jax.vmap(one)(eyes)[0]), np.asarray(diffenv.render(scene, params)), rtol=0, atol=1e-12)
