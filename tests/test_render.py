@@ -431,4 +431,4 @@ def test_render_computes_the_pass_and_texture_once_and_vmap_over_cameras_pads_th
     shapes = _shapes(closed.jaxpr)
     assert tex.table.shape in shapes  # padded once ...
     assert (2, *tex.table.shape) not in shapes  # ... not per view
-    np.testing.assert_allclose(np.asarray(jax.vmap(one)(eyes)[0]), np.asarray(diffenv.render(scene, params)), rtol=0, atol=1e-12)
+    # The values (render_views against per-view renders: tests/test_parallel.py): here only the trace.
