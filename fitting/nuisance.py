@@ -136,9 +136,8 @@ def apply_pose(scene: diffenv.Scene, nuisance: dict) -> diffenv.Scene:
     return dataclasses.replace(scene, geometry=g)
 
 
-def render_planes(scene: diffenv.Scene, material, nuisance: dict | None, geometry_pass, texture, channels=(0, 1, 2)):
-    """The three channel planes of ``scene`` with ``material`` and ``nuisance`` applied
-    (``None`` for a channel not in ``channels``, as :func:`diffenv.render_planes`).
+def render_planes(scene: diffenv.Scene, material, nuisance: dict | None, geometry_pass, texture):
+    """The three channel planes of ``scene`` with ``material`` and ``nuisance`` applied.
 
     With a pose entry the geometry pass is recomputed for the posed object (``geometry_pass``
     is then ignored: it belongs to the scene's own pose); ``exposure`` multiplies each plane
@@ -149,8 +148,8 @@ def render_planes(scene: diffenv.Scene, material, nuisance: dict | None, geometr
     if any(k.startswith("geometry.") for k in nuisance):
         scene = apply_pose(scene, nuisance)
         geometry_pass = diffenv.geometry_pass(scene)
-    planes = diffenv.render_planes(scene, material, geometry_pass, texture, channels=channels)
+    planes = diffenv.render_planes(scene, material, geometry_pass, texture)
     if "exposure" in nuisance:
         e = jnp.broadcast_to(jnp.asarray(nuisance["exposure"]), (3,))
-        planes = tuple(None if p is None else e[c] * p for c, p in enumerate(planes))
+        planes = tuple(e[c] * p for c, p in enumerate(planes))
     return planes
