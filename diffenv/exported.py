@@ -69,7 +69,7 @@ from typing import Any, Callable
 import equinox as eqx
 import jax
 
-from . import exportkey
+from . import exportkey, kernel
 
 __all__ = ["enable", "filter_jit", "folder"]
 
@@ -258,7 +258,8 @@ class _ExportedJit:
                 for x, a in zip(leaves, is_array, strict=True)
                 if a
             ]
-            checks = [jax.export.DisabledSafetyCheck.custom_call(t) for t in _LAPACK]
+            # diffenv's own kernel (diffenv.kernel): registered on import, in every process that loads the file.
+            checks = [jax.export.DisabledSafetyCheck.custom_call(t) for t in (*_LAPACK, *kernel.TARGETS.values())]
             exp = jax.export.export(jax.jit(flat), disabled_checks=checks)(*specs)
         except Exception:  # not exportable (a host callback, an unknown custom call) or an error in the function
             if "out" in box:  # traced to the end: the program itself cannot be exported; remember it

@@ -26,6 +26,8 @@ import equinox as eqx
 import jax
 import numpy as np
 
+from . import kernel
+
 __all__ = ["PACKAGES", "Uncacheable", "canon", "environment", "importable", "key", "singleton", "top"]
 
 PACKAGES = ("diffenv", "fitting", "diffenv_cli")
@@ -164,9 +166,9 @@ def _versions() -> tuple:
 
 def environment() -> tuple:
     options = tuple(sorted((k, repr(v)) for k, v in jax.config.values.items()))
-    env = tuple(sorted((k, v) for k, v in os.environ.items() if k.startswith(("JAX_", "XLA_", "EQX_"))))
+    env = tuple(sorted((k, v) for k, v in os.environ.items() if k.startswith(("JAX_", "XLA_", "EQX_", "DIFFENV_KERNEL"))))
     dev = jax.devices()[0]
-    return (_FORMAT, _source_hash(PACKAGES), _versions(), options, env, dev.platform, dev.device_kind)
+    return (_FORMAT, _source_hash(PACKAGES), _versions(), kernel.key_part(), options, env, dev.platform, dev.device_kind)
 
 
 def _leaf_canon(x: Any) -> Any:

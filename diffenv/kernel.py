@@ -1,0 +1,181 @@
+"""The fused CPU shading kernel: ``render``'s fast path in one pass over the pixels.
+
+XLA's CPU backend runs the component-wise shading (:func:`diffenv.shading.shade_channel`) as a
+fused loop that gathers each bilinear tap as a scalar load and recomputes a pixel's work per
+channel. The kernel (``csrc/shade.cc``, an XLA FFI custom call built on ``pip install``) computes
+the same colours in one pass per pixel over the camera's samples: the facing normal, the
+reflection, one refraction per channel, the lookups and the Fresnel blend, with the reference's
+operations in the reference's order (so the two agree to rounding; ``tests/test_kernel.py``).
+
+When it is used: :func:`active` is true on the CPU backend when the library was built and
+``DIFFENV_KERNEL`` is unset or ``auto``; ``DIFFENV_KERNEL=jax`` forces the pure-JAX reference
+(read when a program is traced). Accelerators always take the reference. Cases the kernel does
+not cover (two interfaces, trilinear, Phong lights, the dielectric model, mixed dtypes, float16)
+take the reference too.
+
+Derivatives: :func:`shade_image` is a ``jax.custom_jvp`` whose tangent is the reference's, so
+forward and reverse mode give the reference's derivatives exactly (the primal is the kernel's).
+Under ``vmap`` the call runs once per batch element.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .errors import InputError
+
+__all__ = ["ENV", "MODES", "TARGETS", "active", "available", "library_path", "mode", "shade_image"]
+
+ENV = "DIFFENV_KERNEL"
+MODES = ("auto", "jax")
+TARGETS = {np.dtype(np.float32): "diffenv_shade_f32", np.dtype(np.float64): "diffenv_shade_f64"}
+_SYMBOLS = {"diffenv_shade_f32": "DiffenvShadeF32", "diffenv_shade_f64": "DiffenvShadeF64"}
+_LIBRARY = "libdiffenv_kernels.so"
+MODEL_CODES = {"skybox": 0, "mirror": 1, "glass": 2, "fresnel": 3}
+
+
+def library_path() -> Path | None:
+    """Where the built kernel library is (beside the package, in any of ``diffenv.__path__``), or ``None``."""
+    from . import __path__ as roots
+
+    for root in roots:
+        p = Path(root) / _LIBRARY
+        if p.is_file():
+            return p
+    return None
+
+
+@functools.cache
+def _register() -> str | None:
+    """Load the library and register its targets with XLA (once); returns the library's SHA-256, or
+    ``None`` when there is no library or it cannot be loaded."""
+    path = library_path()
+    if path is None:
+        return None
+    try:
+        lib = ctypes.CDLL(str(path))
+        for target, symbol in _SYMBOLS.items():
+            jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
+    except (OSError, AttributeError):
+        return None
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def available() -> bool:
+    """Whether the kernel library is built and registered."""
+    return _register() is not None
+
+
+def mode() -> str:
+    """``DIFFENV_KERNEL``'s value: ``"auto"`` (the default) or ``"jax"``; anything else is an :class:`InputError`."""
+    value = os.environ.get(ENV, "").strip().lower() or "auto"
+    if value not in MODES:
+        raise InputError(f"expected one of {list(MODES)}, got {os.environ[ENV]!r}", field=ENV)
+    return value
+
+
+def active() -> bool:
+    """Whether programs traced now take the kernel: ``auto`` mode, the CPU backend, the library built."""
+    return mode() == "auto" and jax.default_backend() == "cpu" and available()
+
+
+def key_part() -> tuple:
+    """What the kernel contributes to :mod:`diffenv.exportkey`: the mode and the library's hash."""
+    return (mode(), _register())
+
+
+def covers(model: str, filter: str, dtype) -> bool:
+    """Whether the kernel implements this case (see the module docstring)."""
+    return model in MODEL_CODES and filter in ("nearest", "bilinear") and np.dtype(dtype) in TARGETS
+
+
+def _call(cfg, directions, normal, mask, inside, table, prm):
+    model, filter, tir, size = cfg
+    spp = directions.shape[0]
+    pixels = directions.shape[1:-1]
+    n = int(np.prod(pixels, dtype=np.int64))
+    dtype = directions.dtype
+    out = jax.ShapeDtypeStruct((n, 3), dtype)
+    call = jax.ffi.ffi_call(TARGETS[np.dtype(dtype)], out, vmap_method="sequential")
+    img = call(
+        directions.reshape(spp, n, 3),
+        normal.reshape(spp, n, 3),
+        mask.reshape(spp, n),
+        inside.reshape(spp, n),
+        table,
+        prm,
+        model=np.int64(MODEL_CODES[model]),
+        filter=np.int64(1 if filter == "bilinear" else 0),
+        tir=np.int64(1 if tir == "black" else 0),
+        size=np.int64(size),
+        spp=np.int64(spp),
+        width=np.int64(pixels[-1] if pixels else 1),
+    )
+    return img.reshape(*pixels, 3)
+
+
+def _reference(cfg, directions, normal, mask, inside, table, prm):
+    """The pure-JAX image the kernel computes: the mean over samples of :func:`shade_channel`."""
+    from .geometry import Hits
+    from .materials import Fresnel, Glass, Mirror, Skybox
+    from .sampling import Texture
+    from .shading import shade_channel
+
+    model, filter, tir, size = cfg
+    params = {
+        "skybox": lambda: Skybox(),
+        "mirror": lambda: Mirror(),
+        "glass": lambda: Glass(prm[:3]),
+        "fresnel": lambda: Fresnel(prm[:3], prm[3], prm[4], prm[5]),
+    }[model]()
+    tex = Texture(table, (size,), (0,), filter)
+    z = jnp.zeros(mask.shape, directions.dtype)
+    hits = Hits(mask, z, jnp.zeros_like(directions), normal, inside, jnp.zeros(mask.shape, jnp.int32))
+    ch = jnp.arange(3, dtype=jnp.int32).reshape((3,) + (1,) * (directions.ndim - 1))
+    col = shade_channel(params, tex, directions, hits, ch, tir=tir)
+    return jnp.moveaxis(jnp.mean(col, axis=1), 0, -1)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _fused(cfg, directions, normal, mask, inside, table, prm):
+    return _call(cfg, directions, normal, mask, inside, table, prm)
+
+
+@_fused.defjvp
+def _fused_jvp(cfg, primals, tangents):
+    out = _fused(cfg, *primals)
+    _, tangent = jax.jvp(functools.partial(_reference, cfg), primals, tangents)
+    return out, tangent
+
+
+def shade_image(model: str, filter: str, tir: str, texture, directions, hits, eta, bias, scale, power):
+    """The ``(H, W, 3)`` mean over samples of the fast path's colours, by the kernel.
+
+    Args:
+        model: ``"skybox" | "mirror" | "glass" | "fresnel"`` (dispersion is ``fresnel`` with an RGB eta).
+        filter: ``"nearest" | "bilinear"``; ``tir``: ``"reflect" | "black"``.
+        texture: the prepared :class:`~diffenv.sampling.Texture` (one level, ``(N, C >= 3)``).
+        directions: ``(spp, H, W, 3)`` unit primary directions; ``hits`` their first hits.
+        eta: scalar or ``(3,)``; ``bias``, ``scale``, ``power``: scalars (ignored by models without them).
+
+    Equal to ``mean(shade_channel(...), axis=0)`` up to rounding; derivatives are the reference's.
+    """
+    dtype = directions.dtype
+    eta = jnp.broadcast_to(jnp.asarray(eta, dtype), (3,))
+    prm = jnp.concatenate([eta, jnp.stack([jnp.asarray(x, dtype) for x in (bias, scale, power)])])
+    cfg = (model, filter, tir, int(texture.sizes[0]))
+    table = texture.table.astype(dtype)
+    return _fused(cfg, directions, hits.normal.astype(dtype), hits.mask, hits.inside, table, prm)
+
+
+# Registered on import: a program exported by diffenv.exported and loaded in a later process calls
+# the targets without tracing this module's code.
+_register()

@@ -1,0 +1,198 @@
+"""The fused CPU shading kernel (diffenv.kernel, csrc/shade.cc) against the pure-JAX reference.
+
+The kernel performs the reference's operations in the reference's order, so in float64 the two
+agree to rounding: 1e-12 on values of order 1. In float32 they can round a direction component
+differently by an ulp (XLA may contract ``a*b + c`` into a fused multiply-add where the C++
+compiler does not, or the other way round; the tests compile XLA with its cheap pipeline). A
+lookup turns a direction error ``delta`` into a face-coordinate error of about ``delta`` and a value
+error of ``delta * S * J``, with ``S`` the face size and ``J`` the largest difference between
+neighbouring texels; the float32 tolerance is that bound for a few ulps.
+
+Derivatives are the reference's by construction (the kernel's JVP rule runs the reference), so
+they must agree with the reference's derivatives to rounding in both modes: that checks the
+wiring (which inputs carry tangents), and the finite-difference checks of tests/test_gradients_*
+then check them against the kernel's own values.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffenv
+from diffenv import kernel
+from diffenv.errors import InputError
+from diffenv.geometry import Hits
+from diffenv.sampling import prepare
+
+MODELS = {
+    "skybox": ("skybox", lambda: diffenv.Skybox()),
+    "mirror": ("mirror", lambda: diffenv.Mirror()),
+    "glass": ("glass", lambda: diffenv.Glass(0.7)),
+    "fresnel": ("fresnel", lambda: diffenv.Fresnel(0.7, 0.1, 0.9, 2.0)),
+    "dispersion": ("fresnel", lambda: diffenv.Dispersion(jnp.array([0.64, 0.67, 0.7]), 0.05, 1.2, 3.0)),
+}
+
+
+def _rays(dtype, spp=2, h=24, w=37, seed=3):
+    """Random unit rays ``(spp, h, w)`` with random outward normals; about half the hits arrive
+    from inside (``Hits.build``), a fifth of the rays miss, and a few directions are zero."""
+    r = np.random.default_rng(seed)
+    d = r.standard_normal((spp, h, w, 3))
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    d[0, 0, :3] = 0.0  # zero directions: the lookups give 0
+    nrm = r.standard_normal((spp, h, w, 3))
+    nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
+    mask = r.uniform(size=(spp, h, w)) < 0.8
+    d, nrm = jnp.asarray(d, dtype), jnp.asarray(nrm, dtype)
+    hits = Hits.build(jnp.asarray(mask), jnp.ones(mask.shape, dtype), jnp.zeros_like(d), d, nrm)
+    return d, hits
+
+
+def _args(name, filt, edges, dtype, env):
+    model, make = MODELS[name]
+    p = make()
+    tex = prepare(env, filt, edges)
+    tex = type(tex)(tex.table.astype(dtype), tex.sizes, tex.offsets, tex.filter)
+    eta = getattr(p, "eta", 1.0)
+    return model, tex, (eta, getattr(p, "bias", 0.0), getattr(p, "scale", 0.0), getattr(p, "power", 1.0))
+
+
+_reference = jax.jit(kernel._reference, static_argnums=0)
+_kernel = jax.jit(kernel.shade_image, static_argnums=(0, 1, 2))
+
+
+def _both(name, filt, edges, tir, dtype, env):
+    model, tex, (eta, bias, scale, power) = _args(name, filt, edges, dtype, env)
+    d, hits = _rays(dtype)
+    got = _kernel(model, filt, tir, tex, d, hits, eta, bias, scale, power)
+    prm = jnp.concatenate([jnp.broadcast_to(jnp.asarray(eta, dtype), (3,)), jnp.asarray([bias, scale, power], dtype)])
+    cfg = (model, filt, tir, tex.sizes[0])
+    ref = _reference(cfg, d, hits.normal, hits.mask, hits.inside, tex.table, prm)
+    return np.asarray(got), np.asarray(ref), tex
+
+
+def test_library_is_built_and_active():
+    """``pip install`` builds the kernel; on the CPU it is what render uses by default."""
+    assert kernel.library_path() is not None and kernel.available()
+    assert kernel.active()
+
+
+def test_mode_from_environment(monkeypatch):
+    monkeypatch.delenv(kernel.ENV, raising=False)
+    assert kernel.mode() == "auto" and kernel.active()
+    monkeypatch.setenv(kernel.ENV, " JAX ")
+    assert kernel.mode() == "jax" and not kernel.active()
+    monkeypatch.setenv(kernel.ENV, "fast")
+    with pytest.raises(InputError, match=r"^DIFFENV_KERNEL: expected one of \['auto', 'jax'\], got 'fast'$"):
+        kernel.mode()
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+@pytest.mark.parametrize("filt", ["nearest", "bilinear"])
+@pytest.mark.parametrize("tir", ["reflect", "black"])
+def test_float64_agrees_with_reference(name, filt, tir):
+    env = diffenv.procedural_envmap(16, "checker")
+    for edges in ("clamp", "seamless"):
+        got, ref, _ = _both(name, filt, edges, tir, jnp.float64, env)
+        assert got.shape == ref.shape == (24, 37, 3)
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["mirror", "glass", "dispersion"])
+@pytest.mark.parametrize("filt", ["nearest", "bilinear"])
+@pytest.mark.parametrize("kind", ["ramp", "checker"])
+def test_float32_agrees_with_reference(name, filt, kind):
+    env = diffenv.procedural_envmap(16, kind)
+    got, ref, tex = _both(name, filt, "seamless", "reflect", jnp.float32, env)
+    assert got.dtype == ref.dtype == np.float32
+    faces = np.asarray(tex.table).reshape(6, 18, 18, -1)
+    jump = max(np.abs(np.diff(faces, axis=1)).max(), np.abs(np.diff(faces, axis=2)).max())
+    eps = np.finfo(np.float32).eps
+    err = np.abs(got - ref)
+    if filt == "bilinear":
+        # A few ulps of the value, plus a few ulps of direction error through the texel slope.
+        assert err.max() <= 8 * eps * np.abs(ref).max() + 8 * eps * 16 * jump, err.max()
+    else:
+        # Nearest: equal to rounding except where a rounding moves s across a texel edge (a whole
+        # texel's jump), which these rays meet at most a few times.
+        assert (err > 8 * eps * np.abs(ref).max()).sum() <= 3, np.sort(err.ravel())[-5:]
+    # The issue's 1e-6 holds for all but a sliver of the elements (measured: at most 1 in 5328).
+    assert (err > 1e-6).mean() <= 1e-3
+
+
+def _scene(model="dispersion", spp=1, filt="bilinear", **kw):
+    cam = diffenv.Camera.look_at((0.0, 0.5, 4.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 40.0, 20, 16, spp=spp)
+    return diffenv.Scene(cam, diffenv.Sphere(), diffenv.procedural_envmap(8, "studio"), model, filter=filt, edges="seamless", **kw)
+
+
+def _uses_kernel(fn, *args) -> bool:
+    # A new function each time: JAX caches traces by function, and the mode is read while tracing.
+    return any(t in str(jax.make_jaxpr(lambda *a: fn(*a))(*args)) for t in kernel.TARGETS.values())
+
+
+def test_render_takes_the_kernel_where_it_covers_the_case(monkeypatch):
+    p = diffenv.Dispersion()
+    assert _uses_kernel(diffenv.render, _scene(), p)
+    assert _uses_kernel(lambda s: diffenv.render_planes(s, p)[0], _scene())
+    # Not covered: the reference runs.
+    assert not _uses_kernel(diffenv.render, _scene(filt="trilinear"), p)
+    assert not _uses_kernel(diffenv.render, _scene(interfaces=2), p)
+    assert not _uses_kernel(diffenv.render, _scene("glossy"), diffenv.Glossy())
+    monkeypatch.setenv(kernel.ENV, "jax")
+    assert not _uses_kernel(diffenv.render, _scene(), p)
+
+
+def _render(mode, monkeypatch, scene, params):
+    monkeypatch.setenv(kernel.ENV, mode)
+    return np.asarray(jax.jit(lambda s, p: diffenv.render(s, p))(scene, params))
+
+
+@pytest.mark.parametrize("spp", [1, 4])
+def test_render_equals_reference_render(monkeypatch, spp):
+    scene, p = _scene(spp=spp, tir="black"), diffenv.Dispersion()
+    a, b = _render("auto", monkeypatch, scene, p), _render("jax", monkeypatch, scene, p)
+    assert a.shape == (16, 20, 3)
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+
+
+def _derivatives(mode, monkeypatch, scene, p, w):
+    """Forward and reverse derivatives of ``sum(w * render)`` in the material, the texels and the sphere."""
+    monkeypatch.setenv(kernel.ENV, mode)
+
+    def f(p, faces, centre):  # a new function per call: traces are cached by function
+        s = dataclasses.replace(scene, envmap=diffenv.CubeMap(faces), geometry=diffenv.Sphere(centre, 1.0))
+        return jnp.sum(w * diffenv.render(s, p))
+
+    args = (p, scene.envmap.faces, jnp.array([0.05, -0.02, 0.1]))
+    rev = jax.jit(jax.grad(f, argnums=(0, 1, 2)))(*args)
+    tangents = jax.tree.map(lambda x: jnp.full_like(x, 0.3), args)
+    fwd = jax.jit(lambda *a: jax.jvp(f, a, tangents))(*args)
+    return jax.tree.leaves(rev), jax.tree.leaves(fwd)
+
+
+def test_derivatives_equal_the_reference(monkeypatch):
+    scene, p = _scene(spp=2), diffenv.Dispersion()
+    w = jnp.asarray(np.random.default_rng(0).uniform(size=(16, 20, 3)))
+    (ra, fa), (rb, fb) = _derivatives("auto", monkeypatch, scene, p, w), _derivatives("jax", monkeypatch, scene, p, w)
+    for x, y in zip(ra + fa, rb + fb, strict=True):
+        assert np.all(np.isfinite(x))
+        np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12)
+    assert any(np.abs(np.asarray(x)).max() > 1e-3 for x in ra)  # not trivially zero
+
+
+def test_vmap_over_cameras_equals_single_renders(monkeypatch):
+    scene, p = _scene(), diffenv.Dispersion()
+    cams = [diffenv.Camera.look_at(eye, (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 40.0, 20, 16) for eye in ((0.0, 0.5, 4.0), (0.3, 0.2, 3.5))]
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *cams)
+
+    def one(cam):
+        return diffenv.render(dataclasses.replace(scene, camera=cam), p)
+
+    monkeypatch.setenv(kernel.ENV, "auto")
+    assert _uses_kernel(jax.vmap(one), stacked)
+    batched = jax.jit(jax.vmap(one))(stacked)
+    for i, cam in enumerate(cams):
+        np.testing.assert_allclose(batched[i], jax.jit(one)(cam), rtol=0, atol=1e-12)
