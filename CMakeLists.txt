@@ -1,7 +1,12 @@
-# The fused CPU shading kernel (csrc/shade.cc), an XLA FFI handler loaded by diffenv.kernel with
+# The fused CPU shading kernel (csrc/shade.cc), an XLA FFI handler that diffenv.kernel loads with
 # ctypes. Built by scikit-build-core on `pip install`; the XLA FFI headers come with jaxlib.
 cmake_minimum_required(VERSION 3.18)
 project(diffenv_kernels LANGUAGES CXX)
+
+# The library is built on the machine that runs it (pip install from source), so by default it
+# uses that CPU's instructions, as XLA's CPU backend does for its own code: with FMA, both contract
+# a*b + c into fused multiply-adds, and so round alike. DIFFENV_NATIVE=OFF builds a portable library.
+option(DIFFENV_NATIVE "Compile for the building machine's CPU (-march=native)" ON)
 
 find_package(Python 3.11 REQUIRED COMPONENTS Interpreter)
 execute_process(
@@ -11,7 +16,11 @@ execute_process(
 add_library(diffenv_kernels SHARED csrc/shade.cc)
 set_target_properties(diffenv_kernels PROPERTIES CXX_STANDARD 17 CXX_STANDARD_REQUIRED ON)
 target_include_directories(diffenv_kernels SYSTEM PRIVATE "${XLA_FFI_INCLUDE}")
-# Same rounding as the pure-JAX reference: no contraction of a*b + c into a fused multiply-add, no
-# fast-math reassociation. No -march=native, so a built wheel runs on any x86-64 / aarch64 CPU.
-target_compile_options(diffenv_kernels PRIVATE -O3 -march=native -ffp-contract=fast -fno-math-errno)
+# No fast-math: the reference's IEEE semantics (NaN, infinity, signed zero, no reassociation).
+target_compile_options(diffenv_kernels PRIVATE -O3 -fno-math-errno -ffp-contract=fast)
+include(CheckCXXCompilerFlag)
+check_cxx_compiler_flag(-march=native DIFFENV_HAS_MARCH_NATIVE)
+if(DIFFENV_NATIVE AND DIFFENV_HAS_MARCH_NATIVE)
+  target_compile_options(diffenv_kernels PRIVATE -march=native)
+endif()
 install(TARGETS diffenv_kernels LIBRARY DESTINATION diffenv)

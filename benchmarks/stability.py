@@ -14,6 +14,12 @@ Three stages, each in float32 and float64:
   parameters and the sphere centre and radius. A ``-2`` suffix on a model (``dielectric-2``,
   ``fresnel-2``) renders it with ``interfaces=2`` (the dielectric's chain of internal
   reflections; the Fresnel model's exit trace), ``max_bounces`` 4.
+* ``kernel``: the fused CPU kernel (:mod:`diffenv.kernel`) on its own, with the derivatives the
+  fits take from it: one configuration is one ray, ``n // 1024`` parameter sets of 1024 rays each
+  (random incidence with the optics stage's extremes, a third arriving from inside, a tenth
+  missing, zero directions), bilinear lookups, differentiated in the material parameters only
+  (the kernel's own Jacobian). The rays and normals of the render stage carry tangents, so its
+  JVPs are the reference's; its values are the kernel's on the CPU.
 
 About 15% of each stage's configurations are extremes: normal and grazing incidence, TIR just
 below, at and above onset, eta 1, 1e-3 and 10, power 1e-4 and 200, saturated Fresnel clamps,
@@ -41,12 +47,17 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import diffenv as de  # noqa: E402
+from diffenv import kernel  # noqa: E402
+from diffenv.geometry import Hits  # noqa: E402
 from diffenv.materials import Dielectric  # noqa: E402
+from diffenv.sampling import prepare  # noqa: E402
 from diffenv_cli.harness.tables import markdown_table  # noqa: E402
 
 MODELS = ("glass", "fresnel", "dispersion", "mirror", "glossy", "dielectric", "dielectric-2", "fresnel-2")
 DTYPES = ("float32", "float64")
-STAGES = ("optics", "sampling", "render")
+STAGES = ("optics", "sampling", "render", "kernel")
+KERNEL_MODELS = ("glass", "fresnel", "dispersion")
+KERNEL_RAYS = 1024  # rays per parameter set
 SAMPLING_MODES = tuple((f, e) for f in ("nearest", "bilinear", "trilinear") for e in ("clamp", "seamless"))
 FD_EPS = 1e-6
 KINK = 1e-4  # one-sided FDs differing by more than KINK*(1 + |FD|): a kink within one step
@@ -459,6 +470,92 @@ class _FixedCamera(eqx.Module):
         return self.f(x, self.eye, self.basis)
 
 
+# -- kernel --------------------------------------------------------------------------------------
+def _kernel_sets(rng, model, p):
+    """``(p, 6)`` parameter sets (eta RGB, bias, scale, power), ~15% of them extremes."""
+    eta = np.exp(rng.uniform(np.log(0.3), np.log(3.0), (p, 3)))
+    if model != "dispersion":
+        eta[:] = eta[:, :1]
+    bias, scale = rng.uniform(-0.2, 0.4, p), rng.uniform(0.0, 1.5, p)
+    power = np.exp(rng.uniform(np.log(0.2), np.log(8.0), p))
+    for j in range(max(p // 7, 1)):
+        kind = j % 8
+        if kind < 4:
+            eta[j] = (1.0, 1e-3, 10.0, 1.5)[kind]
+        elif kind < 6:
+            power[j] = (1e-4, 200.0)[kind - 4]
+        else:  # the clamp saturated
+            bias[j], scale[j] = (2.0, 1.0) if kind == 6 else (-2.0, 0.5)
+    return np.concatenate([eta, np.stack([bias, scale, power], 1)], 1)
+
+
+def _kernel_rays(rng, k, dtype):
+    I, N, *_ = _optics_configs(rng, k)  # N faces the ray; normal and grazing incidence, TIR onset
+    inside = rng.uniform(size=k) < 0.3
+    mask = rng.uniform(size=k) < 0.9
+    I[:4] = 0.0  # zero directions
+    side = 32
+    shape = (1, k // side, side)
+    f = lambda a: jnp.asarray(a.reshape(shape + a.shape[1:]), dtype)  # noqa: E731
+    outward = np.where(inside[:, None], -N, N)
+    hits = Hits(
+        jnp.asarray(mask.reshape(shape)),
+        f(np.ones(k)),
+        f(np.zeros((k, 3))),
+        f(outward),
+        jnp.asarray((inside & mask).reshape(shape)),
+        jnp.full(shape, -1, jnp.int32),
+    )
+    return f(I), hits
+
+
+def _kernel_fn(model, tex, d, hits):
+    name = "fresnel" if model == "dispersion" else model
+
+    def one(prm):
+        eta = prm[:3] if model == "dispersion" else prm[0]
+        return kernel.shade_image(name, "bilinear", "reflect", tex, d, hits, eta, prm[3], prm[4], prm[5])
+
+    return jax.vmap(one)
+
+
+@eqx.filter_jit
+def _kernel_step(model, tex, d, hits, x, tx, ct):
+    g = _kernel_fn(model, tex, d, hits)
+    y, jv = jax.jvp(g, (x,), (tx,))
+    _, pull = jax.vjp(g, x)
+    return _nonfinite_rows(y), _nonfinite_rows(jv), _nonfinite_rows(pull(ct)[0])
+
+
+def sweep_kernel(n, model, dtype, fd_samples, seed):
+    rng = np.random.default_rng(seed)
+    p = max(n // KERNEL_RAYS, 1)
+    dt = _dt(dtype)
+    x = _kernel_sets(rng, model, p)
+    faces = jnp.asarray(de.procedural_envmap(16, "studio").faces, dt)
+    tex = prepare(de.CubeMap(faces), "bilinear", "seamless")
+    chunk = max(1, min(CHUNK // KERNEL_RAYS, p))
+    nf = np.zeros(3, np.int64)
+    for s in range(0, p, chunk):
+        xs = x[s : s + chunk]
+        valid = len(xs)
+        if valid < chunk:  # pad with copies of the last set (counts use the valid rows only)
+            xs = np.concatenate([xs, np.repeat(xs[-1:], chunk - valid, 0)])
+        d, hits = _kernel_rays(rng, KERNEL_RAYS, dt)
+        tx = rng.standard_normal(xs.shape)
+        ct = rng.standard_normal((chunk,) + d.shape[1:])
+        out = _kernel_step(model, tex, d, hits, *(jnp.asarray(a, dt) for a in (xs, tx, ct)))
+        nf += np.asarray([int(np.asarray(o)[:valid].sum()) for o in out])
+    fd = None
+    if dtype == "float64" and fd_samples:
+        idx = rng.choice(p, min(fd_samples, p), replace=False)
+        d, hits = _kernel_rays(rng, KERNEL_RAYS, dt)
+        xs, tx = jnp.asarray(x[idx]), jnp.asarray(_unit(rng.standard_normal((len(idx), 6))))
+        err, excl, entries = _fd_errors(*_generic_fd(_kernel_fn(model, tex, d, hits), (xs,), (tx,)))
+        fd = (float(err.max()), excl, entries, len(idx))
+    return _row("kernel", model, dtype, p * KERNEL_RAYS, p, nf, fd)
+
+
 # -- driver --------------------------------------------------------------------------------------
 def sweep(n=1_000_000, models=MODELS, dtypes=DTYPES, fd_samples=64, image=9, seed=0, stages=STAGES, log=None, modes=SAMPLING_MODES):
     """Run the sweep; returns one dict per table row (see the module docstring).
@@ -480,6 +577,10 @@ def sweep(n=1_000_000, models=MODELS, dtypes=DTYPES, fd_samples=64, image=9, see
         if "render" in stages:
             for model in models:
                 rows.append(sweep_render(n, model, dtype, fd_samples, seed, image))
+                log and log(rows[-1])
+        if "kernel" in stages and kernel.active():
+            for model in KERNEL_MODELS:
+                rows.append(sweep_kernel(n, model, dtype, fd_samples, seed))
                 log and log(rows[-1])
     return rows
 

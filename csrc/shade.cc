@@ -4,13 +4,14 @@
 // renderer's fast path (one interface; Skybox, Mirror, Glass, Fresnel or dispersion; nearest or
 // bilinear lookups in a padded texture), averaged over the camera's samples. Every operation is
 // the reference's, in the same order and precision (no contraction into fused multiply-adds:
-// built with -ffp-contract=off), so the two agree to rounding. Derivatives are not computed here:
-// diffenv.kernel gives the call a JVP from the pure-JAX reference.
+// so the two agree to rounding. The Jacobian targets also return d colour / d params, the
+// derivatives the reference's automatic differentiation gives (diffenv.kernel uses them when only
+// the material parameters carry tangents, as in the fits; other tangents take the reference's JVP).
 //
 // Inputs (n = spp * P rays, P pixels):
 //   dirs (spp, P, 3), normal (spp, P, 3) outward unit normals, mask (spp, P) and inside (spp, P)
 //   booleans, table (N, C) the padded texel-major texture, params (6,) = eta (3, one per channel),
-//   bias, scale, power. Output (P, 3).
+//   bias, scale, power. Outputs (P, 3), and for the Jacobian targets (P, 3, 6) as well.
 // Attributes: model (0 skybox, 1 mirror, 2 glass, 3 fresnel), filter (0 nearest, 1 bilinear),
 //   tir (0 reflect, 1 black), size (the face size S), spp, width (W: pixels are (H, W) row-major).
 
@@ -35,13 +36,19 @@ template <typename T>
 struct Tap {
   int64_t base;  // flat texel index of the top-left tap
   T au, av;      // bilinear weights (unused for nearest)
+  T cu, cv;      // derivatives of the clamped weights in u, v: 1 inside (0, 1), 1/2 at 0 or 1 (jnp.clip's ties)
   bool zero;     // a zero direction samples to 0
 };
+
+template <typename T>
+inline T clip_slope(T x) {
+  return (x > 0 && x < 1) ? T(1) : ((x == 0 || x == 1) ? T(0.5) : T(0));
+}
 
 // diffenv.faces.face_st_xyz then the filter's index arithmetic (diffenv.sampling).
 template <typename T>
 inline Tap<T> locate(T rx, T ry, T rz, int64_t S, bool bilinear) {
-  Tap<T> tap{0, T(0), T(0), !(rx != 0 || ry != 0 || rz != 0)};
+  Tap<T> tap{0, T(0), T(0), T(0), T(0), !(rx != 0 || ry != 0 || rz != 0)};
   // Rescale by a power of two near 1/max|r_i| (exact), as the reference does, so that 1/ma of a
   // tiny direction stays finite.
   // Only tiny directions need it: scaling by a power of two changes no value otherwise.
@@ -94,6 +101,8 @@ inline Tap<T> locate(T rx, T ry, T rz, int64_t S, bool bilinear) {
     fu0 = std::min(std::max(fu0, T(-1)), Sf - T(1));
     fv0 = std::min(std::max(fv0, T(-1)), Sf - T(1));
     T au = u - fu0, av = v - fv0;
+    tap.cu = clip_slope(au);
+    tap.cv = clip_slope(av);
     tap.au = std::min(std::max(au, T(0)), T(1));
     tap.av = std::min(std::max(av, T(0)), T(1));
     c = to_index(fu0, T(-1), Sf - T(1)) + 1;
@@ -184,6 +193,147 @@ inline void shade_ray(const Texture<T>& tex, const T* I, const T* n_out, bool hi
   }
 }
 
+// d(s, t)/dr of diffenv.faces.face_st_xyz (the face held fixed), for a non-zero direction: with
+// the reference's power-of-two rescaling r' = k r (constant in derivatives), d/dr = k d/dr'.
+template <typename T>
+inline void st_gradient(T rx, T ry, T rz, T* ds, T* dt) {
+  const T m = std::max(std::max(std::fabs(rx), std::fabs(ry)), std::fabs(rz));
+  T k = T(1);
+  if (m < T(1e-18) && m > 0) {
+    int e = 0;
+    std::frexp(m, &e);
+    const int lim = std::numeric_limits<T>::max_exponent - 2;
+    k = std::ldexp(T(1), std::clamp(-e, -lim, lim));
+  }
+  const T r[3] = {rx * k, ry * k, rz * k};
+  const T ax = std::fabs(r[0]), ay = std::fabs(r[1]), az = std::fabs(r[2]);
+  const bool is_x = (ax >= ay) && (ax >= az);
+  const bool is_y = !is_x && (ay >= az);
+  // sc = cs * r[is], tc = ct * r[it], ma = |r[a]|.
+  int a, is, it;
+  T cs, ct;
+  if (is_x) {
+    a = 0, is = 2, it = 1, cs = r[0] >= 0 ? T(-1) : T(1), ct = T(-1);
+  } else if (is_y) {
+    a = 1, is = 0, it = 2, cs = T(1), ct = r[1] >= 0 ? T(1) : T(-1);
+  } else {
+    a = 2, is = 0, it = 1, cs = r[2] >= 0 ? T(1) : T(-1), ct = T(-1);
+  }
+  const T ma = std::fabs(r[a]);
+  const T inv = T(1) / ma;
+  const T sgn = r[a] >= 0 ? T(1) : T(-1);  // jnp.abs's derivative (1 at 0)
+  const T dinv = -(inv * inv) * sgn;       // d(1/ma)/dr[a]
+  const T sc = cs * r[is], tc = ct * r[it];
+  for (int j = 0; j < 3; ++j) {
+    ds[j] = T(0);
+    dt[j] = T(0);
+  }
+  ds[is] += cs * inv;
+  dt[it] += ct * inv;
+  ds[a] += sc * dinv;
+  dt[a] += tc * dinv;
+  for (int j = 0; j < 3; ++j) {
+    ds[j] *= T(0.5) * k;
+    dt[j] *= T(0.5) * k;
+  }
+}
+
+// One channel's lookup along r and its gradient g = d value / d r (zero for nearest and for the
+// zero direction, as the reference's derivatives).
+template <typename T>
+inline T lookup_gradient(const Texture<T>& tex, T rx, T ry, T rz, int64_t ch, T* g) {
+  g[0] = g[1] = g[2] = T(0);
+  const Tap<T> tp = locate(rx, ry, rz, tex.S, tex.bilinear);
+  const T val = tex.read(tp, ch);
+  if (tp.zero || !tex.bilinear) return val;
+  const int64_t P = tex.S + 2;
+  const T g00 = tex.at(tp.base, ch), g01 = tex.at(tp.base + 1, ch);
+  const T g10 = tex.at(tp.base + P, ch), g11 = tex.at(tp.base + P + 1, ch);
+  const T top = g00 * (T(1) - tp.au) + g01 * tp.au;
+  const T bot = g10 * (T(1) - tp.au) + g11 * tp.au;
+  const T Sf = T(tex.S);
+  const T dval_ds = ((g01 - g00) * (T(1) - tp.av) + (g11 - g10) * tp.av) * tp.cu * Sf;
+  const T dval_dt = (bot - top) * tp.cv * Sf;
+  T ds[3], dt[3];
+  st_gradient(rx, ry, rz, ds, dt);
+  for (int j = 0; j < 3; ++j) g[j] = dval_ds * ds[j] + dval_dt * dt[j];
+  return val;
+}
+
+// shade_ray and the Jacobian jac[c][j] = d col[c] / d prm[j] (prm = eta_0..2, bias, scale, power)
+// of the reference's derivatives (the documented conventions: the clamp's derivative 1 on [0, 1],
+// safe_pow's zero power derivative at base 0, zero at TIR and where pow overflows).
+template <typename T>
+inline void shade_ray_jac(const Texture<T>& tex, const T* I, const T* n_out, bool hit, bool inside, const T* prm, int64_t model,
+                          bool tir_black, T* col, T (*jac)[6]) {
+  for (int c = 0; c < 3; ++c)
+    for (int j = 0; j < 6; ++j) jac[c][j] = T(0);
+  if (model == kSkybox || model == kMirror || !hit) {
+    shade_ray(tex, I, n_out, hit, inside, prm, model, tir_black, col);
+    return;
+  }
+  const T sgn = inside ? T(-1) : T(1);
+  const T N[3] = {n_out[0] * sgn, n_out[1] * sgn, n_out[2] * sgn};
+  const T d = N[0] * I[0] + N[1] * I[1] + N[2] * I[2];
+  const T two_d = T(2) * d;
+  T Ad[3];
+  for (int i = 0; i < 3; ++i) Ad[i] = I[i] - two_d * N[i];
+  const Tap<T> ta = locate(Ad[0], Ad[1], Ad[2], tex.S, tex.bilinear);
+  T A[3];
+  for (int c = 0; c < 3; ++c) A[c] = tex.read(ta, c);
+  T w = T(0), dw[3] = {T(0), T(0), T(0)};
+  if (model == kFresnel) {
+    const T bias = prm[3], scale = prm[4], power = prm[5];
+    const T base = T(1) + d;
+    const bool big = !std::isfinite(safe_pow(base, power));
+    const T xb = big ? T(1) : base;
+    const T pw = safe_pow(xb, power);
+    if (big) {
+      w = scale > 0 ? T(1) : (scale < 0 ? T(0) : bias);
+      dw[0] = scale == 0 ? T(1) : T(0);
+    } else {
+      w = bias + scale * pw;
+      dw[0] = T(1);
+      dw[1] = pw;
+      dw[2] = xb > 0 ? scale * (pw * std::log(xb)) : T(0);
+    }
+    if (w < 0 || w > 1) {
+      w = w < 0 ? T(0) : T(1);
+      dw[0] = dw[1] = dw[2] = T(0);
+    }
+  }
+  for (int c = 0; c < 3; ++c) {
+    const T eta = prm[c];
+    T e = eta, de = T(1);
+    if (inside) {
+      e = eta != 0 ? T(1) / eta : T(1);
+      de = eta != 0 ? -(T(1) / (eta * eta)) : T(0);
+    }
+    const T k = T(1) - e * e * (T(1) - d * d);
+    T v, dv = T(0);
+    if (k < 0) {
+      v = tir_black ? T(0) : A[c];
+    } else {
+      const T sq = k > 0 ? std::sqrt(k) : T(0);
+      const T f = e * d + sq;
+      const T dk = -(T(2) * e) * (T(1) - d * d) * de;
+      const T dsq = k > 0 ? dk / (T(2) * sq) : T(0);
+      const T df = d * de + dsq;
+      T g[3];
+      v = lookup_gradient(tex, e * I[0] - f * N[0], e * I[1] - f * N[1], e * I[2] - f * N[2], c, g);
+      for (int i = 0; i < 3; ++i) dv += g[i] * (de * I[i] - df * N[i]);
+    }
+    if (model == kFresnel) {
+      col[c] = w * A[c] + (T(1) - w) * v;
+      jac[c][c] = (T(1) - w) * dv;
+      for (int j = 0; j < 3; ++j) jac[c][3 + j] = dw[j] * (A[c] - v);
+    } else {
+      col[c] = v;
+      jac[c][c] = dv;
+    }
+  }
+}
+
 // Runs body(chunk) for chunk in [0, nchunks) on the caller and up to workers - 1 tasks of XLA's
 // intra-op pool. Chunks are claimed from a shared counter, so the caller never waits for a task
 // that has not started: it finishes every unclaimed chunk itself, then waits for the claimed ones.
@@ -217,30 +367,32 @@ void parallel_chunks(ffi::ThreadPool& pool, int64_t nchunks, F body) {
   st->cv.wait(lock, [&] { return st->done == nchunks; });
 }
 
-template <ffi::DataType DT>
-ffi::Error shade_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask,
-                      ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> params, ffi::ResultBuffer<DT> out,
-                      int64_t model, int64_t filter, int64_t tir, int64_t size, int64_t spp, int64_t width) {
-  using T = ffi::NativeType<DT>;
-  const int64_t n = static_cast<int64_t>(mask.element_count());
-  if (spp < 1 || width < 1 || n % (spp * width) != 0) return ffi::Error::InvalidArgument("diffenv_shade: the ray count is not a multiple of spp");
-  const int64_t P = n / spp;
-  if (dirs.element_count() != size_t(3 * n) || normal.element_count() != size_t(3 * n) || inside.element_count() != size_t(n))
+struct Attrs {
+  int64_t model, filter, tir, size, spp, width;
+};
+
+// The checks and the loop shared by both targets; jac is null for the colours only.
+template <typename T>
+ffi::Error run(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit, const bool* ins, size_t n_dirs, size_t n_normal,
+               size_t n_mask, size_t n_inside, const T* table, ffi::Span<const int64_t> tdims, const T* prm, size_t n_prm, T* o, size_t n_out,
+               T* jac, size_t n_jac, Attrs a) {
+  const int64_t n = static_cast<int64_t>(n_mask);
+  if (a.spp < 1 || a.width < 1 || n % (a.spp * a.width) != 0)
+    return ffi::Error::InvalidArgument("diffenv_shade: the ray count is not a multiple of spp * width");
+  const int64_t P = n / a.spp;
+  if (n_dirs != size_t(3 * n) || n_normal != size_t(3 * n) || n_inside != size_t(n))
     return ffi::Error::InvalidArgument("diffenv_shade: dirs, normal, mask and inside disagree in size");
-  if (out->element_count() != size_t(3 * P)) return ffi::Error::InvalidArgument("diffenv_shade: the output is not (P, 3)");
-  if (params.element_count() != 6) return ffi::Error::InvalidArgument("diffenv_shade: params must have 6 values");
-  auto tdims = table.dimensions();
+  if (n_out != size_t(3 * P) || (jac != nullptr && n_jac != size_t(18 * P)))
+    return ffi::Error::InvalidArgument("diffenv_shade: the outputs are not (P, 3) and (P, 3, 6)");
+  if (n_prm != 6) return ffi::Error::InvalidArgument("diffenv_shade: params must have 6 values");
   if (tdims.size() != 2 || tdims[1] < 3) return ffi::Error::InvalidArgument("diffenv_shade: the table must be (N, C >= 3)");
-  if (model < kSkybox || model > kFresnel || filter < 0 || filter > 1 || tir < 0 || tir > 1 || size < 1)
+  if (a.model < kSkybox || a.model > kFresnel || a.filter < 0 || a.filter > 1 || a.tir < 0 || a.tir > 1 || a.size < 1)
     return ffi::Error::InvalidArgument("diffenv_shade: bad attribute");
-  const Texture<T> tex{table.typed_data(), tdims[1], tdims[0], size, filter == 1};
-  const T* I = dirs.typed_data();
-  const T* Nrm = normal.typed_data();
-  const bool* hit = mask.typed_data();
-  const bool* ins = inside.typed_data();
-  const T* prm = params.typed_data();
-  T* o = out->typed_data();
-  const T count = T(spp);
+  if (tdims[0] < 6 * (a.size + 2) * (a.size + 2)) return ffi::Error::InvalidArgument("diffenv_shade: the table is smaller than six padded faces");
+  const Texture<T> tex{table, tdims[1], tdims[0], a.size, a.filter == 1};
+  const T count = T(a.spp);
+  const int64_t spp = a.spp, width = a.width, model = a.model;
+  const bool black = a.tir == 1;
   // Pixels go in bands of kTile rows, each band in kTile x kTile tiles: neighbouring pixels look up
   // neighbouring texels, and a tile's texels stay in cache (row order cost 1.3-2x at 512^2).
   constexpr int64_t kTile = 16;
@@ -251,16 +403,27 @@ ffi::Error shade_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT
     for (int64_t c0 = 0; c0 < width; c0 += kTile) {
       const int64_t c1 = std::min(width, c0 + kTile);
       for (int64_t row = r0; row < r1; ++row) {
-        for (int64_t col_ = c0; col_ < c1; ++col_) {
-          const int64_t p = row * width + col_;
+        for (int64_t cl = c0; cl < c1; ++cl) {
+          const int64_t p = row * width + cl;
           T acc[3] = {T(0), T(0), T(0)};
+          T jacc[3][6] = {};
           for (int64_t s = 0; s < spp; ++s) {
             const int64_t r = s * P + p;
             T col[3];
-            shade_ray(tex, I + 3 * r, Nrm + 3 * r, hit[r], ins[r], prm, model, tir == 1, col);
+            if (jac == nullptr) {
+              shade_ray(tex, I + 3 * r, Nrm + 3 * r, hit[r], ins[r], prm, model, black, col);
+            } else {
+              T jr[3][6];
+              shade_ray_jac(tex, I + 3 * r, Nrm + 3 * r, hit[r], ins[r], prm, model, black, col, jr);
+              for (int c = 0; c < 3; ++c)
+                for (int j = 0; j < 6; ++j) jacc[c][j] = s == 0 ? jr[c][j] : jacc[c][j] + jr[c][j];
+            }
             for (int c = 0; c < 3; ++c) acc[c] = s == 0 ? col[c] : acc[c] + col[c];
           }
           for (int c = 0; c < 3; ++c) o[3 * p + c] = acc[c] / count;
+          if (jac != nullptr)
+            for (int c = 0; c < 3; ++c)
+              for (int j = 0; j < 6; ++j) jac[18 * p + 6 * c + j] = jacc[c][j] / count;
         }
       }
     }
@@ -268,24 +431,44 @@ ffi::Error shade_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT
   return ffi::Error::Success();
 }
 
+template <ffi::DataType DT>
+ffi::Error shade_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask,
+                      ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> params, ffi::ResultBuffer<DT> out,
+                      int64_t model, int64_t filter, int64_t tir, int64_t size, int64_t spp, int64_t width) {
+  return run(pool, dirs.typed_data(), normal.typed_data(), mask.typed_data(), inside.typed_data(), dirs.element_count(),
+             normal.element_count(), mask.element_count(), inside.element_count(), table.typed_data(), table.dimensions(),
+             params.typed_data(), params.element_count(), out->typed_data(), out->element_count(), (ffi::NativeType<DT>*)nullptr, 0,
+             Attrs{model, filter, tir, size, spp, width});
+}
+
+template <ffi::DataType DT>
+ffi::Error shade_jac_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask,
+                          ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> params, ffi::ResultBuffer<DT> out,
+                          ffi::ResultBuffer<DT> jac, int64_t model, int64_t filter, int64_t tir, int64_t size, int64_t spp, int64_t width) {
+  return run(pool, dirs.typed_data(), normal.typed_data(), mask.typed_data(), inside.typed_data(), dirs.element_count(),
+             normal.element_count(), mask.element_count(), inside.element_count(), table.typed_data(), table.dimensions(),
+             params.typed_data(), params.element_count(), out->typed_data(), out->element_count(), jac->typed_data(),
+             jac->element_count(), Attrs{model, filter, tir, size, spp, width});
+}
+
 }  // namespace
 
-#define DIFFENV_BIND(DT)                   \
-  ffi::Ffi::Bind()                         \
-      .Ctx<ffi::ThreadPool>()              \
-      .Arg<ffi::Buffer<DT>>()              \
-      .Arg<ffi::Buffer<DT>>()              \
-      .Arg<ffi::Buffer<ffi::PRED>>()       \
-      .Arg<ffi::Buffer<ffi::PRED>>()       \
-      .Arg<ffi::Buffer<DT>>()              \
-      .Arg<ffi::Buffer<DT>>()              \
-      .Ret<ffi::Buffer<DT>>()              \
-      .Attr<int64_t>("model")              \
-      .Attr<int64_t>("filter")             \
-      .Attr<int64_t>("tir")                \
-      .Attr<int64_t>("size")               \
-      .Attr<int64_t>("spp")                \
-      .Attr<int64_t>("width")
+#define DIFFENV_ARGS(DT)                                                                                                \
+  ffi::Ffi::Bind()                                                                                                      \
+      .Ctx<ffi::ThreadPool>()                                                                                           \
+      .Arg<ffi::Buffer<DT>>()                                                                                           \
+      .Arg<ffi::Buffer<DT>>()                                                                                           \
+      .Arg<ffi::Buffer<ffi::PRED>>()                                                                                    \
+      .Arg<ffi::Buffer<ffi::PRED>>()                                                                                    \
+      .Arg<ffi::Buffer<DT>>()                                                                                           \
+      .Arg<ffi::Buffer<DT>>()
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShadeF32, shade_impl<ffi::F32>, DIFFENV_BIND(ffi::F32));
-XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShadeF64, shade_impl<ffi::F64>, DIFFENV_BIND(ffi::F64));
+#define DIFFENV_ATTRS \
+  .Attr<int64_t>("model").Attr<int64_t>("filter").Attr<int64_t>("tir").Attr<int64_t>("size").Attr<int64_t>("spp").Attr<int64_t>("width")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShadeF32, shade_impl<ffi::F32>, DIFFENV_ARGS(ffi::F32).Ret<ffi::Buffer<ffi::F32>>() DIFFENV_ATTRS);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShadeF64, shade_impl<ffi::F64>, DIFFENV_ARGS(ffi::F64).Ret<ffi::Buffer<ffi::F64>>() DIFFENV_ATTRS);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShadeJacF32, shade_jac_impl<ffi::F32>,
+                              DIFFENV_ARGS(ffi::F32).Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>() DIFFENV_ATTRS);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShadeJacF64, shade_jac_impl<ffi::F64>,
+                              DIFFENV_ARGS(ffi::F64).Ret<ffi::Buffer<ffi::F64>>().Ret<ffi::Buffer<ffi::F64>>() DIFFENV_ATTRS);

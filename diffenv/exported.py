@@ -259,7 +259,7 @@ class _ExportedJit:
                 if a
             ]
             # diffenv's own kernel (diffenv.kernel): registered on import, in every process that loads the file.
-            checks = [jax.export.DisabledSafetyCheck.custom_call(t) for t in (*_LAPACK, *kernel.TARGETS.values())]
+            checks = [jax.export.DisabledSafetyCheck.custom_call(t) for t in (*_LAPACK, *kernel.ALL_TARGETS)]
             exp = jax.export.export(jax.jit(flat), disabled_checks=checks)(*specs)
         except Exception:  # not exportable (a host callback, an unknown custom call) or an error in the function
             if "out" in box:  # traced to the end: the program itself cannot be exported; remember it

@@ -13,9 +13,12 @@ When it is used: :func:`active` is true on the CPU backend when the library was 
 not cover (two interfaces, trilinear, Phong lights, the dielectric model, mixed dtypes, float16)
 take the reference too.
 
-Derivatives: :func:`shade_image` is a ``jax.custom_jvp`` whose tangent is the reference's, so
-forward and reverse mode give the reference's derivatives exactly (the primal is the kernel's).
-Under ``vmap`` the call runs once per batch element.
+Derivatives: :func:`shade_image` is a ``jax.custom_jvp``. Where only the material parameters
+carry tangents (the fits, with a given geometry pass and texture) the kernel also returns
+d colour / d parameters, written from the reference's derivative conventions (``csrc/shade.cc``;
+they agree with the reference's automatic derivatives to rounding, ``tests/test_kernel.py``).
+Where the rays, normals or texels carry tangents, the tangent is the reference's JVP. Forward
+and reverse mode work either way. Under ``vmap`` the call runs once per batch element.
 """
 
 from __future__ import annotations
@@ -24,29 +27,37 @@ import ctypes
 import functools
 import hashlib
 import os
+import sys
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_derivatives import SymbolicZero
 
 from .errors import InputError
 
-__all__ = ["ENV", "MODES", "TARGETS", "active", "available", "library_path", "mode", "shade_image"]
+__all__ = ["ALL_TARGETS", "ENV", "MODES", "TARGETS", "active", "available", "library_path", "mode", "shade_image"]
 
 ENV = "DIFFENV_KERNEL"
 MODES = ("auto", "jax")
 TARGETS = {np.dtype(np.float32): "diffenv_shade_f32", np.dtype(np.float64): "diffenv_shade_f64"}
-_SYMBOLS = {"diffenv_shade_f32": "DiffenvShadeF32", "diffenv_shade_f64": "DiffenvShadeF64"}
+JAC_TARGETS = {np.dtype(np.float32): "diffenv_shade_jac_f32", np.dtype(np.float64): "diffenv_shade_jac_f64"}
+_SYMBOLS = {
+    "diffenv_shade_f32": "DiffenvShadeF32",
+    "diffenv_shade_f64": "DiffenvShadeF64",
+    "diffenv_shade_jac_f32": "DiffenvShadeJacF32",
+    "diffenv_shade_jac_f64": "DiffenvShadeJacF64",
+}
+ALL_TARGETS = tuple(_SYMBOLS)
 _LIBRARY = "libdiffenv_kernels.so"
 MODEL_CODES = {"skybox": 0, "mirror": 1, "glass": 2, "fresnel": 3}
 
 
 def library_path() -> Path | None:
     """Where the built kernel library is (beside the package, in any of ``diffenv.__path__``), or ``None``."""
-    from . import __path__ as roots
-
-    for root in roots:
+    package = sys.modules[__name__.rpartition(".")[0]]
+    for root in getattr(package, "__path__", [Path(__file__).parent]):
         p = Path(root) / _LIBRARY
         if p.is_file():
             return p
@@ -97,15 +108,17 @@ def covers(model: str, filter: str, dtype) -> bool:
     return model in MODEL_CODES and filter in ("nearest", "bilinear") and np.dtype(dtype) in TARGETS
 
 
-def _call(cfg, directions, normal, mask, inside, table, prm):
+def _call(cfg, directions, normal, mask, inside, table, prm, jacobian: bool = False):
+    """The kernel: the ``(*pixels, 3)`` image, and with ``jacobian`` also ``(*pixels, 3, 6)``,
+    d image / d ``prm``."""
     model, filter, tir, size = cfg
     spp = directions.shape[0]
     pixels = directions.shape[1:-1]
     n = int(np.prod(pixels, dtype=np.int64))
-    dtype = directions.dtype
-    out = jax.ShapeDtypeStruct((n, 3), dtype)
-    call = jax.ffi.ffi_call(TARGETS[np.dtype(dtype)], out, vmap_method="sequential")
-    img = call(
+    dtype = np.dtype(directions.dtype)
+    outs = [jax.ShapeDtypeStruct((n, 3), dtype)] + ([jax.ShapeDtypeStruct((n, 3, 6), dtype)] if jacobian else [])
+    call = jax.ffi.ffi_call((JAC_TARGETS if jacobian else TARGETS)[dtype], outs, vmap_method="sequential")
+    res = call(
         directions.reshape(spp, n, 3),
         normal.reshape(spp, n, 3),
         mask.reshape(spp, n),
@@ -119,7 +132,8 @@ def _call(cfg, directions, normal, mask, inside, table, prm):
         spp=np.int64(spp),
         width=np.int64(pixels[-1] if pixels else 1),
     )
-    return img.reshape(*pixels, 3)
+    img = res[0].reshape(*pixels, 3)
+    return (img, res[1].reshape(*pixels, 3, 6)) if jacobian else img
 
 
 def _reference(cfg, directions, normal, mask, inside, table, prm):
@@ -149,11 +163,36 @@ def _fused(cfg, directions, normal, mask, inside, table, prm):
     return _call(cfg, directions, normal, mask, inside, table, prm)
 
 
-@_fused.defjvp
+def _is_zero(t) -> bool:
+    return isinstance(t, SymbolicZero) or getattr(t, "dtype", None) == jax.dtypes.float0
+
+
+def _instantiate(t, primal):
+    if not isinstance(t, SymbolicZero):
+        return t
+    if not jnp.issubdtype(primal.dtype, jnp.inexact):
+        return np.zeros(primal.shape, jax.dtypes.float0)
+    return jnp.zeros(primal.shape, primal.dtype)
+
+
 def _fused_jvp(cfg, primals, tangents):
+    """Only the parameters vary (the fits: a given pass and texture): the kernel's own Jacobian,
+    one pass for the image and all six derivatives. Otherwise the reference's JVP."""
+    model = cfg[0]
+    *others, t_prm = tangents
+    if all(_is_zero(t) for t in others):
+        if model in ("skybox", "mirror") or isinstance(t_prm, SymbolicZero):
+            out = _fused(cfg, *primals)
+            return out, jnp.zeros_like(out)
+        out, jac = _call(cfg, *primals, jacobian=True)
+        return out, jnp.einsum("...cj,j->...c", jac, t_prm)
     out = _fused(cfg, *primals)
+    tangents = tuple(_instantiate(t, p) for t, p in zip(tangents, primals, strict=True))
     _, tangent = jax.jvp(functools.partial(_reference, cfg), primals, tangents)
     return out, tangent
+
+
+_fused.defjvp(_fused_jvp, symbolic_zeros=True)
 
 
 def shade_image(model: str, filter: str, tir: str, texture, directions, hits, eta, bias, scale, power):

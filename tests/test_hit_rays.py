@@ -249,4 +249,6 @@ def test_an_image_without_a_hit_shows_the_environment():
     glass = diffenv.Scene(cam, diffenv.Sphere(), env, "dielectric", interfaces=2, max_bounces=0)
     sky = diffenv.Scene(cam, None, env, "skybox")
     got = np.asarray(eqx.filter_jit(diffenv.render)(glass, diffenv.Dielectric(jnp.asarray(0.66))))
-    np.testing.assert_array_equal(got, np.asarray(diffenv.render(sky, diffenv.Skybox())))
+    # The skybox render takes the fused CPU kernel (diffenv.kernel), which may round a face
+    # coordinate differently from XLA's code by an ulp (FMA contraction): equal to rounding.
+    np.testing.assert_allclose(got, np.asarray(diffenv.render(sky, diffenv.Skybox())), rtol=0, atol=1e-14)

@@ -130,7 +130,7 @@ def _scene(model="dispersion", spp=1, filt="bilinear", **kw):
 
 def _uses_kernel(fn, *args) -> bool:
     # A new function each time: JAX caches traces by function, and the mode is read while tracing.
-    return any(t in str(jax.make_jaxpr(lambda *a: fn(*a))(*args)) for t in kernel.TARGETS.values())
+    return any(t in str(jax.make_jaxpr(lambda *a: fn(*a))(*args)) for t in kernel.ALL_TARGETS)
 
 
 def test_render_takes_the_kernel_where_it_covers_the_case(monkeypatch):
@@ -196,3 +196,61 @@ def test_vmap_over_cameras_equals_single_renders(monkeypatch):
     batched = jax.jit(jax.vmap(one))(stacked)
     for i, cam in enumerate(cams):
         np.testing.assert_allclose(batched[i], jax.jit(one)(cam), rtol=0, atol=1e-12)
+
+
+PARAM_SETS = {
+    "random": None,
+    "power near 0": (0.2, 0.6, 1e-6),
+    "large power": (0.0, 1.0, 400.0),
+    "scale 0": (0.3, 0.0, 2.0),
+    "clamped high": (0.9, 2.0, 0.5),
+}
+
+
+@pytest.mark.parametrize("name", ["glass", "fresnel", "dispersion"])
+@pytest.mark.parametrize("filt", ["nearest", "bilinear"])
+@pytest.mark.parametrize("tir", ["reflect", "black"])
+def test_jacobian_equals_reference_derivatives(name, filt, tir):
+    """The kernel's d colour / d params against jacfwd of the reference (float64), at random rays
+    (inside and outside hits, TIR, misses, zero directions) and at the Fresnel weight's extremes;
+    eta near 1 too. The tolerance is relative to the largest entry (near grazing refraction
+    d T / d eta grows like 1/sqrt(k))."""
+    env = diffenv.procedural_envmap(16, "checker")
+    model, tex, (eta, bias, scale, power) = _args(name, filt, "seamless", jnp.float64, env)
+    d, hits = _rays(jnp.float64)
+    args = (d, hits.normal, hits.mask, hits.inside, tex.table)
+    cfg = (model, filt, tir, tex.sizes[0])
+    ref_jac = jax.jit(jax.jacfwd(lambda p: kernel._reference(cfg, *args, p)))
+    ker_jac = jax.jit(lambda p: kernel._call(cfg, *args, p, jacobian=True))
+    etas = [jnp.broadcast_to(jnp.asarray(eta, jnp.float64), (3,)), jnp.array([0.999, 1.0, 1.001])]
+    for e in etas:
+        for fresnel in PARAM_SETS.values():
+            prm = jnp.concatenate([e, jnp.asarray(fresnel or (bias, scale, power), jnp.float64)])
+            img, J = ker_jac(prm)
+            R = ref_jac(prm)
+            assert J.shape == (24, 37, 3, 6) and np.all(np.isfinite(J))
+            np.testing.assert_allclose(img, kernel._reference(cfg, *args, prm), rtol=0, atol=1e-12)
+            np.testing.assert_allclose(J, R, rtol=1e-10, atol=1e-12 * max(1.0, float(np.abs(R).max())))
+
+
+def test_parameter_tangents_take_the_kernel_jacobian(monkeypatch):
+    """With a given pass and texture (as in the fits) derivatives in the parameters come from the
+    kernel's Jacobian (the reference is not traced), and equal the reference's in both modes."""
+    monkeypatch.setenv(kernel.ENV, "auto")
+    scene, p = _scene(spp=2), diffenv.Dispersion()
+    gp, tex = diffenv.geometry_pass(scene), diffenv.prepare_texture(scene)
+    w = jnp.asarray(np.random.default_rng(1).uniform(size=(16, 20, 3)))
+
+    def loss(p):
+        return jnp.sum(w * diffenv.render(scene, p, gp, tex) ** 2)
+
+    def fwd(p):
+        return jax.jvp(lambda q: diffenv.render(scene, q, gp, tex), (p,), (jax.tree.map(jnp.ones_like, p),))[1]
+
+    jaxpr = str(jax.make_jaxpr(fwd)(p))
+    assert "diffenv_shade_jac" in jaxpr and "gather" not in jaxpr
+    got = (jax.jit(jax.grad(loss))(p), jax.jit(fwd)(p))
+    monkeypatch.setenv(kernel.ENV, "jax")
+    want = (jax.jit(jax.grad(lambda q: loss(q)))(p), jax.jit(lambda q: fwd(q))(p))
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
