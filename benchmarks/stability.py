@@ -560,7 +560,7 @@ def sweep_kernel(n, model, dtype, fd_samples, seed):
 def sweep(n=1_000_000, models=MODELS, dtypes=DTYPES, fd_samples=64, image=9, seed=0, stages=STAGES, log=None, modes=SAMPLING_MODES):
     """Run the sweep; returns one dict per table row (see the module docstring).
 
-    ``n`` configurations per row; ``models`` (render) and ``modes`` ((filter, edges) pairs for
+    ``n`` configurations per row; ``models`` (render, and kernel for those it covers) and ``modes`` ((filter, edges) pairs for
     sampling) select rows; ``fd_samples`` float64 configurations per row are FD-checked (0: none).
     Row keys: stage, name, dtype, configs, sets, nonfinite_value/_jvp/_vjp, nonfinite (their
     sum), fd_checked, fd_excluded, fd_entries, fd_max_rel_err (None without FD).
@@ -579,7 +579,7 @@ def sweep(n=1_000_000, models=MODELS, dtypes=DTYPES, fd_samples=64, image=9, see
                 rows.append(sweep_render(n, model, dtype, fd_samples, seed, image))
                 log and log(rows[-1])
         if "kernel" in stages and kernel.active():
-            for model in KERNEL_MODELS:
+            for model in (m for m in models if m in KERNEL_MODELS):
                 rows.append(sweep_kernel(n, model, dtype, fd_samples, seed))
                 log and log(rows[-1])
     return rows

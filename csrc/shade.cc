@@ -23,6 +23,7 @@
 #include <limits>
 #include <memory>
 #include <mutex>
+#include <vector>
 
 #include "xla/ffi/api/ffi.h"
 
@@ -431,6 +432,79 @@ ffi::Error run(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit,
   return ffi::Error::Success();
 }
 
+// The fit's normal-equation terms of one view: r = sw * (colour - target) per pixel and channel,
+// J = sw * d colour / d prm; cost = r.r / 2, g = J^T r (6), H = J^T J (6 x 6). Summed in double,
+// per band of rows and then band after band (the same sums whatever the thread count).
+template <typename T>
+ffi::Error normal_terms(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit, const bool* ins, int64_t n, const T* table,
+                        ffi::Span<const int64_t> tdims, const T* prm, const T* target, const T* sw, T* cost, T* g, T* H, Attrs a) {
+  if (a.spp < 1 || a.width < 1 || n % (a.spp * a.width) != 0)
+    return ffi::Error::InvalidArgument("diffenv_normal: the ray count is not a multiple of spp * width");
+  if (tdims.size() != 2 || tdims[1] < 3 || tdims[0] < 6 * (a.size + 2) * (a.size + 2))
+    return ffi::Error::InvalidArgument("diffenv_normal: the table must be six padded faces (N, C >= 3)");
+  if (a.model < kSkybox || a.model > kFresnel || a.filter < 0 || a.filter > 1 || a.tir < 0 || a.tir > 1 || a.size < 1)
+    return ffi::Error::InvalidArgument("diffenv_normal: bad attribute");
+  const int64_t P = n / a.spp, width = a.width, H_ = P / width, spp = a.spp, model = a.model;
+  const Texture<T> tex{table, tdims[1], tdims[0], a.size, a.filter == 1};
+  const bool black = a.tir == 1;
+  constexpr int64_t kRows = 16;
+  const int64_t nbands = (H_ + kRows - 1) / kRows;
+  constexpr int kTerms = 1 + 6 + 36;
+  std::vector<double> part(size_t(nbands) * kTerms, 0.0);
+  double* parts = part.data();
+  const T count = T(spp);
+  parallel_chunks(pool, nbands, [=](int64_t band) {
+    double* acc = parts + band * kTerms;
+    const int64_t r0 = band * kRows, r1 = std::min(H_, r0 + kRows);
+    for (int64_t p = r0 * width; p < r1 * width; ++p) {
+      T col[3] = {T(0), T(0), T(0)};
+      T jac[3][6] = {};
+      for (int64_t s = 0; s < spp; ++s) {
+        const int64_t r = s * P + p;
+        T cr[3], jr[3][6];
+        shade_ray_jac(tex, I + 3 * r, Nrm + 3 * r, hit[r], ins[r], prm, model, black, cr, jr);
+        for (int c = 0; c < 3; ++c) {
+          col[c] = s == 0 ? cr[c] : col[c] + cr[c];
+          for (int j = 0; j < 6; ++j) jac[c][j] = s == 0 ? jr[c][j] : jac[c][j] + jr[c][j];
+        }
+      }
+      const double w = double(sw[p]);
+      for (int c = 0; c < 3; ++c) {
+        const double res = w * (double(col[c] / count) - double(target[3 * p + c]));
+        double row[6];
+        for (int j = 0; j < 6; ++j) row[j] = w * double(jac[c][j] / count);
+        acc[0] += 0.5 * res * res;
+        for (int j = 0; j < 6; ++j) {
+          acc[1 + j] += row[j] * res;
+          for (int k = 0; k < 6; ++k) acc[7 + 6 * j + k] += row[j] * row[k];
+        }
+      }
+    }
+  });
+  double tot[kTerms] = {};
+  for (int64_t b = 0; b < nbands; ++b)
+    for (int k = 0; k < kTerms; ++k) tot[k] += parts[b * kTerms + k];
+  cost[0] = T(tot[0]);
+  for (int j = 0; j < 6; ++j) g[j] = T(tot[1 + j]);
+  for (int k = 0; k < 36; ++k) H[k] = T(tot[7 + k]);
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error normal_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask,
+                       ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> params, ffi::Buffer<DT> target,
+                       ffi::Buffer<DT> sw, ffi::ResultBuffer<DT> cost, ffi::ResultBuffer<DT> g, ffi::ResultBuffer<DT> H, int64_t model,
+                       int64_t filter, int64_t tir, int64_t size, int64_t spp, int64_t width) {
+  const int64_t n = static_cast<int64_t>(mask.element_count());
+  if (dirs.element_count() != size_t(3 * n) || normal.element_count() != size_t(3 * n) || inside.element_count() != size_t(n) ||
+      params.element_count() != 6 || spp < 1 || target.element_count() != size_t(3 * (n / spp)) || sw.element_count() != size_t(n / spp) ||
+      cost->element_count() != 1 || g->element_count() != 6 || H->element_count() != 36)
+    return ffi::Error::InvalidArgument("diffenv_normal: the buffers disagree in size");
+  return normal_terms(pool, dirs.typed_data(), normal.typed_data(), mask.typed_data(), inside.typed_data(), n, table.typed_data(),
+                      table.dimensions(), params.typed_data(), target.typed_data(), sw.typed_data(), cost->typed_data(), g->typed_data(),
+                      H->typed_data(), Attrs{model, filter, tir, size, spp, width});
+}
+
 template <ffi::DataType DT>
 ffi::Error shade_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask,
                       ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> params, ffi::ResultBuffer<DT> out,
@@ -468,6 +542,16 @@ ffi::Error shade_jac_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffe
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShadeF32, shade_impl<ffi::F32>, DIFFENV_ARGS(ffi::F32).Ret<ffi::Buffer<ffi::F32>>() DIFFENV_ATTRS);
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShadeF64, shade_impl<ffi::F64>, DIFFENV_ARGS(ffi::F64).Ret<ffi::Buffer<ffi::F64>>() DIFFENV_ATTRS);
+#define DIFFENV_NORMAL(DT)                                                                                              \
+  DIFFENV_ARGS(DT)                                                                                                      \
+      .Arg<ffi::Buffer<DT>>()                                                                                           \
+      .Arg<ffi::Buffer<DT>>()                                                                                           \
+      .Ret<ffi::Buffer<DT>>()                                                                                           \
+      .Ret<ffi::Buffer<DT>>()                                                                                           \
+      .Ret<ffi::Buffer<DT>>() DIFFENV_ATTRS
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvNormalF32, normal_impl<ffi::F32>, DIFFENV_NORMAL(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvNormalF64, normal_impl<ffi::F64>, DIFFENV_NORMAL(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShadeJacF32, shade_jac_impl<ffi::F32>,
                               DIFFENV_ARGS(ffi::F32).Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>() DIFFENV_ATTRS);
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShadeJacF64, shade_jac_impl<ffi::F64>,

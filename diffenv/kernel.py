@@ -29,6 +29,7 @@ import hashlib
 import os
 import sys
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -37,7 +38,22 @@ from jax.custom_derivatives import SymbolicZero
 
 from .errors import InputError
 
-__all__ = ["ALL_TARGETS", "ENV", "MODES", "TARGETS", "active", "available", "library_path", "mode", "shade_image"]
+__all__ = [
+    "ALL_TARGETS",
+    "Case",
+    "ENV",
+    "MODES",
+    "TARGETS",
+    "active",
+    "available",
+    "case",
+    "image",
+    "library_path",
+    "mode",
+    "normal_terms",
+    "param_vector",
+    "shade_image",
+]
 
 ENV = "DIFFENV_KERNEL"
 MODES = ("auto", "jax")
@@ -48,6 +64,8 @@ _SYMBOLS = {
     "diffenv_shade_f64": "DiffenvShadeF64",
     "diffenv_shade_jac_f32": "DiffenvShadeJacF32",
     "diffenv_shade_jac_f64": "DiffenvShadeJacF64",
+    "diffenv_normal_f32": "DiffenvNormalF32",
+    "diffenv_normal_f64": "DiffenvNormalF64",
 }
 ALL_TARGETS = tuple(_SYMBOLS)
 _LIBRARY = "libdiffenv_kernels.so"
@@ -195,6 +213,83 @@ def _fused_jvp(cfg, primals, tangents):
 _fused.defjvp(_fused_jvp, symbolic_zeros=True)
 
 
+class Case(NamedTuple):
+    """The kernel's inputs for one render: static ``cfg`` ``(model, filter, tir, size)`` and arrays."""
+
+    cfg: tuple
+    directions: jax.Array  # (spp, H, W, 3)
+    normal: jax.Array  # (spp, H, W, 3) outward
+    mask: jax.Array  # (spp, H, W) bool
+    inside: jax.Array  # (spp, H, W) bool
+    table: jax.Array  # (N, C)
+    prm: jax.Array  # (6,): eta RGB, bias, scale, power
+
+
+_NAMES = (("Fresnel", "fresnel"), ("Glass", "glass"), ("Mirror", "mirror"), ("Skybox", "skybox"))
+
+
+def param_vector(params, dtype) -> jax.Array:
+    """``(6,)`` eta RGB (a scalar eta repeated), bias, scale, power of a material (0, 0, 1 where it has none)."""
+    get = lambda name, default: jnp.asarray(getattr(params, name, default), dtype)  # noqa: E731
+    return jnp.concatenate([jnp.broadcast_to(get("eta", 1.0), (3,)), jnp.stack([get("bias", 0.0), get("scale", 0.0), get("power", 1.0)])])
+
+
+def case(scene, params, gp, tex) -> Case | None:
+    """The kernel's inputs for ``render(scene, params, gp, tex)`` (``params`` after
+    :func:`~diffenv.materials.make_params`), or ``None`` where the kernel is not active or does not
+    cover it: the renderer's fast path (one interface, nearest or bilinear, no Phong lights), its
+    models, and one float32 or float64 dtype for rays, normals, texels and parameters."""
+    from . import materials
+
+    model = next((name for cls, name in _NAMES if isinstance(params, getattr(materials, cls))), None)
+    if model is None or scene.interfaces != 1 or scene.lights or tex.filter not in ("nearest", "bilinear") or not active():
+        return None
+    leaves = [gp.directions, gp.hits.normal, tex.table, *[x for x in jax.tree.leaves(params) if hasattr(x, "dtype")]]
+    dtype = jnp.result_type(*leaves)
+    if any(x.dtype != dtype for x in (gp.directions, gp.hits.normal, tex.table)) or not covers(model, tex.filter, dtype):
+        return None
+    cfg = (model, tex.filter, scene.tir, int(tex.sizes[0]))
+    return Case(cfg, gp.directions, gp.hits.normal, gp.hits.mask, gp.hits.inside, tex.table, param_vector(params, dtype))
+
+
+def image(c: Case) -> jax.Array:
+    """The ``(H, W, 3)`` image of a :class:`Case` (differentiable: see the module docstring)."""
+    return _fused(c.cfg, c.directions, c.normal, c.mask, c.inside, c.table, c.prm)
+
+
+def normal_terms(c: Case, target, sw) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The fit's terms of one view in one pass: ``r = sw * (image - target)``, ``J = d r / d prm``;
+    returns ``(r.r / 2, J^T r (6,), J^T J (6, 6))``, summed in float64 inside the kernel.
+
+    ``target`` is ``(H, W, 3)``, ``sw`` ``(H, W)`` (the square roots of the pixel weights). Not
+    differentiable itself (the fits only solve with it).
+    """
+    model, filter, tir, size = c.cfg
+    spp = c.directions.shape[0]
+    pixels = c.directions.shape[1:-1]
+    n = int(np.prod(pixels, dtype=np.int64))
+    dtype = np.dtype(c.directions.dtype)
+    outs = [jax.ShapeDtypeStruct((1,), dtype), jax.ShapeDtypeStruct((6,), dtype), jax.ShapeDtypeStruct((6, 6), dtype)]
+    call = jax.ffi.ffi_call(f"diffenv_normal_{'f32' if dtype == np.float32 else 'f64'}", outs, vmap_method="sequential")
+    cost, g, H = call(
+        c.directions.reshape(spp, n, 3),
+        c.normal.reshape(spp, n, 3),
+        c.mask.reshape(spp, n),
+        c.inside.reshape(spp, n),
+        c.table,
+        c.prm,
+        jnp.asarray(target, dtype).reshape(n, 3),
+        jnp.asarray(sw, dtype).reshape(n),
+        model=np.int64(MODEL_CODES[model]),
+        filter=np.int64(1 if filter == "bilinear" else 0),
+        tir=np.int64(1 if tir == "black" else 0),
+        size=np.int64(size),
+        spp=np.int64(spp),
+        width=np.int64(pixels[-1] if pixels else 1),
+    )
+    return cost[0], g, H
+
+
 def shade_image(model: str, filter: str, tir: str, texture, directions, hits, eta, bias, scale, power):
     """The ``(H, W, 3)`` mean over samples of the fast path's colours, by the kernel.
 
@@ -205,14 +300,13 @@ def shade_image(model: str, filter: str, tir: str, texture, directions, hits, et
         directions: ``(spp, H, W, 3)`` unit primary directions; ``hits`` their first hits.
         eta: scalar or ``(3,)``; ``bias``, ``scale``, ``power``: scalars (ignored by models without them).
 
-    Equal to ``mean(shade_channel(...), axis=0)`` up to rounding; derivatives are the reference's.
+    Equal to ``mean(shade_channel(...), axis=0)`` up to rounding; derivatives as the reference's.
     """
     dtype = directions.dtype
     eta = jnp.broadcast_to(jnp.asarray(eta, dtype), (3,))
     prm = jnp.concatenate([eta, jnp.stack([jnp.asarray(x, dtype) for x in (bias, scale, power)])])
     cfg = (model, filter, tir, int(texture.sizes[0]))
-    table = texture.table.astype(dtype)
-    return _fused(cfg, directions, hits.normal.astype(dtype), hits.mask, hits.inside, table, prm)
+    return _fused(cfg, directions, hits.normal.astype(dtype), hits.mask, hits.inside, texture.table.astype(dtype), prm)
 
 
 # Registered on import: a program exported by diffenv.exported and loaded in a later process calls

@@ -15,7 +15,7 @@ from .cubemap import CubeMap
 from .errors import InputError
 from .geometry import Hits
 from .limits import BOUNCES_MAX
-from .materials import MODELS, Fresnel, Glass, Mirror, Skybox, make_params
+from .materials import MODELS, make_params
 from .optics import Light
 from .sampling import EDGES, FILTERS, Texture, prepare
 from .shading import EXIT_MODES, TIR_POLICIES, has_fast_path, shade, shade_channel
@@ -216,29 +216,12 @@ def _shade(scene: Scene, params, given_pass, texture, planes: bool, channels: tu
     return jnp.moveaxis(jnp.mean(col, axis=1), 0, -1)
 
 
-def _kernel_model(params) -> str | None:
-    for cls, name in ((Fresnel, "fresnel"), (Glass, "glass"), (Mirror, "mirror"), (Skybox, "skybox")):
-        if isinstance(params, cls):
-            return name
-    return None
-
-
 def _fused_image(scene: Scene, params, gp: GeometryPass, tex: Texture):
     """The fast path's ``(H, W, 3)`` image by the fused CPU kernel (:mod:`diffenv.kernel`), or
     ``None`` where the kernel is not active or does not cover the case (the caller then runs the
-    pure-JAX reference). Covered: the fast path's models, one dtype for rays, texels and
-    parameters (float32 or float64)."""
-    model = _kernel_model(params)
-    if model is None or not kernel.active():
-        return None
-    leaves = [gp.directions, gp.hits.normal, tex.table, *[x for x in jax.tree.leaves(params) if eqx.is_array_like(x)]]
-    dtype = jnp.result_type(*leaves)
-    if gp.directions.dtype != dtype or not kernel.covers(model, tex.filter, dtype):
-        return None
-    get = lambda name, default: getattr(params, name, default)  # noqa: E731
-    return kernel.shade_image(
-        model, tex.filter, scene.tir, tex, gp.directions, gp.hits, get("eta", 1.0), get("bias", 0.0), get("scale", 0.0), get("power", 1.0)
-    )
+    pure-JAX reference)."""
+    c = kernel.case(scene, params, gp, tex)
+    return None if c is None else kernel.image(c)
 
 
 def render(scene: Scene, params=None, geometry_pass: GeometryPass | None = None, texture: Texture | None = None) -> Float[Array, "H W 3"]:

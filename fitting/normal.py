@@ -39,7 +39,7 @@ from jax.sharding import PartitionSpec as P
 from jaxtyping import Array, ArrayLike, Bool, Float, PyTree
 
 import diffenv
-from diffenv import InputError
+from diffenv import InputError, kernel
 
 from .nuisance import render_planes
 from .problem import Problem
@@ -129,6 +129,9 @@ def view_terms(
     """
     scene, (gp, tex, t, w), unravel = view
     sw = jnp.sqrt(w[..., 0])
+    fused = _kernel_terms(material_fn, u, scene, gp, tex, t, sw, unravel)
+    if fused is not None:
+        return fused
 
     def res_z(z):
         out = material_fn(z)
@@ -155,6 +158,33 @@ def view_terms(
     g = sum(jnp.einsum("phw,hw->p", Jc, rc) for Jc, rc in zip(J, r, strict=True))
     H = sum(jnp.einsum("phw,qhw->pq", Jc, Jc) for Jc in J)
     return cost, g, H
+
+
+def _kernel_terms(material_fn, u, scene, gp, tex, t, sw, unravel):
+    """:func:`view_terms` by the fused CPU kernel (:func:`diffenv.kernel.normal_terms`), or ``None``
+    where it does not apply: a nuisance (exposure, pose), or a case the kernel does not cover.
+
+    The kernel returns the terms in the six material parameters ``prm`` (eta RGB, bias, scale,
+    power) in one pass over the pixels; with ``A = d prm / d u`` (the reparametrisation, a
+    ``(6, p)`` Jacobian without any rendering) ``g = A^T g_prm`` and ``H = A^T H_prm A``.
+    """
+    z0 = unravel(u)
+    out = material_fn(z0)
+    material, nuisance = out if isinstance(out, tuple) else (out, None)
+    if nuisance:
+        return None
+    material = diffenv.make_params(scene.model, material)
+    case = kernel.case(scene, material, gp, tex)
+    if case is None:
+        return None
+
+    def prm_of(v):
+        m = material_fn(unravel(v))
+        return kernel.param_vector(diffenv.make_params(scene.model, m[0] if isinstance(m, tuple) else m), case.prm.dtype)
+
+    A = jax.jacfwd(prm_of)(u)
+    cost, g6, H6 = kernel.normal_terms(case, t, sw)
+    return cost, A.T @ g6, A.T @ H6 @ A
 
 
 def _scan_group(view_fn, batched, shared, length):

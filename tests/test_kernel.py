@@ -17,6 +17,7 @@ then check them against the kernel's own values.
 import dataclasses
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -254,3 +255,31 @@ def test_parameter_tangents_take_the_kernel_jacobian(monkeypatch):
     want = (jax.jit(jax.grad(lambda q: loss(q)))(p), jax.jit(lambda q: fwd(q))(p))
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_normal_terms_equal_the_reference_view_terms(monkeypatch):
+    """The fit's per-view ``(cost, g, H)`` from the kernel's one pass (float64 sums) against the
+    reference's forward tangents and einsums, through a reparametrisation (``eta = 0.5 + u^2``)."""
+    from fitting.normal import view_terms
+
+    scene = _scene(spp=2)
+    gp, tex = diffenv.geometry_pass(scene), diffenv.prepare_texture(scene)
+    target = jnp.asarray(np.random.default_rng(2).uniform(size=(16, 20, 3)))
+    w = jnp.asarray(np.random.default_rng(3).uniform(0.5, 1.0, size=(16, 20, 1)))
+    z = {"eta": jnp.array([0.4, 0.41, 0.42]), "bias": jnp.asarray(0.1), "scale": jnp.asarray(0.9), "power": jnp.asarray(2.0)}
+    u, unravel = jax.flatten_util.ravel_pytree(z)
+
+    def material_fn(z):
+        return diffenv.Dispersion(0.5 + z["eta"] ** 2, z["bias"], z["scale"], z["power"])
+
+    def terms(u, per_channel):
+        return view_terms(material_fn, u, (scene, (gp, tex, target, w), unravel), per_channel)
+
+    monkeypatch.setenv(kernel.ENV, "auto")
+    assert "diffenv_normal" in str(jax.make_jaxpr(lambda v: terms(v, True))(u))
+    got = jax.jit(lambda v: terms(v, True))(u)
+    monkeypatch.setenv(kernel.ENV, "jax")
+    for per_channel in (True, False):
+        want = jax.jit(lambda v, pc=per_channel: terms(v, pc))(u)
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-13 * float(np.abs(b).max()))
