@@ -124,10 +124,9 @@ struct Texture {
   int64_t S;
   bool bilinear;
 
-  inline T at(int64_t i, int64_t ch) const {
-    i = std::min(std::max(i, int64_t(0)), ntexels - 1);
-    return table[i * nc + ch];
-  }
+  // i is in range by construction: face in [0, 6), row and column in [0, S + 2) (the caller checks
+  // that the table holds six padded faces).
+  inline T at(int64_t i, int64_t ch) const { return table[i * nc + ch]; }
 
   inline T read(const Tap<T>& tp, int64_t ch) const {
     if (tp.zero) return T(0);
@@ -155,13 +154,26 @@ inline T fresnel_from_base(T base, T bias, T scale, T power) {
   return w < 0 ? T(0) : (w > 1 ? T(1) : w);
 }
 
-// The colour of one ray in channels 0..2 (diffenv.shading.shade_channel).
+// A ray's lookups, located but not yet read: the reflection (or background) tap and one
+// refraction tap per channel. Splitting the work lets a tile locate all its taps, prefetch their
+// texels and only then read them (the texel loads miss the cache otherwise: 19 MB at 512^2).
 template <typename T>
-inline void shade_ray(const Texture<T>& tex, const T* I, const T* n_out, bool hit, bool inside, const T* prm, int64_t model,
-                      bool tir_black, T* col) {
+struct RayTaps {
+  Tap<T> a;     // along the reflection (hits) or the ray (misses, skybox)
+  Tap<T> t[3];  // along each channel's refraction
+  T w;          // the Fresnel weight
+  uint8_t kind; // 0: the colour is a; 1: refraction (glass); 2: Fresnel blend
+  uint8_t tir;  // bit c: channel c is in total internal reflection
+};
+
+template <typename T>
+inline void locate_ray(const Texture<T>& tex, const T* I, const T* n_out, bool hit, bool inside, const T* prm, int64_t model,
+                       RayTaps<T>& rt) {
+  rt.kind = 0;
+  rt.tir = 0;
+  rt.w = T(0);
   if (model == kSkybox) {
-    const Tap<T> tp = locate(I[0], I[1], I[2], tex.S, tex.bilinear);
-    for (int c = 0; c < 3; ++c) col[c] = tex.read(tp, c);
+    rt.a = locate(I[0], I[1], I[2], tex.S, tex.bilinear);
     return;
   }
   const T sgn = inside ? T(-1) : T(1);
@@ -170,28 +182,65 @@ inline void shade_ray(const Texture<T>& tex, const T* I, const T* n_out, bool hi
   const T two_d = T(2) * d;
   T Ad[3];
   for (int i = 0; i < 3; ++i) Ad[i] = hit ? I[i] - two_d * N[i] : I[i];
-  const Tap<T> ta = locate(Ad[0], Ad[1], Ad[2], tex.S, tex.bilinear);
-  T A[3];
-  for (int c = 0; c < 3; ++c) A[c] = tex.read(ta, c);
-  if (model == kMirror || !hit) {
-    for (int c = 0; c < 3; ++c) col[c] = A[c];
-    return;
-  }
-  T w = T(0);
-  if (model == kFresnel) w = fresnel_from_base(T(1) + d, prm[3], prm[4], prm[5]);
+  rt.a = locate(Ad[0], Ad[1], Ad[2], tex.S, tex.bilinear);
+  if (model == kMirror || !hit) return;
+  rt.kind = model == kFresnel ? 2 : 1;
+  if (model == kFresnel) rt.w = fresnel_from_base(T(1) + d, prm[3], prm[4], prm[5]);
   for (int c = 0; c < 3; ++c) {
     T e = prm[c];
     if (inside) e = e != 0 ? T(1) / e : T(1);
     const T k = T(1) - e * e * (T(1) - d * d);
-    T v;
     if (k < 0) {
-      v = tir_black ? T(0) : A[c];
+      rt.tir |= uint8_t(1u << c);
     } else {
       const T f = e * d + (k > 0 ? std::sqrt(k) : T(0));
-      v = tex.lookup(e * I[0] - f * N[0], e * I[1] - f * N[1], e * I[2] - f * N[2], c);
+      rt.t[c] = locate(e * I[0] - f * N[0], e * I[1] - f * N[1], e * I[2] - f * N[2], tex.S, tex.bilinear);
     }
-    col[c] = model == kFresnel ? w * A[c] + (T(1) - w) * v : v;
   }
+}
+
+template <typename T>
+inline void prefetch_tap(const Texture<T>& tex, const Tap<T>& tp) {
+  if (tp.zero) return;
+  const T* row = tex.table + tp.base * tex.nc;
+  __builtin_prefetch(row);
+  if (tex.bilinear) {
+    const int64_t next = (tex.S + 2) * tex.nc;
+    __builtin_prefetch(row + 2 * tex.nc - 1);  // a tap's two texels may straddle two cache lines
+    __builtin_prefetch(row + next);
+    __builtin_prefetch(row + next + 2 * tex.nc - 1);
+  }
+}
+
+template <typename T>
+inline void prefetch_ray(const Texture<T>& tex, const RayTaps<T>& rt) {
+  prefetch_tap(tex, rt.a);
+  if (rt.kind == 0) return;
+  for (int c = 0; c < 3; ++c)
+    if (!(rt.tir >> c & 1)) prefetch_tap(tex, rt.t[c]);
+}
+
+template <typename T>
+inline void read_ray(const Texture<T>& tex, const RayTaps<T>& rt, bool tir_black, T* col) {
+  T A[3];
+  for (int c = 0; c < 3; ++c) A[c] = tex.read(rt.a, c);
+  if (rt.kind == 0) {
+    for (int c = 0; c < 3; ++c) col[c] = A[c];
+    return;
+  }
+  for (int c = 0; c < 3; ++c) {
+    const T v = (rt.tir >> c & 1) ? (tir_black ? T(0) : A[c]) : tex.read(rt.t[c], c);
+    col[c] = rt.kind == 2 ? rt.w * A[c] + (T(1) - rt.w) * v : v;
+  }
+}
+
+// The colour of one ray in channels 0..2 (diffenv.shading.shade_channel).
+template <typename T>
+inline void shade_ray(const Texture<T>& tex, const T* I, const T* n_out, bool hit, bool inside, const T* prm, int64_t model,
+                      bool tir_black, T* col) {
+  RayTaps<T> rt;
+  locate_ray(tex, I, n_out, hit, inside, prm, model, rt);
+  read_ray(tex, rt, tir_black, col);
 }
 
 // d(s, t)/dr of diffenv.faces.face_st_xyz (the face held fixed), for a non-zero direction: with
@@ -399,6 +448,36 @@ ffi::Error run(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit,
   constexpr int64_t kTile = 16;
   const int64_t H = P / width;
   const int64_t nbands = (H + kTile - 1) / kTile;
+  if (jac == nullptr) {
+    // Colours only: per tile and sample, locate every ray's taps and prefetch their texels, then
+    // read them (the reads of one ray no longer wait for its own locates).
+    parallel_chunks(pool, nbands, [=](int64_t band) {
+      RayTaps<T> taps[kTile * kTile];
+      T acc[kTile * kTile][3];
+      const int64_t r0 = band * kTile, r1 = std::min(H, r0 + kTile);
+      for (int64_t c0 = 0; c0 < width; c0 += kTile) {
+        const int64_t c1 = std::min(width, c0 + kTile), tw = c1 - c0;
+        const int64_t m = (r1 - r0) * tw;
+        for (int64_t s = 0; s < spp; ++s) {
+          for (int64_t i = 0; i < m; ++i) {
+            const int64_t r = s * P + (r0 + i / tw) * width + c0 + i % tw;
+            locate_ray(tex, I + 3 * r, Nrm + 3 * r, hit[r], ins[r], prm, model, taps[i]);
+            prefetch_ray(tex, taps[i]);
+          }
+          for (int64_t i = 0; i < m; ++i) {
+            T col[3];
+            read_ray(tex, taps[i], black, col);
+            for (int c = 0; c < 3; ++c) acc[i][c] = s == 0 ? col[c] : acc[i][c] + col[c];
+          }
+        }
+        for (int64_t i = 0; i < m; ++i) {
+          const int64_t p = (r0 + i / tw) * width + c0 + i % tw;
+          for (int c = 0; c < 3; ++c) o[3 * p + c] = acc[i][c] / count;
+        }
+      }
+    });
+    return ffi::Error::Success();
+  }
   parallel_chunks(pool, nbands, [=](int64_t band) {
     const int64_t r0 = band * kTile, r1 = std::min(H, r0 + kTile);
     for (int64_t c0 = 0; c0 < width; c0 += kTile) {
@@ -410,21 +489,17 @@ ffi::Error run(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit,
           T jacc[3][6] = {};
           for (int64_t s = 0; s < spp; ++s) {
             const int64_t r = s * P + p;
-            T col[3];
-            if (jac == nullptr) {
-              shade_ray(tex, I + 3 * r, Nrm + 3 * r, hit[r], ins[r], prm, model, black, col);
-            } else {
-              T jr[3][6];
-              shade_ray_jac(tex, I + 3 * r, Nrm + 3 * r, hit[r], ins[r], prm, model, black, col, jr);
-              for (int c = 0; c < 3; ++c)
-                for (int j = 0; j < 6; ++j) jacc[c][j] = s == 0 ? jr[c][j] : jacc[c][j] + jr[c][j];
+            T col[3], jr[3][6];
+            shade_ray_jac(tex, I + 3 * r, Nrm + 3 * r, hit[r], ins[r], prm, model, black, col, jr);
+            for (int c = 0; c < 3; ++c) {
+              acc[c] = s == 0 ? col[c] : acc[c] + col[c];
+              for (int j = 0; j < 6; ++j) jacc[c][j] = s == 0 ? jr[c][j] : jacc[c][j] + jr[c][j];
             }
-            for (int c = 0; c < 3; ++c) acc[c] = s == 0 ? col[c] : acc[c] + col[c];
           }
-          for (int c = 0; c < 3; ++c) o[3 * p + c] = acc[c] / count;
-          if (jac != nullptr)
-            for (int c = 0; c < 3; ++c)
-              for (int j = 0; j < 6; ++j) jac[18 * p + 6 * c + j] = jacc[c][j] / count;
+          for (int c = 0; c < 3; ++c) {
+            o[3 * p + c] = acc[c] / count;
+            for (int j = 0; j < 6; ++j) jac[18 * p + 6 * c + j] = jacc[c][j] / count;
+          }
         }
       }
     }
