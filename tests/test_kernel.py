@@ -138,11 +138,18 @@ def test_render_takes_the_kernel_where_it_covers_the_case(monkeypatch):
     p = diffenv.Dispersion()
     assert _uses_kernel(diffenv.render, _scene(), p)
     assert _uses_kernel(lambda s: diffenv.render_planes(s, p)[0], _scene())
+
+    def covered(scene, params):
+        gp, tex = diffenv.geometry_pass(scene), diffenv.prepare_texture(scene)
+        return kernel.case(scene, diffenv.make_params(scene.model, params), gp, tex) is not None
+
+    assert covered(_scene(), p) and covered(_scene("mirror"), diffenv.Mirror()) and covered(_scene(filt="nearest"), p)
     # Not covered: the reference runs.
-    assert not _uses_kernel(diffenv.render, _scene(filt="trilinear"), p)
-    assert not _uses_kernel(diffenv.render, _scene(interfaces=2), p)
-    assert not _uses_kernel(diffenv.render, _scene("glossy"), diffenv.Glossy())
+    assert not covered(_scene(filt="trilinear"), p)
+    assert not covered(_scene(interfaces=2), p)
+    assert not covered(_scene("glossy"), diffenv.Glossy())
     monkeypatch.setenv(kernel.ENV, "jax")
+    assert not covered(_scene(), p)
     assert not _uses_kernel(diffenv.render, _scene(), p)
 
 
