@@ -384,6 +384,26 @@ inline void shade_ray_jac(const Texture<T>& tex, const T* I, const T* n_out, boo
   }
 }
 
+// The mean over a pixel's samples of shade_ray_jac: rays s * P + p for s < spp.
+template <typename T>
+inline void pixel_jac(const Texture<T>& tex, const T* I, const T* Nrm, const bool* hit, const bool* ins, const T* prm, int64_t model,
+                      bool black, int64_t p, int64_t P, int64_t spp, T* col, T (*jac)[6]) {
+  for (int64_t s = 0; s < spp; ++s) {
+    const int64_t r = s * P + p;
+    T cr[3], jr[3][6];
+    shade_ray_jac(tex, I + 3 * r, Nrm + 3 * r, hit[r], ins[r], prm, model, black, cr, jr);
+    for (int c = 0; c < 3; ++c) {
+      col[c] = s == 0 ? cr[c] : col[c] + cr[c];
+      for (int j = 0; j < 6; ++j) jac[c][j] = s == 0 ? jr[c][j] : jac[c][j] + jr[c][j];
+    }
+  }
+  const T count = T(spp);
+  for (int c = 0; c < 3; ++c) {
+    col[c] /= count;
+    for (int j = 0; j < 6; ++j) jac[c][j] /= count;
+  }
+}
+
 // Runs body(chunk) for chunk in [0, nchunks) on the caller and up to workers - 1 tasks of XLA's
 // intra-op pool. Chunks are claimed from a shared counter, so the caller never waits for a task
 // that has not started: it finishes every unclaimed chunk itself, then waits for the claimed ones.
@@ -485,20 +505,11 @@ ffi::Error run(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit,
       for (int64_t row = r0; row < r1; ++row) {
         for (int64_t cl = c0; cl < c1; ++cl) {
           const int64_t p = row * width + cl;
-          T acc[3] = {T(0), T(0), T(0)};
-          T jacc[3][6] = {};
-          for (int64_t s = 0; s < spp; ++s) {
-            const int64_t r = s * P + p;
-            T col[3], jr[3][6];
-            shade_ray_jac(tex, I + 3 * r, Nrm + 3 * r, hit[r], ins[r], prm, model, black, col, jr);
-            for (int c = 0; c < 3; ++c) {
-              acc[c] = s == 0 ? col[c] : acc[c] + col[c];
-              for (int j = 0; j < 6; ++j) jacc[c][j] = s == 0 ? jr[c][j] : jacc[c][j] + jr[c][j];
-            }
-          }
+          T col[3], jc[3][6];
+          pixel_jac(tex, I, Nrm, hit, ins, prm, model, black, p, P, spp, col, jc);
           for (int c = 0; c < 3; ++c) {
-            o[3 * p + c] = acc[c] / count;
-            for (int j = 0; j < 6; ++j) jac[18 * p + 6 * c + j] = jacc[c][j] / count;
+            o[3 * p + c] = col[c];
+            for (int j = 0; j < 6; ++j) jac[18 * p + 6 * c + j] = jc[c][j];
           }
         }
       }
@@ -527,27 +538,17 @@ ffi::Error normal_terms(ffi::ThreadPool& pool, const T* I, const T* Nrm, const b
   constexpr int kTerms = 1 + 6 + 36;
   std::vector<double> part(size_t(nbands) * kTerms, 0.0);
   double* parts = part.data();
-  const T count = T(spp);
   parallel_chunks(pool, nbands, [=](int64_t band) {
     double* acc = parts + band * kTerms;
     const int64_t r0 = band * kRows, r1 = std::min(H_, r0 + kRows);
     for (int64_t p = r0 * width; p < r1 * width; ++p) {
-      T col[3] = {T(0), T(0), T(0)};
-      T jac[3][6] = {};
-      for (int64_t s = 0; s < spp; ++s) {
-        const int64_t r = s * P + p;
-        T cr[3], jr[3][6];
-        shade_ray_jac(tex, I + 3 * r, Nrm + 3 * r, hit[r], ins[r], prm, model, black, cr, jr);
-        for (int c = 0; c < 3; ++c) {
-          col[c] = s == 0 ? cr[c] : col[c] + cr[c];
-          for (int j = 0; j < 6; ++j) jac[c][j] = s == 0 ? jr[c][j] : jac[c][j] + jr[c][j];
-        }
-      }
+      T col[3], jac[3][6];
+      pixel_jac(tex, I, Nrm, hit, ins, prm, model, black, p, P, spp, col, jac);
       const double w = double(sw[p]);
       for (int c = 0; c < 3; ++c) {
-        const double res = w * (double(col[c] / count) - double(target[3 * p + c]));
+        const double res = w * (double(col[c]) - double(target[3 * p + c]));
         double row[6];
-        for (int j = 0; j < 6; ++j) row[j] = w * double(jac[c][j] / count);
+        for (int j = 0; j < 6; ++j) row[j] = w * double(jac[c][j]);
         acc[0] += 0.5 * res * res;
         for (int j = 0; j < 6; ++j) {
           acc[1 + j] += row[j] * res;

@@ -126,30 +126,35 @@ def covers(model: str, filter: str, dtype) -> bool:
     return model in MODEL_CODES and filter in ("nearest", "bilinear") and np.dtype(dtype) in TARGETS
 
 
+def _rays(directions, normal, mask, inside):
+    """The ray arrays as the kernel takes them: ``(spp, P, 3)`` and ``(spp, P)``."""
+    spp, n = directions.shape[0], int(np.prod(directions.shape[1:-1], dtype=np.int64))
+    return directions.reshape(spp, n, 3), normal.reshape(spp, n, 3), mask.reshape(spp, n), inside.reshape(spp, n)
+
+
+def _attrs(cfg, directions) -> dict:
+    """The kernel's attributes for ``cfg`` and ``(spp, H, W, 3)`` directions."""
+    model, filter, tir, size = cfg
+    pixels = directions.shape[1:-1]
+    return dict(
+        model=np.int64(MODEL_CODES[model]),
+        filter=np.int64(1 if filter == "bilinear" else 0),
+        tir=np.int64(1 if tir == "black" else 0),
+        size=np.int64(size),
+        spp=np.int64(directions.shape[0]),
+        width=np.int64(pixels[-1] if pixels else 1),
+    )
+
+
 def _call(cfg, directions, normal, mask, inside, table, prm, jacobian: bool = False):
     """The kernel: the ``(*pixels, 3)`` image, and with ``jacobian`` also ``(*pixels, 3, 6)``,
     d image / d ``prm``."""
-    model, filter, tir, size = cfg
-    spp = directions.shape[0]
     pixels = directions.shape[1:-1]
     n = int(np.prod(pixels, dtype=np.int64))
     dtype = np.dtype(directions.dtype)
     outs = [jax.ShapeDtypeStruct((n, 3), dtype)] + ([jax.ShapeDtypeStruct((n, 3, 6), dtype)] if jacobian else [])
     call = jax.ffi.ffi_call((JAC_TARGETS if jacobian else TARGETS)[dtype], outs, vmap_method="sequential")
-    res = call(
-        directions.reshape(spp, n, 3),
-        normal.reshape(spp, n, 3),
-        mask.reshape(spp, n),
-        inside.reshape(spp, n),
-        table,
-        prm,
-        model=np.int64(MODEL_CODES[model]),
-        filter=np.int64(1 if filter == "bilinear" else 0),
-        tir=np.int64(1 if tir == "black" else 0),
-        size=np.int64(size),
-        spp=np.int64(spp),
-        width=np.int64(pixels[-1] if pixels else 1),
-    )
+    res = call(*_rays(directions, normal, mask, inside), table, prm, **_attrs(cfg, directions))
     img = res[0].reshape(*pixels, 3)
     return (img, res[1].reshape(*pixels, 3, 6)) if jacobian else img
 
@@ -202,7 +207,7 @@ def _fused_jvp(cfg, primals, tangents):
         if model in ("skybox", "mirror") or isinstance(t_prm, SymbolicZero):
             out = _fused(cfg, *primals)
             return out, jnp.zeros_like(out)
-        out, jac = _call(cfg, *primals, jacobian=True)
+        out, jac = _fused_jac(cfg, *primals)
         return out, jnp.einsum("...cj,j->...c", jac, t_prm)
     out = _fused(cfg, *primals)
     tangents = tuple(_instantiate(t, p) for t, p in zip(tangents, primals, strict=True))
@@ -211,6 +216,22 @@ def _fused_jvp(cfg, primals, tangents):
 
 
 _fused.defjvp(_fused_jvp, symbolic_zeros=True)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _fused_jac(cfg, directions, normal, mask, inside, table, prm):
+    """``(image, d image / d prm)`` by the kernel; its own derivatives (second order and beyond,
+    e.g. ``jax.hessian`` in the parameters) are the reference's."""
+    return _call(cfg, directions, normal, mask, inside, table, prm, jacobian=True)
+
+
+@_fused_jac.defjvp
+def _fused_jac_jvp(cfg, primals, tangents):
+    def reference_pair(*args):
+        return _reference(cfg, *args), jax.jacfwd(lambda q: _reference(cfg, *args[:-1], q))(args[-1])
+
+    _, tangent = jax.jvp(reference_pair, primals, tangents)
+    return _fused_jac(cfg, *primals), tangent
 
 
 class Case(NamedTuple):
@@ -264,28 +285,14 @@ def normal_terms(c: Case, target, sw) -> tuple[jax.Array, jax.Array, jax.Array]:
     ``target`` is ``(H, W, 3)``, ``sw`` ``(H, W)`` (the square roots of the pixel weights). Not
     differentiable itself (the fits only solve with it).
     """
-    model, filter, tir, size = c.cfg
-    spp = c.directions.shape[0]
     pixels = c.directions.shape[1:-1]
     n = int(np.prod(pixels, dtype=np.int64))
     dtype = np.dtype(c.directions.dtype)
     outs = [jax.ShapeDtypeStruct((1,), dtype), jax.ShapeDtypeStruct((6,), dtype), jax.ShapeDtypeStruct((6, 6), dtype)]
     call = jax.ffi.ffi_call(f"diffenv_normal_{'f32' if dtype == np.float32 else 'f64'}", outs, vmap_method="sequential")
+    rays = _rays(c.directions, c.normal, c.mask, c.inside)
     cost, g, H = call(
-        c.directions.reshape(spp, n, 3),
-        c.normal.reshape(spp, n, 3),
-        c.mask.reshape(spp, n),
-        c.inside.reshape(spp, n),
-        c.table,
-        c.prm,
-        jnp.asarray(target, dtype).reshape(n, 3),
-        jnp.asarray(sw, dtype).reshape(n),
-        model=np.int64(MODEL_CODES[model]),
-        filter=np.int64(1 if filter == "bilinear" else 0),
-        tir=np.int64(1 if tir == "black" else 0),
-        size=np.int64(size),
-        spp=np.int64(spp),
-        width=np.int64(pixels[-1] if pixels else 1),
+        *rays, c.table, c.prm, jnp.asarray(target, dtype).reshape(n, 3), jnp.asarray(sw, dtype).reshape(n), **_attrs(c.cfg, c.directions)
     )
     return cost[0], g, H
 

@@ -290,3 +290,25 @@ def test_normal_terms_equal_the_reference_view_terms(monkeypatch):
         want = jax.jit(lambda v, pc=per_channel: terms(v, pc))(u)
         for a, b in zip(got, want, strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-13 * float(np.abs(b).max()))
+
+
+@pytest.mark.slow
+def test_second_derivatives_in_the_parameters_equal_the_reference(monkeypatch):
+    """``jax.hessian`` through the kernel's Jacobian (its JVP is the reference's) equals the reference's."""
+    scene, p = _scene(), diffenv.Dispersion()
+    gp, tex = diffenv.geometry_pass(scene), diffenv.prepare_texture(scene)
+    w = jnp.asarray(np.random.default_rng(4).uniform(size=(16, 20, 3)))
+    x = kernel.param_vector(p, jnp.float64)
+
+    def hess(mode):
+        monkeypatch.setenv(kernel.ENV, mode)
+
+        def loss(v):  # a new function per mode: traces are cached by function
+            q = diffenv.Dispersion(v[:3], v[3], v[4], v[5])
+            return jnp.sum(w * diffenv.render(scene, q, gp, tex) ** 2)
+
+        return np.asarray(jax.jit(jax.hessian(loss))(x))
+
+    a, b = hess("auto"), hess("jax")
+    assert a.shape == (6, 6) and np.all(np.isfinite(a)) and np.abs(a).max() > 1e-3
+    np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * np.abs(b).max())
