@@ -91,9 +91,26 @@ def test_mode_from_environment(monkeypatch):
         kernel.mode()
 
 
-@pytest.mark.parametrize("name", list(MODELS))
-@pytest.mark.parametrize("filt", ["nearest", "bilinear"])
-@pytest.mark.parametrize("tir", ["reflect", "black"])
+def _grid(core, **axes):
+    """Every combination of ``axes`` (in order), those not in ``core`` marked slow (each combination
+    is one more compilation of the reference; the default run keeps one of each kind)."""
+    import itertools
+
+    names = list(axes)
+    out = []
+    for combo in itertools.product(*axes.values()):
+        marks = () if combo in core else (pytest.mark.slow,)
+        out.append(pytest.param(*combo, marks=marks, id="-".join(map(str, combo))))
+    return pytest.mark.parametrize(",".join(names), out)
+
+
+@_grid(
+    {(m, "bilinear", "reflect") for m in MODELS}
+    | {("dispersion", "nearest", "reflect"), ("glass", "nearest", "black"), ("dispersion", "bilinear", "black")},
+    name=list(MODELS),
+    filt=["nearest", "bilinear"],
+    tir=["reflect", "black"],
+)
 def test_float64_agrees_with_reference(name, filt, tir):
     env = diffenv.procedural_envmap(16, "checker")
     for edges in ("clamp", "seamless"):
@@ -102,9 +119,12 @@ def test_float64_agrees_with_reference(name, filt, tir):
         np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
 
 
-@pytest.mark.parametrize("name", ["mirror", "glass", "dispersion"])
-@pytest.mark.parametrize("filt", ["nearest", "bilinear"])
-@pytest.mark.parametrize("kind", ["ramp", "checker"])
+@_grid(
+    {("dispersion", "bilinear", "checker"), ("glass", "bilinear", "ramp"), ("mirror", "nearest", "checker")},
+    name=["mirror", "glass", "dispersion"],
+    filt=["nearest", "bilinear"],
+    kind=["ramp", "checker"],
+)
 def test_float32_agrees_with_reference(name, filt, kind):
     env = diffenv.procedural_envmap(16, kind)
     got, ref, tex = _both(name, filt, "seamless", "reflect", jnp.float32, env)
@@ -215,9 +235,12 @@ PARAM_SETS = {
 }
 
 
-@pytest.mark.parametrize("name", ["glass", "fresnel", "dispersion"])
-@pytest.mark.parametrize("filt", ["nearest", "bilinear"])
-@pytest.mark.parametrize("tir", ["reflect", "black"])
+@_grid(
+    {("dispersion", "bilinear", "reflect"), ("glass", "bilinear", "black"), ("fresnel", "nearest", "reflect")},
+    name=["glass", "fresnel", "dispersion"],
+    filt=["nearest", "bilinear"],
+    tir=["reflect", "black"],
+)
 def test_jacobian_equals_reference_derivatives(name, filt, tir):
     """The kernel's d colour / d params against jacfwd of the reference (float64), at random rays
     (inside and outside hits, TIR, misses, zero directions) and at the Fresnel weight's extremes;
