@@ -3,8 +3,10 @@
 // One pass over the pixels computes what diffenv.shading.shade_channel computes for the
 // renderer's fast path (one interface; Skybox, Mirror, Glass, Fresnel or dispersion; nearest or
 // bilinear lookups in a padded texture), averaged over the camera's samples. Every operation is
-// the reference's, in the same order and precision (no contraction into fused multiply-adds:
-// so the two agree to rounding. The Jacobian targets also return d colour / d params, the
+// the reference's, in the same order and precision, so the two agree to rounding. Both let the
+// compiler contract a*b + c into fused multiply-adds (XLA does on CPUs with FMA; this library is
+// built with -ffp-contract=fast for the building CPU), not always the same ones: in float32 a
+// direction can differ by an ulp (docs/conventions.md §6.2). The Jacobian targets also return d colour / d params, the
 // derivatives the reference's automatic differentiation gives (diffenv.kernel uses them when only
 // the material parameters carry tangents, as in the fits; other tangents take the reference's JVP).
 //
@@ -602,6 +604,36 @@ ffi::Error shade_jac_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffe
 }
 
 }  // namespace
+
+// Whether this CPU has the instructions the library was compiled for (-march=native on another
+// machine would die of SIGILL): diffenv.kernel asks before registering. Compiled for the baseline.
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+extern "C" __attribute__((target("arch=x86-64"))) int DiffenvCpuSupported() {
+  __builtin_cpu_init();
+  int ok = 1;
+#ifdef __SSE4_2__
+  ok &= __builtin_cpu_supports("sse4.2") ? 1 : 0;
+#endif
+#ifdef __AVX__
+  ok &= __builtin_cpu_supports("avx") ? 1 : 0;
+#endif
+#ifdef __AVX2__
+  ok &= __builtin_cpu_supports("avx2") ? 1 : 0;
+#endif
+#ifdef __FMA__
+  ok &= __builtin_cpu_supports("fma") ? 1 : 0;
+#endif
+#ifdef __BMI2__
+  ok &= __builtin_cpu_supports("bmi2") ? 1 : 0;
+#endif
+#ifdef __AVX512F__
+  ok &= __builtin_cpu_supports("avx512f") ? 1 : 0;
+#endif
+  return ok;
+}
+#else
+extern "C" int DiffenvCpuSupported() { return 1; }
+#endif
 
 #define DIFFENV_ARGS(DT)                                                                                                \
   ffi::Ffi::Bind()                                                                                                      \

@@ -28,6 +28,7 @@ import functools
 import hashlib
 import os
 import sys
+import warnings
 from pathlib import Path
 from typing import NamedTuple
 
@@ -91,9 +92,12 @@ def _register() -> str | None:
         return None
     try:
         lib = ctypes.CDLL(str(path))
+        if not lib.DiffenvCpuSupported():  # built for instructions (-march=native) this CPU lacks
+            raise OSError("the library was built for another CPU (reinstall, or build with -C cmake.define.DIFFENV_NATIVE=OFF)")
         for target, symbol in _SYMBOLS.items():
             jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
-    except (OSError, AttributeError):
+    except Exception as e:  # any failure (e.g. an FFI API newer than this jaxlib's): the reference runs
+        warnings.warn(f"diffenv's fused CPU kernel ({path}) is not used: {e}", RuntimeWarning, stacklevel=2)
         return None
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
@@ -262,8 +266,10 @@ def case(scene, params, gp, tex) -> Case | None:
     models, and one float32 or float64 dtype for rays, normals, texels and parameters."""
     from . import materials
 
+    if gp is None or tex is None or not active():
+        return None
     model = next((name for cls, name in _NAMES if isinstance(params, getattr(materials, cls))), None)
-    if model is None or scene.interfaces != 1 or scene.lights or tex.filter not in ("nearest", "bilinear") or not active():
+    if model is None or scene.interfaces != 1 or scene.lights or tex.filter not in ("nearest", "bilinear") or tex.filter != scene.filter:
         return None
     leaves = [gp.directions, gp.hits.normal, tex.table, *[x for x in jax.tree.leaves(params) if hasattr(x, "dtype")]]
     dtype = jnp.result_type(*leaves)

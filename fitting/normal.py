@@ -162,7 +162,8 @@ def view_terms(
 
 def _kernel_terms(material_fn, u, scene, gp, tex, t, sw, unravel):
     """:func:`view_terms` by the fused CPU kernel (:func:`diffenv.kernel.normal_terms`), or ``None``
-    where it does not apply: a nuisance (exposure, pose), or a case the kernel does not cover.
+    where it does not apply: a nuisance (exposure, pose), a view without a prepared pass or texture,
+    targets of another dtype, or a case the kernel does not cover.
 
     The kernel returns the terms in the six material parameters ``prm`` (eta RGB, bias, scale,
     power) in one pass over the pixels; with ``A = d prm / d u`` (the reparametrisation, a
@@ -175,7 +176,8 @@ def _kernel_terms(material_fn, u, scene, gp, tex, t, sw, unravel):
         return None
     material = diffenv.make_params(scene.model, material)
     case = kernel.case(scene, material, gp, tex)
-    if case is None:
+    # Targets or weights of another dtype would promote the reference's residuals: it runs then.
+    if case is None or t.dtype != case.prm.dtype or sw.dtype != case.prm.dtype:
         return None
 
     def prm_of(v):

@@ -431,7 +431,9 @@ def test_stability_sweep_tiny_has_no_nan_or_inf():
     stage (each row is one more compilation): no NaN/Inf in values, JVPs or VJPs."""
     mod = _stability_module()
     rows = mod.sweep(n=512, models=("fresnel",), modes=(("bilinear", "seamless"),), dtypes=("float32",), fd_samples=0, image=5, seed=0)
-    assert [r["stage"] for r in rows] == ["optics", "sampling", "render", "kernel"]
+    from diffenv import kernel
+
+    assert [r["stage"] for r in rows] == ["optics", "sampling", "render"] + (["kernel"] if kernel.active() else [])
     bad = [r for r in rows if r["nonfinite"] != 0]
     assert not bad, f"non-finite values in the sweep: {bad}"
     assert all(r["configs"] > 0 for r in rows)

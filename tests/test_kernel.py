@@ -159,8 +159,8 @@ def test_render_takes_the_kernel_where_it_covers_the_case(monkeypatch):
     assert _uses_kernel(diffenv.render, _scene(), p)
     assert _uses_kernel(lambda s: diffenv.render_planes(s, p)[0], _scene())
 
-    def covered(scene, params):
-        gp, tex = diffenv.geometry_pass(scene), diffenv.prepare_texture(scene)
+    def covered(scene, params):  # shapes and dtypes are all case() looks at: no rendering
+        gp, tex = jax.eval_shape(diffenv.geometry_pass, scene), jax.eval_shape(diffenv.prepare_texture, scene)
         return kernel.case(scene, diffenv.make_params(scene.model, params), gp, tex) is not None
 
     assert covered(_scene(), p) and covered(_scene("mirror"), diffenv.Mirror()) and covered(_scene(filt="nearest"), p)
@@ -197,18 +197,22 @@ def _derivatives(mode, monkeypatch, scene, p, w):
     args = (p, scene.envmap.faces, jnp.array([0.05, -0.02, 0.1]))
     rev = jax.jit(jax.grad(f, argnums=(0, 1, 2)))(*args)
     tangents = jax.tree.map(lambda x: jnp.full_like(x, 0.3), args)
-    fwd = jax.jit(lambda *a: jax.jvp(f, a, tangents))(*args)
-    return jax.tree.leaves(rev), jax.tree.leaves(fwd)
+    fwd = jax.jit(lambda *a: jax.jvp(f, a, tangents)[1])(*args) if mode == "auto" else None
+    return jax.tree.leaves(rev), fwd, jax.tree.leaves(tangents)
 
 
 def test_derivatives_equal_the_reference(monkeypatch):
+    """Reverse mode through the kernel equals the reference's; forward mode through the kernel
+    equals the reference's directional derivative <grad, t> (one compile fewer than its JVP)."""
     scene, p = _scene(spp=2), diffenv.Dispersion()
     w = jnp.asarray(np.random.default_rng(0).uniform(size=(16, 20, 3)))
-    (ra, fa), (rb, fb) = _derivatives("auto", monkeypatch, scene, p, w), _derivatives("jax", monkeypatch, scene, p, w)
-    for x, y in zip(ra + fa, rb + fb, strict=True):
+    (ra, fa, tangents), (rb, _, _) = _derivatives("auto", monkeypatch, scene, p, w), _derivatives("jax", monkeypatch, scene, p, w)
+    for x, y in zip(ra, rb, strict=True):
         assert np.all(np.isfinite(x))
         np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12)
     assert any(np.abs(np.asarray(x)).max() > 1e-3 for x in ra)  # not trivially zero
+    directional = sum(float(jnp.sum(g * t)) for g, t in zip(rb, tangents, strict=True))
+    np.testing.assert_allclose(float(fa), directional, rtol=1e-11)
 
 
 def test_vmap_over_cameras_equals_single_renders(monkeypatch):
@@ -335,3 +339,32 @@ def test_second_derivatives_in_the_parameters_equal_the_reference(monkeypatch):
     a, b = hess("auto"), hess("jax")
     assert a.shape == (6, 6) and np.all(np.isfinite(a)) and np.abs(a).max() > 1e-3
     np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * np.abs(b).max())
+
+
+def test_a_library_that_cannot_be_loaded_warns_and_leaves_the_reference(monkeypatch, tmp_path):
+    """A broken or foreign library (another CPU's build, an FFI API newer than this jaxlib's) must
+    not break ``import diffenv``: one warning, and the reference runs."""
+    bad = tmp_path / "libdiffenv_kernels.so"
+    bad.write_bytes(b"not a shared library")
+    monkeypatch.setattr(kernel, "library_path", lambda: bad)
+    with pytest.warns(RuntimeWarning, match=r"fused CPU kernel .* is not used"):
+        assert kernel._register.__wrapped__() is None
+
+
+def test_views_without_a_prepared_texture_take_the_reference(monkeypatch):
+    """``Problem`` may leave the texture to each render (``texture(i)`` is ``None``): the kernel's
+    normal terms do not apply, and ``view_terms`` runs the reference (review finding)."""
+    from fitting.normal import _kernel_terms
+
+    monkeypatch.setenv(kernel.ENV, "auto")
+    scene = _scene()
+    gp, tex = jax.eval_shape(diffenv.geometry_pass, scene), jax.eval_shape(diffenv.prepare_texture, scene)
+    assert kernel.case(scene, diffenv.Dispersion(), gp, None) is None
+    assert kernel.case(scene, diffenv.Dispersion(), None, tex) is None
+    z = {"eta": jnp.array([0.66, 0.67, 0.68])}
+    u, unravel = jax.flatten_util.ravel_pytree(z)
+    t, sw = jnp.zeros((16, 20, 3)), jnp.ones((16, 20))
+    material = lambda z: diffenv.Dispersion(z["eta"], 0.1, 0.9, 2.0)  # noqa: E731
+    assert _kernel_terms(material, u, scene, gp, None, t, sw, unravel) is None
+    # Targets of another dtype than the scene's: the reference (it promotes), not the kernel.
+    assert _kernel_terms(material, u, scene, gp, tex, t.astype(jnp.float32), sw, unravel) is None
