@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import time
 
 import equinox as eqx
 import numpy as np
@@ -619,6 +620,10 @@ def test_interrupt_returns_best_so_far_and_stops_the_worker(fresnel_target):
         if not fired:
             fired.append(cost)
             _thread.interrupt_main()
+            # A real Ctrl-C lands while the fit runs. The main thread polls every 50 ms
+            # (fitting.progress._wait), and with the fused kernel this whole fit can finish
+            # within that; hold this evaluation until the main thread has seen the interrupt.
+            time.sleep(0.5)
 
     # Count Python threads only: XLA's own callback threads appear as _DummyThread entries.
     def python_threads():
