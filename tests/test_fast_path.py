@@ -39,10 +39,26 @@ def _random_hits(key, n=4000):
     return d, hits
 
 
-@pytest.mark.parametrize("model", list(MODELS))
-@pytest.mark.parametrize("filt", ["nearest", "bilinear"])
-@pytest.mark.parametrize("edges", ["clamp", "seamless"])
-@pytest.mark.parametrize("tir", ["reflect", "black"])
+def _cases():
+    """Every model x filter x edges x TIR policy; the default run keeps each model once with the
+    bilinear filter and seamless edges, plus one case of each other option (the rest: -m slow)."""
+    core = {(m, "bilinear", "seamless", "reflect") for m in MODELS}
+    core |= {
+        ("dispersion", "nearest", "clamp", "black"),
+        ("fresnel", "bilinear", "clamp", "black"),
+        ("glass", "nearest", "seamless", "reflect"),
+    }
+    out = []
+    for tir in ("reflect", "black"):
+        for edges in ("clamp", "seamless"):
+            for filt in ("nearest", "bilinear"):
+                for model in MODELS:
+                    marks = () if (model, filt, edges, tir) in core else (pytest.mark.slow,)
+                    out.append(pytest.param(model, filt, edges, tir, marks=marks, id=f"{tir}-{edges}-{filt}-{model}"))
+    return out
+
+
+@pytest.mark.parametrize("model,filt,edges,tir", _cases())
 def test_shade_channel_equals_shade(model, filt, edges, tir):
     env = diffenv.procedural_envmap(16, "checker")
     tex = prepare(env, filt, edges)

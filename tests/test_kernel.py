@@ -201,6 +201,7 @@ def _derivatives(mode, monkeypatch, scene, p, w):
     return jax.tree.leaves(rev), fwd, jax.tree.leaves(tangents)
 
 
+@pytest.mark.slow  # the default run keeps test_parameter_tangents_* and the FD checks of tests/test_gradients_render.py
 def test_derivatives_equal_the_reference(monkeypatch):
     """Reverse mode through the kernel equals the reference's; forward mode through the kernel
     equals the reference's directional derivative <grad, t> (one compile fewer than its JVP)."""
