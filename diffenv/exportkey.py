@@ -2,7 +2,8 @@
 
 :func:`key` hashes (SHA-256) the function's name, :func:`environment` (the source of the
 :data:`PACKAGES`, the versions, every JAX option, the ``JAX_*``/``XLA_*``/``EQX_*`` environment,
-``embreex``'s presence, the device) and the arguments: their tree structure (each node type by
+``embreex``'s presence, the fused kernel's mode and library hash (:func:`diffenv.kernel.key_part`),
+the device) and the arguments: their tree structure (each node type by
 module and name, with its auxiliary data), each array leaf's shape, dtype and weak type, every
 other leaf by :func:`canon`. A value without an exact, process-independent text form raises
 :class:`Uncacheable` (and :func:`key` returns ``None``): the call then runs uncached. The rules
@@ -166,7 +167,7 @@ def _versions() -> tuple:
 
 def environment() -> tuple:
     options = tuple(sorted((k, repr(v)) for k, v in jax.config.values.items()))
-    env = tuple(sorted((k, v) for k, v in os.environ.items() if k.startswith(("JAX_", "XLA_", "EQX_", "DIFFENV_KERNEL"))))
+    env = tuple(sorted((k, v) for k, v in os.environ.items() if k.startswith(("JAX_", "XLA_", "EQX_"))))
     dev = jax.devices()[0]
     return (_FORMAT, _source_hash(PACKAGES), _versions(), kernel.key_part(), options, env, dev.platform, dev.device_kind)
 

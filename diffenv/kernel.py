@@ -168,7 +168,7 @@ def _reference(cfg, directions, normal, mask, inside, table, prm):
     from .geometry import Hits
     from .materials import Fresnel, Glass, Mirror, Skybox
     from .sampling import Texture
-    from .shading import shade_channel
+    from .shading import shade_mean_image
 
     model, filter, tir, size = cfg
     params = {
@@ -180,9 +180,7 @@ def _reference(cfg, directions, normal, mask, inside, table, prm):
     tex = Texture(table, (size,), (0,), filter)
     z = jnp.zeros(mask.shape, directions.dtype)
     hits = Hits(mask, z, jnp.zeros_like(directions), normal, inside, jnp.zeros(mask.shape, jnp.int32))
-    ch = jnp.arange(3, dtype=jnp.int32).reshape((3,) + (1,) * (directions.ndim - 1))
-    col = shade_channel(params, tex, directions, hits, ch, tir=tir)
-    return jnp.moveaxis(jnp.mean(col, axis=1), 0, -1)
+    return shade_mean_image(params, tex, directions, hits, tir=tir)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
@@ -253,10 +251,15 @@ class Case(NamedTuple):
 _NAMES = (("Fresnel", "fresnel"), ("Glass", "glass"), ("Mirror", "mirror"), ("Skybox", "skybox"))
 
 
+def _prm(eta, bias, scale, power, dtype) -> jax.Array:
+    """``(6,)``: eta RGB (a scalar repeated), bias, scale, power."""
+    eta = jnp.broadcast_to(jnp.asarray(eta, dtype), (3,))
+    return jnp.concatenate([eta, jnp.stack([jnp.asarray(x, dtype) for x in (bias, scale, power)])])
+
+
 def param_vector(params, dtype) -> jax.Array:
     """``(6,)`` eta RGB (a scalar eta repeated), bias, scale, power of a material (0, 0, 1 where it has none)."""
-    get = lambda name, default: jnp.asarray(getattr(params, name, default), dtype)  # noqa: E731
-    return jnp.concatenate([jnp.broadcast_to(get("eta", 1.0), (3,)), jnp.stack([get("bias", 0.0), get("scale", 0.0), get("power", 1.0)])])
+    return _prm(*(getattr(params, n, d) for n, d in (("eta", 1.0), ("bias", 0.0), ("scale", 0.0), ("power", 1.0))), dtype)
 
 
 def case(scene, params, gp, tex) -> Case | None:
@@ -269,7 +272,7 @@ def case(scene, params, gp, tex) -> Case | None:
     if gp is None or tex is None or not active():
         return None
     model = next((name for cls, name in _NAMES if isinstance(params, getattr(materials, cls))), None)
-    if model is None or scene.interfaces != 1 or scene.lights or tex.filter not in ("nearest", "bilinear") or tex.filter != scene.filter:
+    if model is None or scene.interfaces != 1 or scene.lights or tex.filter != scene.filter:
         return None
     leaves = [gp.directions, gp.hits.normal, tex.table, *[x for x in jax.tree.leaves(params) if hasattr(x, "dtype")]]
     dtype = jnp.result_type(*leaves)
@@ -316,8 +319,7 @@ def shade_image(model: str, filter: str, tir: str, texture, directions, hits, et
     Equal to ``mean(shade_channel(...), axis=0)`` up to rounding; derivatives as the reference's.
     """
     dtype = directions.dtype
-    eta = jnp.broadcast_to(jnp.asarray(eta, dtype), (3,))
-    prm = jnp.concatenate([eta, jnp.stack([jnp.asarray(x, dtype) for x in (bias, scale, power)])])
+    prm = _prm(eta, bias, scale, power, dtype)
     cfg = (model, filter, tir, int(texture.sizes[0]))
     return _fused(cfg, directions, hits.normal.astype(dtype), hits.mask, hits.inside, texture.table.astype(dtype), prm)
 

@@ -18,7 +18,7 @@ from .limits import BOUNCES_MAX
 from .materials import MODELS, make_params
 from .optics import Light
 from .sampling import EDGES, FILTERS, Texture, prepare
-from .shading import EXIT_MODES, TIR_POLICIES, has_fast_path, shade, shade_channel
+from .shading import EXIT_MODES, TIR_POLICIES, has_fast_path, shade, shade_channel, shade_mean_image
 
 __all__ = ["GeometryPass", "Scene", "geometry_pass", "prepare_texture", "render", "render_planes", "trace"]
 
@@ -209,11 +209,7 @@ def _shade(scene: Scene, params, given_pass, texture, planes: bool, channels: tu
             jnp.mean(shade_channel(params, tex, gp.directions, gp.hits, c, tir=scene.tir), axis=0) if c in channels else None
             for c in range(3)
         )
-    # Channel-first with the channel as a broadcast index: XLA computes each output element
-    # once (interleaving three separately computed planes instead costs ~1.5x more).
-    ch = jnp.arange(3, dtype=jnp.int32).reshape((3,) + (1,) * (gp.directions.ndim - 1))
-    col = shade_channel(params, tex, gp.directions, gp.hits, ch, tir=scene.tir)
-    return jnp.moveaxis(jnp.mean(col, axis=1), 0, -1)
+    return shade_mean_image(params, tex, gp.directions, gp.hits, tir=scene.tir)
 
 
 def _fused_image(scene: Scene, params, gp: GeometryPass, tex: Texture):

@@ -28,7 +28,7 @@ from .optics import (
 from .safemath import safe_div
 from .sampling import Texture, lookup, lookup_channel
 
-__all__ = ["shade", "shade_channel", "has_fast_path", "trace_through", "Through", "TIR_POLICIES", "EXIT_MODES"]
+__all__ = ["shade", "shade_channel", "shade_mean_image", "has_fast_path", "trace_through", "Through", "TIR_POLICIES", "EXIT_MODES"]
 
 TIR_POLICIES = ("reflect", "black")
 EXIT_MODES = ("transmit", "fresnel")
@@ -265,3 +265,14 @@ def shade_channel(params, tex: Texture, directions, hits: Hits, channel, *, tir:
         w = fresnel_from_base(1.0 + d, params.bias, params.scale, params.power)
         col = w * A + (1.0 - w) * col
     return jnp.where(hit, col, A)
+
+
+def shade_mean_image(params, tex: Texture, directions, hits: Hits, *, tir: str = "reflect"):
+    """The fast path's ``(H, W, 3)`` image: :func:`shade_channel` of all three channels at once,
+    averaged over the samples (``directions`` ``(spp, H, W, 3)``).
+
+    Channel-first with the channel as a broadcast index: XLA computes each output element once
+    (interleaving three separately computed planes instead costs ~1.5x more).
+    """
+    ch = jnp.arange(3, dtype=jnp.int32).reshape((3,) + (1,) * (directions.ndim - 1))
+    return jnp.moveaxis(jnp.mean(shade_channel(params, tex, directions, hits, ch, tir=tir), axis=1), 0, -1)
