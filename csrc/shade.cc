@@ -25,6 +25,7 @@
 #include <limits>
 #include <memory>
 #include <mutex>
+#include <type_traits>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
@@ -386,23 +387,312 @@ inline void shade_ray_jac(const Texture<T>& tex, const T* I, const T* n_out, boo
   }
 }
 
-// The mean over a pixel's samples of shade_ray_jac: rays s * P + p for s < spp.
+// ---- Two interfaces (interfaces=2) on a sphere -------------------------------------------------
+// The reference (diffenv.shading._two_interfaces and diffenv.inside.through_xyz) written once for a
+// scalar S: S = T gives the colours; S = Dual<T> carries d / d (eta_c, bias, scale, power) along
+// (forward-mode dual numbers, with the reference's derivative conventions at its guards).
+
 template <typename T>
-inline void pixel_jac(const Texture<T>& tex, const T* I, const T* Nrm, const bool* hit, const bool* ins, const T* prm, int64_t model,
-                      bool black, int64_t p, int64_t P, int64_t spp, T* col, T (*jac)[6]) {
+struct Dual {
+  T v;
+  T d[4];
+  Dual() = default;
+  Dual(T x) : v(x), d{T(0), T(0), T(0), T(0)} {}  // NOLINT: a constant converts implicitly
+  friend Dual operator+(const Dual& a, const Dual& b) {
+    Dual r;
+    r.v = a.v + b.v;
+    for (int i = 0; i < 4; ++i) r.d[i] = a.d[i] + b.d[i];
+    return r;
+  }
+  friend Dual operator-(const Dual& a, const Dual& b) {
+    Dual r;
+    r.v = a.v - b.v;
+    for (int i = 0; i < 4; ++i) r.d[i] = a.d[i] - b.d[i];
+    return r;
+  }
+  friend Dual operator-(const Dual& a) {
+    Dual r;
+    r.v = -a.v;
+    for (int i = 0; i < 4; ++i) r.d[i] = -a.d[i];
+    return r;
+  }
+  friend Dual operator*(const Dual& a, const Dual& b) {
+    Dual r;
+    r.v = a.v * b.v;
+    for (int i = 0; i < 4; ++i) r.d[i] = a.d[i] * b.v + a.v * b.d[i];
+    return r;
+  }
+  friend Dual operator/(const Dual& a, const Dual& b) {
+    Dual r;
+    r.v = a.v / b.v;
+    for (int i = 0; i < 4; ++i) r.d[i] = (a.d[i] - r.v * b.d[i]) / b.v;
+    return r;
+  }
+};
+
+template <typename T>
+inline T value(T x) {
+  return x;
+}
+template <typename T>
+inline T value(const Dual<T>& x) {
+  return x.v;
+}
+template <typename T>
+inline T seeded(T x, int) {
+  return x;
+}
+template <typename T>
+inline Dual<T> seeded(const Dual<T>& x, int slot) {
+  Dual<T> r(x.v);
+  r.d[slot] = T(1);
+  return r;
+}
+
+// sqrt for a positive argument (callers guard x > 0, as safe_sqrt's double where does).
+template <typename T>
+inline T sqrt_pos(T x) {
+  return std::sqrt(x);
+}
+template <typename T>
+inline Dual<T> sqrt_pos(const Dual<T>& x) {
+  Dual<T> r(std::sqrt(x.v));
+  for (int i = 0; i < 4; ++i) r.d[i] = x.d[i] * (T(0.5) / r.v);
+  return r;
+}
+
+// x**p for x > 0 (diffenv.safemath.safe_pow's positive branch).
+template <typename T>
+inline T pow_pos(T x, T p) {
+  return std::pow(x, p);
+}
+template <typename T>
+inline Dual<T> pow_pos(const Dual<T>& x, const Dual<T>& p) {
+  Dual<T> r(std::pow(x.v, p.v));
+  const T dx = p.v * std::pow(x.v, p.v - T(1)), dp = r.v * std::log(x.v);
+  for (int i = 0; i < 4; ++i) r.d[i] = x.d[i] * dx + p.d[i] * dp;
+  return r;
+}
+
+// jnp.minimum / jnp.maximum: at a tie the derivative is the mean of the two (lax.min's balanced rule).
+template <typename S>
+inline S min_s(const S& a, const S& b) {
+  if (value(a) < value(b)) return a;
+  if (value(b) < value(a)) return b;
+  return (a + b) * S(0.5);
+}
+template <typename S>
+inline S max_s(const S& a, const S& b) {
+  if (value(a) > value(b)) return a;
+  if (value(b) > value(a)) return b;
+  return (a + b) * S(0.5);
+}
+
+template <typename S>
+inline S dot3(const S* a, const S* b) {
+  return a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+}
+
+template <typename S>
+inline S safe_sqrt_s(const S& x) {
+  return value(x) > 0 ? sqrt_pos(x) : S(0);
+}
+
+// diffenv.safemath.safe_div(1, x, fill=1).
+template <typename S>
+inline S inv_or_one(const S& x) {
+  return value(x) != 0 ? S(1) / x : S(1);
+}
+
+template <typename S>
+inline S safe_pow_s(const S& x, const S& p) {
+  using T = decltype(value(x));
+  return value(x) > 0 ? pow_pos(x, p) : S(value(p) == 0 ? T(1) : T(0));
+}
+
+// diffenv.optics.fresnel_from_base (see fresnel_from_base above).
+template <typename S>
+inline S fresnel_s(const S& base, const S& bias, const S& scale, const S& power) {
+  using T = decltype(value(base));
+  const bool big = !std::isfinite(value(safe_pow_s(base, power)));
+  S w = bias + scale * safe_pow_s(big ? S(1) : base, power);
+  if (big) w = value(scale) > 0 ? S(1) : (value(scale) < 0 ? S(0) : bias);
+  return value(w) < T(0) ? S(0) : (value(w) > T(1) ? S(1) : w);
+}
+
+// diffenv.optics.refract_xyz: T (zero at TIR) and whether the ray is in TIR.
+template <typename S>
+inline bool refract_s(const S* I, const S* N, const S& eta, const S& d, S* out) {
+  const S k = S(1) - eta * eta * (S(1) - d * d);
+  const bool tir = value(k) < 0;
+  const S f = eta * d + safe_sqrt_s(k);
+  for (int i = 0; i < 3; ++i) out[i] = tir ? S(0) : eta * I[i] - f * N[i];
+  return tir;
+}
+
+// diffenv.inside.normalize_xyz.
+template <typename S>
+inline void normalize_s(S* v) {
+  const S sq = dot3(v, v);
+  const S inv = value(sq) > 0 ? S(1) / sqrt_pos(sq) : S(0);
+  for (int i = 0; i < 3; ++i) v[i] = v[i] * inv;
+}
+
+template <typename T>
+struct Sphere {
+  T c[3], r, t_min;  // t_min = rel_eps * radius, as the reference's inner_hit
+};
+
+// diffenv.geometry.Sphere.intersect_xyz from p along dir with t > t_min, and the inward normal
+// (the normal facing a ray inside); false where missed.
+template <typename S, typename T>
+inline bool sphere_inner_hit(const Sphere<T>& sp, const S* p, const S* dir, S* hpos, S* Nin) {
+  S oc[3];
+  for (int i = 0; i < 3; ++i) oc[i] = p[i] - S(sp.c[i]);
+  const S b = dot3(oc, dir);
+  S perp[3];
+  for (int i = 0; i < 3; ++i) perp[i] = oc[i] - b * dir[i];
+  const S r2 = S(sp.r * sp.r);
+  const S disc = r2 - dot3(perp, perp);
+  const S sq = safe_sqrt_s(disc);
+  const S c = dot3(oc, oc) - r2;
+  const S q = -b - S(value(b) >= 0 ? T(1) : T(-1)) * sq;
+  const S ta = value(q) != 0 ? c / q : S(0);
+  const S t0 = min_s(ta, q), t1 = max_s(ta, q);
+  const bool mask = value(disc) >= 0 && value(t1) > sp.t_min;
+  const S t = value(t0) > sp.t_min ? t0 : t1;
+  const S tt = mask ? t : S(0);
+  for (int i = 0; i < 3; ++i) hpos[i] = p[i] + tt * dir[i];
+  for (int i = 0; i < 3; ++i) Nin[i] = mask ? -((hpos[i] - S(sp.c[i])) / S(sp.r)) : S(i == 2 ? T(-1) : T(0));
+  return mask;
+}
+
+template <typename T>
+struct Two {
+  const T* pos;  // (spp * P, 3) first-hit points; null for one interface
+  Sphere<T> sphere;
+  int64_t bounces;
+  bool exit_fresnel;
+};
+
+// diffenv.inside.through_xyz for one ray entering at p along the unit dir: the exit direction
+// (out) and weight. A ray stops at its exit or when it finds no surface (lost); one still inside
+// after `bounces` internal reflections leaves along its last direction (weight 0 with tir black).
+template <typename S, typename T>
+inline S through_s(const Two<T>& two, const S* p0, const S* dir, const S& inv_eta, const S* fres, bool black, S* out) {
+  S weight(T(1)), p[3], cur[3];
+  for (int i = 0; i < 3; ++i) out[i] = p[i] = p0[i], cur[i] = dir[i];
+  bool done = false;
+  for (int64_t step = 0; step <= two.bounces && !done; ++step) {
+    S hpos[3], N[3], T2[3];
+    const bool mask = sphere_inner_hit(two.sphere, p, cur, hpos, N);
+    const S d = dot3(N, cur);
+    const bool tir = refract_s(cur, N, inv_eta, d, T2);
+    if (!mask) {  // lost: leaves unbent
+      for (int i = 0; i < 3; ++i) out[i] = cur[i];
+      done = true;
+    } else if (!tir) {  // leaves
+      if (fres != nullptr) weight = weight * (S(1) - fresnel_s(S(1) + d, fres[0], fres[1], fres[2]));
+      normalize_s(T2);
+      for (int i = 0; i < 3; ++i) out[i] = T2[i];
+      done = true;
+    } else {  // reflects internally and goes on from the hit
+      const S two_d = S(2) * d;
+      for (int i = 0; i < 3; ++i) p[i] = hpos[i], cur[i] = cur[i] - two_d * N[i];
+    }
+  }
+  if (!done) {  // trapped
+    for (int i = 0; i < 3; ++i) out[i] = cur[i];
+    if (black) weight = S(0);
+  }
+  return weight;
+}
+
+// One channel's lookup along a direction of S (its derivative through lookup_gradient).
+template <typename T>
+inline T lookup_s(const Texture<T>& tex, const T* r, int64_t ch) {
+  return tex.lookup(r[0], r[1], r[2], ch);
+}
+template <typename T>
+inline Dual<T> lookup_s(const Texture<T>& tex, const Dual<T>* r, int64_t ch) {
+  T g[3];
+  Dual<T> out(lookup_gradient(tex, r[0].v, r[1].v, r[2].v, ch, g));
+  for (int i = 0; i < 4; ++i) out.d[i] = g[0] * r[0].d[i] + g[1] * r[1].d[i] + g[2] * r[2].d[i];
+  return out;
+}
+
+// The colour of one hit ray with two interfaces in channels 0..2 (glass or Fresnel), and with
+// S = Dual<T> its Jacobian jac[c][j] = d col[c] / d prm[j] (prm = eta_0..2, bias, scale, power).
+template <typename S, typename T>
+inline void shade_ray2(const Texture<T>& tex, const T* I_, const T* n_out, const T* pos, bool inside, const T* prm, int64_t model,
+                       bool black, const Two<T>& two, T* col, T (*jac)[6]) {
+  const T sgn = inside ? T(-1) : T(1);
+  const T Nt[3] = {n_out[0] * sgn, n_out[1] * sgn, n_out[2] * sgn};
+  const T dt = Nt[0] * I_[0] + Nt[1] * I_[1] + Nt[2] * I_[2];
+  const T two_d = T(2) * dt;
+  const Tap<T> ta = locate(I_[0] - two_d * Nt[0], I_[1] - two_d * Nt[1], I_[2] - two_d * Nt[2], tex.S, tex.bilinear);
+  const S I[3] = {S(I_[0]), S(I_[1]), S(I_[2])}, N[3] = {S(Nt[0]), S(Nt[1]), S(Nt[2])}, d(dt);
+  const S P[3] = {S(pos[0]), S(pos[1]), S(pos[2])};
+  const S fres[3] = {seeded(S(prm[3]), 1), seeded(S(prm[4]), 2), seeded(S(prm[5]), 3)};
+  const bool fresnel = model == kFresnel;
+  const S w = fresnel ? fresnel_s(S(T(1) + dt), fres[0], fres[1], fres[2]) : S(0);
+  for (int c = 0; c < 3; ++c) {
+    const T A = tex.read(ta, c);
+    const S eta = seeded(S(prm[c]), 0);
+    const S e = inside ? inv_or_one(eta) : eta;
+    S Tdir[3];
+    S v;
+    if (refract_s(I, N, e, d, Tdir)) {
+      v = S(black ? T(0) : A);
+    } else if (inside) {  // arrived from inside: it has just left, along the refraction
+      v = lookup_s(tex, Tdir, c);
+    } else {
+      normalize_s(Tdir);
+      S out[3];
+      const S weight = through_s(two, P, Tdir, inv_or_one(e), two.exit_fresnel && fresnel ? fres : nullptr, black, out);
+      v = lookup_s(tex, out, c) * weight;
+    }
+    if (fresnel) v = w * S(A) + (S(1) - w) * v;
+    col[c] = value(v);
+    if constexpr (!std::is_same_v<S, T>) {
+      for (int j = 0; j < 6; ++j) jac[c][j] = T(0);
+      jac[c][c] = v.d[0];
+      for (int j = 0; j < 3; ++j) jac[c][3 + j] = v.d[1 + j];
+    }
+  }
+}
+
+// The mean over a pixel's samples (rays s * P + p for s < spp) of the colours and, where jac is
+// not null, of their Jacobian: shade_ray / shade_ray_jac, or shade_ray2 for a hit ray of a
+// refracting model with two interfaces.
+template <typename T>
+inline void pixel_mean(const Texture<T>& tex, const T* I, const T* Nrm, const bool* hit, const bool* ins, const T* prm, int64_t model,
+                       bool black, const Two<T>& two, int64_t p, int64_t P, int64_t spp, T* col, T (*jac)[6]) {
   for (int64_t s = 0; s < spp; ++s) {
     const int64_t r = s * P + p;
+    const bool second = two.pos != nullptr && hit[r] && (model == kGlass || model == kFresnel);
     T cr[3], jr[3][6];
-    shade_ray_jac(tex, I + 3 * r, Nrm + 3 * r, hit[r], ins[r], prm, model, black, cr, jr);
+    if (jac == nullptr) {
+      if (second)
+        shade_ray2<T>(tex, I + 3 * r, Nrm + 3 * r, two.pos + 3 * r, ins[r], prm, model, black, two, cr, jr);
+      else
+        shade_ray(tex, I + 3 * r, Nrm + 3 * r, hit[r], ins[r], prm, model, black, cr);
+    } else if (second) {
+      shade_ray2<Dual<T>>(tex, I + 3 * r, Nrm + 3 * r, two.pos + 3 * r, ins[r], prm, model, black, two, cr, jr);
+    } else {
+      shade_ray_jac(tex, I + 3 * r, Nrm + 3 * r, hit[r], ins[r], prm, model, black, cr, jr);
+    }
     for (int c = 0; c < 3; ++c) {
       col[c] = s == 0 ? cr[c] : col[c] + cr[c];
-      for (int j = 0; j < 6; ++j) jac[c][j] = s == 0 ? jr[c][j] : jac[c][j] + jr[c][j];
+      if (jac != nullptr)
+        for (int j = 0; j < 6; ++j) jac[c][j] = s == 0 ? jr[c][j] : jac[c][j] + jr[c][j];
     }
   }
   const T count = T(spp);
   for (int c = 0; c < 3; ++c) {
     col[c] /= count;
-    for (int j = 0; j < 6; ++j) jac[c][j] /= count;
+    if (jac != nullptr)
+      for (int j = 0; j < 6; ++j) jac[c][j] /= count;
   }
 }
 
@@ -447,7 +737,7 @@ struct Attrs {
 template <typename T>
 ffi::Error run(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit, const bool* ins, size_t n_dirs, size_t n_normal,
                size_t n_mask, size_t n_inside, const T* table, ffi::Span<const int64_t> tdims, const T* prm, size_t n_prm, T* o, size_t n_out,
-               T* jac, size_t n_jac, Attrs a) {
+               T* jac, size_t n_jac, Attrs a, const Two<T>& two) {
   const int64_t n = static_cast<int64_t>(n_mask);
   if (a.spp < 1 || a.width < 1 || n % (a.spp * a.width) != 0)
     return ffi::Error::InvalidArgument("diffenv_shade: the ray count is not a multiple of spp * width");
@@ -470,7 +760,7 @@ ffi::Error run(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit,
   constexpr int64_t kTile = 16;
   const int64_t H = P / width;
   const int64_t nbands = (H + kTile - 1) / kTile;
-  if (jac == nullptr) {
+  if (jac == nullptr && two.pos == nullptr) {
     // Colours only: per tile and sample, locate every ray's taps and prefetch their texels, then
     // read them (the reads of one ray no longer wait for its own locates).
     parallel_chunks(pool, nbands, [=](int64_t band) {
@@ -508,10 +798,11 @@ ffi::Error run(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit,
         for (int64_t cl = c0; cl < c1; ++cl) {
           const int64_t p = row * width + cl;
           T col[3], jc[3][6];
-          pixel_jac(tex, I, Nrm, hit, ins, prm, model, black, p, P, spp, col, jc);
+          pixel_mean(tex, I, Nrm, hit, ins, prm, model, black, two, p, P, spp, col, jac == nullptr ? nullptr : jc);
           for (int c = 0; c < 3; ++c) {
             o[3 * p + c] = col[c];
-            for (int j = 0; j < 6; ++j) jac[18 * p + 6 * c + j] = jc[c][j];
+            if (jac != nullptr)
+              for (int j = 0; j < 6; ++j) jac[18 * p + 6 * c + j] = jc[c][j];
           }
         }
       }
@@ -525,7 +816,8 @@ ffi::Error run(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit,
 // per band of rows and then band after band (the same sums whatever the thread count).
 template <typename T>
 ffi::Error normal_terms(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit, const bool* ins, int64_t n, const T* table,
-                        ffi::Span<const int64_t> tdims, const T* prm, const T* target, const T* sw, T* cost, T* g, T* H, Attrs a) {
+                        ffi::Span<const int64_t> tdims, const T* prm, const T* target, const T* sw, T* cost, T* g, T* H, Attrs a,
+                        const Two<T>& two) {
   if (a.spp < 1 || a.width < 1 || n % (a.spp * a.width) != 0)
     return ffi::Error::InvalidArgument("diffenv_normal: the ray count is not a multiple of spp * width");
   if (tdims.size() != 2 || tdims[1] < 3 || tdims[0] < 6 * (a.size + 2) * (a.size + 2))
@@ -545,7 +837,7 @@ ffi::Error normal_terms(ffi::ThreadPool& pool, const T* I, const T* Nrm, const b
     const int64_t r0 = band * kRows, r1 = std::min(H_, r0 + kRows);
     for (int64_t p = r0 * width; p < r1 * width; ++p) {
       T col[3], jac[3][6];
-      pixel_jac(tex, I, Nrm, hit, ins, prm, model, black, p, P, spp, col, jac);
+      pixel_mean(tex, I, Nrm, hit, ins, prm, model, black, two, p, P, spp, col, jac);
       const double w = double(sw[p]);
       for (int c = 0; c < 3; ++c) {
         const double res = w * (double(col[c]) - double(target[3 * p + c]));
@@ -580,7 +872,7 @@ ffi::Error normal_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<D
     return ffi::Error::InvalidArgument("diffenv_normal: the buffers disagree in size");
   return normal_terms(pool, dirs.typed_data(), normal.typed_data(), mask.typed_data(), inside.typed_data(), n, table.typed_data(),
                       table.dimensions(), params.typed_data(), target.typed_data(), sw.typed_data(), cost->typed_data(), g->typed_data(),
-                      H->typed_data(), Attrs{model, filter, tir, size, spp, width});
+                      H->typed_data(), Attrs{model, filter, tir, size, spp, width}, Two<ffi::NativeType<DT>>{});
 }
 
 template <ffi::DataType DT>
@@ -590,7 +882,7 @@ ffi::Error shade_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT
   return run(pool, dirs.typed_data(), normal.typed_data(), mask.typed_data(), inside.typed_data(), dirs.element_count(),
              normal.element_count(), mask.element_count(), inside.element_count(), table.typed_data(), table.dimensions(),
              params.typed_data(), params.element_count(), out->typed_data(), out->element_count(), (ffi::NativeType<DT>*)nullptr, 0,
-             Attrs{model, filter, tir, size, spp, width});
+             Attrs{model, filter, tir, size, spp, width}, Two<ffi::NativeType<DT>>{});
 }
 
 template <ffi::DataType DT>
@@ -600,7 +892,73 @@ ffi::Error shade_jac_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffe
   return run(pool, dirs.typed_data(), normal.typed_data(), mask.typed_data(), inside.typed_data(), dirs.element_count(),
              normal.element_count(), mask.element_count(), inside.element_count(), table.typed_data(), table.dimensions(),
              params.typed_data(), params.element_count(), out->typed_data(), out->element_count(), jac->typed_data(),
-             jac->element_count(), Attrs{model, filter, tir, size, spp, width});
+             jac->element_count(), Attrs{model, filter, tir, size, spp, width}, Two<ffi::NativeType<DT>>{});
+}
+
+// The two-interface targets take two more inputs, position (spp, P, 3), the first hits, and
+// sphere (4,) = centre, radius, and attributes bounces (max_bounces), exit (1: Fresnel-weighted
+// exit) and eps (rel_eps: the next hit is searched from eps * radius on).
+template <typename T>
+ffi::Error make_two(size_t n_pos, size_t n_rays, const T* pos, const T* sph, size_t n_sph, int64_t bounces,
+                    int64_t exit, double eps, Two<T>& two) {
+  if (n_pos != 3 * n_rays) return ffi::Error::InvalidArgument("diffenv_shade2: position is not (spp, P, 3)");
+  if (n_sph != 4) return ffi::Error::InvalidArgument("diffenv_shade2: sphere must have 4 values (centre, radius)");
+  if (bounces < 0 || exit < 0 || exit > 1 || !(eps >= 0)) return ffi::Error::InvalidArgument("diffenv_shade2: bad attribute");
+  two.pos = pos;
+  two.sphere = Sphere<T>{{sph[0], sph[1], sph[2]}, sph[3], T(eps) * sph[3]};
+  two.bounces = bounces;
+  two.exit_fresnel = exit == 1;
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error shade2_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask,
+                       ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> params, ffi::Buffer<DT> position,
+                       ffi::Buffer<DT> sphere, ffi::ResultBuffer<DT> out, int64_t model, int64_t filter, int64_t tir, int64_t size,
+                       int64_t spp, int64_t width, int64_t bounces, int64_t exit, double eps) {
+  Two<ffi::NativeType<DT>> two{};
+  ffi::Error e = make_two(position.element_count(), mask.element_count(), position.typed_data(),
+                          sphere.typed_data(), sphere.element_count(), bounces, exit, eps, two);
+  if (e.failure()) return e;
+  return run(pool, dirs.typed_data(), normal.typed_data(), mask.typed_data(), inside.typed_data(), dirs.element_count(),
+             normal.element_count(), mask.element_count(), inside.element_count(), table.typed_data(), table.dimensions(),
+             params.typed_data(), params.element_count(), out->typed_data(), out->element_count(), (ffi::NativeType<DT>*)nullptr, 0,
+             Attrs{model, filter, tir, size, spp, width}, two);
+}
+
+template <ffi::DataType DT>
+ffi::Error shade2_jac_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask,
+                           ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> params, ffi::Buffer<DT> position,
+                           ffi::Buffer<DT> sphere, ffi::ResultBuffer<DT> out, ffi::ResultBuffer<DT> jac, int64_t model, int64_t filter,
+                           int64_t tir, int64_t size, int64_t spp, int64_t width, int64_t bounces, int64_t exit, double eps) {
+  Two<ffi::NativeType<DT>> two{};
+  ffi::Error e = make_two(position.element_count(), mask.element_count(), position.typed_data(),
+                          sphere.typed_data(), sphere.element_count(), bounces, exit, eps, two);
+  if (e.failure()) return e;
+  return run(pool, dirs.typed_data(), normal.typed_data(), mask.typed_data(), inside.typed_data(), dirs.element_count(),
+             normal.element_count(), mask.element_count(), inside.element_count(), table.typed_data(), table.dimensions(),
+             params.typed_data(), params.element_count(), out->typed_data(), out->element_count(), jac->typed_data(),
+             jac->element_count(), Attrs{model, filter, tir, size, spp, width}, two);
+}
+
+template <ffi::DataType DT>
+ffi::Error normal2_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask,
+                        ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> params, ffi::Buffer<DT> position,
+                        ffi::Buffer<DT> sphere, ffi::Buffer<DT> target, ffi::Buffer<DT> sw, ffi::ResultBuffer<DT> cost,
+                        ffi::ResultBuffer<DT> g, ffi::ResultBuffer<DT> H, int64_t model, int64_t filter, int64_t tir, int64_t size,
+                        int64_t spp, int64_t width, int64_t bounces, int64_t exit, double eps) {
+  const int64_t n = static_cast<int64_t>(mask.element_count());
+  if (dirs.element_count() != size_t(3 * n) || normal.element_count() != size_t(3 * n) || inside.element_count() != size_t(n) ||
+      params.element_count() != 6 || spp < 1 || target.element_count() != size_t(3 * (n / spp)) || sw.element_count() != size_t(n / spp) ||
+      cost->element_count() != 1 || g->element_count() != 6 || H->element_count() != 36)
+    return ffi::Error::InvalidArgument("diffenv_normal2: the buffers disagree in size");
+  Two<ffi::NativeType<DT>> two{};
+  ffi::Error e = make_two(position.element_count(), mask.element_count(), position.typed_data(),
+                          sphere.typed_data(), sphere.element_count(), bounces, exit, eps, two);
+  if (e.failure()) return e;
+  return normal_terms(pool, dirs.typed_data(), normal.typed_data(), mask.typed_data(), inside.typed_data(), n, table.typed_data(),
+                      table.dimensions(), params.typed_data(), target.typed_data(), sw.typed_data(), cost->typed_data(), g->typed_data(),
+                      H->typed_data(), Attrs{model, filter, tir, size, spp, width}, two);
 }
 
 }  // namespace
@@ -664,3 +1022,27 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShadeJacF32, shade_jac_impl<ffi::F32>,
                               DIFFENV_ARGS(ffi::F32).Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>() DIFFENV_ATTRS);
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShadeJacF64, shade_jac_impl<ffi::F64>,
                               DIFFENV_ARGS(ffi::F64).Ret<ffi::Buffer<ffi::F64>>().Ret<ffi::Buffer<ffi::F64>>() DIFFENV_ATTRS);
+
+#define DIFFENV_TWO(DT) .Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>()
+#define DIFFENV_TWO_ATTRS DIFFENV_ATTRS.Attr<int64_t>("bounces").Attr<int64_t>("exit").Attr<double>("eps")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShade2F32, shade2_impl<ffi::F32>,
+                              DIFFENV_ARGS(ffi::F32) DIFFENV_TWO(ffi::F32).Ret<ffi::Buffer<ffi::F32>>() DIFFENV_TWO_ATTRS);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShade2F64, shade2_impl<ffi::F64>,
+                              DIFFENV_ARGS(ffi::F64) DIFFENV_TWO(ffi::F64).Ret<ffi::Buffer<ffi::F64>>() DIFFENV_TWO_ATTRS);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShade2JacF32, shade2_jac_impl<ffi::F32>,
+                              DIFFENV_ARGS(ffi::F32) DIFFENV_TWO(ffi::F32).Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()
+                                  DIFFENV_TWO_ATTRS);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShade2JacF64, shade2_jac_impl<ffi::F64>,
+                              DIFFENV_ARGS(ffi::F64) DIFFENV_TWO(ffi::F64).Ret<ffi::Buffer<ffi::F64>>().Ret<ffi::Buffer<ffi::F64>>()
+                                  DIFFENV_TWO_ATTRS);
+#define DIFFENV_NORMAL2(DT)                                                                                             \
+  DIFFENV_ARGS(DT) DIFFENV_TWO(DT)                                                                                      \
+      .Arg<ffi::Buffer<DT>>()                                                                                           \
+      .Arg<ffi::Buffer<DT>>()                                                                                           \
+      .Ret<ffi::Buffer<DT>>()                                                                                           \
+      .Ret<ffi::Buffer<DT>>()                                                                                           \
+      .Ret<ffi::Buffer<DT>>() DIFFENV_TWO_ATTRS
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvNormal2F32, normal2_impl<ffi::F32>, DIFFENV_NORMAL2(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvNormal2F64, normal2_impl<ffi::F64>, DIFFENV_NORMAL2(ffi::F64));

@@ -59,7 +59,6 @@ __all__ = [
 ENV = "DIFFENV_KERNEL"
 MODES = ("auto", "jax")
 TARGETS = {np.dtype(np.float32): "diffenv_shade_f32", np.dtype(np.float64): "diffenv_shade_f64"}
-JAC_TARGETS = {np.dtype(np.float32): "diffenv_shade_jac_f32", np.dtype(np.float64): "diffenv_shade_jac_f64"}
 _SYMBOLS = {
     "diffenv_shade_f32": "DiffenvShadeF32",
     "diffenv_shade_f64": "DiffenvShadeF64",
@@ -67,10 +66,18 @@ _SYMBOLS = {
     "diffenv_shade_jac_f64": "DiffenvShadeJacF64",
     "diffenv_normal_f32": "DiffenvNormalF32",
     "diffenv_normal_f64": "DiffenvNormalF64",
+    "diffenv_shade2_f32": "DiffenvShade2F32",
+    "diffenv_shade2_f64": "DiffenvShade2F64",
+    "diffenv_shade2_jac_f32": "DiffenvShade2JacF32",
+    "diffenv_shade2_jac_f64": "DiffenvShade2JacF64",
+    "diffenv_normal2_f32": "DiffenvNormal2F32",
+    "diffenv_normal2_f64": "DiffenvNormal2F64",
 }
 ALL_TARGETS = tuple(_SYMBOLS)
 _LIBRARY = "libdiffenv_kernels.so"
 MODEL_CODES = {"skybox": 0, "mirror": 1, "glass": 2, "fresnel": 3}
+# The renderer's surface offset for the next hit inside an object (diffenv.shading.shade's rel_eps).
+REL_EPS = 1e-5
 
 
 def library_path() -> Path | None:
@@ -136,10 +143,22 @@ def _rays(directions, normal, mask, inside):
     return directions.reshape(spp, n, 3), normal.reshape(spp, n, 3), mask.reshape(spp, n), inside.reshape(spp, n)
 
 
+def _target(kind: str, cfg, dtype) -> str:
+    """The target's name: ``kind`` is ``shade``, ``shade_jac`` or ``normal``; ``cfg`` with the
+    two-interface fields takes the ``2`` variant."""
+    two = "2" if len(cfg) > 4 else ""
+    head, _, tail = kind.partition("_")
+    return f"diffenv_{head}{two}{'_' + tail if tail else ''}_{'f32' if np.dtype(dtype) == np.float32 else 'f64'}"
+
+
 def _attrs(cfg, directions) -> dict:
     """The kernel's attributes for ``cfg`` and ``(spp, H, W, 3)`` directions."""
-    model, filter, tir, size = cfg
+    model, filter, tir, size = cfg[:4]
     pixels = directions.shape[1:-1]
+    two = {}
+    if len(cfg) > 4:
+        bounces, exit_mode, rel_eps = cfg[4:]
+        two = dict(bounces=np.int64(bounces), exit=np.int64(1 if exit_mode == "fresnel" else 0), eps=np.float64(rel_eps))
     return dict(
         model=np.int64(MODEL_CODES[model]),
         filter=np.int64(1 if filter == "bilinear" else 0),
@@ -147,30 +166,43 @@ def _attrs(cfg, directions) -> dict:
         size=np.int64(size),
         spp=np.int64(directions.shape[0]),
         width=np.int64(pixels[-1] if pixels else 1),
+        **two,
     )
 
 
-def _call(cfg, directions, normal, mask, inside, table, prm, jacobian: bool = False):
+def _geo(geo, directions) -> tuple:
+    """The two-interface inputs as the kernel takes them: ``(spp, P, 3)`` positions and the
+    ``(4,)`` sphere (none for one interface)."""
+    if not geo:
+        return ()
+    position, sphere = geo
+    return (position.reshape(directions.shape[0], -1, 3), sphere)
+
+
+def _call(cfg, directions, normal, mask, inside, table, geo, prm, jacobian: bool = False):
     """The kernel: the ``(*pixels, 3)`` image, and with ``jacobian`` also ``(*pixels, 3, 6)``,
-    d image / d ``prm``."""
+    d image / d ``prm``. ``geo`` is ``()`` for one interface, ``(position, sphere)`` for two."""
     pixels = directions.shape[1:-1]
     n = int(np.prod(pixels, dtype=np.int64))
     dtype = np.dtype(directions.dtype)
     outs = [jax.ShapeDtypeStruct((n, 3), dtype)] + ([jax.ShapeDtypeStruct((n, 3, 6), dtype)] if jacobian else [])
-    call = jax.ffi.ffi_call((JAC_TARGETS if jacobian else TARGETS)[dtype], outs, vmap_method="sequential")
-    res = call(*_rays(directions, normal, mask, inside), table, prm, **_attrs(cfg, directions))
+    call = jax.ffi.ffi_call(_target("shade_jac" if jacobian else "shade", cfg, dtype), outs, vmap_method="sequential")
+    res = call(*_rays(directions, normal, mask, inside), table, prm, *_geo(geo, directions), **_attrs(cfg, directions))
     img = res[0].reshape(*pixels, 3)
     return (img, res[1].reshape(*pixels, 3, 6)) if jacobian else img
 
 
-def _reference(cfg, directions, normal, mask, inside, table, prm):
-    """The pure-JAX image the kernel computes: the mean over samples of :func:`shade_channel`."""
-    from .geometry import Hits
+def _reference(cfg, directions, normal, mask, inside, table, geo, prm):
+    """The pure-JAX image the kernel computes: the mean over samples of :func:`shade_channel`
+    (one interface) or of :func:`shade` with ``interfaces=2`` through the sphere."""
+    import equinox as eqx
+
+    from .geometry import Hits, Sphere
     from .materials import Fresnel, Glass, Mirror, Skybox
     from .sampling import Texture
-    from .shading import shade_mean_image
+    from .shading import shade, shade_mean_image
 
-    model, filter, tir, size = cfg
+    model, filter, tir, size = cfg[:4]
     params = {
         "skybox": lambda: Skybox(),
         "mirror": lambda: Mirror(),
@@ -179,13 +211,19 @@ def _reference(cfg, directions, normal, mask, inside, table, prm):
     }[model]()
     tex = Texture(table, (size,), (0,), filter)
     z = jnp.zeros(mask.shape, directions.dtype)
-    hits = Hits(mask, z, jnp.zeros_like(directions), normal, inside, jnp.zeros(mask.shape, jnp.int32))
-    return shade_mean_image(params, tex, directions, hits, tir=tir)
+    position = geo[0] if geo else jnp.zeros_like(directions)
+    hits = Hits(mask, z, position, normal, inside, jnp.zeros(mask.shape, jnp.int32))
+    if not geo:
+        return shade_mean_image(params, tex, directions, hits, tir=tir)
+    bounces, exit_mode, rel_eps = cfg[4:]
+    sphere = eqx.tree_at(lambda s: (s.center, s.radius), Sphere(), (geo[1][:3], geo[1][3]))
+    opts = dict(tir=tir, interfaces=2, geometry=sphere, max_bounces=bounces, exit_mode=exit_mode, rel_eps=rel_eps)
+    return jnp.mean(shade(params, tex, directions, hits, **opts), axis=0)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _fused(cfg, directions, normal, mask, inside, table, prm):
-    return _call(cfg, directions, normal, mask, inside, table, prm)
+def _fused(cfg, directions, normal, mask, inside, table, geo, prm):
+    return _call(cfg, directions, normal, mask, inside, table, geo, prm)
 
 
 def _is_zero(t) -> bool:
@@ -205,14 +243,14 @@ def _fused_jvp(cfg, primals, tangents):
     one pass for the image and all six derivatives. Otherwise the reference's JVP."""
     model = cfg[0]
     *others, t_prm = tangents
-    if all(_is_zero(t) for t in others):
+    if all(_is_zero(t) for t in jax.tree.leaves(others, is_leaf=_is_zero)):
         if model in ("skybox", "mirror") or isinstance(t_prm, SymbolicZero):
             out = _fused(cfg, *primals)
             return out, jnp.zeros_like(out)
         out, jac = _fused_jac(cfg, *primals)
         return out, jnp.einsum("...cj,j->...c", jac, t_prm)
     out = _fused(cfg, *primals)
-    tangents = tuple(_instantiate(t, p) for t, p in zip(tangents, primals, strict=True))
+    tangents = jax.tree.map(_instantiate, tangents, primals, is_leaf=_is_zero)
     _, tangent = jax.jvp(functools.partial(_reference, cfg), primals, tangents)
     return out, tangent
 
@@ -221,10 +259,10 @@ _fused.defjvp(_fused_jvp, symbolic_zeros=True)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _fused_jac(cfg, directions, normal, mask, inside, table, prm):
+def _fused_jac(cfg, directions, normal, mask, inside, table, geo, prm):
     """``(image, d image / d prm)`` by the kernel; its own derivatives (second order and beyond,
     e.g. ``jax.hessian`` in the parameters) are the reference's."""
-    return _call(cfg, directions, normal, mask, inside, table, prm, jacobian=True)
+    return _call(cfg, directions, normal, mask, inside, table, geo, prm, jacobian=True)
 
 
 @_fused_jac.defjvp
@@ -237,7 +275,8 @@ def _fused_jac_jvp(cfg, primals, tangents):
 
 
 class Case(NamedTuple):
-    """The kernel's inputs for one render: static ``cfg`` ``(model, filter, tir, size)`` and arrays."""
+    """The kernel's inputs for one render: static ``cfg`` ``(model, filter, tir, size)`` (with
+    two interfaces also ``max_bounces, exit, rel_eps``) and arrays."""
 
     cfg: tuple
     directions: jax.Array  # (spp, H, W, 3)
@@ -246,6 +285,7 @@ class Case(NamedTuple):
     inside: jax.Array  # (spp, H, W) bool
     table: jax.Array  # (N, C)
     prm: jax.Array  # (6,): eta RGB, bias, scale, power
+    geo: tuple = ()  # two interfaces: (position (spp, H, W, 3), sphere (4,) centre and radius)
 
 
 _NAMES = (("Fresnel", "fresnel"), ("Glass", "glass"), ("Mirror", "mirror"), ("Skybox", "skybox"))
@@ -265,26 +305,40 @@ def param_vector(params, dtype) -> jax.Array:
 def case(scene, params, gp, tex) -> Case | None:
     """The kernel's inputs for ``render(scene, params, gp, tex)`` (``params`` after
     :func:`~diffenv.materials.make_params`), or ``None`` where the kernel is not active or does not
-    cover it: the renderer's fast path (one interface, nearest or bilinear, no Phong lights), its
-    models, and one float32 or float64 dtype for rays, normals, texels and parameters."""
+    cover it. It covers the renderer's fast path (one interface, nearest or bilinear, no Phong
+    lights) and its models, and two interfaces through a :class:`~diffenv.Sphere` for the
+    refracting ones; with one float32 or float64 dtype for rays, normals, texels, parameters (and
+    the sphere and hit points with two interfaces)."""
     from . import materials
+    from .geometry import Sphere
 
     if gp is None or tex is None or not active():
         return None
     model = next((name for cls, name in _NAMES if isinstance(params, getattr(materials, cls))), None)
-    if model is None or scene.interfaces != 1 or scene.lights or tex.filter != scene.filter:
+    if model is None or scene.lights or tex.filter != scene.filter:
+        return None
+    # Two interfaces change only the refraction (a skybox or a mirror has none).
+    two = scene.interfaces == 2 and model in ("glass", "fresnel")
+    if two and type(scene.geometry) is not Sphere:
         return None
     leaves = [gp.directions, gp.hits.normal, tex.table, *[x for x in jax.tree.leaves(params) if hasattr(x, "dtype")]]
+    arrays = [gp.directions, gp.hits.normal, tex.table]
+    if two:
+        arrays += [gp.hits.position, scene.geometry.center, scene.geometry.radius]
     dtype = jnp.result_type(*leaves)
-    if any(x.dtype != dtype for x in (gp.directions, gp.hits.normal, tex.table)) or not covers(model, tex.filter, dtype):
+    if any(x.dtype != dtype for x in arrays) or not covers(model, tex.filter, dtype):
         return None
     cfg = (model, tex.filter, scene.tir, int(tex.sizes[0]))
-    return Case(cfg, gp.directions, gp.hits.normal, gp.hits.mask, gp.hits.inside, tex.table, param_vector(params, dtype))
+    geo = ()
+    if two:
+        cfg += (int(scene.max_bounces), scene.exit, REL_EPS)
+        geo = (gp.hits.position, jnp.concatenate([scene.geometry.center.reshape(3), scene.geometry.radius.reshape(1)]))
+    return Case(cfg, gp.directions, gp.hits.normal, gp.hits.mask, gp.hits.inside, tex.table, param_vector(params, dtype), geo)
 
 
 def image(c: Case) -> jax.Array:
     """The ``(H, W, 3)`` image of a :class:`Case` (differentiable: see the module docstring)."""
-    return _fused(c.cfg, c.directions, c.normal, c.mask, c.inside, c.table, c.prm)
+    return _fused(c.cfg, c.directions, c.normal, c.mask, c.inside, c.table, c.geo, c.prm)
 
 
 def normal_terms(c: Case, target, sw) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -298,11 +352,10 @@ def normal_terms(c: Case, target, sw) -> tuple[jax.Array, jax.Array, jax.Array]:
     n = int(np.prod(pixels, dtype=np.int64))
     dtype = np.dtype(c.directions.dtype)
     outs = [jax.ShapeDtypeStruct((1,), dtype), jax.ShapeDtypeStruct((6,), dtype), jax.ShapeDtypeStruct((6, 6), dtype)]
-    call = jax.ffi.ffi_call(f"diffenv_normal_{'f32' if dtype == np.float32 else 'f64'}", outs, vmap_method="sequential")
+    call = jax.ffi.ffi_call(_target("normal", c.cfg, dtype), outs, vmap_method="sequential")
     rays = _rays(c.directions, c.normal, c.mask, c.inside)
-    cost, g, H = call(
-        *rays, c.table, c.prm, jnp.asarray(target, dtype).reshape(n, 3), jnp.asarray(sw, dtype).reshape(n), **_attrs(c.cfg, c.directions)
-    )
+    extra = (*_geo(c.geo, c.directions), jnp.asarray(target, dtype).reshape(n, 3), jnp.asarray(sw, dtype).reshape(n))
+    cost, g, H = call(*rays, c.table, c.prm, *extra, **_attrs(c.cfg, c.directions))
     return cost[0], g, H
 
 
@@ -321,7 +374,7 @@ def shade_image(model: str, filter: str, tir: str, texture, directions, hits, et
     dtype = directions.dtype
     prm = _prm(eta, bias, scale, power, dtype)
     cfg = (model, filter, tir, int(texture.sizes[0]))
-    return _fused(cfg, directions, hits.normal.astype(dtype), hits.mask, hits.inside, texture.table.astype(dtype), prm)
+    return _fused(cfg, directions, hits.normal.astype(dtype), hits.mask, hits.inside, texture.table.astype(dtype), (), prm)
 
 
 # Registered on import: a program exported by diffenv.exported and loaded in a later process calls

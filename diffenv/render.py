@@ -183,6 +183,9 @@ def _shade(scene: Scene, params, given_pass, texture, planes: bool, channels: tu
     tex = _texture_once(scene) if texture is None else texture
     if tex.filter != scene.filter:
         raise InputError(f"texture was prepared for filter {tex.filter!r}, the scene uses {scene.filter!r}", field="texture")
+    fused = _fused_image(scene, params, gp, tex)
+    if fused is not None:
+        return tuple(fused[..., c] if c in channels else None for c in range(3)) if planes else fused
     if not has_fast_path(params, tex, scene.interfaces, tuple(scene.lights)):
         img = jnp.mean(
             shade(
@@ -201,9 +204,6 @@ def _shade(scene: Scene, params, given_pass, texture, planes: bool, channels: tu
             axis=0,
         )
         return tuple(img[..., c] if c in channels else None for c in range(3)) if planes else img
-    fused = _fused_image(scene, params, gp, tex)
-    if fused is not None:
-        return tuple(fused[..., c] if c in channels else None for c in range(3)) if planes else fused
     if planes:
         return tuple(
             jnp.mean(shade_channel(params, tex, gp.directions, gp.hits, c, tir=scene.tir), axis=0) if c in channels else None

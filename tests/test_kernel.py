@@ -71,7 +71,7 @@ def _both(name, filt, edges, tir, dtype, env):
     got = _kernel(model, filt, tir, tex, d, hits, eta, bias, scale, power)
     prm = jnp.concatenate([jnp.broadcast_to(jnp.asarray(eta, dtype), (3,)), jnp.asarray([bias, scale, power], dtype)])
     cfg = (model, filt, tir, tex.sizes[0])
-    ref = _reference(cfg, d, hits.normal, hits.mask, hits.inside, tex.table, prm)
+    ref = _reference(cfg, d, hits.normal, hits.mask, hits.inside, tex.table, (), prm)
     return np.asarray(got), np.asarray(ref), tex
 
 
@@ -166,7 +166,8 @@ def test_render_takes_the_kernel_where_it_covers_the_case(monkeypatch):
     assert covered(_scene(), p) and covered(_scene("mirror"), diffenv.Mirror()) and covered(_scene(filt="nearest"), p)
     # Not covered: the reference runs.
     assert not covered(_scene(filt="trilinear"), p)
-    assert not covered(_scene(interfaces=2), p)
+    assert covered(_scene(interfaces=2), p)  # two interfaces through a sphere (tests/test_kernel_interfaces.py)
+    assert not covered(dataclasses.replace(_scene(interfaces=2), geometry=diffenv.Torus()), p)
     assert not covered(_scene("glossy"), diffenv.Glossy())
     monkeypatch.setenv(kernel.ENV, "jax")
     assert not covered(_scene(), p)
@@ -256,8 +257,8 @@ def test_jacobian_equals_reference_derivatives(name, filt, tir):
     d, hits = _rays(jnp.float64)
     args = (d, hits.normal, hits.mask, hits.inside, tex.table)
     cfg = (model, filt, tir, tex.sizes[0])
-    ref_jac = jax.jit(jax.jacfwd(lambda p: kernel._reference(cfg, *args, p)))
-    ker_jac = jax.jit(lambda p: kernel._call(cfg, *args, p, jacobian=True))
+    ref_jac = jax.jit(jax.jacfwd(lambda p: kernel._reference(cfg, *args, (), p)))
+    ker_jac = jax.jit(lambda p: kernel._call(cfg, *args, (), p, jacobian=True))
     etas = [jnp.broadcast_to(jnp.asarray(eta, jnp.float64), (3,)), jnp.array([0.999, 1.0, 1.001])]
     for e in etas:
         for fresnel in PARAM_SETS.values():
@@ -265,7 +266,7 @@ def test_jacobian_equals_reference_derivatives(name, filt, tir):
             img, J = ker_jac(prm)
             R = ref_jac(prm)
             assert J.shape == (24, 37, 3, 6) and np.all(np.isfinite(J))
-            np.testing.assert_allclose(img, kernel._reference(cfg, *args, prm), rtol=0, atol=1e-12)
+            np.testing.assert_allclose(img, kernel._reference(cfg, *args, (), prm), rtol=0, atol=1e-12)
             np.testing.assert_allclose(J, R, rtol=1e-10, atol=1e-12 * max(1.0, float(np.abs(R).max())))
 
 
