@@ -56,7 +56,9 @@ from diffenv_cli.harness.tables import markdown_table  # noqa: E402
 MODELS = ("glass", "fresnel", "dispersion", "mirror", "glossy", "dielectric", "dielectric-2", "fresnel-2")
 DTYPES = ("float32", "float64")
 STAGES = ("optics", "sampling", "render", "kernel")
-KERNEL_MODELS = ("glass", "fresnel", "dispersion")
+KERNEL_MODELS = ("glass", "fresnel", "dispersion", "dispersion 2 interfaces")
+# The kernel's two-interface rows trace through this sphere (centre, radius) with a Fresnel exit.
+KERNEL_SPHERE = (0.1, -0.2, 0.05, 1.3)
 KERNEL_RAYS = 1024  # rays per parameter set
 SAMPLING_MODES = tuple((f, e) for f in ("nearest", "bilinear", "trilinear") for e in ("clamp", "seamless"))
 FD_EPS = 1e-6
@@ -474,7 +476,7 @@ class _FixedCamera(eqx.Module):
 def _kernel_sets(rng, model, p):
     """``(p, 6)`` parameter sets (eta RGB, bias, scale, power), ~15% of them extremes."""
     eta = np.exp(rng.uniform(np.log(0.3), np.log(3.0), (p, 3)))
-    if model != "dispersion":
+    if not model.startswith("dispersion"):
         eta[:] = eta[:, :1]
     bias, scale = rng.uniform(-0.2, 0.4, p), rng.uniform(0.0, 1.5, p)
     power = np.exp(rng.uniform(np.log(0.2), np.log(8.0), p))
@@ -498,10 +500,12 @@ def _kernel_rays(rng, k, dtype):
     shape = (1, k // side, side)
     f = lambda a: jnp.asarray(a.reshape(shape + a.shape[1:]), dtype)  # noqa: E731
     outward = np.where(inside[:, None], -N, N)
+    # Hit points on KERNEL_SPHERE with the outward normal there (the two-interface rows trace from them).
+    position = np.asarray(KERNEL_SPHERE[:3]) + KERNEL_SPHERE[3] * outward
     hits = Hits(
         jnp.asarray(mask.reshape(shape)),
         f(np.ones(k)),
-        f(np.zeros((k, 3))),
+        f(position),
         f(outward),
         jnp.asarray((inside & mask).reshape(shape)),
         jnp.full(shape, -1, jnp.int32),
@@ -510,6 +514,14 @@ def _kernel_rays(rng, k, dtype):
 
 
 def _kernel_fn(model, tex, d, hits):
+    if model == "dispersion 2 interfaces":
+        cfg = ("fresnel", "bilinear", "reflect", int(tex.sizes[0]), 4, "fresnel", kernel.REL_EPS)
+        geo = (hits.position, jnp.asarray(KERNEL_SPHERE, d.dtype))
+
+        def two(prm):
+            return kernel._fused(cfg, d, hits.normal, hits.mask, hits.inside, tex.table, geo, prm)
+
+        return jax.vmap(two)
     name = "fresnel" if model == "dispersion" else model
 
     def one(prm):
@@ -579,7 +591,9 @@ def sweep(n=1_000_000, models=MODELS, dtypes=DTYPES, fd_samples=64, image=9, see
                 rows.append(sweep_render(n, model, dtype, fd_samples, seed, image))
                 log and log(rows[-1])
         if "kernel" in stages and kernel.active():
-            for model in (m for m in models if m in KERNEL_MODELS):
+            # The two-interface row comes with dispersion (its model).
+            kernel_models = [m for m in models if m in KERNEL_MODELS] + (["dispersion 2 interfaces"] if "dispersion" in models else [])
+            for model in kernel_models:
                 rows.append(sweep_kernel(n, model, dtype, fd_samples, seed))
                 log and log(rows[-1])
     return rows
