@@ -222,8 +222,14 @@ def derivs_finite(f, args, basis, name, seed=0):
 
 
 # -- every model, FD-checked -------------------------------------------------------------------
-# dispersion compiles the three per-channel refractions: ~15 s on 2 cores, so it runs with -m slow.
-@pytest.mark.parametrize("model", [pytest.param(m, marks=pytest.mark.slow) if m == "dispersion" else m for m in PARAMS])
+# The default run keeps fresnel (the reflection and the refraction blended: the mirror's and the
+# glass's derivatives are its two terms) and glossy (Phong); dispersion compiles the three
+# per-channel refractions (~15 s on 2 cores), and skybox, mirror and glass repeat parts of fresnel:
+# they run with -m slow.
+_DEFAULT_FD_MODELS = ("fresnel", "glossy")
+
+
+@pytest.mark.parametrize("model", [m if m in _DEFAULT_FD_MODELS else pytest.param(m, marks=pytest.mark.slow) for m in PARAMS])
 def test_render_grads_match_fd(model):
     """Each model: each parameter on its own (eta, each RGB eta, bias, scale, power, w, the Phong
     terms; mirror: sphere centre and radius) plus random directions over parameters, texels,

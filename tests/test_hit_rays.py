@@ -16,8 +16,15 @@ import trimesh
 
 import diffenv
 from diffenv import dielectric as diel
-from diffenv import inside, shading
+from diffenv import inside, kernel, shading
 from diffenv.inside import HitRays
+
+
+@pytest.fixture(autouse=True)
+def _reference_path(monkeypatch):
+    """The pure-JAX paths these tests are about: on the CPU the fused kernel would otherwise
+    render the sphere's two interfaces itself (tests/test_kernel_interfaces.py), without HitRays."""
+    monkeypatch.setenv(kernel.ENV, "jax")
 
 
 def _rays(n_side=13, spp=2, seed=0):

@@ -71,10 +71,14 @@ _ref_jac = eqx.filter_jit(lambda c, prm: jax.jacfwd(lambda q: _ref(c, q))(prm))
 
 
 def _grid(core, **axes):
+    """Every valid combination of ``axes`` (a Fresnel exit needs a Fresnel model), those not in
+    ``core`` marked slow."""
     import itertools
 
     out = []
     for combo in itertools.product(*axes.values()):
+        if combo[:2] == ("glass", "fresnel"):
+            continue
         marks = () if combo in core else (pytest.mark.slow,)
         out.append(pytest.param(*combo, marks=marks, id="-".join(map(str, combo))))
     return pytest.mark.parametrize(",".join(axes), out)
@@ -84,30 +88,31 @@ FRESNEL_SETS = {"as given": None, "power near 0": (0.2, 0.6, 1e-6), "large power
 
 
 @_grid(
-    {("dispersion", "fresnel", "reflect", "bilinear"), ("glass", "transmit", "black", "nearest")},
+    {("dispersion", "fresnel", "reflect", "bilinear", "outside"), ("glass", "transmit", "black", "nearest", "inside")},
     model=list(MATERIALS),
     exit=["transmit", "fresnel"],
     tir=["reflect", "black"],
     filt=["nearest", "bilinear"],
+    camera=["outside", "inside"],
 )
-def test_float64_values_and_jacobian_equal_the_reference(model, exit, tir, filt):
-    """Outside (``max_bounces`` 4) and inside (0) cameras, three eta regimes, the Fresnel
-    weight's extremes: the image to 1e-12, d image / d params to 1e-10 of its largest entry."""
-    for inside, bounces in ((False, 4), (True, 0)):
-        scene = _scene(model, inside, filt=filt, exit=exit, tir=tir, max_bounces=bounces)
-        c = _case(scene, MATERIALS[model](ETAS["glass"]))
-        assert int(c.mask.sum()) > 50 and (bool(c.inside.any()) == inside)
-        for eta in ETAS.values():
-            for fres in FRESNEL_SETS.values() if model != "glass" else [None]:
-                prm = kernel.param_vector(MATERIALS[model](jnp.asarray(eta)), jnp.float64)
-                if fres is not None:
-                    prm = prm.at[3:].set(jnp.asarray(fres))
-                img, J = _ker_jit(c, prm, True)
-                np.testing.assert_allclose(_ker_jit(c, prm, False), img, rtol=0, atol=1e-14)  # FMA contractions may differ
-                np.testing.assert_allclose(img, _ref_jit(c, prm), rtol=0, atol=1e-12)
-                R = _ref_jac(c, prm)
-                assert np.all(np.isfinite(J))
-                np.testing.assert_allclose(J, R, rtol=1e-10, atol=1e-12 * max(1.0, float(np.abs(R).max())))
+def test_float64_values_and_jacobian_equal_the_reference(model, exit, tir, filt, camera):
+    """A camera outside (``max_bounces`` 4) or inside (0) the sphere, three eta regimes, the
+    Fresnel weight's extremes: the image to 1e-12, d image / d params to 1e-12 of its largest entry."""
+    inside = camera == "inside"
+    scene = _scene(model, inside, filt=filt, exit=exit, tir=tir, max_bounces=0 if inside else 4)
+    c = _case(scene, MATERIALS[model](ETAS["glass"]))
+    assert int(c.mask.sum()) > 50 and (bool(c.inside.any()) == inside)
+    for eta in ETAS.values():
+        for fres in FRESNEL_SETS.values() if model != "glass" else [None]:
+            prm = kernel.param_vector(MATERIALS[model](jnp.asarray(eta)), jnp.float64)
+            if fres is not None:
+                prm = prm.at[3:].set(jnp.asarray(fres))
+            img, J = _ker_jit(c, prm, True)
+            np.testing.assert_allclose(_ker_jit(c, prm, False), img, rtol=0, atol=1e-14)  # FMA contractions may differ
+            np.testing.assert_allclose(img, _ref_jit(c, prm), rtol=0, atol=1e-12)
+            R = _ref_jac(c, prm)
+            assert np.all(np.isfinite(J))
+            np.testing.assert_allclose(J, R, rtol=1e-10, atol=1e-12 * max(1.0, float(np.abs(R).max())))
 
 
 def test_float32_agrees_with_the_reference_to_the_rounding_bound():

@@ -71,7 +71,11 @@ def test_normal_equations_equal_jacobian_products():
         np.testing.assert_allclose(H, J.T @ J, rtol=1e-10, atol=1e-12 * float(jnp.abs(J.T @ J).max()))
 
 
-@pytest.mark.parametrize("model", ["dielectric", pytest.param("dispersion", marks=pytest.mark.slow)])
+# Slow (20 s of compilation each): the default run checks the two-interface terms through the
+# kernel against the reference's (tests/test_kernel_interfaces.py), and the dielectric's fits end to
+# end (tests/test_fit_dielectric.py).
+@pytest.mark.slow
+@pytest.mark.parametrize("model", ["dielectric", "dispersion"])
 def test_two_interface_normal_equations_with_one_eta_tangent_equal_jacobian_products(model):
     # Two interfaces and a free RGB eta: the three eta entries go through the trace as one
     # tangent (channel c depends on eta[c] only). Checked against the jacfwd of the residuals,
