@@ -34,7 +34,8 @@ def _rays(n_side=13, spp=2, seed=0):
     return jnp.asarray(mask), jnp.asarray(x)
 
 
-@pytest.mark.parametrize("chunk_rays", [1, 7, 64, 10_000])
+# One chunk per ray and several rays per chunk by default; 7 and one chunk for all with -m slow.
+@pytest.mark.parametrize("chunk_rays", [1, pytest.param(7, marks=pytest.mark.slow), 64, pytest.param(10_000, marks=pytest.mark.slow)])
 def test_hit_rays_equals_the_whole_batch_where_selected(monkeypatch, chunk_rays):
     monkeypatch.setattr(inside, "MAX_CHUNKS", 10_000)  # chunk_rays=1: one chunk per ray
     mask, x = _rays()
@@ -128,7 +129,8 @@ def _scenes():
 # In the default run: a sphere seen from inside (the dielectric chain; the exit path with a
 # Fresnel exit and TIR black) and a mesh's glass path (primitive indices, internal reflections);
 # the others (the torus, every model on every shape) compile for minutes in all: -m slow.
-_DEFAULT = ("sphere, camera inside dielectric scalar", "sphere, camera inside dispersion", "icosphere glass")
+# The default run keeps one sphere and one mesh case (the others, the dispersion among them, run with -m slow).
+_DEFAULT = ("sphere, camera inside dielectric scalar", "icosphere glass")
 
 
 @pytest.mark.parametrize(

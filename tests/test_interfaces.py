@@ -353,6 +353,7 @@ def _primary_through(scene, eta, **kw):
     return h, trace_through(scene.geometry, h.position, T, eta, **kw)
 
 
+@pytest.mark.slow  # the default run checks the bounce counts on the cube (closed form) and the torus exits below
 def test_torus_bounce_limit_and_tir_counts():
     eta = 1 / 1.5
     sc = _torus_scene()

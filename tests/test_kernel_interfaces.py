@@ -169,6 +169,42 @@ def test_eta_derivative_through_the_kernel_matches_central_differences(monkeypat
     np.testing.assert_allclose(float(jax.jit(lambda e: jax.jvp(f, (e,), (t,))[1])(eta)), float(g @ np.asarray(t)), rtol=1e-12)
 
 
+def test_normal_terms_are_the_sums_of_the_kernels_jacobian():
+    """The fit's per-view terms with two interfaces (the ``normal2`` target, one pass, float64
+    sums) equal ``cost = r.r / 2``, ``g = J^T r``, ``H = J^T J`` of the kernel's own image and
+    Jacobian (which the grid above checks against the reference), summed in numpy float64."""
+    scene = _scene("dispersion", exit="fresnel")
+    c = _case(scene, diffenv.Dispersion(jnp.asarray([0.64, 0.67, 0.7]), 0.05, 1.2, 3.0))
+    target = np.random.default_rng(2).uniform(size=(17, 21, 3))
+    sw = np.random.default_rng(3).uniform(0.5, 1.0, size=(17, 21))
+    cost, g, H = eqx.filter_jit(kernel.normal_terms)(c, jnp.asarray(target), jnp.asarray(sw))
+    img, J = (np.asarray(a) for a in _ker_jit(c, c.prm, True))
+    r = (sw[..., None] * (img - target)).reshape(-1)
+    Jr = (sw[..., None, None] * J).reshape(-1, 6)
+    assert np.abs(Jr).max() > 1e-2
+    np.testing.assert_allclose(float(cost), 0.5 * r @ r, rtol=1e-12)
+    np.testing.assert_allclose(g, Jr.T @ r, rtol=1e-10, atol=1e-13 * np.abs(Jr.T @ r).max())
+    np.testing.assert_allclose(H, Jr.T @ Jr, rtol=1e-10, atol=1e-13 * np.abs(Jr.T @ Jr).max())
+
+
+def test_the_fit_takes_the_two_interface_normal_terms(monkeypatch):
+    """``fitting.normal.view_terms`` uses the kernel's ``normal2`` target for a sphere with two
+    interfaces (the reference's view terms are compared with it in the slow run)."""
+    from fitting.normal import view_terms
+
+    scene = _scene("dispersion", exit="fresnel")
+    gp, tex = diffenv.geometry_pass(scene), diffenv.prepare_texture(scene)
+    target, w = jnp.zeros((17, 21, 3)), jnp.ones((17, 21, 1))
+    u, unravel = jax.flatten_util.ravel_pytree({"eta": jnp.array([0.4, 0.41, 0.42])})
+
+    def terms(u):
+        return view_terms(lambda z: diffenv.Dispersion(0.5 + z["eta"] ** 2, 0.05, 1.2, 3.0), u, (scene, (gp, tex, target, w), unravel), True)
+
+    monkeypatch.setenv(kernel.ENV, "auto")
+    assert _uses(terms, "diffenv_normal2", u)
+
+
+@pytest.mark.slow
 def test_normal_terms_equal_the_reference_view_terms(monkeypatch):
     """The fit's per-view terms with two interfaces from the kernel's one pass against the
     reference's, through a reparametrisation."""

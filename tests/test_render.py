@@ -396,8 +396,8 @@ def test_trace_is_a_deprecated_alias_of_geometry_pass():
     cam = Camera.look_at(eye=(0, 0, 3), target=(0, 0, 0), width=6, height=5)
     scene = diffenv.Scene(cam, diffenv.Sphere((0, 0, 0), 1.0), env, "mirror")
     with pytest.warns(DeprecationWarning, match="geometry_pass"):
-        old = diffenv.trace(scene)
-    new = diffenv.geometry_pass(scene)
+        old = eqx.filter_jit(diffenv.trace)(scene)  # compiled: op by op it took seconds
+    new = eqx.filter_jit(diffenv.geometry_pass)(scene)
     assert all(bool(jnp.array_equal(a, b)) for a, b in zip(jax.tree.leaves(old), jax.tree.leaves(new), strict=True))
 
 
