@@ -238,7 +238,10 @@ def test_render_grads_match_fd(model):
 
 
 # fresnel blends glass's TIR colour into its weight: glass and dispersion run with -m slow.
-@pytest.mark.parametrize("model", [pytest.param("glass", marks=pytest.mark.slow), "fresnel", pytest.param("dispersion", marks=pytest.mark.slow)])
+_SLOW = pytest.mark.slow
+
+
+@pytest.mark.parametrize("model", [pytest.param("glass", marks=_SLOW), "fresnel", pytest.param("dispersion", marks=_SLOW)])
 def test_render_tir_onset_each_side(model):
     """eta = 1.35 from outside (a denser outer medium): pixels past the critical angle undergo
     TIR and take the reflected colour. TIR onset pixels are the only ones excluded; on both sides

@@ -197,8 +197,11 @@ def test_the_fit_takes_the_two_interface_normal_terms(monkeypatch):
     target, w = jnp.zeros((17, 21, 3)), jnp.ones((17, 21, 1))
     u, unravel = jax.flatten_util.ravel_pytree({"eta": jnp.array([0.4, 0.41, 0.42])})
 
+    def material(z):
+        return diffenv.Dispersion(0.5 + z["eta"] ** 2, 0.05, 1.2, 3.0)
+
     def terms(u):
-        return view_terms(lambda z: diffenv.Dispersion(0.5 + z["eta"] ** 2, 0.05, 1.2, 3.0), u, (scene, (gp, tex, target, w), unravel), True)
+        return view_terms(material, u, (scene, (gp, tex, target, w), unravel), True)
 
     monkeypatch.setenv(kernel.ENV, "auto")
     assert _uses(terms, "diffenv_normal2", u)
