@@ -770,11 +770,13 @@ ffi::Error run(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit,
       for (int64_t c0 = 0; c0 < width; c0 += kTile) {
         const int64_t c1 = std::min(width, c0 + kTile), tw = c1 - c0;
         const int64_t m = (r1 - r0) * tw;
+        // Tile slot i = (row - r0) * tw + (column - c0), walked row by row (no integer division).
         for (int64_t s = 0; s < spp; ++s) {
-          for (int64_t i = 0; i < m; ++i) {
-            const int64_t r = s * P + (r0 + i / tw) * width + c0 + i % tw;
-            locate_ray(tex, I + 3 * r, Nrm + 3 * r, hit[r], ins[r], prm, model, taps[i]);
-            prefetch_ray(tex, taps[i]);
+          for (int64_t row = r0, i = 0; row < r1; ++row) {
+            for (int64_t r = s * P + row * width + c0, end = r + tw; r < end; ++r, ++i) {
+              locate_ray(tex, I + 3 * r, Nrm + 3 * r, hit[r], ins[r], prm, model, taps[i]);
+              prefetch_ray(tex, taps[i]);
+            }
           }
           for (int64_t i = 0; i < m; ++i) {
             T col[3];
@@ -782,9 +784,9 @@ ffi::Error run(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit,
             for (int c = 0; c < 3; ++c) acc[i][c] = s == 0 ? col[c] : acc[i][c] + col[c];
           }
         }
-        for (int64_t i = 0; i < m; ++i) {
-          const int64_t p = (r0 + i / tw) * width + c0 + i % tw;
-          for (int c = 0; c < 3; ++c) o[3 * p + c] = acc[i][c] / count;
+        for (int64_t row = r0, i = 0; row < r1; ++row) {
+          for (int64_t p = row * width + c0, end = p + tw; p < end; ++p, ++i)
+            for (int c = 0; c < 3; ++c) o[3 * p + c] = acc[i][c] / count;
         }
       }
     });
