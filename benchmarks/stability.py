@@ -19,7 +19,9 @@ Three stages, each in float32 and float64:
   (random incidence with the optics stage's extremes, a third arriving from inside, a tenth
   missing, zero directions), bilinear lookups, differentiated in the material parameters only
   (the kernel's own Jacobian). The rays and normals of the render stage carry tangents, so its
-  JVPs are the reference's; its values are the kernel's on the CPU.
+  JVPs are the reference's; its values are the kernel's on the CPU. With ``fresnel-2`` and
+  ``dielectric-2`` among the models, the kernel's two-interface rows trace the same rays from
+  hit points on a sphere (dispersion with a Fresnel exit; the dielectric's chain), ``max_bounces`` 4.
 
 About 15% of each stage's configurations are extremes: normal and grazing incidence, TIR just
 below, at and above onset, eta 1, 1e-3 and 10, power 1e-4 and 200, saturated Fresnel clamps,
@@ -56,7 +58,9 @@ from diffenv_cli.harness.tables import markdown_table  # noqa: E402
 MODELS = ("glass", "fresnel", "dispersion", "mirror", "glossy", "dielectric", "dielectric-2", "fresnel-2")
 DTYPES = ("float32", "float64")
 STAGES = ("optics", "sampling", "render", "kernel")
-KERNEL_MODELS = ("glass", "fresnel", "dispersion", "dispersion 2 interfaces")
+KERNEL_MODELS = ("glass", "fresnel", "dispersion", "dielectric")
+# The kernel's two-interface rows, run with the render model they trace.
+KERNEL_TWO = {"fresnel-2": "dispersion 2 interfaces", "dielectric-2": "dielectric 2 interfaces"}
 # The kernel's two-interface rows trace through this sphere (centre, radius) with a Fresnel exit.
 KERNEL_SPHERE = (0.1, -0.2, 0.05, 1.3)
 KERNEL_RAYS = 1024  # rays per parameter set
@@ -476,7 +480,7 @@ class _FixedCamera(eqx.Module):
 def _kernel_sets(rng, model, p):
     """``(p, 6)`` parameter sets (eta RGB, bias, scale, power), ~15% of them extremes."""
     eta = np.exp(rng.uniform(np.log(0.3), np.log(3.0), (p, 3)))
-    if not model.startswith("dispersion"):
+    if not model.startswith(("dispersion", "dielectric")):
         eta[:] = eta[:, :1]
     bias, scale = rng.uniform(-0.2, 0.4, p), rng.uniform(0.0, 1.5, p)
     power = np.exp(rng.uniform(np.log(0.2), np.log(8.0), p))
@@ -514,8 +518,9 @@ def _kernel_rays(rng, k, dtype):
 
 
 def _kernel_fn(model, tex, d, hits):
-    if model == "dispersion 2 interfaces":
-        cfg = ("fresnel", "bilinear", "reflect", int(tex.sizes[0]), 4, "fresnel", kernel.REL_EPS)
+    if model in KERNEL_TWO.values():
+        name, exit_mode = ("fresnel", "fresnel") if model.startswith("dispersion") else ("dielectric", "transmit")
+        cfg = (name, "bilinear", "reflect", int(tex.sizes[0]), 4, exit_mode, kernel.REL_EPS)
         geo = (hits.position, jnp.asarray(KERNEL_SPHERE, d.dtype))
 
         def two(prm):
@@ -525,7 +530,7 @@ def _kernel_fn(model, tex, d, hits):
     name = "fresnel" if model == "dispersion" else model
 
     def one(prm):
-        eta = prm[:3] if model == "dispersion" else prm[0]
+        eta = prm[:3] if model in ("dispersion", "dielectric") else prm[0]
         return kernel.shade_image(name, "bilinear", "reflect", tex, d, hits, eta, prm[3], prm[4], prm[5])
 
     return jax.vmap(one)
@@ -591,8 +596,7 @@ def sweep(n=1_000_000, models=MODELS, dtypes=DTYPES, fd_samples=64, image=9, see
                 rows.append(sweep_render(n, model, dtype, fd_samples, seed, image))
                 log and log(rows[-1])
         if "kernel" in stages and kernel.active():
-            # The two-interface row comes with dispersion (its model).
-            kernel_models = [m for m in models if m in KERNEL_MODELS] + (["dispersion 2 interfaces"] if "dispersion" in models else [])
+            kernel_models = [m for m in models if m in KERNEL_MODELS] + [KERNEL_TWO[m] for m in models if m in KERNEL_TWO]
             for model in kernel_models:
                 rows.append(sweep_kernel(n, model, dtype, fd_samples, seed))
                 log and log(rows[-1])

@@ -34,7 +34,7 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-enum Model : int64_t { kSkybox = 0, kMirror = 1, kGlass = 2, kFresnel = 3 };
+enum Model : int64_t { kSkybox = 0, kMirror = 1, kGlass = 2, kFresnel = 3, kDielectric = 4 };
 
 template <typename T>
 struct Tap {
@@ -662,6 +662,89 @@ inline void shade_ray2(const Texture<T>& tex, const T* I_, const T* n_out, const
   }
 }
 
+// diffenv.optics.fresnel_dielectric_cos: the exact unpolarised reflectance from d = dot(N, I).
+template <typename S>
+inline S fresnel_dielectric_s(const S& d, const S& eta) {
+  using T = decltype(value(d));
+  S c = value(d) >= 0 ? d : -d;  // jnp.abs: derivative sign(d), 1 at 0
+  if (value(c) > T(1)) c = S(1);
+  const S ct2 = S(1) - eta * eta * ((S(1) - c) * (S(1) + c));
+  if (value(ct2) < 0) return S(1);
+  const S ct = safe_sqrt_s(ct2);
+  const S a = eta * c;
+  const S ds = a + ct, dp = c + eta * ct;
+  const S rs = value(ds) != 0 ? (a - ct) / ds : S(1);
+  const S rp = value(dp) != 0 ? (c - eta * ct) / dp : S(1);
+  return S(0.5) * (rs * rs + rp * rp);
+}
+
+// diffenv.inside.chain_xyz for one ray inside a sphere: the light its weight w carries out,
+// sum_k w F_0 .. F_{k-1} (1 - F_k) env(exit_k), in channel ch, plus the TIR policy's term.
+template <typename S, typename T>
+inline S chain_s(const Texture<T>& tex, const Two<T>& two, const S* p0, const S* dir, S w, const S& inv_eta, bool black, int64_t ch) {
+  S out(T(0)), p[3], cur[3];
+  for (int i = 0; i < 3; ++i) p[i] = p0[i], cur[i] = dir[i];
+  bool lost = false;
+  for (int64_t step = 0; step <= two.bounces && !lost; ++step) {
+    S hpos[3], N[3], T2[3];
+    const bool mask = sphere_inner_hit(two.sphere, p, cur, hpos, N);
+    const S d = dot3(N, cur);
+    if (!mask) {  // no surface ahead: leaves unbent with all its weight (and carries nothing after)
+      out = out + w * lookup_s(tex, cur, ch);
+      w = S(0);
+      lost = true;
+      break;
+    }
+    const S F = fresnel_dielectric_s(d, inv_eta);
+    refract_s(cur, N, inv_eta, d, T2);  // zero at TIR, where 1 - F = 0
+    normalize_s(T2);
+    out = out + (w * (S(1) - F)) * lookup_s(tex, T2, ch);
+    w = w * F;
+    const S two_d = S(2) * d;
+    for (int i = 0; i < 3; ++i) p[i] = hpos[i], cur[i] = cur[i] - two_d * N[i];
+  }
+  if (!black && !lost) out = out + w * lookup_s(tex, cur, ch);
+  return out;
+}
+
+// The dielectric model (diffenv.dielectric.shade_dielectric) for one hit ray: one interface, or
+// two through the sphere (two.pos not null); with S = Dual<T> also d col / d eta_c in jac[c][c].
+template <typename S, typename T>
+inline void shade_dielectric_ray(const Texture<T>& tex, const T* I_, const T* n_out, const T* pos, bool inside, const T* prm, bool black,
+                                 const Two<T>& two, T* col, T (*jac)[6]) {
+  const T sgn = inside ? T(-1) : T(1);
+  const T Nt[3] = {n_out[0] * sgn, n_out[1] * sgn, n_out[2] * sgn};
+  const T dt = Nt[0] * I_[0] + Nt[1] * I_[1] + Nt[2] * I_[2];
+  const T two_d = T(2) * dt;
+  const T Rt[3] = {I_[0] - two_d * Nt[0], I_[1] - two_d * Nt[1], I_[2] - two_d * Nt[2]};
+  const Tap<T> ta = locate(Rt[0], Rt[1], Rt[2], tex.S, tex.bilinear);
+  const S I[3] = {S(I_[0]), S(I_[1]), S(I_[2])}, N[3] = {S(Nt[0]), S(Nt[1]), S(Nt[2])}, d(dt);
+  const S R[3] = {S(Rt[0]), S(Rt[1]), S(Rt[2])};
+  for (int c = 0; c < 3; ++c) {
+    const S eta = seeded(S(prm[c]), 0);
+    const S e = inside ? inv_or_one(eta) : eta;
+    const S F = fresnel_dielectric_s(d, e);
+    S Tdir[3];
+    refract_s(I, N, e, d, Tdir);
+    normalize_s(Tdir);
+    const T A = tex.read(ta, c);
+    S v;
+    if (two.pos == nullptr) {
+      v = F * S(A) + (S(1) - F) * lookup_s(tex, Tdir, c);
+    } else {
+      // From outside the reflection leaves and the refraction enters; from inside the other way round.
+      v = inside ? (S(1) - F) * lookup_s(tex, Tdir, c) : F * S(A);
+      const S P[3] = {S(pos[0]), S(pos[1]), S(pos[2])};
+      v = v + chain_s(tex, two, P, inside ? R : Tdir, inside ? F : S(1) - F, inv_or_one(eta), black, c);
+    }
+    col[c] = value(v);
+    if constexpr (!std::is_same_v<S, T>) {
+      for (int j = 0; j < 6; ++j) jac[c][j] = T(0);
+      jac[c][c] = v.d[0];
+    }
+  }
+}
+
 // The mean over a pixel's samples (rays s * P + p for s < spp) of the colours and, where jac is
 // not null, of their Jacobian: shade_ray / shade_ray_jac, or shade_ray2 for a hit ray of a
 // refracting model with two interfaces.
@@ -672,7 +755,17 @@ inline void pixel_mean(const Texture<T>& tex, const T* I, const T* Nrm, const bo
     const int64_t r = s * P + p;
     const bool second = two.pos != nullptr && hit[r] && (model == kGlass || model == kFresnel);
     T cr[3], jr[3][6];
-    if (jac == nullptr) {
+    if (model == kDielectric && hit[r]) {
+      const T* pr = two.pos == nullptr ? nullptr : two.pos + 3 * r;
+      if (jac == nullptr)
+        shade_dielectric_ray<T>(tex, I + 3 * r, Nrm + 3 * r, pr, ins[r], prm, black, two, cr, jr);
+      else
+        shade_dielectric_ray<Dual<T>>(tex, I + 3 * r, Nrm + 3 * r, pr, ins[r], prm, black, two, cr, jr);
+    } else if (model == kDielectric) {  // a miss: the environment along the ray
+      for (int c = 0; c < 3; ++c) cr[c] = tex.lookup(I[3 * r], I[3 * r + 1], I[3 * r + 2], c);
+      for (int c = 0; c < 3; ++c)
+        for (int j = 0; j < 6; ++j) jr[c][j] = T(0);
+    } else if (jac == nullptr) {
       if (second)
         shade_ray2<T>(tex, I + 3 * r, Nrm + 3 * r, two.pos + 3 * r, ins[r], prm, model, black, two, cr, jr);
       else
@@ -748,7 +841,7 @@ ffi::Error run(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit,
     return ffi::Error::InvalidArgument("diffenv_shade: the outputs are not (P, 3) and (P, 3, 6)");
   if (n_prm != 6) return ffi::Error::InvalidArgument("diffenv_shade: params must have 6 values");
   if (tdims.size() != 2 || tdims[1] < 3) return ffi::Error::InvalidArgument("diffenv_shade: the table must be (N, C >= 3)");
-  if (a.model < kSkybox || a.model > kFresnel || a.filter < 0 || a.filter > 1 || a.tir < 0 || a.tir > 1 || a.size < 1)
+  if (a.model < kSkybox || a.model > kDielectric || a.filter < 0 || a.filter > 1 || a.tir < 0 || a.tir > 1 || a.size < 1)
     return ffi::Error::InvalidArgument("diffenv_shade: bad attribute");
   if (tdims[0] < 6 * (a.size + 2) * (a.size + 2)) return ffi::Error::InvalidArgument("diffenv_shade: the table is smaller than six padded faces");
   const Texture<T> tex{table, tdims[1], tdims[0], a.size, a.filter == 1};
@@ -760,7 +853,7 @@ ffi::Error run(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit,
   constexpr int64_t kTile = 16;
   const int64_t H = P / width;
   const int64_t nbands = (H + kTile - 1) / kTile;
-  if (jac == nullptr && two.pos == nullptr) {
+  if (jac == nullptr && two.pos == nullptr && model != kDielectric) {
     // Colours only: per tile and sample, locate every ray's taps and prefetch their texels, then
     // read them (the reads of one ray no longer wait for its own locates).
     parallel_chunks(pool, nbands, [=](int64_t band) {
@@ -824,7 +917,7 @@ ffi::Error normal_terms(ffi::ThreadPool& pool, const T* I, const T* Nrm, const b
     return ffi::Error::InvalidArgument("diffenv_normal: the ray count is not a multiple of spp * width");
   if (tdims.size() != 2 || tdims[1] < 3 || tdims[0] < 6 * (a.size + 2) * (a.size + 2))
     return ffi::Error::InvalidArgument("diffenv_normal: the table must be six padded faces (N, C >= 3)");
-  if (a.model < kSkybox || a.model > kFresnel || a.filter < 0 || a.filter > 1 || a.tir < 0 || a.tir > 1 || a.size < 1)
+  if (a.model < kSkybox || a.model > kDielectric || a.filter < 0 || a.filter > 1 || a.tir < 0 || a.tir > 1 || a.size < 1)
     return ffi::Error::InvalidArgument("diffenv_normal: bad attribute");
   const int64_t P = n / a.spp, width = a.width, H_ = P / width, spp = a.spp, model = a.model;
   const Texture<T> tex{table, tdims[1], tdims[0], a.size, a.filter == 1};

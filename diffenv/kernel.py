@@ -10,7 +10,7 @@ operations in the reference's order (so the two agree to rounding; ``tests/test_
 When it is used: :func:`active` is true on the CPU backend when the library was built and
 ``DIFFENV_KERNEL`` is unset or ``auto``; ``DIFFENV_KERNEL=jax`` forces the pure-JAX reference
 (read when a program is traced). Accelerators always take the reference. Cases the kernel does
-not cover (two interfaces, trilinear, Phong lights, the dielectric model, mixed dtypes, float16)
+not cover (two interfaces through a torus or a mesh, trilinear, Phong lights, mixed dtypes, float16)
 take the reference too.
 
 Derivatives: :func:`shade_image` is a ``jax.custom_jvp``. Where only the material parameters
@@ -75,7 +75,7 @@ _SYMBOLS = {
 }
 ALL_TARGETS = tuple(_SYMBOLS)
 _LIBRARY = "libdiffenv_kernels.so"
-MODEL_CODES = {"skybox": 0, "mirror": 1, "glass": 2, "fresnel": 3}
+MODEL_CODES = {"skybox": 0, "mirror": 1, "glass": 2, "fresnel": 3, "dielectric": 4}
 # The renderer's surface offset for the next hit inside an object (diffenv.shading.shade's rel_eps).
 REL_EPS = 1e-5
 
@@ -198,7 +198,7 @@ def _reference(cfg, directions, normal, mask, inside, table, geo, prm):
     import equinox as eqx
 
     from .geometry import Hits, Sphere
-    from .materials import Fresnel, Glass, Mirror, Skybox
+    from .materials import Dielectric, Fresnel, Glass, Mirror, Skybox
     from .sampling import Texture
     from .shading import shade, shade_mean_image
 
@@ -208,13 +208,16 @@ def _reference(cfg, directions, normal, mask, inside, table, geo, prm):
         "mirror": lambda: Mirror(),
         "glass": lambda: Glass(prm[:3]),
         "fresnel": lambda: Fresnel(prm[:3], prm[3], prm[4], prm[5]),
+        "dielectric": lambda: Dielectric(prm[:3]),
     }[model]()
     tex = Texture(table, (size,), (0,), filter)
     z = jnp.zeros(mask.shape, directions.dtype)
     position = geo[0] if geo else jnp.zeros_like(directions)
     hits = Hits(mask, z, position, normal, inside, jnp.zeros(mask.shape, jnp.int32))
-    if not geo:
+    if not geo and model != "dielectric":
         return shade_mean_image(params, tex, directions, hits, tir=tir)
+    if not geo:
+        return jnp.mean(shade(params, tex, directions, hits, tir=tir), axis=0)
     bounces, exit_mode, rel_eps = cfg[4:]
     sphere = eqx.tree_at(lambda s: (s.center, s.radius), Sphere(), (geo[1][:3], geo[1][3]))
     opts = dict(tir=tir, interfaces=2, geometry=sphere, max_bounces=bounces, exit_mode=exit_mode, rel_eps=rel_eps)
@@ -288,7 +291,7 @@ class Case(NamedTuple):
     geo: tuple = ()  # two interfaces: (position (spp, H, W, 3), sphere (4,) centre and radius)
 
 
-_NAMES = (("Fresnel", "fresnel"), ("Glass", "glass"), ("Mirror", "mirror"), ("Skybox", "skybox"))
+_NAMES = (("Fresnel", "fresnel"), ("Glass", "glass"), ("Mirror", "mirror"), ("Skybox", "skybox"), ("Dielectric", "dielectric"))
 
 
 def _prm(eta, bias, scale, power, dtype) -> jax.Array:
@@ -318,7 +321,7 @@ def case(scene, params, gp, tex) -> Case | None:
     if model is None or scene.lights or tex.filter != scene.filter:
         return None
     # Two interfaces change only the refraction (a skybox or a mirror has none).
-    two = scene.interfaces == 2 and model in ("glass", "fresnel")
+    two = scene.interfaces == 2 and model in ("glass", "fresnel", "dielectric")
     if two and type(scene.geometry) is not Sphere:
         return None
     leaves = [gp.directions, gp.hits.normal, tex.table, *[x for x in jax.tree.leaves(params) if hasattr(x, "dtype")]]

@@ -174,9 +174,10 @@ def _shade(scene: Scene, params, given_pass, texture, planes: bool, channels: tu
     """The one implementation behind :func:`render` and :func:`render_planes`.
 
     Returns ``(H, W, 3)`` or, with ``planes``, three ``(H, W)`` planes (``None`` for a channel
-    not in ``channels``). Where the component-wise
-    fast path applies (one interface, nearest or bilinear, no Phong lights) every channel is
-    computed without interleaving; otherwise the general ``(..., 3)`` shading runs.
+    not in ``channels``). Where the fused CPU kernel covers the case (:func:`diffenv.kernel.case`)
+    it computes the image; otherwise, where the component-wise fast path applies (one interface,
+    nearest or bilinear, no Phong lights), every channel is computed without interleaving; else
+    the general ``(..., 3)`` shading runs.
     """
     params = make_params(scene.model, params)
     gp = _geometry_once(scene) if given_pass is None else given_pass

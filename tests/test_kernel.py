@@ -34,6 +34,7 @@ MODELS = {
     "glass": ("glass", lambda: diffenv.Glass(0.7)),
     "fresnel": ("fresnel", lambda: diffenv.Fresnel(0.7, 0.1, 0.9, 2.0)),
     "dispersion": ("fresnel", lambda: diffenv.Dispersion(jnp.array([0.64, 0.67, 0.7]), 0.05, 1.2, 3.0)),
+    "dielectric": ("dielectric", lambda: diffenv.Dielectric(jnp.array([0.64, 0.67, 0.7]))),
 }
 
 
@@ -242,8 +243,13 @@ PARAM_SETS = {
 
 
 @_grid(
-    {("dispersion", "bilinear", "reflect"), ("glass", "bilinear", "black"), ("fresnel", "nearest", "reflect")},
-    name=["glass", "fresnel", "dispersion"],
+    {
+        ("dispersion", "bilinear", "reflect"),
+        ("glass", "bilinear", "black"),
+        ("fresnel", "nearest", "reflect"),
+        ("dielectric", "bilinear", "reflect"),
+    },
+    name=["glass", "fresnel", "dispersion", "dielectric"],
     filt=["nearest", "bilinear"],
     tir=["reflect", "black"],
 )
@@ -267,7 +273,10 @@ def test_jacobian_equals_reference_derivatives(name, filt, tir):
             R = ref_jac(prm)
             assert J.shape == (24, 37, 3, 6) and np.all(np.isfinite(J))
             np.testing.assert_allclose(img, kernel._reference(cfg, *args, (), prm), rtol=0, atol=1e-12)
-            np.testing.assert_allclose(J, R, rtol=1e-10, atol=1e-12 * max(1.0, float(np.abs(R).max())))
+            # The dielectric's dF/deta holds 1/sqrt(cos_t^2): next to the TIR onset a rounding of
+            # cos_t^2 (eps relative to 1) is amplified to eps / cos_t^2 (measured 1e-9 at 5.7e3).
+            rtol = 1e-8 if name == "dielectric" else 1e-10
+            np.testing.assert_allclose(J, R, rtol=rtol, atol=1e-12 * max(1.0, float(np.abs(R).max())))
 
 
 def test_parameter_tangents_take_the_kernel_jacobian(monkeypatch):
