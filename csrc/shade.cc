@@ -14,8 +14,10 @@
 //   dirs (spp, P, 3), normal (spp, P, 3) outward unit normals, mask (spp, P) and inside (spp, P)
 //   booleans, table (N, C) the padded texel-major texture, params (6,) = eta (3, one per channel),
 //   bias, scale, power. Outputs (P, 3), and for the Jacobian targets (P, 3, 6) as well.
-// Attributes: model (0 skybox, 1 mirror, 2 glass, 3 fresnel), filter (0 nearest, 1 bilinear),
-//   tir (0 reflect, 1 black), size (the face size S), spp, width (W: pixels are (H, W) row-major).
+// Attributes: model (0 skybox, 1 mirror, 2 glass, 3 fresnel, 4 dielectric), filter (0 nearest,
+//   1 bilinear), tir (0 reflect, 1 black), size (the face size S), spp, width (W: pixels are (H, W)
+//   row-major). The two-interface targets (diffenv_shade2*, diffenv_normal2*) take two more inputs,
+//   position (spp, P, 3) and sphere (4,), and attributes bounces, exit and eps (see make_two).
 
 #include <algorithm>
 #include <atomic>
@@ -470,7 +472,8 @@ template <typename T>
 inline Dual<T> pow_pos(const Dual<T>& x, const Dual<T>& p) {
   Dual<T> r(std::pow(x.v, p.v));
   const T dx = p.v * std::pow(x.v, p.v - T(1)), dp = r.v * std::log(x.v);
-  for (int i = 0; i < 4; ++i) r.d[i] = x.d[i] * dx + p.d[i] * dp;
+  // A zero tangent contributes nothing, as JAX's symbolic zeros (dx may overflow: 0 * inf).
+  for (int i = 0; i < 4; ++i) r.d[i] = (x.d[i] != 0 ? x.d[i] * dx : T(0)) + (p.d[i] != 0 ? p.d[i] * dp : T(0));
   return r;
 }
 

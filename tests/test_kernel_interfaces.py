@@ -242,3 +242,34 @@ def test_normal_terms_equal_the_reference_view_terms(monkeypatch):
     want = jax.jit(lambda v: terms(v))(u)
     for a, b in zip(got, want, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-13 * float(np.abs(b).max()))
+
+
+# On a sphere a ray in TIR stays in TIR (every chord meets the surface at the same angle): with
+# tir="reflect" the trapped ray's colour is its last direction's, which max_bounces changes.
+@pytest.mark.parametrize(
+    "model,exit,tir", [("dispersion", "fresnel", "reflect"), pytest.param("dielectric", "transmit", "black", marks=pytest.mark.slow)]
+)
+def test_internal_reflections_and_trapped_rays_equal_the_reference(model, exit, tir):
+    """In a sphere the exit angle equals the entry angle, so a real view never meets internal TIR.
+    Tilting the entry normals (the hit points stay on the sphere) sends rays in at other angles:
+    many reflect internally, some stay trapped after ``max_bounces``. Values and Jacobian against
+    the reference for ``max_bounces`` 2, whose image must differ from 0's (the bounces are exercised)."""
+    noise = 0.6 * jnp.asarray(np.random.default_rng(7).standard_normal((2, 17, 21, 3)))
+    images = []
+    for bounces in (0, 2):
+        c = _case(_scene(model, exit=exit, tir=tir, max_bounces=bounces), MATERIALS[model](ETAS["glass"]))
+        tilted = c.normal + noise
+        tilted = tilted / jnp.linalg.norm(tilted, axis=-1, keepdims=True)
+        # The normal must still face away from the ray (outside hits): flip where it does not.
+        facing = jnp.sum(tilted * c.directions, -1, keepdims=True) < 0
+        c = c._replace(normal=jnp.where(facing, tilted, -tilted))
+        if bounces == 0:
+            images.append(np.asarray(_ker_jit(c, c.prm, False)))
+            continue
+        img, J = _ker_jit(c, c.prm, True)
+        np.testing.assert_allclose(img, _ref_jit(c, c.prm), rtol=0, atol=1e-12)
+        R = _ref_jac(c, c.prm)
+        assert np.all(np.isfinite(J))
+        np.testing.assert_allclose(J, R, rtol=1e-9, atol=1e-11 * max(1.0, float(np.abs(R).max())))
+        images.append(np.asarray(img))
+    assert np.abs(images[0] - images[1]).max() > 1e-3
