@@ -273,3 +273,25 @@ def test_internal_reflections_and_trapped_rays_equal_the_reference(model, exit, 
         np.testing.assert_allclose(J, R, rtol=1e-9, atol=1e-11 * max(1.0, float(np.abs(R).max())))
         images.append(np.asarray(img))
     assert np.abs(images[0] - images[1]).max() > 1e-3
+
+
+def test_jacobian_is_finite_where_pow_overflows_at_a_constant_base():
+    """Review finding: the entry's Fresnel base ``1 + dot(N, I)`` carries no tangent, and with a
+    negative ``power`` its derivative ``p x^(p-1)`` overflows near normal incidence (x = 1 + d
+    small) while ``x^p`` does not; the dual numbers must skip it (as JAX's symbolic zeros do)
+    instead of giving ``0 * inf = NaN``. float32: one hit ray is set to x = 3e-5, where x^-8 is
+    1.5e36 and 8 x^-9 overflows."""
+    scene = _scene("fresnel", dtype=jnp.float32, exit="fresnel")
+    p = diffenv.Fresnel(*(jnp.asarray(x, jnp.float32) for x in (0.67, 0.5, 0.0, -8.0)))
+    c = _case(scene, p)
+    s, r, q = (int(i[0]) for i in np.nonzero(np.asarray(c.mask & ~c.inside)))
+    n = np.asarray(c.normal[s, r, q], np.float64)
+    t = np.cross(n, [1.0, 0.0, 0.0])
+    t /= np.linalg.norm(t)
+    cos = 1.0 - 3e-5
+    ray = -cos * n + np.sqrt(1 - cos * cos) * t
+    c = c._replace(directions=c.directions.at[s, r, q].set(jnp.asarray(ray, jnp.float32)))
+    img, J = _ker_jit(c, c.prm, True)
+    assert np.all(np.isfinite(np.asarray(img))) and np.all(np.isfinite(np.asarray(J)))
+    R = _ref_jac(c, c.prm)
+    assert np.all(np.isfinite(np.asarray(R)))
