@@ -49,6 +49,7 @@ __all__ = [
     "available",
     "case",
     "image",
+    "image_and_jacobian",
     "library_path",
     "mode",
     "normal_terms",
@@ -342,6 +343,12 @@ def case(scene, params, gp, tex) -> Case | None:
 def image(c: Case) -> jax.Array:
     """The ``(H, W, 3)`` image of a :class:`Case` (differentiable: see the module docstring)."""
     return _fused(c.cfg, c.directions, c.normal, c.mask, c.inside, c.table, c.geo, c.prm)
+
+
+def image_and_jacobian(c: Case) -> tuple[jax.Array, jax.Array]:
+    """The ``(H, W, 3)`` image of a :class:`Case` and its ``(H, W, 3, 6)`` Jacobian in ``c.prm``,
+    in one pass (differentiable: its own derivatives are the reference's)."""
+    return _fused_jac(c.cfg, c.directions, c.normal, c.mask, c.inside, c.table, c.geo, c.prm)
 
 
 def normal_terms(c: Case, target, sw) -> tuple[jax.Array, jax.Array, jax.Array]:

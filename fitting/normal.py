@@ -161,18 +161,22 @@ def view_terms(
 
 
 def _kernel_terms(material_fn, u, scene, gp, tex, t, sw, unravel):
-    """:func:`view_terms` by the fused CPU kernel (:func:`diffenv.kernel.normal_terms`), or ``None``
-    where it does not apply: a nuisance (exposure, pose), a view without a prepared pass or texture,
-    targets of another dtype, or a case the kernel does not cover.
+    """:func:`view_terms` by the fused CPU kernel, or ``None`` where it does not apply: a pose
+    nuisance (it moves the rays), a view without a prepared pass or texture, targets of another
+    dtype, or a case the kernel does not cover.
 
     The kernel returns the terms in the six material parameters ``prm`` (eta RGB, bias, scale,
-    power) in one pass over the pixels; with ``A = d prm / d u`` (the reparametrisation, a
-    ``(6, p)`` Jacobian without any rendering) ``g = A^T g_prm`` and ``H = A^T H_prm A``.
+    power) in one pass over the pixels (:func:`diffenv.kernel.normal_terms`); with
+    ``A = d prm / d u`` (the reparametrisation, a ``(6, p)`` Jacobian without any rendering)
+    ``g = A^T g_prm`` and ``H = A^T H_prm A``. With an exposure ``e`` (per channel) the image is
+    ``e_c * colour_c``: the kernel gives the colours and their Jacobian in ``prm``
+    (:func:`diffenv.kernel.image_and_jacobian`), and the terms are summed here, with
+    ``d r / d u = sw (e_c d colour_c / d prm A + colour_c d e_c / d u)``.
     """
     z0 = unravel(u)
     out = material_fn(z0)
     material, nuisance = out if isinstance(out, tuple) else (out, None)
-    if nuisance:
+    if nuisance and set(nuisance) != {"exposure"}:
         return None
     material = diffenv.make_params(scene.model, material)
     case = kernel.case(scene, material, gp, tex)
@@ -185,8 +189,19 @@ def _kernel_terms(material_fn, u, scene, gp, tex, t, sw, unravel):
         return kernel.param_vector(diffenv.make_params(scene.model, m[0] if isinstance(m, tuple) else m), case.prm.dtype)
 
     A = jax.jacfwd(prm_of)(u)
-    cost, g6, H6 = kernel.normal_terms(case, t, sw)
-    return cost, A.T @ g6, A.T @ H6 @ A
+    if not nuisance:
+        cost, g6, H6 = kernel.normal_terms(case, t, sw)
+        return cost, A.T @ g6, A.T @ H6 @ A
+
+    def gain_of(v):
+        m = material_fn(unravel(v))
+        return jnp.broadcast_to(jnp.asarray(m[1]["exposure"], case.prm.dtype), (3,))
+
+    e, B = gain_of(u), jax.jacfwd(gain_of)(u)  # (3,), (3, p)
+    img, J6 = kernel.image_and_jacobian(case)  # (H, W, 3), (H, W, 3, 6)
+    r = sw[..., None] * (e * img - t)
+    J = sw[..., None, None] * (e[:, None] * (J6 @ A) + img[..., None] * B)  # (H, W, 3, p)
+    return 0.5 * jnp.sum(r * r), jnp.einsum("hwcp,hwc->p", J, r), jnp.einsum("hwcp,hwcq->pq", J, J)
 
 
 def _scan_group(view_fn, batched, shared, length):

@@ -379,3 +379,35 @@ def test_views_without_a_prepared_texture_take_the_reference(monkeypatch):
     assert _kernel_terms(material, u, scene, gp, None, t, sw, unravel) is None
     # Targets of another dtype than the scene's: the reference (it promotes), not the kernel.
     assert _kernel_terms(material, u, scene, gp, tex, t.astype(jnp.float32), sw, unravel) is None
+
+
+def test_normal_terms_with_an_exposure_equal_the_reference_view_terms(monkeypatch):
+    """An exposure nuisance (per channel, as fitting.nuisance applies it) keeps the kernel: its
+    image and Jacobian, summed with the exposure's own derivative, against the reference's
+    ``view_terms`` (which renders the planes with the gain); a pose still takes the reference."""
+    from fitting.normal import _kernel_terms, view_terms
+
+    scene = _scene(spp=2)
+    gp, tex = diffenv.geometry_pass(scene), diffenv.prepare_texture(scene)
+    target = jnp.asarray(np.random.default_rng(5).uniform(size=(16, 20, 3)))
+    w = jnp.asarray(np.random.default_rng(6).uniform(0.5, 1.0, size=(16, 20, 1)))
+    z = {"eta": jnp.array([0.4, 0.41, 0.42]), "power": jnp.asarray(2.0), "exposure": jnp.array([0.9, 1.1, 1.3])}
+    u, unravel = jax.flatten_util.ravel_pytree(z)
+
+    def material_fn(z):
+        return diffenv.Dispersion(0.5 + z["eta"] ** 2, 0.1, 0.9, z["power"]), {"exposure": jnp.exp(z["exposure"] - 1.0)}
+
+    def terms(u, per_channel):
+        return view_terms(material_fn, u, (scene, (gp, tex, target, w), unravel), per_channel)
+
+    monkeypatch.setenv(kernel.ENV, "auto")
+    assert "diffenv_shade_jac" in str(jax.make_jaxpr(lambda v: terms(v, True))(u))
+    got = jax.jit(lambda v: terms(v, True))(u)
+    monkeypatch.setenv(kernel.ENV, "jax")
+    want = jax.jit(lambda v: terms(v, False))(u)
+    for a, b in zip(got, want, strict=True):
+        assert np.abs(np.asarray(b)).max() > 1e-3
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-13 * float(np.abs(b).max()))
+    monkeypatch.setenv(kernel.ENV, "auto")
+    posed = lambda z: (material_fn(z)[0], {"geometry.radius": jnp.asarray(1.0)})  # noqa: E731
+    assert _kernel_terms(posed, u, scene, gp, tex, target, jnp.sqrt(w[..., 0]), unravel) is None
