@@ -958,51 +958,70 @@ ffi::Error normal_terms(ffi::ThreadPool& pool, const T* I, const T* Nrm, const b
   return ffi::Error::Success();
 }
 
+// The normal-equation targets' common checks and call (two is empty for one interface).
 template <ffi::DataType DT>
-ffi::Error normal_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask,
-                       ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> params, ffi::Buffer<DT> target,
-                       ffi::Buffer<DT> sw, ffi::ResultBuffer<DT> cost, ffi::ResultBuffer<DT> g, ffi::ResultBuffer<DT> H, int64_t model,
-                       int64_t filter, int64_t tir, int64_t size, int64_t spp, int64_t width) {
-  const int64_t n = static_cast<int64_t>(mask.element_count());
+ffi::Error normal_checked(ffi::ThreadPool& pool, ffi::Buffer<DT>& dirs, ffi::Buffer<DT>& normal, ffi::Buffer<ffi::PRED>& mask,
+                          ffi::Buffer<ffi::PRED>& inside, ffi::Buffer<DT>& table, ffi::Buffer<DT>& params, ffi::Buffer<DT>& target,
+                          ffi::Buffer<DT>& sw, ffi::ResultBuffer<DT>& cost, ffi::ResultBuffer<DT>& g, ffi::ResultBuffer<DT>& H, Attrs a,
+                          const Two<ffi::NativeType<DT>>& two) {
+  const int64_t n = static_cast<int64_t>(mask.element_count()), spp = a.spp;
   if (dirs.element_count() != size_t(3 * n) || normal.element_count() != size_t(3 * n) || inside.element_count() != size_t(n) ||
       params.element_count() != 6 || spp < 1 || target.element_count() != size_t(3 * (n / spp)) || sw.element_count() != size_t(n / spp) ||
       cost->element_count() != 1 || g->element_count() != 6 || H->element_count() != 36)
     return ffi::Error::InvalidArgument("diffenv_normal: the buffers disagree in size");
   return normal_terms(pool, dirs.typed_data(), normal.typed_data(), mask.typed_data(), inside.typed_data(), n, table.typed_data(),
                       table.dimensions(), params.typed_data(), target.typed_data(), sw.typed_data(), cost->typed_data(), g->typed_data(),
-                      H->typed_data(), Attrs{model, filter, tir, size, spp, width}, Two<ffi::NativeType<DT>>{});
+                      H->typed_data(), a, two);
+}
+
+template <ffi::DataType DT>
+ffi::Error normal_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask,
+                       ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> params, ffi::Buffer<DT> target,
+                       ffi::Buffer<DT> sw, ffi::ResultBuffer<DT> cost, ffi::ResultBuffer<DT> g, ffi::ResultBuffer<DT> H, int64_t model,
+                       int64_t filter, int64_t tir, int64_t size, int64_t spp, int64_t width) {
+  return normal_checked(pool, dirs, normal, mask, inside, table, params, target, sw, cost, g, H, Attrs{model, filter, tir, size, spp, width},
+                        Two<ffi::NativeType<DT>>{});
+}
+
+// The colour targets' common call: the Jacobian (jac, n_jac) is null for the colours only; two is
+// empty (pos null) for one interface.
+template <ffi::DataType DT>
+ffi::Error shade_call(ffi::ThreadPool& pool, ffi::Buffer<DT>& dirs, ffi::Buffer<DT>& normal, ffi::Buffer<ffi::PRED>& mask,
+                      ffi::Buffer<ffi::PRED>& inside, ffi::Buffer<DT>& table, ffi::Buffer<DT>& params, ffi::ResultBuffer<DT>& out,
+                      ffi::NativeType<DT>* jac, size_t n_jac, Attrs a, const Two<ffi::NativeType<DT>>& two) {
+  return run(pool, dirs.typed_data(), normal.typed_data(), mask.typed_data(), inside.typed_data(), dirs.element_count(),
+             normal.element_count(), mask.element_count(), inside.element_count(), table.typed_data(), table.dimensions(),
+             params.typed_data(), params.element_count(), out->typed_data(), out->element_count(), jac, n_jac, a, two);
 }
 
 template <ffi::DataType DT>
 ffi::Error shade_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask,
                       ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> params, ffi::ResultBuffer<DT> out,
                       int64_t model, int64_t filter, int64_t tir, int64_t size, int64_t spp, int64_t width) {
-  return run(pool, dirs.typed_data(), normal.typed_data(), mask.typed_data(), inside.typed_data(), dirs.element_count(),
-             normal.element_count(), mask.element_count(), inside.element_count(), table.typed_data(), table.dimensions(),
-             params.typed_data(), params.element_count(), out->typed_data(), out->element_count(), (ffi::NativeType<DT>*)nullptr, 0,
-             Attrs{model, filter, tir, size, spp, width}, Two<ffi::NativeType<DT>>{});
+  return shade_call(pool, dirs, normal, mask, inside, table, params, out, nullptr, 0, Attrs{model, filter, tir, size, spp, width},
+                    Two<ffi::NativeType<DT>>{});
 }
 
 template <ffi::DataType DT>
 ffi::Error shade_jac_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask,
                           ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> params, ffi::ResultBuffer<DT> out,
                           ffi::ResultBuffer<DT> jac, int64_t model, int64_t filter, int64_t tir, int64_t size, int64_t spp, int64_t width) {
-  return run(pool, dirs.typed_data(), normal.typed_data(), mask.typed_data(), inside.typed_data(), dirs.element_count(),
-             normal.element_count(), mask.element_count(), inside.element_count(), table.typed_data(), table.dimensions(),
-             params.typed_data(), params.element_count(), out->typed_data(), out->element_count(), jac->typed_data(),
-             jac->element_count(), Attrs{model, filter, tir, size, spp, width}, Two<ffi::NativeType<DT>>{});
+  return shade_call(pool, dirs, normal, mask, inside, table, params, out, jac->typed_data(), jac->element_count(),
+                    Attrs{model, filter, tir, size, spp, width}, Two<ffi::NativeType<DT>>{});
 }
 
 // The two-interface targets take two more inputs, position (spp, P, 3), the first hits, and
 // sphere (4,) = centre, radius, and attributes bounces (max_bounces), exit (1: Fresnel-weighted
 // exit) and eps (rel_eps: the next hit is searched from eps * radius on).
-template <typename T>
-ffi::Error make_two(size_t n_pos, size_t n_rays, const T* pos, const T* sph, size_t n_sph, int64_t bounces,
-                    int64_t exit, double eps, Two<T>& two) {
-  if (n_pos != 3 * n_rays) return ffi::Error::InvalidArgument("diffenv_shade2: position is not (spp, P, 3)");
-  if (n_sph != 4) return ffi::Error::InvalidArgument("diffenv_shade2: sphere must have 4 values (centre, radius)");
+template <ffi::DataType DT>
+ffi::Error make_two(ffi::Buffer<DT>& position, ffi::Buffer<DT>& sphere, size_t n_rays, int64_t bounces, int64_t exit, double eps,
+                    Two<ffi::NativeType<DT>>& two) {
+  using T = ffi::NativeType<DT>;
+  if (position.element_count() != 3 * n_rays) return ffi::Error::InvalidArgument("diffenv_shade2: position is not (spp, P, 3)");
+  if (sphere.element_count() != 4) return ffi::Error::InvalidArgument("diffenv_shade2: sphere must have 4 values (centre, radius)");
   if (bounces < 0 || exit < 0 || exit > 1 || !(eps >= 0)) return ffi::Error::InvalidArgument("diffenv_shade2: bad attribute");
-  two.pos = pos;
+  const T* sph = sphere.typed_data();
+  two.pos = position.typed_data();
   two.sphere = Sphere<T>{{sph[0], sph[1], sph[2]}, sph[3], T(eps) * sph[3]};
   two.bounces = bounces;
   two.exit_fresnel = exit == 1;
@@ -1015,13 +1034,9 @@ ffi::Error shade2_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<D
                        ffi::Buffer<DT> sphere, ffi::ResultBuffer<DT> out, int64_t model, int64_t filter, int64_t tir, int64_t size,
                        int64_t spp, int64_t width, int64_t bounces, int64_t exit, double eps) {
   Two<ffi::NativeType<DT>> two{};
-  ffi::Error e = make_two(position.element_count(), mask.element_count(), position.typed_data(),
-                          sphere.typed_data(), sphere.element_count(), bounces, exit, eps, two);
+  ffi::Error e = make_two(position, sphere, mask.element_count(), bounces, exit, eps, two);
   if (e.failure()) return e;
-  return run(pool, dirs.typed_data(), normal.typed_data(), mask.typed_data(), inside.typed_data(), dirs.element_count(),
-             normal.element_count(), mask.element_count(), inside.element_count(), table.typed_data(), table.dimensions(),
-             params.typed_data(), params.element_count(), out->typed_data(), out->element_count(), (ffi::NativeType<DT>*)nullptr, 0,
-             Attrs{model, filter, tir, size, spp, width}, two);
+  return shade_call(pool, dirs, normal, mask, inside, table, params, out, nullptr, 0, Attrs{model, filter, tir, size, spp, width}, two);
 }
 
 template <ffi::DataType DT>
@@ -1030,13 +1045,10 @@ ffi::Error shade2_jac_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buff
                            ffi::Buffer<DT> sphere, ffi::ResultBuffer<DT> out, ffi::ResultBuffer<DT> jac, int64_t model, int64_t filter,
                            int64_t tir, int64_t size, int64_t spp, int64_t width, int64_t bounces, int64_t exit, double eps) {
   Two<ffi::NativeType<DT>> two{};
-  ffi::Error e = make_two(position.element_count(), mask.element_count(), position.typed_data(),
-                          sphere.typed_data(), sphere.element_count(), bounces, exit, eps, two);
+  ffi::Error e = make_two(position, sphere, mask.element_count(), bounces, exit, eps, two);
   if (e.failure()) return e;
-  return run(pool, dirs.typed_data(), normal.typed_data(), mask.typed_data(), inside.typed_data(), dirs.element_count(),
-             normal.element_count(), mask.element_count(), inside.element_count(), table.typed_data(), table.dimensions(),
-             params.typed_data(), params.element_count(), out->typed_data(), out->element_count(), jac->typed_data(),
-             jac->element_count(), Attrs{model, filter, tir, size, spp, width}, two);
+  return shade_call(pool, dirs, normal, mask, inside, table, params, out, jac->typed_data(), jac->element_count(),
+                    Attrs{model, filter, tir, size, spp, width}, two);
 }
 
 template <ffi::DataType DT>
@@ -1045,18 +1057,11 @@ ffi::Error normal2_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<
                         ffi::Buffer<DT> sphere, ffi::Buffer<DT> target, ffi::Buffer<DT> sw, ffi::ResultBuffer<DT> cost,
                         ffi::ResultBuffer<DT> g, ffi::ResultBuffer<DT> H, int64_t model, int64_t filter, int64_t tir, int64_t size,
                         int64_t spp, int64_t width, int64_t bounces, int64_t exit, double eps) {
-  const int64_t n = static_cast<int64_t>(mask.element_count());
-  if (dirs.element_count() != size_t(3 * n) || normal.element_count() != size_t(3 * n) || inside.element_count() != size_t(n) ||
-      params.element_count() != 6 || spp < 1 || target.element_count() != size_t(3 * (n / spp)) || sw.element_count() != size_t(n / spp) ||
-      cost->element_count() != 1 || g->element_count() != 6 || H->element_count() != 36)
-    return ffi::Error::InvalidArgument("diffenv_normal2: the buffers disagree in size");
   Two<ffi::NativeType<DT>> two{};
-  ffi::Error e = make_two(position.element_count(), mask.element_count(), position.typed_data(),
-                          sphere.typed_data(), sphere.element_count(), bounces, exit, eps, two);
+  ffi::Error e = make_two(position, sphere, mask.element_count(), bounces, exit, eps, two);
   if (e.failure()) return e;
-  return normal_terms(pool, dirs.typed_data(), normal.typed_data(), mask.typed_data(), inside.typed_data(), n, table.typed_data(),
-                      table.dimensions(), params.typed_data(), target.typed_data(), sw.typed_data(), cost->typed_data(), g->typed_data(),
-                      H->typed_data(), Attrs{model, filter, tir, size, spp, width}, two);
+  return normal_checked(pool, dirs, normal, mask, inside, table, params, target, sw, cost, g, H, Attrs{model, filter, tir, size, spp, width},
+                        two);
 }
 
 }  // namespace
@@ -1106,13 +1111,10 @@ extern "C" int DiffenvCpuSupported() { return 1; }
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShadeF32, shade_impl<ffi::F32>, DIFFENV_ARGS(ffi::F32).Ret<ffi::Buffer<ffi::F32>>() DIFFENV_ATTRS);
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShadeF64, shade_impl<ffi::F64>, DIFFENV_ARGS(ffi::F64).Ret<ffi::Buffer<ffi::F64>>() DIFFENV_ATTRS);
-#define DIFFENV_NORMAL(DT)                                                                                              \
-  DIFFENV_ARGS(DT)                                                                                                      \
-      .Arg<ffi::Buffer<DT>>()                                                                                           \
-      .Arg<ffi::Buffer<DT>>()                                                                                           \
-      .Ret<ffi::Buffer<DT>>()                                                                                           \
-      .Ret<ffi::Buffer<DT>>()                                                                                           \
-      .Ret<ffi::Buffer<DT>>() DIFFENV_ATTRS
+// The normal-equation targets' extra inputs (target, sw) and outputs (cost, g, H).
+#define DIFFENV_NORMAL_IO(DT) \
+  .Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>()
+#define DIFFENV_NORMAL(DT) DIFFENV_ARGS(DT) DIFFENV_NORMAL_IO(DT) DIFFENV_ATTRS
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvNormalF32, normal_impl<ffi::F32>, DIFFENV_NORMAL(ffi::F32));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvNormalF64, normal_impl<ffi::F64>, DIFFENV_NORMAL(ffi::F64));
@@ -1134,13 +1136,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShade2JacF32, shade2_jac_impl<ffi::F32>,
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShade2JacF64, shade2_jac_impl<ffi::F64>,
                               DIFFENV_ARGS(ffi::F64) DIFFENV_TWO(ffi::F64).Ret<ffi::Buffer<ffi::F64>>().Ret<ffi::Buffer<ffi::F64>>()
                                   DIFFENV_TWO_ATTRS);
-#define DIFFENV_NORMAL2(DT)                                                                                             \
-  DIFFENV_ARGS(DT) DIFFENV_TWO(DT)                                                                                      \
-      .Arg<ffi::Buffer<DT>>()                                                                                           \
-      .Arg<ffi::Buffer<DT>>()                                                                                           \
-      .Ret<ffi::Buffer<DT>>()                                                                                           \
-      .Ret<ffi::Buffer<DT>>()                                                                                           \
-      .Ret<ffi::Buffer<DT>>() DIFFENV_TWO_ATTRS
+#define DIFFENV_NORMAL2(DT) DIFFENV_ARGS(DT) DIFFENV_TWO(DT) DIFFENV_NORMAL_IO(DT) DIFFENV_TWO_ATTRS
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvNormal2F32, normal2_impl<ffi::F32>, DIFFENV_NORMAL2(ffi::F32));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvNormal2F64, normal2_impl<ffi::F64>, DIFFENV_NORMAL2(ffi::F64));
