@@ -145,18 +145,156 @@ struct Texture {
   inline T lookup(T x, T y, T z, int64_t ch) const { return read(locate(x, y, z, S, bilinear), ch); }
 };
 
-// diffenv.safemath.safe_pow and diffenv.optics.fresnel_from_base.
-template <typename T>
-inline T safe_pow(T x, T p) {
-  return x > 0 ? std::pow(x, p) : (p == 0 ? T(1) : T(0));
-}
+// ---- Scalar helpers, written once for a scalar S -----------------------------------------------
+// S = T computes values; S = Dual<T> carries d / d (eta_c, bias, scale, power) along (forward-mode
+// dual numbers, with the reference's derivative conventions at its guards).
 
 template <typename T>
-inline T fresnel_from_base(T base, T bias, T scale, T power) {
-  const bool big = !std::isfinite(safe_pow(base, power));
-  T w = bias + scale * safe_pow(big ? T(1) : base, power);
-  if (big) w = scale > 0 ? T(1) : (scale < 0 ? T(0) : bias);
-  return w < 0 ? T(0) : (w > 1 ? T(1) : w);
+struct Dual {
+  T v;
+  T d[4];
+  Dual() = default;
+  Dual(T x) : v(x), d{T(0), T(0), T(0), T(0)} {}  // NOLINT: a constant converts implicitly
+  friend Dual operator+(const Dual& a, const Dual& b) {
+    Dual r;
+    r.v = a.v + b.v;
+    for (int i = 0; i < 4; ++i) r.d[i] = a.d[i] + b.d[i];
+    return r;
+  }
+  friend Dual operator-(const Dual& a, const Dual& b) {
+    Dual r;
+    r.v = a.v - b.v;
+    for (int i = 0; i < 4; ++i) r.d[i] = a.d[i] - b.d[i];
+    return r;
+  }
+  friend Dual operator-(const Dual& a) {
+    Dual r;
+    r.v = -a.v;
+    for (int i = 0; i < 4; ++i) r.d[i] = -a.d[i];
+    return r;
+  }
+  friend Dual operator*(const Dual& a, const Dual& b) {
+    Dual r;
+    r.v = a.v * b.v;
+    for (int i = 0; i < 4; ++i) r.d[i] = a.d[i] * b.v + a.v * b.d[i];
+    return r;
+  }
+  friend Dual operator/(const Dual& a, const Dual& b) {
+    Dual r;
+    r.v = a.v / b.v;
+    for (int i = 0; i < 4; ++i) r.d[i] = (a.d[i] - r.v * b.d[i]) / b.v;
+    return r;
+  }
+};
+
+template <typename T>
+inline T value(T x) {
+  return x;
+}
+template <typename T>
+inline T value(const Dual<T>& x) {
+  return x.v;
+}
+template <typename T>
+inline T seeded(T x, int) {
+  return x;
+}
+template <typename T>
+inline Dual<T> seeded(const Dual<T>& x, int slot) {
+  Dual<T> r(x.v);
+  r.d[slot] = T(1);
+  return r;
+}
+
+// sqrt for a positive argument (callers guard x > 0, as safe_sqrt's double where does).
+template <typename T>
+inline T sqrt_pos(T x) {
+  return std::sqrt(x);
+}
+template <typename T>
+inline Dual<T> sqrt_pos(const Dual<T>& x) {
+  Dual<T> r(std::sqrt(x.v));
+  for (int i = 0; i < 4; ++i) r.d[i] = x.d[i] * (T(0.5) / r.v);
+  return r;
+}
+
+// x**p for x > 0 (diffenv.safemath.safe_pow's positive branch).
+template <typename T>
+inline T pow_pos(T x, T p) {
+  return std::pow(x, p);
+}
+template <typename T>
+inline Dual<T> pow_pos(const Dual<T>& x, const Dual<T>& p) {
+  Dual<T> r(std::pow(x.v, p.v));
+  const T dx = p.v * std::pow(x.v, p.v - T(1)), dp = r.v * std::log(x.v);
+  // A zero tangent contributes nothing, as JAX's symbolic zeros (dx may overflow: 0 * inf).
+  for (int i = 0; i < 4; ++i) r.d[i] = (x.d[i] != 0 ? x.d[i] * dx : T(0)) + (p.d[i] != 0 ? p.d[i] * dp : T(0));
+  return r;
+}
+
+// jnp.minimum / jnp.maximum: at a tie the derivative is the mean of the two (lax.min's balanced rule).
+template <typename S>
+inline S min_s(const S& a, const S& b) {
+  if (value(a) < value(b)) return a;
+  if (value(b) < value(a)) return b;
+  return (a + b) * S(0.5);
+}
+template <typename S>
+inline S max_s(const S& a, const S& b) {
+  if (value(a) > value(b)) return a;
+  if (value(b) > value(a)) return b;
+  return (a + b) * S(0.5);
+}
+
+template <typename S>
+inline S dot3(const S* a, const S* b) {
+  return a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+}
+
+template <typename S>
+inline S safe_sqrt_s(const S& x) {
+  return value(x) > 0 ? sqrt_pos(x) : S(0);
+}
+
+// diffenv.safemath.safe_div(1, x, fill=1).
+template <typename S>
+inline S inv_or_one(const S& x) {
+  return value(x) != 0 ? S(1) / x : S(1);
+}
+
+template <typename S>
+inline S safe_pow_s(const S& x, const S& p) {
+  using T = decltype(value(x));
+  return value(x) > 0 ? pow_pos(x, p) : S(value(p) == 0 ? T(1) : T(0));
+}
+
+// diffenv.safemath.safe_pow then diffenv.optics.fresnel_from_base: pow overflow gives w its limit
+// (constant in scale), and the clamp has derivative 1 on [0, 1].
+template <typename S>
+inline S fresnel_s(const S& base, const S& bias, const S& scale, const S& power) {
+  using T = decltype(value(base));
+  const bool big = !std::isfinite(value(safe_pow_s(base, power)));
+  S w = bias + scale * safe_pow_s(big ? S(1) : base, power);
+  if (big) w = value(scale) > 0 ? S(1) : (value(scale) < 0 ? S(0) : bias);
+  return value(w) < T(0) ? S(0) : (value(w) > T(1) ? S(1) : w);
+}
+
+// diffenv.optics.refract_xyz: T (zero at TIR) and whether the ray is in TIR.
+template <typename S>
+inline bool refract_s(const S* I, const S* N, const S& eta, const S& d, S* out) {
+  const S k = S(1) - eta * eta * (S(1) - d * d);
+  const bool tir = value(k) < 0;
+  const S f = eta * d + safe_sqrt_s(k);
+  for (int i = 0; i < 3; ++i) out[i] = tir ? S(0) : eta * I[i] - f * N[i];
+  return tir;
+}
+
+// diffenv.inside.normalize_xyz.
+template <typename S>
+inline void normalize_s(S* v) {
+  const S sq = dot3(v, v);
+  const S inv = value(sq) > 0 ? S(1) / sqrt_pos(sq) : S(0);
+  for (int i = 0; i < 3; ++i) v[i] = v[i] * inv;
 }
 
 // A ray's lookups, located but not yet read: the reflection (or background) tap and one
@@ -190,7 +328,7 @@ inline void locate_ray(const Texture<T>& tex, const T* I, const T* n_out, bool h
   rt.a = locate(Ad[0], Ad[1], Ad[2], tex.S, tex.bilinear);
   if (model == kMirror || !hit) return;
   rt.kind = model == kFresnel ? 2 : 1;
-  if (model == kFresnel) rt.w = fresnel_from_base(T(1) + d, prm[3], prm[4], prm[5]);
+  if (model == kFresnel) rt.w = fresnel_s(T(1) + d, prm[3], prm[4], prm[5]);
   for (int c = 0; c < 3; ++c) {
     T e = prm[c];
     if (inside) e = e != 0 ? T(1) / e : T(1);
@@ -340,9 +478,9 @@ inline void shade_ray_jac(const Texture<T>& tex, const T* I, const T* n_out, boo
   if (model == kFresnel) {
     const T bias = prm[3], scale = prm[4], power = prm[5];
     const T base = T(1) + d;
-    const bool big = !std::isfinite(safe_pow(base, power));
+    const bool big = !std::isfinite(safe_pow_s(base, power));
     const T xb = big ? T(1) : base;
-    const T pw = safe_pow(xb, power);
+    const T pw = safe_pow_s(xb, power);
     if (big) {
       w = scale > 0 ? T(1) : (scale < 0 ? T(0) : bias);
       dw[0] = scale == 0 ? T(1) : T(0);
@@ -390,156 +528,8 @@ inline void shade_ray_jac(const Texture<T>& tex, const T* I, const T* n_out, boo
 }
 
 // ---- Two interfaces (interfaces=2) on a sphere -------------------------------------------------
-// The reference (diffenv.shading._two_interfaces and diffenv.inside.through_xyz) written once for a
-// scalar S: S = T gives the colours; S = Dual<T> carries d / d (eta_c, bias, scale, power) along
-// (forward-mode dual numbers, with the reference's derivative conventions at its guards).
-
-template <typename T>
-struct Dual {
-  T v;
-  T d[4];
-  Dual() = default;
-  Dual(T x) : v(x), d{T(0), T(0), T(0), T(0)} {}  // NOLINT: a constant converts implicitly
-  friend Dual operator+(const Dual& a, const Dual& b) {
-    Dual r;
-    r.v = a.v + b.v;
-    for (int i = 0; i < 4; ++i) r.d[i] = a.d[i] + b.d[i];
-    return r;
-  }
-  friend Dual operator-(const Dual& a, const Dual& b) {
-    Dual r;
-    r.v = a.v - b.v;
-    for (int i = 0; i < 4; ++i) r.d[i] = a.d[i] - b.d[i];
-    return r;
-  }
-  friend Dual operator-(const Dual& a) {
-    Dual r;
-    r.v = -a.v;
-    for (int i = 0; i < 4; ++i) r.d[i] = -a.d[i];
-    return r;
-  }
-  friend Dual operator*(const Dual& a, const Dual& b) {
-    Dual r;
-    r.v = a.v * b.v;
-    for (int i = 0; i < 4; ++i) r.d[i] = a.d[i] * b.v + a.v * b.d[i];
-    return r;
-  }
-  friend Dual operator/(const Dual& a, const Dual& b) {
-    Dual r;
-    r.v = a.v / b.v;
-    for (int i = 0; i < 4; ++i) r.d[i] = (a.d[i] - r.v * b.d[i]) / b.v;
-    return r;
-  }
-};
-
-template <typename T>
-inline T value(T x) {
-  return x;
-}
-template <typename T>
-inline T value(const Dual<T>& x) {
-  return x.v;
-}
-template <typename T>
-inline T seeded(T x, int) {
-  return x;
-}
-template <typename T>
-inline Dual<T> seeded(const Dual<T>& x, int slot) {
-  Dual<T> r(x.v);
-  r.d[slot] = T(1);
-  return r;
-}
-
-// sqrt for a positive argument (callers guard x > 0, as safe_sqrt's double where does).
-template <typename T>
-inline T sqrt_pos(T x) {
-  return std::sqrt(x);
-}
-template <typename T>
-inline Dual<T> sqrt_pos(const Dual<T>& x) {
-  Dual<T> r(std::sqrt(x.v));
-  for (int i = 0; i < 4; ++i) r.d[i] = x.d[i] * (T(0.5) / r.v);
-  return r;
-}
-
-// x**p for x > 0 (diffenv.safemath.safe_pow's positive branch).
-template <typename T>
-inline T pow_pos(T x, T p) {
-  return std::pow(x, p);
-}
-template <typename T>
-inline Dual<T> pow_pos(const Dual<T>& x, const Dual<T>& p) {
-  Dual<T> r(std::pow(x.v, p.v));
-  const T dx = p.v * std::pow(x.v, p.v - T(1)), dp = r.v * std::log(x.v);
-  // A zero tangent contributes nothing, as JAX's symbolic zeros (dx may overflow: 0 * inf).
-  for (int i = 0; i < 4; ++i) r.d[i] = (x.d[i] != 0 ? x.d[i] * dx : T(0)) + (p.d[i] != 0 ? p.d[i] * dp : T(0));
-  return r;
-}
-
-// jnp.minimum / jnp.maximum: at a tie the derivative is the mean of the two (lax.min's balanced rule).
-template <typename S>
-inline S min_s(const S& a, const S& b) {
-  if (value(a) < value(b)) return a;
-  if (value(b) < value(a)) return b;
-  return (a + b) * S(0.5);
-}
-template <typename S>
-inline S max_s(const S& a, const S& b) {
-  if (value(a) > value(b)) return a;
-  if (value(b) > value(a)) return b;
-  return (a + b) * S(0.5);
-}
-
-template <typename S>
-inline S dot3(const S* a, const S* b) {
-  return a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
-}
-
-template <typename S>
-inline S safe_sqrt_s(const S& x) {
-  return value(x) > 0 ? sqrt_pos(x) : S(0);
-}
-
-// diffenv.safemath.safe_div(1, x, fill=1).
-template <typename S>
-inline S inv_or_one(const S& x) {
-  return value(x) != 0 ? S(1) / x : S(1);
-}
-
-template <typename S>
-inline S safe_pow_s(const S& x, const S& p) {
-  using T = decltype(value(x));
-  return value(x) > 0 ? pow_pos(x, p) : S(value(p) == 0 ? T(1) : T(0));
-}
-
-// diffenv.optics.fresnel_from_base (see fresnel_from_base above).
-template <typename S>
-inline S fresnel_s(const S& base, const S& bias, const S& scale, const S& power) {
-  using T = decltype(value(base));
-  const bool big = !std::isfinite(value(safe_pow_s(base, power)));
-  S w = bias + scale * safe_pow_s(big ? S(1) : base, power);
-  if (big) w = value(scale) > 0 ? S(1) : (value(scale) < 0 ? S(0) : bias);
-  return value(w) < T(0) ? S(0) : (value(w) > T(1) ? S(1) : w);
-}
-
-// diffenv.optics.refract_xyz: T (zero at TIR) and whether the ray is in TIR.
-template <typename S>
-inline bool refract_s(const S* I, const S* N, const S& eta, const S& d, S* out) {
-  const S k = S(1) - eta * eta * (S(1) - d * d);
-  const bool tir = value(k) < 0;
-  const S f = eta * d + safe_sqrt_s(k);
-  for (int i = 0; i < 3; ++i) out[i] = tir ? S(0) : eta * I[i] - f * N[i];
-  return tir;
-}
-
-// diffenv.inside.normalize_xyz.
-template <typename S>
-inline void normalize_s(S* v) {
-  const S sq = dot3(v, v);
-  const S inv = value(sq) > 0 ? S(1) / sqrt_pos(sq) : S(0);
-  for (int i = 0; i < 3; ++i) v[i] = v[i] * inv;
-}
+// The reference (diffenv.shading._two_interfaces, diffenv.inside.through_xyz and chain_xyz) written
+// once for a scalar S (see the scalar helpers above).
 
 template <typename T>
 struct Sphere {
@@ -624,23 +614,37 @@ inline Dual<T> lookup_s(const Texture<T>& tex, const Dual<T>* r, int64_t ch) {
   return out;
 }
 
+// What every refracting model starts from at a hit: the facing normal N, d = dot(N, I), the
+// reflection R and its located tap (the reflection carries no tangent), with I, N, R, d as S.
+template <typename S, typename T>
+struct Entry {
+  Tap<T> ta;
+  S I[3], N[3], R[3], d;
+  Entry(const Texture<T>& tex, const T* I_, const T* n_out, bool inside) {
+    const T sgn = inside ? T(-1) : T(1);
+    const T Nt[3] = {n_out[0] * sgn, n_out[1] * sgn, n_out[2] * sgn};
+    const T dt = Nt[0] * I_[0] + Nt[1] * I_[1] + Nt[2] * I_[2];
+    const T two_d = T(2) * dt;
+    const T Rt[3] = {I_[0] - two_d * Nt[0], I_[1] - two_d * Nt[1], I_[2] - two_d * Nt[2]};
+    ta = locate(Rt[0], Rt[1], Rt[2], tex.S, tex.bilinear);
+    for (int i = 0; i < 3; ++i) I[i] = S(I_[i]), N[i] = S(Nt[i]), R[i] = S(Rt[i]);
+    d = S(dt);
+  }
+};
+
 // The colour of one hit ray with two interfaces in channels 0..2 (glass or Fresnel), and with
 // S = Dual<T> its Jacobian jac[c][j] = d col[c] / d prm[j] (prm = eta_0..2, bias, scale, power).
 template <typename S, typename T>
 inline void shade_ray2(const Texture<T>& tex, const T* I_, const T* n_out, const T* pos, bool inside, const T* prm, int64_t model,
                        bool black, const Two<T>& two, T* col, T (*jac)[6]) {
-  const T sgn = inside ? T(-1) : T(1);
-  const T Nt[3] = {n_out[0] * sgn, n_out[1] * sgn, n_out[2] * sgn};
-  const T dt = Nt[0] * I_[0] + Nt[1] * I_[1] + Nt[2] * I_[2];
-  const T two_d = T(2) * dt;
-  const Tap<T> ta = locate(I_[0] - two_d * Nt[0], I_[1] - two_d * Nt[1], I_[2] - two_d * Nt[2], tex.S, tex.bilinear);
-  const S I[3] = {S(I_[0]), S(I_[1]), S(I_[2])}, N[3] = {S(Nt[0]), S(Nt[1]), S(Nt[2])}, d(dt);
+  const Entry<S, T> en(tex, I_, n_out, inside);
+  const S *I = en.I, *N = en.N, &d = en.d;
   const S P[3] = {S(pos[0]), S(pos[1]), S(pos[2])};
   const S fres[3] = {seeded(S(prm[3]), 1), seeded(S(prm[4]), 2), seeded(S(prm[5]), 3)};
   const bool fresnel = model == kFresnel;
-  const S w = fresnel ? fresnel_s(S(T(1) + dt), fres[0], fres[1], fres[2]) : S(0);
+  const S w = fresnel ? fresnel_s(S(T(1) + value(d)), fres[0], fres[1], fres[2]) : S(0);
   for (int c = 0; c < 3; ++c) {
-    const T A = tex.read(ta, c);
+    const T A = tex.read(en.ta, c);
     const S eta = seeded(S(prm[c]), 0);
     const S e = inside ? inv_or_one(eta) : eta;
     S Tdir[3];
@@ -715,14 +719,8 @@ inline S chain_s(const Texture<T>& tex, const Two<T>& two, const S* p0, const S*
 template <typename S, typename T>
 inline void shade_dielectric_ray(const Texture<T>& tex, const T* I_, const T* n_out, const T* pos, bool inside, const T* prm, bool black,
                                  const Two<T>& two, T* col, T (*jac)[6]) {
-  const T sgn = inside ? T(-1) : T(1);
-  const T Nt[3] = {n_out[0] * sgn, n_out[1] * sgn, n_out[2] * sgn};
-  const T dt = Nt[0] * I_[0] + Nt[1] * I_[1] + Nt[2] * I_[2];
-  const T two_d = T(2) * dt;
-  const T Rt[3] = {I_[0] - two_d * Nt[0], I_[1] - two_d * Nt[1], I_[2] - two_d * Nt[2]};
-  const Tap<T> ta = locate(Rt[0], Rt[1], Rt[2], tex.S, tex.bilinear);
-  const S I[3] = {S(I_[0]), S(I_[1]), S(I_[2])}, N[3] = {S(Nt[0]), S(Nt[1]), S(Nt[2])}, d(dt);
-  const S R[3] = {S(Rt[0]), S(Rt[1]), S(Rt[2])};
+  const Entry<S, T> en(tex, I_, n_out, inside);
+  const S *I = en.I, *N = en.N, *R = en.R, &d = en.d;
   for (int c = 0; c < 3; ++c) {
     const S eta = seeded(S(prm[c]), 0);
     const S e = inside ? inv_or_one(eta) : eta;
@@ -730,7 +728,7 @@ inline void shade_dielectric_ray(const Texture<T>& tex, const T* I_, const T* n_
     S Tdir[3];
     refract_s(I, N, e, d, Tdir);
     normalize_s(Tdir);
-    const T A = tex.read(ta, c);
+    const T A = tex.read(en.ta, c);
     S v;
     if (two.pos == nullptr) {
       v = F * S(A) + (S(1) - F) * lookup_s(tex, Tdir, c);
@@ -749,8 +747,9 @@ inline void shade_dielectric_ray(const Texture<T>& tex, const T* I_, const T* n_
 }
 
 // The mean over a pixel's samples (rays s * P + p for s < spp) of the colours and, where jac is
-// not null, of their Jacobian: shade_ray / shade_ray_jac, or shade_ray2 for a hit ray of a
-// refracting model with two interfaces.
+// not null, of their Jacobian: shade_dielectric_ray for a hit of the dielectric, shade_ray2 for a
+// hit of glass or Fresnel with two interfaces, else shade_ray / shade_ray_jac (misses included:
+// their colour is the background along the ray, with zero derivative).
 template <typename T>
 inline void pixel_mean(const Texture<T>& tex, const T* I, const T* Nrm, const bool* hit, const bool* ins, const T* prm, int64_t model,
                        bool black, const Two<T>& two, int64_t p, int64_t P, int64_t spp, T* col, T (*jac)[6]) {
@@ -764,11 +763,7 @@ inline void pixel_mean(const Texture<T>& tex, const T* I, const T* Nrm, const bo
         shade_dielectric_ray<T>(tex, I + 3 * r, Nrm + 3 * r, pr, ins[r], prm, black, two, cr, jr);
       else
         shade_dielectric_ray<Dual<T>>(tex, I + 3 * r, Nrm + 3 * r, pr, ins[r], prm, black, two, cr, jr);
-    } else if (model == kDielectric) {  // a miss: the environment along the ray
-      for (int c = 0; c < 3; ++c) cr[c] = tex.lookup(I[3 * r], I[3 * r + 1], I[3 * r + 2], c);
-      for (int c = 0; c < 3; ++c)
-        for (int j = 0; j < 6; ++j) jr[c][j] = T(0);
-    } else if (jac == nullptr) {
+    } else if (jac == nullptr) {  // a miss of any model gets its background here
       if (second)
         shade_ray2<T>(tex, I + 3 * r, Nrm + 3 * r, two.pos + 3 * r, ins[r], prm, model, black, two, cr, jr);
       else
