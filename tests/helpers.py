@@ -9,12 +9,14 @@ failures print the measured error, the threshold and the excess.
 from __future__ import annotations
 
 import functools
+import itertools
 from typing import NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from jax.flatten_util import ravel_pytree
 
 import diffenv as de
@@ -382,3 +384,16 @@ def cast_tree(tree, dtype):
         return x
 
     return jax.tree_util.tree_map(c, tree)
+
+
+def grid(core, skip=lambda combo: False, **axes):
+    """``pytest.mark.parametrize`` over every combination of ``axes`` (in order) for which ``skip``
+    is false; those not in ``core`` are marked slow (each combination is one more compilation: the
+    default run keeps one of each kind)."""
+    out = []
+    for combo in itertools.product(*axes.values()):
+        if skip(combo):
+            continue
+        marks = () if combo in core else (pytest.mark.slow,)
+        out.append(pytest.param(*combo, marks=marks, id="-".join(map(str, combo))))
+    return pytest.mark.parametrize(",".join(axes), out)

@@ -21,6 +21,7 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import grid
 
 import diffenv
 from diffenv import kernel
@@ -92,20 +93,7 @@ def test_mode_from_environment(monkeypatch):
         kernel.mode()
 
 
-def _grid(core, **axes):
-    """Every combination of ``axes`` (in order), those not in ``core`` marked slow (each combination
-    is one more compilation of the reference; the default run keeps one of each kind)."""
-    import itertools
-
-    names = list(axes)
-    out = []
-    for combo in itertools.product(*axes.values()):
-        marks = () if combo in core else (pytest.mark.slow,)
-        out.append(pytest.param(*combo, marks=marks, id="-".join(map(str, combo))))
-    return pytest.mark.parametrize(",".join(names), out)
-
-
-@_grid(
+@grid(
     {(m, "bilinear", "reflect") for m in MODELS}
     | {("dispersion", "nearest", "reflect"), ("glass", "nearest", "black"), ("dispersion", "bilinear", "black")},
     name=list(MODELS),
@@ -120,7 +108,7 @@ def test_float64_agrees_with_reference(name, filt, tir):
         np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
 
 
-@_grid(
+@grid(
     {("dispersion", "bilinear", "checker"), ("glass", "bilinear", "ramp"), ("mirror", "nearest", "checker")},
     name=["mirror", "glass", "dispersion"],
     filt=["nearest", "bilinear"],
@@ -242,7 +230,7 @@ PARAM_SETS = {
 }
 
 
-@_grid(
+@grid(
     {
         ("dispersion", "bilinear", "reflect"),
         ("glass", "bilinear", "black"),

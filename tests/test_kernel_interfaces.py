@@ -22,6 +22,7 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import grid
 
 import diffenv
 from diffenv import kernel
@@ -72,29 +73,17 @@ _ref_jit = eqx.filter_jit(_ref)
 _ref_jac = eqx.filter_jit(lambda c, prm: jax.jacfwd(lambda q: _ref(c, q))(prm))
 
 
-def _grid(core, **axes):
-    """Every valid combination of ``axes`` (a Fresnel exit needs a Fresnel model), those not in
-    ``core`` marked slow."""
-    import itertools
-
-    out = []
-    for combo in itertools.product(*axes.values()):
-        if combo[0] in ("glass", "dielectric") and combo[1] == "fresnel":
-            continue
-        marks = () if combo in core else (pytest.mark.slow,)
-        out.append(pytest.param(*combo, marks=marks, id="-".join(map(str, combo))))
-    return pytest.mark.parametrize(",".join(axes), out)
-
-
 FRESNEL_SETS = {"as given": None, "power near 0": (0.2, 0.6, 1e-6), "large power": (0.0, 1.0, 400.0), "clamped high": (0.9, 2.0, 0.5)}
 
 
-@_grid(
+@grid(
     {
         ("dispersion", "fresnel", "reflect", "bilinear", "outside"),
         ("glass", "transmit", "black", "nearest", "inside"),
         ("dielectric", "transmit", "black", "bilinear", "outside"),
     },
+    # A Fresnel exit needs a Fresnel model.
+    skip=lambda combo: combo[0] in ("glass", "dielectric") and combo[1] == "fresnel",
     model=list(MATERIALS),
     exit=["transmit", "fresnel"],
     tir=["reflect", "black"],
@@ -133,8 +122,9 @@ def test_float32_agrees_with_the_reference_to_the_rounding_bound():
     faces = np.asarray(c.table).reshape(6, 18, 18, -1)
     jump = max(np.abs(np.diff(faces, axis=1)).max(), np.abs(np.diff(faces, axis=2)).max())
     eps = np.finfo(np.float32).eps
-    # Two refractions and a second hit before the lookup: a few more ulps of direction than one.
-    assert np.abs(got - ref).max() <= 8 * eps * np.abs(ref).max() + 32 * eps * 16 * jump
+    # The one-interface bound holds through the two refractions and the second hit (measured:
+    # 2.2e-6, 1.4 ulps of direction through the texel slope beyond the value's 8 ulps).
+    assert np.abs(got - ref).max() <= 8 * eps * np.abs(ref).max() + 8 * eps * 16 * jump
 
 
 def _uses(fn, target, *args) -> bool:
