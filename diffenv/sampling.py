@@ -46,25 +46,30 @@ def mip_chain(faces: Float[Array, "6 S S C"]) -> list[Array]:
     return levels
 
 
-@functools.lru_cache(maxsize=32)
-def _seam_border(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Seamless padding's border: flat positions ``(K,)`` in the padded ``(6, S+2, S+2)`` faces,
-    gather indices ``(K, 3)`` into the flat ``(6*S*S)`` texels, and their weights ``(K, 3)``.
+@functools.lru_cache(maxsize=64)
+def _border_taps(size: int, edges: str) -> tuple[np.ndarray, np.ndarray]:
+    """Where the one-texel border of each padded ``(S+2, S+2)`` face comes from: gather indices
+    ``(K, 3)`` into the flat ``(6*S*S)`` texels and their weights ``(K, 3)``, ``K = 6 * (4S + 4)``,
+    in the border's order (:func:`border_texels`).
 
-    On an edge of a padded face the entry is the texel of the neighbouring face that the border
-    texel's centre, re-projected, falls in (weights ``(1, 0, 0)``, the index repeated); at a
-    corner, the mean of the three texels that exist there (conventions.md §2.7).
+    ``clamp``: the face's own nearest edge texel (weights ``(1, 0, 0)``, the index repeated).
+    ``seamless``: on an edge, the texel of the neighbouring face that the border texel's centre,
+    re-projected, falls in; at a corner, the mean of the three texels that exist there
+    (conventions.md §2.7).
     """
     S, P = size, size + 2
     border = np.ones((6, P, P), bool)
     border[:, 1:-1, 1:-1] = False
-    pos = np.nonzero(border.reshape(-1))[0]
-    f, pr, pc = np.unravel_index(pos, (6, P, P))
+    f, pr, pc = np.unravel_index(np.nonzero(border.reshape(-1))[0], (6, P, P))
     r, c = pr - 1, pc - 1
     rc, cc = np.clip(r, 0, S - 1), np.clip(c, 0, S - 1)
 
     def own(f, r, c):
         return (f * S + r) * S + c
+
+    if edges == "clamp":
+        first = own(f, rc, cc)
+        return np.repeat(first[:, None], 3, axis=1).astype(np.int64), np.broadcast_to(np.array([1.0, 0.0, 0.0]), (len(f), 3))
 
     def across(f, r, c):
         # Texel centre of (r, c) past the edge of face f, re-projected onto the face it lies on.
@@ -77,7 +82,30 @@ def _seam_border(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     first = np.where(corner, own(f, rc, cc), across(f, r, c))
     idx = np.stack([first, np.where(corner, across(f, rc, c), first), np.where(corner, across(f, r, cc), first)], axis=-1)
     wts = np.where(corner[:, None], np.full(3, 1.0 / 3.0), np.array([1.0, 0.0, 0.0]))
-    return pos, idx.astype(np.int64), wts
+    return idx.astype(np.int64), wts
+
+
+def border_texels(faces: Float[Array, "6 S S C"], edges: str) -> Float[Array, "6 4S+4 C"]:
+    """The one-texel border of each padded face (:func:`pad_faces`), without the face itself:
+    per face, in row-major order of the padded face, the top row (``S + 2`` texels), then the left
+    and right texel of each of the ``S`` face rows, then the bottom row (``S + 2``).
+
+    Gathers just these ``24 (S + 1)`` texels (a full-table gather cost 15x more). Differentiable
+    in ``faces``.
+    """
+    S, C = faces.shape[1], faces.shape[-1]
+    idx, wts = _border_taps(S, edges)
+    flat = faces.reshape(6 * S * S, C)
+    return jnp.einsum("kj,kjc->kc", jnp.asarray(wts, faces.dtype), flat[jnp.asarray(idx)]).reshape(6, 4 * S + 4, C)
+
+
+def assemble_padded(faces: Float[Array, "6 S S C"], border: Float[Array, "6 4S+4 C"]) -> Float[Array, "6 S+2 S+2 C"]:
+    """The padded faces from the faces and their :func:`border_texels`: one pass writing them."""
+    S, C = faces.shape[1], faces.shape[-1]
+    P = S + 2
+    top, sides, bottom = border[:, :P], border[:, P : P + 2 * S].reshape(6, S, 2, C), border[:, P + 2 * S :]
+    middle = jnp.concatenate([sides[:, :, :1], faces, sides[:, :, 1:]], axis=2)
+    return jnp.concatenate([top[:, None], middle, bottom[:, None]], axis=1)
 
 
 def pad_faces(faces: Float[Array, "6 S S C"], edges: str) -> Float[Array, "6 S+2 S+2 C"]:
@@ -85,21 +113,11 @@ def pad_faces(faces: Float[Array, "6 S S C"], edges: str) -> Float[Array, "6 S+2
 
     ``edges="clamp"`` repeats each face's own edge texel (clamp-to-edge); ``"seamless"`` takes the
     border from the neighbouring face, and each corner is the mean of the three texels that meet
-    there (conventions.md §2.7). Differentiable in ``faces``.
+    there (conventions.md §2.7). Differentiable in ``faces``. Both modes gather the border and
+    concatenate it around the faces (``jnp.pad``'s edge mode, inside the renderer's program,
+    cost 13 ms against 3 ms at 512^2).
     """
-    if edges == "clamp":
-        return jnp.pad(faces, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="edge")
-    # Seamless: gather just the 24*(S+1) border texels from the neighbouring faces (a full-table
-    # gather cost 15x more) and concatenate them around the faces: one pass writing the padded
-    # faces (a clamp pad with the border scattered over it cost twice as long at 512^2).
-    S, C = faces.shape[1], faces.shape[-1]
-    P = S + 2
-    _, idx, wts = _seam_border(S)  # border texels in row-major order per face: top row, (left, right) per row, bottom row
-    flat = faces.reshape(6 * S * S, C)
-    vals = jnp.einsum("kj,kjc->kc", jnp.asarray(wts, faces.dtype), flat[jnp.asarray(idx)]).reshape(6, 2 * P + 2 * S, C)
-    top, sides, bottom = vals[:, :P], vals[:, P : P + 2 * S].reshape(6, S, 2, C), vals[:, P + 2 * S :]
-    middle = jnp.concatenate([sides[:, :, :1], faces, sides[:, :, 1:]], axis=2)
-    return jnp.concatenate([top[:, None], middle, bottom[:, None]], axis=1)
+    return assemble_padded(faces, border_texels(faces, edges))
 
 
 class Texture(eqx.Module):

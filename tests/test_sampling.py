@@ -2,6 +2,7 @@
 
 import _reference as ref
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -274,6 +275,25 @@ def test_seamless_corner_padding_is_average_of_the_three_texels(rand_cm):
             np.testing.assert_allclose(padded[f, pr, pc], np.mean(three, axis=0), atol=TOL)
             # The face's own corner texel is one of the three.
             assert any(np.array_equal(x, faces[f, rr, cc]) for x in three)
+
+
+def test_clamp_padding_repeats_each_faces_edge_texels(rand_cm):
+    """Clamp-to-edge inside each face: numpy's edge padding of every face, exactly, and its
+    derivative sends each border texel's cotangent to the edge texel it repeats."""
+    faces = np.asarray(rand_cm.faces)
+    want = np.pad(faces, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="edge")
+    np.testing.assert_array_equal(np.asarray(pad_faces(rand_cm.faces, "clamp")), want)
+    ct = np.random.default_rng(3).normal(size=want.shape)
+    (pulled,) = jax.vjp(lambda f: pad_faces(f, "clamp"), rand_cm.faces)[1](jnp.asarray(ct))
+    # The adjoint of edge padding: a corner texel collects its row's, its column's and the corner's.
+    acc = ct[:, 1:-1, 1:-1].copy()
+    acc[:, 0, :] += ct[:, 0, 1:-1]
+    acc[:, -1, :] += ct[:, -1, 1:-1]
+    acc[:, :, 0] += ct[:, 1:-1, 0]
+    acc[:, :, -1] += ct[:, 1:-1, -1]
+    for r, c, pr, pc in [(0, 0, 0, 0), (0, -1, 0, -1), (-1, 0, -1, 0), (-1, -1, -1, -1)]:
+        acc[:, r, c] += ct[:, pr, pc]
+    np.testing.assert_allclose(np.asarray(pulled), acc, rtol=0, atol=1e-12)
 
 
 def test_seamless_padding_edges_hold_the_neighbouring_faces_texels(rand_cm):
