@@ -12,7 +12,8 @@
 //
 // Inputs (n = spp * P rays, P pixels):
 //   dirs (spp, P, 3), normal (spp, P, 3) outward unit normals, mask (spp, P) and inside (spp, P)
-//   booleans, table (N, C) the padded texel-major texture, params (6,) = eta (3, one per channel),
+//   booleans, table (N, C) the padded texel-major texture, or the six faces unpadded with border
+//   their one-texel borders (see Texture; border is (0, C) for a padded table), params (6,) = eta (3, one per channel),
 //   bias, scale, power. Outputs (P, 3), and for the Jacobian targets (P, 3, 6) as well.
 // Attributes: model (0 skybox, 1 mirror, 2 glass, 3 fresnel, 4 dielectric), filter (0 nearest,
 //   1 bilinear), tir (0 reflect, 1 black), size (the face size S), spp, width (W: pixels are (H, W)
@@ -40,7 +41,10 @@ enum Model : int64_t { kSkybox = 0, kMirror = 1, kGlass = 2, kFresnel = 3, kDiel
 
 template <typename T>
 struct Tap {
-  int64_t base;  // flat texel index of the top-left tap
+  int64_t base;        // flat index in the table of the top-left texel (unless edge)
+  int64_t row;         // the table's row stride at base
+  int32_t face, r, c;  // that texel: face, row and column of the padded (S + 2)^2 face
+  bool edge;           // the tap reads the border of an unpadded table (Texture::texel per texel)
   T au, av;      // bilinear weights (unused for nearest)
   T cu, cv;      // derivatives of the clamped weights in u, v: 1 inside (0, 1), 1/2 at 0 or 1 (jnp.clip's ties)
   bool zero;     // a zero direction samples to 0
@@ -54,7 +58,7 @@ inline T clip_slope(T x) {
 // diffenv.faces.face_st_xyz then the filter's index arithmetic (diffenv.sampling).
 template <typename T>
 inline Tap<T> locate(T rx, T ry, T rz, int64_t S, bool bilinear) {
-  Tap<T> tap{0, T(0), T(0), T(0), T(0), !(rx != 0 || ry != 0 || rz != 0)};
+  Tap<T> tap{0, S + 2, 0, 0, 0, false, T(0), T(0), T(0), T(0), !(rx != 0 || ry != 0 || rz != 0)};
   // Rescale by a power of two near 1/max|r_i| (exact), as the reference does, so that 1/ma of a
   // tiny direction stays finite.
   // Only tiny directions need it: scaling by a power of two changes no value otherwise.
@@ -118,31 +122,74 @@ inline Tap<T> locate(T rx, T ry, T rz, int64_t S, bool bilinear) {
     r = to_index(std::floor(t * Sf), T(0), Sf - T(1)) + 1;
   }
   tap.base = (face * P + r) * P + c;
+  tap.face = int32_t(face);
+  tap.r = int32_t(r);
+  tap.c = int32_t(c);
   return tap;
 }
 
+// The cube map in one of two layouts. Padded: table holds six padded (S + 2)^2 faces (a
+// diffenv.sampling.Texture) and border is null. Unpadded: table holds the six S^2 faces as they
+// are and border their one-texel borders (diffenv.sampling.border_texels: per face the top row,
+// the left and right texel of each row, the bottom row), so that no padded copy is made per call.
+// Texels are addressed by the padded face's (face, row, column) either way.
 template <typename T>
 struct Texture {
   const T* table;
+  const T* border;  // null: table is padded
   int64_t nc;       // channels per texel
-  int64_t ntexels;  // rows of the table
   int64_t S;
   bool bilinear;
 
-  // i is in range by construction: face in [0, 6), row and column in [0, S + 2) (the caller checks
-  // that the table holds six padded faces).
-  inline T at(int64_t i, int64_t ch) const { return table[i * nc + ch]; }
+  // Indices are in range by construction: face in [0, 6), row and column in [0, S + 2) (the caller
+  // checks the sizes of table and border).
+  inline T texel(int64_t f, int64_t r, int64_t c, int64_t ch) const {
+    const int64_t P = S + 2;
+    if (border == nullptr) return table[((f * P + r) * P + c) * nc + ch];
+    if (r >= 1 && r <= S && c >= 1 && c <= S) return table[((f * S + r - 1) * S + c - 1) * nc + ch];
+    const int64_t b = r == 0 ? c : (r == P - 1 ? P + 2 * S + c : P + 2 * (r - 1) + (c == 0 ? 0 : 1));
+    return border[(f * (4 * S + 4) + b) * nc + ch];
+  }
+
+  // diffenv.faces.face_st_xyz then the filter's index arithmetic, for this layout.
+  inline Tap<T> locate(T x, T y, T z) const {
+    Tap<T> tp = ::locate(x, y, z, S, bilinear);
+    if (border != nullptr) {
+      const int64_t hi = bilinear ? S - 1 : S;  // a 2 x 2 block inside the face, or one texel
+      tp.edge = tp.r < 1 || tp.r > hi || tp.c < 1 || tp.c > hi;
+      tp.base = (int64_t(tp.face) * S + tp.r - 1) * S + tp.c - 1;
+      tp.row = S;
+    }
+    return tp;
+  }
+
+  // The four texels of a bilinear tap: top-left, top-right, bottom-left, bottom-right.
+  inline void quad(const Tap<T>& tp, int64_t ch, T* g) const {
+    if (!tp.edge) {
+      const T* p = table + tp.base * nc + ch;
+      g[0] = p[0];
+      g[1] = p[nc];
+      g[2] = p[tp.row * nc];
+      g[3] = p[(tp.row + 1) * nc];
+      return;
+    }
+    g[0] = texel(tp.face, tp.r, tp.c, ch);
+    g[1] = texel(tp.face, tp.r, tp.c + 1, ch);
+    g[2] = texel(tp.face, tp.r + 1, tp.c, ch);
+    g[3] = texel(tp.face, tp.r + 1, tp.c + 1, ch);
+  }
 
   inline T read(const Tap<T>& tp, int64_t ch) const {
     if (tp.zero) return T(0);
-    if (!bilinear) return at(tp.base, ch);
-    const int64_t P = S + 2;
-    const T top = at(tp.base, ch) * (T(1) - tp.au) + at(tp.base + 1, ch) * tp.au;
-    const T bot = at(tp.base + P, ch) * (T(1) - tp.au) + at(tp.base + P + 1, ch) * tp.au;
+    if (!bilinear) return tp.edge ? texel(tp.face, tp.r, tp.c, ch) : table[tp.base * nc + ch];
+    T g[4];
+    quad(tp, ch, g);
+    const T top = g[0] * (T(1) - tp.au) + g[1] * tp.au;
+    const T bot = g[2] * (T(1) - tp.au) + g[3] * tp.au;
     return top * (T(1) - tp.av) + bot * tp.av;
   }
 
-  inline T lookup(T x, T y, T z, int64_t ch) const { return read(locate(x, y, z, S, bilinear), ch); }
+  inline T lookup(T x, T y, T z, int64_t ch) const { return read(locate(x, y, z), ch); }
 };
 
 // ---- Scalar helpers, written once for a scalar S -----------------------------------------------
@@ -316,7 +363,7 @@ inline void locate_ray(const Texture<T>& tex, const T* I, const T* n_out, bool h
   rt.tir = 0;
   rt.w = T(0);
   if (model == kSkybox) {
-    rt.a = locate(I[0], I[1], I[2], tex.S, tex.bilinear);
+    rt.a = tex.locate(I[0], I[1], I[2]);
     return;
   }
   const T sgn = inside ? T(-1) : T(1);
@@ -325,7 +372,7 @@ inline void locate_ray(const Texture<T>& tex, const T* I, const T* n_out, bool h
   const T two_d = T(2) * d;
   T Ad[3];
   for (int i = 0; i < 3; ++i) Ad[i] = hit ? I[i] - two_d * N[i] : I[i];
-  rt.a = locate(Ad[0], Ad[1], Ad[2], tex.S, tex.bilinear);
+  rt.a = tex.locate(Ad[0], Ad[1], Ad[2]);
   if (model == kMirror || !hit) return;
   rt.kind = model == kFresnel ? 2 : 1;
   if (model == kFresnel) rt.w = fresnel_s(T(1) + d, prm[3], prm[4], prm[5]);
@@ -337,18 +384,18 @@ inline void locate_ray(const Texture<T>& tex, const T* I, const T* n_out, bool h
       rt.tir |= uint8_t(1u << c);
     } else {
       const T f = e * d + (k > 0 ? std::sqrt(k) : T(0));
-      rt.t[c] = locate(e * I[0] - f * N[0], e * I[1] - f * N[1], e * I[2] - f * N[2], tex.S, tex.bilinear);
+      rt.t[c] = tex.locate(e * I[0] - f * N[0], e * I[1] - f * N[1], e * I[2] - f * N[2]);
     }
   }
 }
 
 template <typename T>
 inline void prefetch_tap(const Texture<T>& tex, const Tap<T>& tp) {
-  if (tp.zero) return;
+  if (tp.zero || tp.edge) return;  // a border tap (rare) is not prefetched
   const T* row = tex.table + tp.base * tex.nc;
   __builtin_prefetch(row);
   if (tex.bilinear) {
-    const int64_t next = (tex.S + 2) * tex.nc;
+    const int64_t next = tp.row * tex.nc;
     __builtin_prefetch(row + 2 * tex.nc - 1);  // a tap's two texels may straddle two cache lines
     __builtin_prefetch(row + next);
     __builtin_prefetch(row + next + 2 * tex.nc - 1);
@@ -436,12 +483,12 @@ inline void st_gradient(T rx, T ry, T rz, T* ds, T* dt) {
 template <typename T>
 inline T lookup_gradient(const Texture<T>& tex, T rx, T ry, T rz, int64_t ch, T* g) {
   g[0] = g[1] = g[2] = T(0);
-  const Tap<T> tp = locate(rx, ry, rz, tex.S, tex.bilinear);
+  const Tap<T> tp = tex.locate(rx, ry, rz);
   const T val = tex.read(tp, ch);
   if (tp.zero || !tex.bilinear) return val;
-  const int64_t P = tex.S + 2;
-  const T g00 = tex.at(tp.base, ch), g01 = tex.at(tp.base + 1, ch);
-  const T g10 = tex.at(tp.base + P, ch), g11 = tex.at(tp.base + P + 1, ch);
+  T q[4];
+  tex.quad(tp, ch, q);
+  const T g00 = q[0], g01 = q[1], g10 = q[2], g11 = q[3];
   const T top = g00 * (T(1) - tp.au) + g01 * tp.au;
   const T bot = g10 * (T(1) - tp.au) + g11 * tp.au;
   const T Sf = T(tex.S);
@@ -471,7 +518,7 @@ inline void shade_ray_jac(const Texture<T>& tex, const T* I, const T* n_out, boo
   const T two_d = T(2) * d;
   T Ad[3];
   for (int i = 0; i < 3; ++i) Ad[i] = I[i] - two_d * N[i];
-  const Tap<T> ta = locate(Ad[0], Ad[1], Ad[2], tex.S, tex.bilinear);
+  const Tap<T> ta = tex.locate(Ad[0], Ad[1], Ad[2]);
   T A[3];
   for (int c = 0; c < 3; ++c) A[c] = tex.read(ta, c);
   T w = T(0), dw[3] = {T(0), T(0), T(0)};
@@ -626,7 +673,7 @@ struct Entry {
     const T dt = Nt[0] * I_[0] + Nt[1] * I_[1] + Nt[2] * I_[2];
     const T two_d = T(2) * dt;
     const T Rt[3] = {I_[0] - two_d * Nt[0], I_[1] - two_d * Nt[1], I_[2] - two_d * Nt[2]};
-    ta = locate(Rt[0], Rt[1], Rt[2], tex.S, tex.bilinear);
+    ta = tex.locate(Rt[0], Rt[1], Rt[2]);
     for (int i = 0; i < 3; ++i) I[i] = S(I_[i]), N[i] = S(Nt[i]), R[i] = S(Rt[i]);
     d = S(dt);
   }
@@ -827,8 +874,8 @@ struct Attrs {
 // The checks and the loop shared by both targets; jac is null for the colours only.
 template <typename T>
 ffi::Error run(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit, const bool* ins, size_t n_dirs, size_t n_normal,
-               size_t n_mask, size_t n_inside, const T* table, ffi::Span<const int64_t> tdims, const T* prm, size_t n_prm, T* o, size_t n_out,
-               T* jac, size_t n_jac, Attrs a, const Two<T>& two) {
+               size_t n_mask, size_t n_inside, const Texture<T>& tex, const T* prm, size_t n_prm, T* o, size_t n_out, T* jac, size_t n_jac,
+               Attrs a, const Two<T>& two) {
   const int64_t n = static_cast<int64_t>(n_mask);
   if (a.spp < 1 || a.width < 1 || n % (a.spp * a.width) != 0)
     return ffi::Error::InvalidArgument("diffenv_shade: the ray count is not a multiple of spp * width");
@@ -838,11 +885,6 @@ ffi::Error run(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit,
   if (n_out != size_t(3 * P) || (jac != nullptr && n_jac != size_t(18 * P)))
     return ffi::Error::InvalidArgument("diffenv_shade: the outputs are not (P, 3) and (P, 3, 6)");
   if (n_prm != 6) return ffi::Error::InvalidArgument("diffenv_shade: params must have 6 values");
-  if (tdims.size() != 2 || tdims[1] < 3) return ffi::Error::InvalidArgument("diffenv_shade: the table must be (N, C >= 3)");
-  if (a.model < kSkybox || a.model > kDielectric || a.filter < 0 || a.filter > 1 || a.tir < 0 || a.tir > 1 || a.size < 1)
-    return ffi::Error::InvalidArgument("diffenv_shade: bad attribute");
-  if (tdims[0] < 6 * (a.size + 2) * (a.size + 2)) return ffi::Error::InvalidArgument("diffenv_shade: the table is smaller than six padded faces");
-  const Texture<T> tex{table, tdims[1], tdims[0], a.size, a.filter == 1};
   const T count = T(a.spp);
   const int64_t spp = a.spp, width = a.width, model = a.model;
   const bool black = a.tir == 1;
@@ -908,17 +950,11 @@ ffi::Error run(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit,
 // J = sw * d colour / d prm; cost = r.r / 2, g = J^T r (6), H = J^T J (6 x 6). Summed in double,
 // per band of rows and then band after band (the same sums whatever the thread count).
 template <typename T>
-ffi::Error normal_terms(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit, const bool* ins, int64_t n, const T* table,
-                        ffi::Span<const int64_t> tdims, const T* prm, const T* target, const T* sw, T* cost, T* g, T* H, Attrs a,
-                        const Two<T>& two) {
+ffi::Error normal_terms(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit, const bool* ins, int64_t n, const Texture<T>& tex,
+                        const T* prm, const T* target, const T* sw, T* cost, T* g, T* H, Attrs a, const Two<T>& two) {
   if (a.spp < 1 || a.width < 1 || n % (a.spp * a.width) != 0)
     return ffi::Error::InvalidArgument("diffenv_normal: the ray count is not a multiple of spp * width");
-  if (tdims.size() != 2 || tdims[1] < 3 || tdims[0] < 6 * (a.size + 2) * (a.size + 2))
-    return ffi::Error::InvalidArgument("diffenv_normal: the table must be six padded faces (N, C >= 3)");
-  if (a.model < kSkybox || a.model > kDielectric || a.filter < 0 || a.filter > 1 || a.tir < 0 || a.tir > 1 || a.size < 1)
-    return ffi::Error::InvalidArgument("diffenv_normal: bad attribute");
   const int64_t P = n / a.spp, width = a.width, H_ = P / width, spp = a.spp, model = a.model;
-  const Texture<T> tex{table, tdims[1], tdims[0], a.size, a.filter == 1};
   const bool black = a.tir == 1;
   constexpr int64_t kRows = 16;
   const int64_t nbands = (H_ + kRows - 1) / kRows;
@@ -953,10 +989,33 @@ ffi::Error normal_terms(ffi::ThreadPool& pool, const T* I, const T* Nrm, const b
   return ffi::Error::Success();
 }
 
+// The attributes' ranges, and the texture from table (N, C >= 3) and border: border empty means a
+// padded table (at least six (S + 2)^2 faces); otherwise table is exactly the six S^2 faces and
+// border their (6 (4 S + 4), C) borders.
+template <ffi::DataType DT>
+ffi::Error make_texture(ffi::Buffer<DT>& table, ffi::Buffer<DT>& border, const Attrs& a, Texture<ffi::NativeType<DT>>& tex) {
+  if (a.model < kSkybox || a.model > kDielectric || a.filter < 0 || a.filter > 1 || a.tir < 0 || a.tir > 1 || a.size < 1)
+    return ffi::Error::InvalidArgument("diffenv kernel: bad attribute");
+  const auto td = table.dimensions();
+  const int64_t S = a.size, P = S + 2;
+  if (td.size() != 2 || td[1] < 3) return ffi::Error::InvalidArgument("diffenv kernel: the table must be (N, C >= 3)");
+  const bool padded = border.element_count() == 0;
+  if (padded && td[0] < 6 * P * P) return ffi::Error::InvalidArgument("diffenv kernel: the table is smaller than six padded faces");
+  if (!padded) {
+    const auto bd = border.dimensions();
+    if (td[0] != 6 * S * S) return ffi::Error::InvalidArgument("diffenv kernel: with a border, the table must be the six S^2 faces");
+    if (bd.size() != 2 || bd[0] != 6 * (4 * S + 4) || bd[1] != td[1])
+      return ffi::Error::InvalidArgument("diffenv kernel: the border must be (6 (4 S + 4), C)");
+  }
+  tex = Texture<ffi::NativeType<DT>>{table.typed_data(), padded ? nullptr : border.typed_data(), td[1], S, a.filter == 1};
+  return ffi::Error::Success();
+}
+
 // The normal-equation targets' common checks and call (two is empty for one interface).
 template <ffi::DataType DT>
 ffi::Error normal_checked(ffi::ThreadPool& pool, ffi::Buffer<DT>& dirs, ffi::Buffer<DT>& normal, ffi::Buffer<ffi::PRED>& mask,
-                          ffi::Buffer<ffi::PRED>& inside, ffi::Buffer<DT>& table, ffi::Buffer<DT>& params, ffi::Buffer<DT>& target,
+                          ffi::Buffer<ffi::PRED>& inside, ffi::Buffer<DT>& table, ffi::Buffer<DT>& border, ffi::Buffer<DT>& params,
+                          ffi::Buffer<DT>& target,
                           ffi::Buffer<DT>& sw, ffi::ResultBuffer<DT>& cost, ffi::ResultBuffer<DT>& g, ffi::ResultBuffer<DT>& H, Attrs a,
                           const Two<ffi::NativeType<DT>>& two) {
   const int64_t n = static_cast<int64_t>(mask.element_count()), spp = a.spp;
@@ -964,17 +1023,19 @@ ffi::Error normal_checked(ffi::ThreadPool& pool, ffi::Buffer<DT>& dirs, ffi::Buf
       params.element_count() != 6 || spp < 1 || target.element_count() != size_t(3 * (n / spp)) || sw.element_count() != size_t(n / spp) ||
       cost->element_count() != 1 || g->element_count() != 6 || H->element_count() != 36)
     return ffi::Error::InvalidArgument("diffenv_normal: the buffers disagree in size");
-  return normal_terms(pool, dirs.typed_data(), normal.typed_data(), mask.typed_data(), inside.typed_data(), n, table.typed_data(),
-                      table.dimensions(), params.typed_data(), target.typed_data(), sw.typed_data(), cost->typed_data(), g->typed_data(),
-                      H->typed_data(), a, two);
+  Texture<ffi::NativeType<DT>> tex{};
+  ffi::Error e = make_texture(table, border, a, tex);
+  if (e.failure()) return e;
+  return normal_terms(pool, dirs.typed_data(), normal.typed_data(), mask.typed_data(), inside.typed_data(), n, tex, params.typed_data(),
+                      target.typed_data(), sw.typed_data(), cost->typed_data(), g->typed_data(), H->typed_data(), a, two);
 }
 
 template <ffi::DataType DT>
 ffi::Error normal_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask,
-                       ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> params, ffi::Buffer<DT> target,
+                       ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> border, ffi::Buffer<DT> params, ffi::Buffer<DT> target,
                        ffi::Buffer<DT> sw, ffi::ResultBuffer<DT> cost, ffi::ResultBuffer<DT> g, ffi::ResultBuffer<DT> H, int64_t model,
                        int64_t filter, int64_t tir, int64_t size, int64_t spp, int64_t width) {
-  return normal_checked(pool, dirs, normal, mask, inside, table, params, target, sw, cost, g, H, Attrs{model, filter, tir, size, spp, width},
+  return normal_checked(pool, dirs, normal, mask, inside, table, border, params, target, sw, cost, g, H, Attrs{model, filter, tir, size, spp, width},
                         Two<ffi::NativeType<DT>>{});
 }
 
@@ -982,26 +1043,29 @@ ffi::Error normal_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<D
 // empty (pos null) for one interface.
 template <ffi::DataType DT>
 ffi::Error shade_call(ffi::ThreadPool& pool, ffi::Buffer<DT>& dirs, ffi::Buffer<DT>& normal, ffi::Buffer<ffi::PRED>& mask,
-                      ffi::Buffer<ffi::PRED>& inside, ffi::Buffer<DT>& table, ffi::Buffer<DT>& params, ffi::ResultBuffer<DT>& out,
-                      ffi::NativeType<DT>* jac, size_t n_jac, Attrs a, const Two<ffi::NativeType<DT>>& two) {
+                      ffi::Buffer<ffi::PRED>& inside, ffi::Buffer<DT>& table, ffi::Buffer<DT>& border, ffi::Buffer<DT>& params,
+                      ffi::ResultBuffer<DT>& out, ffi::NativeType<DT>* jac, size_t n_jac, Attrs a, const Two<ffi::NativeType<DT>>& two) {
+  Texture<ffi::NativeType<DT>> tex{};
+  ffi::Error e = make_texture(table, border, a, tex);
+  if (e.failure()) return e;
   return run(pool, dirs.typed_data(), normal.typed_data(), mask.typed_data(), inside.typed_data(), dirs.element_count(),
-             normal.element_count(), mask.element_count(), inside.element_count(), table.typed_data(), table.dimensions(),
-             params.typed_data(), params.element_count(), out->typed_data(), out->element_count(), jac, n_jac, a, two);
+             normal.element_count(), mask.element_count(), inside.element_count(), tex, params.typed_data(), params.element_count(),
+             out->typed_data(), out->element_count(), jac, n_jac, a, two);
 }
 
 template <ffi::DataType DT>
 ffi::Error shade_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask,
-                      ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> params, ffi::ResultBuffer<DT> out,
+                      ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> border, ffi::Buffer<DT> params, ffi::ResultBuffer<DT> out,
                       int64_t model, int64_t filter, int64_t tir, int64_t size, int64_t spp, int64_t width) {
-  return shade_call(pool, dirs, normal, mask, inside, table, params, out, nullptr, 0, Attrs{model, filter, tir, size, spp, width},
+  return shade_call(pool, dirs, normal, mask, inside, table, border, params, out, nullptr, 0, Attrs{model, filter, tir, size, spp, width},
                     Two<ffi::NativeType<DT>>{});
 }
 
 template <ffi::DataType DT>
 ffi::Error shade_jac_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask,
-                          ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> params, ffi::ResultBuffer<DT> out,
+                          ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> border, ffi::Buffer<DT> params, ffi::ResultBuffer<DT> out,
                           ffi::ResultBuffer<DT> jac, int64_t model, int64_t filter, int64_t tir, int64_t size, int64_t spp, int64_t width) {
-  return shade_call(pool, dirs, normal, mask, inside, table, params, out, jac->typed_data(), jac->element_count(),
+  return shade_call(pool, dirs, normal, mask, inside, table, border, params, out, jac->typed_data(), jac->element_count(),
                     Attrs{model, filter, tir, size, spp, width}, Two<ffi::NativeType<DT>>{});
 }
 
@@ -1025,37 +1089,37 @@ ffi::Error make_two(ffi::Buffer<DT>& position, ffi::Buffer<DT>& sphere, size_t n
 
 template <ffi::DataType DT>
 ffi::Error shade2_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask,
-                       ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> params, ffi::Buffer<DT> position,
+                       ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> border, ffi::Buffer<DT> params, ffi::Buffer<DT> position,
                        ffi::Buffer<DT> sphere, ffi::ResultBuffer<DT> out, int64_t model, int64_t filter, int64_t tir, int64_t size,
                        int64_t spp, int64_t width, int64_t bounces, int64_t exit, double eps) {
   Two<ffi::NativeType<DT>> two{};
   ffi::Error e = make_two(position, sphere, mask.element_count(), bounces, exit, eps, two);
   if (e.failure()) return e;
-  return shade_call(pool, dirs, normal, mask, inside, table, params, out, nullptr, 0, Attrs{model, filter, tir, size, spp, width}, two);
+  return shade_call(pool, dirs, normal, mask, inside, table, border, params, out, nullptr, 0, Attrs{model, filter, tir, size, spp, width}, two);
 }
 
 template <ffi::DataType DT>
 ffi::Error shade2_jac_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask,
-                           ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> params, ffi::Buffer<DT> position,
+                           ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> border, ffi::Buffer<DT> params, ffi::Buffer<DT> position,
                            ffi::Buffer<DT> sphere, ffi::ResultBuffer<DT> out, ffi::ResultBuffer<DT> jac, int64_t model, int64_t filter,
                            int64_t tir, int64_t size, int64_t spp, int64_t width, int64_t bounces, int64_t exit, double eps) {
   Two<ffi::NativeType<DT>> two{};
   ffi::Error e = make_two(position, sphere, mask.element_count(), bounces, exit, eps, two);
   if (e.failure()) return e;
-  return shade_call(pool, dirs, normal, mask, inside, table, params, out, jac->typed_data(), jac->element_count(),
+  return shade_call(pool, dirs, normal, mask, inside, table, border, params, out, jac->typed_data(), jac->element_count(),
                     Attrs{model, filter, tir, size, spp, width}, two);
 }
 
 template <ffi::DataType DT>
 ffi::Error normal2_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask,
-                        ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> params, ffi::Buffer<DT> position,
+                        ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> border, ffi::Buffer<DT> params, ffi::Buffer<DT> position,
                         ffi::Buffer<DT> sphere, ffi::Buffer<DT> target, ffi::Buffer<DT> sw, ffi::ResultBuffer<DT> cost,
                         ffi::ResultBuffer<DT> g, ffi::ResultBuffer<DT> H, int64_t model, int64_t filter, int64_t tir, int64_t size,
                         int64_t spp, int64_t width, int64_t bounces, int64_t exit, double eps) {
   Two<ffi::NativeType<DT>> two{};
   ffi::Error e = make_two(position, sphere, mask.element_count(), bounces, exit, eps, two);
   if (e.failure()) return e;
-  return normal_checked(pool, dirs, normal, mask, inside, table, params, target, sw, cost, g, H, Attrs{model, filter, tir, size, spp, width},
+  return normal_checked(pool, dirs, normal, mask, inside, table, border, params, target, sw, cost, g, H, Attrs{model, filter, tir, size, spp, width},
                         two);
 }
 
@@ -1098,6 +1162,7 @@ extern "C" int DiffenvCpuSupported() { return 1; }
       .Arg<ffi::Buffer<DT>>()                                                                                           \
       .Arg<ffi::Buffer<ffi::PRED>>()                                                                                    \
       .Arg<ffi::Buffer<ffi::PRED>>()                                                                                    \
+      .Arg<ffi::Buffer<DT>>()                                                                                           \
       .Arg<ffi::Buffer<DT>>()                                                                                           \
       .Arg<ffi::Buffer<DT>>()
 

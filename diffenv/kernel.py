@@ -171,6 +171,26 @@ def _attrs(cfg, directions) -> dict:
     )
 
 
+def _tables(table) -> tuple:
+    """The kernel's two texture inputs: a padded ``(N, C)`` table and an empty ``(0, C)`` border,
+    or for ``table = (faces, border)`` the six unpadded faces ``(6 S S, C)`` and their one-texel
+    borders ``(6 (4 S + 4), C)`` (:func:`diffenv.sampling.border_texels`)."""
+    if isinstance(table, tuple):
+        return table
+    return table, jnp.zeros((0, table.shape[-1]), table.dtype)
+
+
+def _padded(table, size: int) -> jax.Array:
+    """The padded ``(N, C)`` table of either texture form (:func:`_tables`), for the reference."""
+    if not isinstance(table, tuple):
+        return table
+    from .sampling import assemble_padded
+
+    faces, border = table
+    C = faces.shape[-1]
+    return assemble_padded(faces.reshape(6, size, size, C), border.reshape(6, 4 * size + 4, C)).reshape(-1, C)
+
+
 def _geo(geo, directions) -> tuple:
     """The two-interface inputs as the kernel takes them: ``(spp, P, 3)`` positions and the
     ``(4,)`` sphere (none for one interface)."""
@@ -188,7 +208,7 @@ def _call(cfg, directions, normal, mask, inside, table, geo, prm, jacobian: bool
     dtype = np.dtype(directions.dtype)
     outs = [jax.ShapeDtypeStruct((n, 3), dtype)] + ([jax.ShapeDtypeStruct((n, 3, 6), dtype)] if jacobian else [])
     call = jax.ffi.ffi_call(_target("shade_jac" if jacobian else "shade", cfg, dtype), outs, vmap_method="sequential")
-    res = call(*_rays(directions, normal, mask, inside), table, prm, *_geo(geo, directions), **_attrs(cfg, directions))
+    res = call(*_rays(directions, normal, mask, inside), *_tables(table), prm, *_geo(geo, directions), **_attrs(cfg, directions))
     img = res[0].reshape(*pixels, 3)
     return (img, res[1].reshape(*pixels, 3, 6)) if jacobian else img
 
@@ -211,7 +231,7 @@ def _reference(cfg, directions, normal, mask, inside, table, geo, prm):
         "fresnel": lambda: Fresnel(prm[:3], prm[3], prm[4], prm[5]),
         "dielectric": lambda: Dielectric(prm[:3]),
     }[model]()
-    tex = Texture(table, (size,), (0,), filter)
+    tex = Texture(_padded(table, size), (size,), (0,), filter)
     z = jnp.zeros(mask.shape, directions.dtype)
     position = geo[0] if geo else jnp.zeros_like(directions)
     hits = Hits(mask, z, position, normal, inside, jnp.zeros(mask.shape, jnp.int32))
@@ -287,7 +307,7 @@ class Case(NamedTuple):
     normal: jax.Array  # (spp, H, W, 3) outward
     mask: jax.Array  # (spp, H, W) bool
     inside: jax.Array  # (spp, H, W) bool
-    table: jax.Array  # (N, C)
+    table: jax.Array | tuple  # (N, C) padded, or (faces (6 S S, C), border (6 (4 S + 4), C)) unpadded
     prm: jax.Array  # (6,): eta RGB, bias, scale, power
     geo: tuple = ()  # two interfaces: (position (spp, H, W, 3), sphere (4,) centre and radius)
 
@@ -306,38 +326,51 @@ def param_vector(params, dtype) -> jax.Array:
     return _prm(*(getattr(params, n, d) for n, d in (("eta", 1.0), ("bias", 0.0), ("scale", 0.0), ("power", 1.0))), dtype)
 
 
-def case(scene, params, gp, tex) -> Case | None:
+def case(scene, params, gp, tex=None) -> Case | None:
     """The kernel's inputs for ``render(scene, params, gp, tex)`` (``params`` after
     :func:`~diffenv.materials.make_params`), or ``None`` where the kernel is not active or does not
     cover it. It covers the renderer's fast path (one interface, nearest or bilinear, no Phong
     lights) and its models, and two interfaces through a :class:`~diffenv.Sphere` for the
     refracting ones; with one float32 or float64 dtype for rays, normals, texels, parameters (and
-    the sphere and hit points with two interfaces)."""
+    the sphere and hit points with two interfaces).
+
+    ``tex`` is a prepared :class:`~diffenv.sampling.Texture`, or ``None`` for the scene's cube map
+    as it is: the kernel then reads the faces unpadded and only their one-texel borders are
+    gathered (:func:`diffenv.sampling.border_texels`), so no padded copy is made per render.
+    """
     from . import materials
     from .geometry import Sphere
+    from .sampling import border_texels
 
-    if gp is None or tex is None or not active():
+    if gp is None or not active():
         return None
+    filter = scene.filter if tex is None else tex.filter
+    faces = scene.envmap.faces if tex is None else tex.table
     model = next((name for cls, name in _NAMES if isinstance(params, getattr(materials, cls))), None)
-    if model is None or scene.lights or tex.filter != scene.filter:
+    if model is None or scene.lights or filter != scene.filter or faces.shape[-1] < 3:
         return None
     # Two interfaces change only the refraction (a skybox or a mirror has none).
     two = scene.interfaces == 2 and model in ("glass", "fresnel", "dielectric")
     if two and type(scene.geometry) is not Sphere:
         return None
-    leaves = [gp.directions, gp.hits.normal, tex.table, *[x for x in jax.tree.leaves(params) if hasattr(x, "dtype")]]
-    arrays = [gp.directions, gp.hits.normal, tex.table]
+    leaves = [gp.directions, gp.hits.normal, faces, *[x for x in jax.tree.leaves(params) if hasattr(x, "dtype")]]
+    arrays = [gp.directions, gp.hits.normal, faces]
     if two:
         arrays += [gp.hits.position, scene.geometry.center, scene.geometry.radius]
     dtype = jnp.result_type(*leaves)
-    if any(x.dtype != dtype for x in arrays) or not covers(model, tex.filter, dtype):
+    if any(x.dtype != dtype for x in arrays) or not covers(model, filter, dtype):
         return None
-    cfg = (model, tex.filter, scene.tir, int(tex.sizes[0]))
+    if tex is None:
+        size, C = int(faces.shape[1]), faces.shape[-1]
+        table = (faces.reshape(-1, C), border_texels(faces, scene.edges).reshape(-1, C))
+    else:
+        size, table = int(tex.sizes[0]), tex.table
+    cfg = (model, filter, scene.tir, size)
     geo = ()
     if two:
         cfg += (int(scene.max_bounces), scene.exit, REL_EPS)
         geo = (gp.hits.position, jnp.concatenate([scene.geometry.center.reshape(3), scene.geometry.radius.reshape(1)]))
-    return Case(cfg, gp.directions, gp.hits.normal, gp.hits.mask, gp.hits.inside, tex.table, param_vector(params, dtype), geo)
+    return Case(cfg, gp.directions, gp.hits.normal, gp.hits.mask, gp.hits.inside, table, param_vector(params, dtype), geo)
 
 
 def image(c: Case) -> jax.Array:
@@ -365,7 +398,7 @@ def normal_terms(c: Case, target, sw) -> tuple[jax.Array, jax.Array, jax.Array]:
     call = jax.ffi.ffi_call(_target("normal", c.cfg, dtype), outs, vmap_method="sequential")
     rays = _rays(c.directions, c.normal, c.mask, c.inside)
     extra = (*_geo(c.geo, c.directions), jnp.asarray(target, dtype).reshape(n, 3), jnp.asarray(sw, dtype).reshape(n))
-    cost, g, H = call(*rays, c.table, c.prm, *extra, **_attrs(c.cfg, c.directions))
+    cost, g, H = call(*rays, *_tables(c.table), c.prm, *extra, **_attrs(c.cfg, c.directions))
     return cost[0], g, H
 
 

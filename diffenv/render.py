@@ -181,12 +181,14 @@ def _shade(scene: Scene, params, given_pass, texture, planes: bool, channels: tu
     """
     params = make_params(scene.model, params)
     gp = _geometry_once(scene) if given_pass is None else given_pass
-    tex = _texture_once(scene) if texture is None else texture
-    if tex.filter != scene.filter:
-        raise InputError(f"texture was prepared for filter {tex.filter!r}, the scene uses {scene.filter!r}", field="texture")
-    fused = _fused_image(scene, params, gp, tex)
-    if fused is not None:
+    if texture is not None and texture.filter != scene.filter:
+        raise InputError(f"texture was prepared for filter {texture.filter!r}, the scene uses {scene.filter!r}", field="texture")
+    # The kernel reads the cube map unpadded when no texture is given (kernel.case).
+    kc = kernel.case(scene, params, gp, texture)
+    if kc is not None:
+        fused = kernel.image(kc)
         return tuple(fused[..., c] if c in channels else None for c in range(3)) if planes else fused
+    tex = _texture_once(scene) if texture is None else texture
     if not has_fast_path(params, tex, scene.interfaces, tuple(scene.lights)):
         img = jnp.mean(
             shade(
@@ -211,14 +213,6 @@ def _shade(scene: Scene, params, given_pass, texture, planes: bool, channels: tu
             for c in range(3)
         )
     return shade_mean_image(params, tex, gp.directions, gp.hits, tir=scene.tir)
-
-
-def _fused_image(scene: Scene, params, gp: GeometryPass, tex: Texture):
-    """The fast path's ``(H, W, 3)`` image by the fused CPU kernel (:mod:`diffenv.kernel`), or
-    ``None`` where the kernel is not active or does not cover the case (the caller then runs the
-    pure-JAX reference)."""
-    c = kernel.case(scene, params, gp, tex)
-    return None if c is None else kernel.image(c)
 
 
 def render(scene: Scene, params=None, geometry_pass: GeometryPass | None = None, texture: Texture | None = None) -> Float[Array, "H W 3"]:

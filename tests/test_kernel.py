@@ -129,8 +129,84 @@ def test_float32_agrees_with_reference(name, filt, kind):
         # Nearest: equal to rounding except where a rounding moves s across a texel edge (a whole
         # texel's jump), which these rays meet at most a few times.
         assert (err > 8 * eps * np.abs(ref).max()).sum() <= 3, np.sort(err.ravel())[-5:]
-    # The issue's 1e-6 holds for all but a sliver of the elements (measured: at most 1 in 5328).
-    assert (err > 1e-6).mean() <= 1e-3
+    # The issue's 1e-6 holds for all but a sliver of the elements. Which ones is luck: the tests'
+    # XLA pipeline does not contract a*b + c into FMAs, the kernel does, and where the compiler
+    # contracts depends on its inlining (measured: 0-3 of these 2664 elements, the largest 1.2e-6).
+    assert (err > 1e-6).mean() <= 2e-3
+
+
+def _edge_rays(dtype, n=4000, size=16, seed=5):
+    """Unit directions within two texels of the cube's edges and corners (most bilinear taps then
+    read a face's border), with random hits as :func:`_rays`."""
+    r = np.random.default_rng(seed)
+    d = r.choice([-1.0, 1.0], size=(n, 3)) * (1.0 - r.uniform(0, 2.0 / size, size=(n, 3)))
+    free = r.integers(0, 4, n)  # 0-2: that component anywhere (an edge); 3: none (a corner)
+    d[free < 3, free[free < 3]] = r.uniform(-1, 1, (free < 3).sum())
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    d = d.reshape(2, 40, 50, 3)
+    _, hits = _rays(dtype, spp=2, h=40, w=50, seed=seed)
+    hits = dataclasses.replace(hits, normal=jnp.asarray(-d, dtype))  # hits facing the ray: reflection and refraction taps near edges too
+    return jnp.asarray(d, dtype), hits
+
+
+@grid(
+    {("clamp", "bilinear", "float64"), ("seamless", "bilinear", "float32"), ("seamless", "nearest", "float64")},
+    edges=["clamp", "seamless"],
+    filt=["nearest", "bilinear"],
+    dtype=["float32", "float64"],
+)
+def test_unpadded_faces_with_their_border_give_the_padded_tables_image(edges, filt, dtype):
+    """The kernel reads the cube map unpadded when no texture is prepared (each texel of a tap in
+    the face, or in the gathered border where the tap crosses the face's edge): the same texels,
+    the same arithmetic, so the same image bit for bit as from the padded table, on rays at the
+    cube's edges and corners; and the reference's JVP in the texels through either form agrees."""
+    dt = jnp.dtype(dtype)
+    env = diffenv.procedural_envmap(16, "checker", dtype=dt)
+    d, hits = _edge_rays(dt)
+    tex = prepare(env, filt, edges)
+    faces = env.faces.reshape(-1, 3)
+    border = diffenv.sampling.border_texels(env.faces, edges).reshape(-1, 3)
+    prm = jnp.asarray([0.64, 0.67, 0.7, 0.05, 1.2, 3.0], dt)
+    cfg = ("fresnel", filt, "reflect", 16)
+    args = (d, hits.normal, hits.mask, hits.inside)
+    padded = np.asarray(kernel._call(cfg, *args, tex.table, (), prm))
+    unpadded = np.asarray(kernel._call(cfg, *args, (faces, border), (), prm))
+    np.testing.assert_array_equal(unpadded, padded)
+    skybox = ("skybox", filt, "reflect", 16)
+    np.testing.assert_array_equal(
+        np.asarray(kernel._call(skybox, *args, (faces, border), (), prm)), np.asarray(kernel._call(skybox, *args, tex.table, (), prm))
+    )
+    # Texel tangents take the reference's JVP, through the padded table assembled from the border.
+    t_faces = jnp.asarray(np.random.default_rng(1).normal(size=env.faces.shape), dt)
+    _, jv_unpadded = jax.jvp(
+        lambda f: kernel._fused(cfg, *args, (f.reshape(-1, 3), diffenv.sampling.border_texels(f, edges).reshape(-1, 3)), (), prm),
+        (env.faces,),
+        (t_faces,),
+    )
+    _, jv_padded = jax.jvp(
+        lambda f: kernel._fused(cfg, *args, prepare(diffenv.CubeMap(f), filt, edges).table, (), prm), (env.faces,), (t_faces,)
+    )
+    # The same operations in two programs: equal up to XLA's rounding of the border's weighted sums.
+    tol = 1e-12 if dt == jnp.float64 else 1e-5
+    np.testing.assert_allclose(np.asarray(jv_unpadded), np.asarray(jv_padded), rtol=0, atol=tol * float(np.abs(jv_padded).max()))
+    assert float(np.abs(jv_padded).max()) > 0
+
+
+def test_the_kernel_refuses_texture_buffers_of_the_wrong_size():
+    """A table or border that does not match the face size is an error from the kernel itself
+    (no read out of bounds), naming what it expected."""
+    env = diffenv.procedural_envmap(4, "checker")
+    d, hits = _rays(jnp.float64, spp=1, h=2, w=3)
+    args = (d, hits.normal, hits.mask, hits.inside)
+    cfg, prm = ("mirror", "bilinear", "reflect", 4), jnp.ones(6)
+    faces, border = env.faces.reshape(-1, 3), diffenv.sampling.border_texels(env.faces, "clamp").reshape(-1, 3)
+    for table, want in [
+        (prepare(env).table[:-1], "the table is smaller than six padded faces"),
+        ((faces, border[:-1]), r"the border must be \(6 \(4 S \+ 4\), C\)"),
+        ((faces[:-1], border), "with a border, the table must be the six S\\^2 faces"),
+    ]:
+        with pytest.raises(Exception, match=want):
+            jax.block_until_ready(kernel._call(cfg, *args, table, (), prm))
 
 
 def _scene(model="dispersion", spp=1, filt="bilinear", **kw):
@@ -290,13 +366,16 @@ def test_parameter_tangents_take_the_kernel_jacobian(monkeypatch):
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
 
 
-def test_normal_terms_equal_the_reference_view_terms(monkeypatch):
+@pytest.mark.parametrize("texture", ["prepared", "none"])
+def test_normal_terms_equal_the_reference_view_terms(monkeypatch, texture):
     """The fit's per-view ``(cost, g, H)`` from the kernel's one pass (float64 sums) against the
-    reference's forward tangents and einsums, through a reparametrisation (``eta = 0.5 + u^2``)."""
+    reference's forward tangents and einsums, through a reparametrisation (``eta = 0.5 + u^2``);
+    with a prepared texture, or none (``Problem`` may leave it to each render: the kernel reads
+    the cube map unpadded)."""
     from fitting.normal import view_terms
 
     scene = _scene(spp=2)
-    gp, tex = diffenv.geometry_pass(scene), diffenv.prepare_texture(scene)
+    gp, tex = diffenv.geometry_pass(scene), diffenv.prepare_texture(scene) if texture == "prepared" else None
     target = jnp.asarray(np.random.default_rng(2).uniform(size=(16, 20, 3)))
     w = jnp.asarray(np.random.default_rng(3).uniform(0.5, 1.0, size=(16, 20, 1)))
     z = {"eta": jnp.array([0.4, 0.41, 0.42]), "bias": jnp.asarray(0.1), "scale": jnp.asarray(0.9), "power": jnp.asarray(2.0)}
@@ -350,22 +429,21 @@ def test_a_library_that_cannot_be_loaded_warns_and_leaves_the_reference(monkeypa
         assert kernel._register.__wrapped__() is None
 
 
-def test_views_without_a_prepared_texture_take_the_reference(monkeypatch):
-    """``Problem`` may leave the texture to each render (``texture(i)`` is ``None``): the kernel's
-    normal terms do not apply, and ``view_terms`` runs the reference (review finding)."""
+def test_kernel_terms_need_a_geometry_pass_and_matching_dtypes(monkeypatch):
+    """Without a geometry pass the kernel does not apply (without a texture it reads the cube map
+    unpadded); targets of another dtype than the scene's take the reference (it promotes)."""
     from fitting.normal import _kernel_terms
 
     monkeypatch.setenv(kernel.ENV, "auto")
     scene = _scene()
     gp, tex = jax.eval_shape(diffenv.geometry_pass, scene), jax.eval_shape(diffenv.prepare_texture, scene)
-    assert kernel.case(scene, diffenv.Dispersion(), gp, None) is None
+    c = kernel.case(scene, diffenv.Dispersion(), gp, None)
+    assert c is not None and isinstance(c.table, tuple) and c.table[0].shape == (6 * 8 * 8, 3) and c.table[1].shape == (6 * 36, 3)
     assert kernel.case(scene, diffenv.Dispersion(), None, tex) is None
     z = {"eta": jnp.array([0.66, 0.67, 0.68])}
     u, unravel = jax.flatten_util.ravel_pytree(z)
     t, sw = jnp.zeros((16, 20, 3)), jnp.ones((16, 20))
     material = lambda z: diffenv.Dispersion(z["eta"], 0.1, 0.9, 2.0)  # noqa: E731
-    assert _kernel_terms(material, u, scene, gp, None, t, sw, unravel) is None
-    # Targets of another dtype than the scene's: the reference (it promotes), not the kernel.
     assert _kernel_terms(material, u, scene, gp, tex, t.astype(jnp.float32), sw, unravel) is None
 
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import diffenv
-from diffenv import Camera, CubeMap, Light, Scene, Sphere, Torus
+from diffenv import Camera, CubeMap, Light, Scene, Sphere, Torus, kernel
 
 W = H = 33
 EYE, TARGET, UP, FOV = np.array([0.3, 0.5, 4.0]), np.array([0.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]), 40.0
@@ -413,14 +413,21 @@ def _shapes(jaxpr):
     return out
 
 
-def test_render_computes_the_pass_and_texture_once_and_vmap_over_cameras_pads_the_cube_map_once(cam, env):
-    """render() computes the geometry pass and the padded cube map as their own steps (a
+@pytest.mark.parametrize("path", ["kernel", "jax"])
+def test_render_computes_the_pass_and_texture_once_and_vmap_over_cameras_pads_the_cube_map_once(cam, env, path, monkeypatch):
+    """render() computes the geometry pass and the cube map's texture as their own steps (a
     conditional each, so that XLA does not fuse them into the shading); under vmap over cameras the
-    cube map's conditional must stay unbatched: a batched one becomes a select over operands
-    broadcast to the batch, one padded cube map per view."""
+    texture must stay unbatched: a batched one becomes a select over operands broadcast to the
+    batch, one copy per view. The pure-JAX path pads the cube map; the kernel reads the faces as
+    they are and gathers only their one-texel borders (6 (4 S + 4) texels)."""
+    if path == "kernel" and not kernel.active():
+        pytest.skip("the kernel is not built here")
+    if path == "jax":
+        monkeypatch.setenv(kernel.ENV, "jax")
     scene = Scene(cam, Sphere(), env, "fresnel", edges="seamless")
     params = diffenv.Fresnel()
-    tex = diffenv.prepare_texture(scene)
+    S, C = env.faces.shape[1], env.faces.shape[-1]
+    built = (6 * (4 * S + 4), C) if path == "kernel" else diffenv.prepare_texture(scene).table.shape
     eyes = jnp.stack([cam.eye, cam.eye + jnp.asarray([0.2, 0.0, 0.0], cam.eye.dtype)])
 
     def one(eye):
@@ -429,6 +436,8 @@ def test_render_computes_the_pass_and_texture_once_and_vmap_over_cameras_pads_th
     closed = jax.make_jaxpr(jax.vmap(one))(eyes)
     assert sum(e.primitive.name == "cond" for e in closed.jaxpr.eqns) >= 1
     shapes = _shapes(closed.jaxpr)
-    assert tex.table.shape in shapes  # padded once ...
-    assert (2, *tex.table.shape) not in shapes  # ... not per view
+    assert built in shapes  # built once ...
+    assert (2, *built) not in shapes  # ... not per view
+    if path == "kernel":
+        assert diffenv.prepare_texture(scene).table.shape not in shapes  # no padded copy at all
     # The values (render_views against per-view renders: tests/test_parallel.py): here only the trace.
