@@ -14,10 +14,13 @@
 //   dirs (spp, P, 3), normal (spp, P, 3) outward unit normals, mask (spp, P) and inside (spp, P)
 //   booleans, table (N, C) the padded texel-major texture, or the six faces unpadded with border
 //   their one-texel borders (see Texture; border is (0, C) for a padded table), params (6,) = eta (3, one per channel),
-//   bias, scale, power. Outputs (P, 3), and for the Jacobian targets (P, 3, 6) as well.
+//   bias, scale, power; view (0,) when the rays are given, or eye (3), basis (9) and for a sphere
+//   its centre and radius (4): the kernel then computes the rays and first hits itself (spp 1,
+//   dirs, normal, mask and inside empty; see Rays). Outputs (P, 3), and for the Jacobian targets
+//   (P, 3, 6) as well.
 // Attributes: model (0 skybox, 1 mirror, 2 glass, 3 fresnel, 4 dielectric), filter (0 nearest,
 //   1 bilinear), tir (0 reflect, 1 black), size (the face size S), spp, width (W: pixels are (H, W)
-//   row-major). The two-interface targets (diffenv_shade2*, diffenv_normal2*) take two more inputs,
+//   row-major), height, th and aspect (the camera's tan(fov_y / 2) and W / H, read with a view). The two-interface targets (diffenv_shade2*, diffenv_normal2*) take two more inputs,
 //   position (spp, P, 3) and sphere (4,), and attributes bounces, exit and eps (see make_two).
 
 #include <algorithm>
@@ -609,10 +612,123 @@ inline bool sphere_inner_hit(const Sphere<T>& sp, const S* p, const S* dir, S* h
 
 template <typename T>
 struct Two {
-  const T* pos;  // (spp * P, 3) first-hit points; null for one interface
+  bool on;  // two interfaces (false: one)
   Sphere<T> sphere;
   int64_t bounces;
   bool exit_fresnel;
+};
+
+// ---- The rays the shading reads ----------------------------------------------------------------
+// Given per ray (diffenv.geometry_pass's directions and hits), or computed here per pixel at
+// spp = 1 from the camera (diffenv.Camera.rays at pixel centres) and, where the scene has one, a
+// sphere's first hits (diffenv.geometry.Sphere.intersect_xyz and Hits.build, t > 0), with the
+// reference's operations in its order, so that render(scene, params) needs no geometry pass.
+
+template <typename T>
+struct Ray {
+  T d[3], n[3], pos[3];  // unit direction, outward normal ((0, 0, 1) where missed), first hit
+  bool hit, inside;
+};
+
+// Up to 16 rays of one image row, as separate components (a loop over them vectorizes).
+template <typename T>
+struct RowRays {
+  T d[3][16], n[3][16];
+  bool hit[16], inside[16];
+};
+
+template <typename T>
+struct Rays {
+  const T *I, *N, *pos;  // given: (n, 3) each; pos may be null (one interface)
+  const bool *hit, *ins;
+  bool camera;           // computed from eye, basis (and sphere) instead
+  bool object;           // the camera sees a sphere (else every ray misses)
+  T eye[3], basis[9], th, aspect;
+  Sphere<T> sphere;      // t_min 0
+  int64_t W, H;
+
+  inline void get(int64_t k, Ray<T>& ry) const {
+    if (!camera) {
+      for (int i = 0; i < 3; ++i) ry.d[i] = I[3 * k + i], ry.n[i] = N[3 * k + i], ry.pos[i] = pos == nullptr ? T(0) : pos[3 * k + i];
+      ry.hit = hit[k];
+      ry.inside = ins[k];
+      return;
+    }
+    const int64_t row = k / W, col = k - row * W;
+    const T x = (T(2) * (T(col) + T(0.5)) / T(W) - T(1)) * th * aspect;
+    const T y = (T(1) - T(2) * (T(row) + T(0.5)) / T(H)) * th;
+    T d[3];
+    for (int i = 0; i < 3; ++i) d[i] = x * basis[i] + y * basis[3 + i] - basis[6 + i];
+    const T len = std::sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);  // never zero: -b has length 1
+    for (int i = 0; i < 3; ++i) ry.d[i] = d[i] / len;
+    if (!object) {
+      for (int i = 0; i < 3; ++i) ry.pos[i] = eye[i] + T(0) * ry.d[i], ry.n[i] = T(i == 2 ? 1 : 0);
+      ry.hit = ry.inside = false;
+      return;
+    }
+    T Nin[3];
+    ry.hit = sphere_inner_hit(sphere, eye, ry.d, ry.pos, Nin);
+    for (int i = 0; i < 3; ++i) ry.n[i] = -Nin[i];  // outward, (0, 0, 1) where missed
+    ry.inside = ry.hit && dot3(ry.d, ry.n) > T(0);
+  }
+
+  // Rays k0 .. k0 + m - 1 (m <= 16, one image row at spp = 1, or any rays given): what get gives,
+  // without the hit points (the one-interface colours do not read them). With a camera the same
+  // operations as get, written without branches so that the loop vectorizes.
+  inline void row(int64_t k0, int64_t m, RowRays<T>& o) const {
+    if (!camera) {
+      for (int64_t i = 0; i < m; ++i) {
+        const int64_t k = k0 + i;
+        for (int j = 0; j < 3; ++j) o.d[j][i] = I[3 * k + j], o.n[j][i] = N[3 * k + j];
+        o.hit[i] = hit[k];
+        o.inside[i] = ins[k];
+      }
+      return;
+    }
+    const int64_t rw = k0 / W, c0 = k0 - rw * W;
+    const T y = (T(1) - T(2) * (T(rw) + T(0.5)) / T(H)) * th;
+    const T b0 = basis[0], b1 = basis[1], b2 = basis[2], u0 = basis[3], u1 = basis[4], u2 = basis[5];
+    const T w0 = basis[6], w1 = basis[7], w2 = basis[8];
+    const T cx = sphere.c[0], cy = sphere.c[1], cz = sphere.c[2], rad = sphere.r;
+    const T ox = eye[0] - cx, oy = eye[1] - cy, oz = eye[2] - cz;
+    const T r2 = rad * rad, cc = (ox * ox + oy * oy + oz * oz) - r2;
+    T* d0s = o.d[0];
+    T* d1s = o.d[1];
+    T* d2s = o.d[2];
+    const int32_t c0i = int32_t(c0);  // image sizes are far below 2^31 (diffenv.limits)
+    for (int32_t i = 0; i < int32_t(m); ++i) {
+      const T x = (T(2) * (T(c0i + i) + T(0.5)) / T(W) - T(1)) * th * aspect;
+      const T d0 = x * b0 + y * u0 - w0, d1 = x * b1 + y * u1 - w1, d2 = x * b2 + y * u2 - w2;
+      const T len = std::sqrt(d0 * d0 + d1 * d1 + d2 * d2);
+      d0s[i] = d0 / len, d1s[i] = d1 / len, d2s[i] = d2 / len;
+    }
+    if (!object) {
+      for (int64_t i = 0; i < m; ++i) o.n[0][i] = T(0), o.n[1][i] = T(0), o.n[2][i] = T(1), o.hit[i] = o.inside[i] = false;
+      return;
+    }
+    T* n0s = o.n[0];
+    T* n1s = o.n[1];
+    T* n2s = o.n[2];
+    for (int64_t i = 0; i < m; ++i) {
+      const T d0 = d0s[i], d1 = d1s[i], d2 = d2s[i];
+      const T b = ox * d0 + oy * d1 + oz * d2;
+      const T p0 = ox - b * d0, p1 = oy - b * d1, p2 = oz - b * d2;
+      const T disc = r2 - (p0 * p0 + p1 * p1 + p2 * p2);
+      const T sq = std::sqrt(disc > T(0) ? disc : T(0));  // safe_sqrt: 0 where disc <= 0
+      const T q = -b - (b >= T(0) ? T(1) : T(-1)) * sq;
+      const T ta = q != T(0) ? cc / (q != T(0) ? q : T(1)) : T(0);
+      const T t0 = ta < q ? ta : (q < ta ? q : (ta + q) * T(0.5));  // min_s, max_s
+      const T t1 = ta > q ? ta : (q > ta ? q : (ta + q) * T(0.5));
+      const bool h = (disc >= T(0)) & (t1 > T(0));
+      const T tt = h ? (t0 > T(0) ? t0 : t1) : T(0);
+      const T n0 = ((eye[0] + tt * d0) - cx) / rad, n1 = ((eye[1] + tt * d1) - cy) / rad, n2 = ((eye[2] + tt * d2) - cz) / rad;
+      n0s[i] = h ? n0 : T(0);
+      n1s[i] = h ? n1 : T(0);
+      n2s[i] = h ? n2 : T(1);
+      o.hit[i] = h;
+      o.inside[i] = h & ((d0 * n0s[i] + d1 * n1s[i] + d2 * n2s[i]) > T(0));
+    }
+  }
 };
 
 // diffenv.inside.through_xyz for one ray entering at p along the unit dir: the exit direction
@@ -762,7 +878,7 @@ inline S chain_s(const Texture<T>& tex, const Two<T>& two, const S* p0, const S*
 }
 
 // The dielectric model (diffenv.dielectric.shade_dielectric) for one hit ray: one interface, or
-// two through the sphere (two.pos not null); with S = Dual<T> also d col / d eta_c in jac[c][c].
+// two through the sphere (two.on); with S = Dual<T> also d col / d eta_c in jac[c][c].
 template <typename S, typename T>
 inline void shade_dielectric_ray(const Texture<T>& tex, const T* I_, const T* n_out, const T* pos, bool inside, const T* prm, bool black,
                                  const Two<T>& two, T* col, T (*jac)[6]) {
@@ -777,7 +893,7 @@ inline void shade_dielectric_ray(const Texture<T>& tex, const T* I_, const T* n_
     normalize_s(Tdir);
     const T A = tex.read(en.ta, c);
     S v;
-    if (two.pos == nullptr) {
+    if (!two.on) {
       v = F * S(A) + (S(1) - F) * lookup_s(tex, Tdir, c);
     } else {
       // From outside the reflection leaves and the refraction enters; from inside the other way round.
@@ -798,27 +914,27 @@ inline void shade_dielectric_ray(const Texture<T>& tex, const T* I_, const T* n_
 // hit of glass or Fresnel with two interfaces, else shade_ray / shade_ray_jac (misses included:
 // their colour is the background along the ray, with zero derivative).
 template <typename T>
-inline void pixel_mean(const Texture<T>& tex, const T* I, const T* Nrm, const bool* hit, const bool* ins, const T* prm, int64_t model,
-                       bool black, const Two<T>& two, int64_t p, int64_t P, int64_t spp, T* col, T (*jac)[6]) {
+inline void pixel_mean(const Texture<T>& tex, const Rays<T>& rays, const T* prm, int64_t model, bool black, const Two<T>& two, int64_t p,
+                       int64_t P, int64_t spp, T* col, T (*jac)[6]) {
   for (int64_t s = 0; s < spp; ++s) {
-    const int64_t r = s * P + p;
-    const bool second = two.pos != nullptr && hit[r] && (model == kGlass || model == kFresnel);
+    Ray<T> ry;
+    rays.get(s * P + p, ry);
+    const bool second = two.on && ry.hit && (model == kGlass || model == kFresnel);
     T cr[3], jr[3][6];
-    if (model == kDielectric && hit[r]) {
-      const T* pr = two.pos == nullptr ? nullptr : two.pos + 3 * r;
+    if (model == kDielectric && ry.hit) {
       if (jac == nullptr)
-        shade_dielectric_ray<T>(tex, I + 3 * r, Nrm + 3 * r, pr, ins[r], prm, black, two, cr, jr);
+        shade_dielectric_ray<T>(tex, ry.d, ry.n, ry.pos, ry.inside, prm, black, two, cr, jr);
       else
-        shade_dielectric_ray<Dual<T>>(tex, I + 3 * r, Nrm + 3 * r, pr, ins[r], prm, black, two, cr, jr);
+        shade_dielectric_ray<Dual<T>>(tex, ry.d, ry.n, ry.pos, ry.inside, prm, black, two, cr, jr);
     } else if (jac == nullptr) {  // a miss of any model gets its background here
       if (second)
-        shade_ray2<T>(tex, I + 3 * r, Nrm + 3 * r, two.pos + 3 * r, ins[r], prm, model, black, two, cr, jr);
+        shade_ray2<T>(tex, ry.d, ry.n, ry.pos, ry.inside, prm, model, black, two, cr, jr);
       else
-        shade_ray(tex, I + 3 * r, Nrm + 3 * r, hit[r], ins[r], prm, model, black, cr);
+        shade_ray(tex, ry.d, ry.n, ry.hit, ry.inside, prm, model, black, cr);
     } else if (second) {
-      shade_ray2<Dual<T>>(tex, I + 3 * r, Nrm + 3 * r, two.pos + 3 * r, ins[r], prm, model, black, two, cr, jr);
+      shade_ray2<Dual<T>>(tex, ry.d, ry.n, ry.pos, ry.inside, prm, model, black, two, cr, jr);
     } else {
-      shade_ray_jac(tex, I + 3 * r, Nrm + 3 * r, hit[r], ins[r], prm, model, black, cr, jr);
+      shade_ray_jac(tex, ry.d, ry.n, ry.hit, ry.inside, prm, model, black, cr, jr);
     }
     for (int c = 0; c < 3; ++c) {
       col[c] = s == 0 ? cr[c] : col[c] + cr[c];
@@ -868,20 +984,15 @@ void parallel_chunks(ffi::ThreadPool& pool, int64_t nchunks, F body) {
 }
 
 struct Attrs {
-  int64_t model, filter, tir, size, spp, width;
+  int64_t model, filter, tir, size, spp, width, height;
+  double th, aspect;  // the camera's tan(fov_y / 2) and width / height (rays computed from a view)
 };
 
 // The checks and the loop shared by both targets; jac is null for the colours only.
 template <typename T>
-ffi::Error run(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit, const bool* ins, size_t n_dirs, size_t n_normal,
-               size_t n_mask, size_t n_inside, const Texture<T>& tex, const T* prm, size_t n_prm, T* o, size_t n_out, T* jac, size_t n_jac,
-               Attrs a, const Two<T>& two) {
-  const int64_t n = static_cast<int64_t>(n_mask);
-  if (a.spp < 1 || a.width < 1 || n % (a.spp * a.width) != 0)
-    return ffi::Error::InvalidArgument("diffenv_shade: the ray count is not a multiple of spp * width");
+ffi::Error run(ffi::ThreadPool& pool, const Rays<T>& rays, int64_t n, const Texture<T>& tex, const T* prm, size_t n_prm, T* o, size_t n_out,
+               T* jac, size_t n_jac, Attrs a, const Two<T>& two) {
   const int64_t P = n / a.spp;
-  if (n_dirs != size_t(3 * n) || n_normal != size_t(3 * n) || n_inside != size_t(n))
-    return ffi::Error::InvalidArgument("diffenv_shade: dirs, normal, mask and inside disagree in size");
   if (n_out != size_t(3 * P) || (jac != nullptr && n_jac != size_t(18 * P)))
     return ffi::Error::InvalidArgument("diffenv_shade: the outputs are not (P, 3) and (P, 3, 6)");
   if (n_prm != 6) return ffi::Error::InvalidArgument("diffenv_shade: params must have 6 values");
@@ -893,7 +1004,7 @@ ffi::Error run(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit,
   constexpr int64_t kTile = 16;
   const int64_t H = P / width;
   const int64_t nbands = (H + kTile - 1) / kTile;
-  if (jac == nullptr && two.pos == nullptr && model != kDielectric) {
+  if (jac == nullptr && !two.on && model != kDielectric) {
     // Colours only: per tile and sample, locate every ray's taps and prefetch their texels, then
     // read them (the reads of one ray no longer wait for its own locates).
     parallel_chunks(pool, nbands, [=](int64_t band) {
@@ -906,8 +1017,11 @@ ffi::Error run(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit,
         // Tile slot i = (row - r0) * tw + (column - c0), walked row by row (no integer division).
         for (int64_t s = 0; s < spp; ++s) {
           for (int64_t row = r0, i = 0; row < r1; ++row) {
-            for (int64_t r = s * P + row * width + c0, end = r + tw; r < end; ++r, ++i) {
-              locate_ray(tex, I + 3 * r, Nrm + 3 * r, hit[r], ins[r], prm, model, taps[i]);
+            RowRays<T> rr;
+            rays.row(s * P + row * width + c0, tw, rr);
+            for (int64_t j = 0; j < tw; ++j, ++i) {
+              const T d[3] = {rr.d[0][j], rr.d[1][j], rr.d[2][j]}, nrm[3] = {rr.n[0][j], rr.n[1][j], rr.n[2][j]};
+              locate_ray(tex, d, nrm, rr.hit[j], rr.inside[j], prm, model, taps[i]);
               prefetch_ray(tex, taps[i]);
             }
           }
@@ -933,7 +1047,7 @@ ffi::Error run(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit,
         for (int64_t cl = c0; cl < c1; ++cl) {
           const int64_t p = row * width + cl;
           T col[3], jc[3][6];
-          pixel_mean(tex, I, Nrm, hit, ins, prm, model, black, two, p, P, spp, col, jac == nullptr ? nullptr : jc);
+          pixel_mean(tex, rays, prm, model, black, two, p, P, spp, col, jac == nullptr ? nullptr : jc);
           for (int c = 0; c < 3; ++c) {
             o[3 * p + c] = col[c];
             if (jac != nullptr)
@@ -950,10 +1064,8 @@ ffi::Error run(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit,
 // J = sw * d colour / d prm; cost = r.r / 2, g = J^T r (6), H = J^T J (6 x 6). Summed in double,
 // per band of rows and then band after band (the same sums whatever the thread count).
 template <typename T>
-ffi::Error normal_terms(ffi::ThreadPool& pool, const T* I, const T* Nrm, const bool* hit, const bool* ins, int64_t n, const Texture<T>& tex,
-                        const T* prm, const T* target, const T* sw, T* cost, T* g, T* H, Attrs a, const Two<T>& two) {
-  if (a.spp < 1 || a.width < 1 || n % (a.spp * a.width) != 0)
-    return ffi::Error::InvalidArgument("diffenv_normal: the ray count is not a multiple of spp * width");
+ffi::Error normal_terms(ffi::ThreadPool& pool, const Rays<T>& rays, int64_t n, const Texture<T>& tex, const T* prm, const T* target,
+                        const T* sw, T* cost, T* g, T* H, Attrs a, const Two<T>& two) {
   const int64_t P = n / a.spp, width = a.width, H_ = P / width, spp = a.spp, model = a.model;
   const bool black = a.tir == 1;
   constexpr int64_t kRows = 16;
@@ -966,7 +1078,7 @@ ffi::Error normal_terms(ffi::ThreadPool& pool, const T* I, const T* Nrm, const b
     const int64_t r0 = band * kRows, r1 = std::min(H_, r0 + kRows);
     for (int64_t p = r0 * width; p < r1 * width; ++p) {
       T col[3], jac[3][6];
-      pixel_mean(tex, I, Nrm, hit, ins, prm, model, black, two, p, P, spp, col, jac);
+      pixel_mean(tex, rays, prm, model, black, two, p, P, spp, col, jac);
       const double w = double(sw[p]);
       for (int c = 0; c < 3; ++c) {
         const double res = w * (double(col[c]) - double(target[3 * p + c]));
@@ -1011,116 +1123,164 @@ ffi::Error make_texture(ffi::Buffer<DT>& table, ffi::Buffer<DT>& border, const A
   return ffi::Error::Success();
 }
 
-// The normal-equation targets' common checks and call (two is empty for one interface).
+// The rays from dirs, normal (n, 3), mask, inside (n,) and, with two interfaces, position (n, 3)
+// (position null for one); or, where view is not empty, from the view: eye (3), basis (9) and for
+// a sphere its centre and radius (4 more), at spp = 1 over width x height pixels, with dirs,
+// normal, mask, inside and position empty. Sets n, the ray count.
 template <ffi::DataType DT>
-ffi::Error normal_checked(ffi::ThreadPool& pool, ffi::Buffer<DT>& dirs, ffi::Buffer<DT>& normal, ffi::Buffer<ffi::PRED>& mask,
-                          ffi::Buffer<ffi::PRED>& inside, ffi::Buffer<DT>& table, ffi::Buffer<DT>& border, ffi::Buffer<DT>& params,
-                          ffi::Buffer<DT>& target,
-                          ffi::Buffer<DT>& sw, ffi::ResultBuffer<DT>& cost, ffi::ResultBuffer<DT>& g, ffi::ResultBuffer<DT>& H, Attrs a,
-                          const Two<ffi::NativeType<DT>>& two) {
-  const int64_t n = static_cast<int64_t>(mask.element_count()), spp = a.spp;
-  if (dirs.element_count() != size_t(3 * n) || normal.element_count() != size_t(3 * n) || inside.element_count() != size_t(n) ||
-      params.element_count() != 6 || spp < 1 || target.element_count() != size_t(3 * (n / spp)) || sw.element_count() != size_t(n / spp) ||
-      cost->element_count() != 1 || g->element_count() != 6 || H->element_count() != 36)
-    return ffi::Error::InvalidArgument("diffenv_normal: the buffers disagree in size");
-  Texture<ffi::NativeType<DT>> tex{};
-  ffi::Error e = make_texture(table, border, a, tex);
-  if (e.failure()) return e;
-  return normal_terms(pool, dirs.typed_data(), normal.typed_data(), mask.typed_data(), inside.typed_data(), n, tex, params.typed_data(),
-                      target.typed_data(), sw.typed_data(), cost->typed_data(), g->typed_data(), H->typed_data(), a, two);
-}
-
-template <ffi::DataType DT>
-ffi::Error normal_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask,
-                       ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> border, ffi::Buffer<DT> params, ffi::Buffer<DT> target,
-                       ffi::Buffer<DT> sw, ffi::ResultBuffer<DT> cost, ffi::ResultBuffer<DT> g, ffi::ResultBuffer<DT> H, int64_t model,
-                       int64_t filter, int64_t tir, int64_t size, int64_t spp, int64_t width) {
-  return normal_checked(pool, dirs, normal, mask, inside, table, border, params, target, sw, cost, g, H, Attrs{model, filter, tir, size, spp, width},
-                        Two<ffi::NativeType<DT>>{});
-}
-
-// The colour targets' common call: the Jacobian (jac, n_jac) is null for the colours only; two is
-// empty (pos null) for one interface.
-template <ffi::DataType DT>
-ffi::Error shade_call(ffi::ThreadPool& pool, ffi::Buffer<DT>& dirs, ffi::Buffer<DT>& normal, ffi::Buffer<ffi::PRED>& mask,
-                      ffi::Buffer<ffi::PRED>& inside, ffi::Buffer<DT>& table, ffi::Buffer<DT>& border, ffi::Buffer<DT>& params,
-                      ffi::ResultBuffer<DT>& out, ffi::NativeType<DT>* jac, size_t n_jac, Attrs a, const Two<ffi::NativeType<DT>>& two) {
-  Texture<ffi::NativeType<DT>> tex{};
-  ffi::Error e = make_texture(table, border, a, tex);
-  if (e.failure()) return e;
-  return run(pool, dirs.typed_data(), normal.typed_data(), mask.typed_data(), inside.typed_data(), dirs.element_count(),
-             normal.element_count(), mask.element_count(), inside.element_count(), tex, params.typed_data(), params.element_count(),
-             out->typed_data(), out->element_count(), jac, n_jac, a, two);
-}
-
-template <ffi::DataType DT>
-ffi::Error shade_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask,
-                      ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> border, ffi::Buffer<DT> params, ffi::ResultBuffer<DT> out,
-                      int64_t model, int64_t filter, int64_t tir, int64_t size, int64_t spp, int64_t width) {
-  return shade_call(pool, dirs, normal, mask, inside, table, border, params, out, nullptr, 0, Attrs{model, filter, tir, size, spp, width},
-                    Two<ffi::NativeType<DT>>{});
-}
-
-template <ffi::DataType DT>
-ffi::Error shade_jac_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask,
-                          ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> border, ffi::Buffer<DT> params, ffi::ResultBuffer<DT> out,
-                          ffi::ResultBuffer<DT> jac, int64_t model, int64_t filter, int64_t tir, int64_t size, int64_t spp, int64_t width) {
-  return shade_call(pool, dirs, normal, mask, inside, table, border, params, out, jac->typed_data(), jac->element_count(),
-                    Attrs{model, filter, tir, size, spp, width}, Two<ffi::NativeType<DT>>{});
-}
-
-// The two-interface targets take two more inputs, position (spp, P, 3), the first hits, and
-// sphere (4,) = centre, radius, and attributes bounces (max_bounces), exit (1: Fresnel-weighted
-// exit) and eps (rel_eps: the next hit is searched from eps * radius on).
-template <ffi::DataType DT>
-ffi::Error make_two(ffi::Buffer<DT>& position, ffi::Buffer<DT>& sphere, size_t n_rays, int64_t bounces, int64_t exit, double eps,
-                    Two<ffi::NativeType<DT>>& two) {
+ffi::Error make_rays(ffi::Buffer<DT>& dirs, ffi::Buffer<DT>& normal, ffi::Buffer<ffi::PRED>& mask, ffi::Buffer<ffi::PRED>& inside,
+                     ffi::Buffer<DT>& view, ffi::Buffer<DT>* position, const Attrs& a, Rays<ffi::NativeType<DT>>& rays, int64_t& n) {
   using T = ffi::NativeType<DT>;
-  if (position.element_count() != 3 * n_rays) return ffi::Error::InvalidArgument("diffenv_shade2: position is not (spp, P, 3)");
+  if (a.spp < 1 || a.width < 1) return ffi::Error::InvalidArgument("diffenv kernel: bad attribute");
+  rays = Rays<T>{};
+  const size_t nv = view.element_count();
+  if (nv != 0) {
+    if (nv != 12 && nv != 16) return ffi::Error::InvalidArgument("diffenv kernel: the view must be eye, basis (12) and a sphere (16)");
+    if (a.spp != 1 || a.height < 1 || dirs.element_count() + normal.element_count() + mask.element_count() + inside.element_count() != 0 ||
+        (position != nullptr && position->element_count() != 0))
+      return ffi::Error::InvalidArgument("diffenv kernel: rays from a view need spp 1, a height and no ray inputs");
+    const T* v = view.typed_data();
+    rays.camera = true;
+    rays.object = nv == 16;
+    for (int i = 0; i < 3; ++i) rays.eye[i] = v[i];
+    for (int i = 0; i < 9; ++i) rays.basis[i] = v[3 + i];
+    if (rays.object) rays.sphere = Sphere<T>{{v[12], v[13], v[14]}, v[15], T(0)};
+    rays.th = T(a.th);
+    rays.aspect = T(a.aspect);
+    rays.W = a.width;
+    rays.H = a.height;
+    n = a.width * a.height;
+    return ffi::Error::Success();
+  }
+  n = static_cast<int64_t>(mask.element_count());
+  if (n % (a.spp * a.width) != 0) return ffi::Error::InvalidArgument("diffenv kernel: the ray count is not a multiple of spp * width");
+  if (dirs.element_count() != size_t(3 * n) || normal.element_count() != size_t(3 * n) || inside.element_count() != size_t(n))
+    return ffi::Error::InvalidArgument("diffenv kernel: dirs, normal, mask and inside disagree in size");
+  if (position != nullptr && position->element_count() != size_t(3 * n))
+    return ffi::Error::InvalidArgument("diffenv_shade2: position is not (spp, P, 3)");
+  rays.I = dirs.typed_data();
+  rays.N = normal.typed_data();
+  rays.hit = mask.typed_data();
+  rays.ins = inside.typed_data();
+  rays.pos = position == nullptr ? nullptr : position->typed_data();
+  return ffi::Error::Success();
+}
+
+// The two-interface targets' sphere (4,) = centre, radius, and attributes bounces (max_bounces),
+// exit (1: Fresnel-weighted exit) and eps (rel_eps: the next hit is searched from eps * radius on).
+template <ffi::DataType DT>
+ffi::Error make_two(ffi::Buffer<DT>& sphere, int64_t bounces, int64_t exit, double eps, Two<ffi::NativeType<DT>>& two) {
+  using T = ffi::NativeType<DT>;
   if (sphere.element_count() != 4) return ffi::Error::InvalidArgument("diffenv_shade2: sphere must have 4 values (centre, radius)");
   if (bounces < 0 || exit < 0 || exit > 1 || !(eps >= 0)) return ffi::Error::InvalidArgument("diffenv_shade2: bad attribute");
   const T* sph = sphere.typed_data();
-  two.pos = position.typed_data();
+  two.on = true;
   two.sphere = Sphere<T>{{sph[0], sph[1], sph[2]}, sph[3], T(eps) * sph[3]};
   two.bounces = bounces;
   two.exit_fresnel = exit == 1;
   return ffi::Error::Success();
 }
 
+// Every target's inputs: the rays (make_rays), the texture (make_texture), params (6,).
 template <ffi::DataType DT>
-ffi::Error shade2_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask,
-                       ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> border, ffi::Buffer<DT> params, ffi::Buffer<DT> position,
-                       ffi::Buffer<DT> sphere, ffi::ResultBuffer<DT> out, int64_t model, int64_t filter, int64_t tir, int64_t size,
-                       int64_t spp, int64_t width, int64_t bounces, int64_t exit, double eps) {
-  Two<ffi::NativeType<DT>> two{};
-  ffi::Error e = make_two(position, sphere, mask.element_count(), bounces, exit, eps, two);
+struct Inputs {
+  ffi::Buffer<DT> dirs, normal;
+  ffi::Buffer<ffi::PRED> mask, inside;
+  ffi::Buffer<DT> table, border, view, params;
+};
+
+// The colour targets: jac (P, 3, 6) is null for the colours only; position is null and two off for
+// one interface.
+template <ffi::DataType DT>
+ffi::Error shade_call(ffi::ThreadPool& pool, Inputs<DT>& in, ffi::Buffer<DT>* position, ffi::ResultBuffer<DT>& out, ffi::NativeType<DT>* jac,
+                      size_t n_jac, Attrs a, const Two<ffi::NativeType<DT>>& two) {
+  Texture<ffi::NativeType<DT>> tex{};
+  ffi::Error e = make_texture(in.table, in.border, a, tex);
   if (e.failure()) return e;
-  return shade_call(pool, dirs, normal, mask, inside, table, border, params, out, nullptr, 0, Attrs{model, filter, tir, size, spp, width}, two);
+  Rays<ffi::NativeType<DT>> rays{};
+  int64_t n = 0;
+  e = make_rays(in.dirs, in.normal, in.mask, in.inside, in.view, position, a, rays, n);
+  if (e.failure()) return e;
+  return run(pool, rays, n, tex, in.params.typed_data(), in.params.element_count(), out->typed_data(), out->element_count(), jac, n_jac, a,
+             two);
+}
+
+// The normal-equation targets (position null and two off for one interface).
+template <ffi::DataType DT>
+ffi::Error normal_call(ffi::ThreadPool& pool, Inputs<DT>& in, ffi::Buffer<DT>* position, ffi::Buffer<DT>& target, ffi::Buffer<DT>& sw,
+                       ffi::ResultBuffer<DT>& cost, ffi::ResultBuffer<DT>& g, ffi::ResultBuffer<DT>& H, Attrs a,
+                       const Two<ffi::NativeType<DT>>& two) {
+  Texture<ffi::NativeType<DT>> tex{};
+  ffi::Error e = make_texture(in.table, in.border, a, tex);
+  if (e.failure()) return e;
+  Rays<ffi::NativeType<DT>> rays{};
+  int64_t n = 0;
+  e = make_rays(in.dirs, in.normal, in.mask, in.inside, in.view, position, a, rays, n);
+  if (e.failure()) return e;
+  if (in.params.element_count() != 6 || target.element_count() != size_t(3 * (n / a.spp)) || sw.element_count() != size_t(n / a.spp) ||
+      cost->element_count() != 1 || g->element_count() != 6 || H->element_count() != 36)
+    return ffi::Error::InvalidArgument("diffenv_normal: the buffers disagree in size");
+  return normal_terms(pool, rays, n, tex, in.params.typed_data(), target.typed_data(), sw.typed_data(), cost->typed_data(), g->typed_data(),
+                      H->typed_data(), a, two);
+}
+
+#define DIFFENV_IN(DT)                                                                                                           \
+  ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask, ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, \
+      ffi::Buffer<DT> border, ffi::Buffer<DT> view, ffi::Buffer<DT> params
+#define DIFFENV_IN_ARGS dirs, normal, mask, inside, table, border, view, params
+#define DIFFENV_ATTR_PARAMS int64_t model, int64_t filter, int64_t tir, int64_t size, int64_t spp, int64_t width, int64_t height, double th, double aspect
+#define DIFFENV_ATTR_VALUES Attrs{model, filter, tir, size, spp, width, height, th, aspect}
+
+template <ffi::DataType DT>
+ffi::Error shade_impl(ffi::ThreadPool pool, DIFFENV_IN(DT), ffi::ResultBuffer<DT> out, DIFFENV_ATTR_PARAMS) {
+  Inputs<DT> in{DIFFENV_IN_ARGS};
+  return shade_call(pool, in, static_cast<ffi::Buffer<DT>*>(nullptr), out, nullptr, 0, DIFFENV_ATTR_VALUES, Two<ffi::NativeType<DT>>{});
 }
 
 template <ffi::DataType DT>
-ffi::Error shade2_jac_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask,
-                           ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> border, ffi::Buffer<DT> params, ffi::Buffer<DT> position,
-                           ffi::Buffer<DT> sphere, ffi::ResultBuffer<DT> out, ffi::ResultBuffer<DT> jac, int64_t model, int64_t filter,
-                           int64_t tir, int64_t size, int64_t spp, int64_t width, int64_t bounces, int64_t exit, double eps) {
-  Two<ffi::NativeType<DT>> two{};
-  ffi::Error e = make_two(position, sphere, mask.element_count(), bounces, exit, eps, two);
-  if (e.failure()) return e;
-  return shade_call(pool, dirs, normal, mask, inside, table, border, params, out, jac->typed_data(), jac->element_count(),
-                    Attrs{model, filter, tir, size, spp, width}, two);
+ffi::Error shade_jac_impl(ffi::ThreadPool pool, DIFFENV_IN(DT), ffi::ResultBuffer<DT> out, ffi::ResultBuffer<DT> jac, DIFFENV_ATTR_PARAMS) {
+  Inputs<DT> in{DIFFENV_IN_ARGS};
+  return shade_call(pool, in, static_cast<ffi::Buffer<DT>*>(nullptr), out, jac->typed_data(), jac->element_count(), DIFFENV_ATTR_VALUES, Two<ffi::NativeType<DT>>{});
 }
 
 template <ffi::DataType DT>
-ffi::Error normal2_impl(ffi::ThreadPool pool, ffi::Buffer<DT> dirs, ffi::Buffer<DT> normal, ffi::Buffer<ffi::PRED> mask,
-                        ffi::Buffer<ffi::PRED> inside, ffi::Buffer<DT> table, ffi::Buffer<DT> border, ffi::Buffer<DT> params, ffi::Buffer<DT> position,
-                        ffi::Buffer<DT> sphere, ffi::Buffer<DT> target, ffi::Buffer<DT> sw, ffi::ResultBuffer<DT> cost,
-                        ffi::ResultBuffer<DT> g, ffi::ResultBuffer<DT> H, int64_t model, int64_t filter, int64_t tir, int64_t size,
-                        int64_t spp, int64_t width, int64_t bounces, int64_t exit, double eps) {
+ffi::Error normal_impl(ffi::ThreadPool pool, DIFFENV_IN(DT), ffi::Buffer<DT> target, ffi::Buffer<DT> sw, ffi::ResultBuffer<DT> cost,
+                       ffi::ResultBuffer<DT> g, ffi::ResultBuffer<DT> H, DIFFENV_ATTR_PARAMS) {
+  Inputs<DT> in{DIFFENV_IN_ARGS};
+  return normal_call(pool, in, static_cast<ffi::Buffer<DT>*>(nullptr), target, sw, cost, g, H, DIFFENV_ATTR_VALUES, Two<ffi::NativeType<DT>>{});
+}
+
+// The two-interface targets take two more inputs, position (spp, P, 3), the first hits (empty with
+// a view), and sphere (4,), and attributes bounces, exit and eps (make_two).
+template <ffi::DataType DT>
+ffi::Error shade2_impl(ffi::ThreadPool pool, DIFFENV_IN(DT), ffi::Buffer<DT> position, ffi::Buffer<DT> sphere, ffi::ResultBuffer<DT> out,
+                       DIFFENV_ATTR_PARAMS, int64_t bounces, int64_t exit, double eps) {
   Two<ffi::NativeType<DT>> two{};
-  ffi::Error e = make_two(position, sphere, mask.element_count(), bounces, exit, eps, two);
+  ffi::Error e = make_two(sphere, bounces, exit, eps, two);
   if (e.failure()) return e;
-  return normal_checked(pool, dirs, normal, mask, inside, table, border, params, target, sw, cost, g, H, Attrs{model, filter, tir, size, spp, width},
-                        two);
+  Inputs<DT> in{DIFFENV_IN_ARGS};
+  return shade_call(pool, in, &position, out, nullptr, 0, DIFFENV_ATTR_VALUES, two);
+}
+
+template <ffi::DataType DT>
+ffi::Error shade2_jac_impl(ffi::ThreadPool pool, DIFFENV_IN(DT), ffi::Buffer<DT> position, ffi::Buffer<DT> sphere, ffi::ResultBuffer<DT> out,
+                           ffi::ResultBuffer<DT> jac, DIFFENV_ATTR_PARAMS, int64_t bounces, int64_t exit, double eps) {
+  Two<ffi::NativeType<DT>> two{};
+  ffi::Error e = make_two(sphere, bounces, exit, eps, two);
+  if (e.failure()) return e;
+  Inputs<DT> in{DIFFENV_IN_ARGS};
+  return shade_call(pool, in, &position, out, jac->typed_data(), jac->element_count(), DIFFENV_ATTR_VALUES, two);
+}
+
+template <ffi::DataType DT>
+ffi::Error normal2_impl(ffi::ThreadPool pool, DIFFENV_IN(DT), ffi::Buffer<DT> position, ffi::Buffer<DT> sphere, ffi::Buffer<DT> target,
+                        ffi::Buffer<DT> sw, ffi::ResultBuffer<DT> cost, ffi::ResultBuffer<DT> g, ffi::ResultBuffer<DT> H, DIFFENV_ATTR_PARAMS,
+                        int64_t bounces, int64_t exit, double eps) {
+  Two<ffi::NativeType<DT>> two{};
+  ffi::Error e = make_two(sphere, bounces, exit, eps, two);
+  if (e.failure()) return e;
+  Inputs<DT> in{DIFFENV_IN_ARGS};
+  return normal_call(pool, in, &position, target, sw, cost, g, H, DIFFENV_ATTR_VALUES, two);
 }
 
 }  // namespace
@@ -1164,10 +1324,12 @@ extern "C" int DiffenvCpuSupported() { return 1; }
       .Arg<ffi::Buffer<ffi::PRED>>()                                                                                    \
       .Arg<ffi::Buffer<DT>>()                                                                                           \
       .Arg<ffi::Buffer<DT>>()                                                                                           \
+      .Arg<ffi::Buffer<DT>>()                                                                                           \
       .Arg<ffi::Buffer<DT>>()
 
 #define DIFFENV_ATTRS \
-  .Attr<int64_t>("model").Attr<int64_t>("filter").Attr<int64_t>("tir").Attr<int64_t>("size").Attr<int64_t>("spp").Attr<int64_t>("width")
+  .Attr<int64_t>("model").Attr<int64_t>("filter").Attr<int64_t>("tir").Attr<int64_t>("size").Attr<int64_t>("spp").Attr<int64_t>("width") \
+      .Attr<int64_t>("height").Attr<double>("th").Attr<double>("aspect")
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShadeF32, shade_impl<ffi::F32>, DIFFENV_ARGS(ffi::F32).Ret<ffi::Buffer<ffi::F32>>() DIFFENV_ATTRS);
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShadeF64, shade_impl<ffi::F64>, DIFFENV_ARGS(ffi::F64).Ret<ffi::Buffer<ffi::F64>>() DIFFENV_ATTRS);

@@ -6,6 +6,8 @@ channel. The kernel (``csrc/shade.cc``, an XLA FFI custom call built on ``pip in
 the same colours in one pass per pixel over the camera's samples: the facing normal, the
 reflection, one refraction per channel, the lookups and the Fresnel blend, with the reference's
 operations in the reference's order (so the two agree to rounding; ``tests/test_kernel.py``).
+Without a geometry pass (one sample per pixel; a sphere or no geometry) it also computes the
+primary rays and first hits from the camera and the sphere (``tests/test_kernel_view.py``).
 
 When it is used: :func:`active` is true on the CPU backend when the library was built and
 ``DIFFENV_KERNEL`` is unset or ``auto``; ``DIFFENV_KERNEL=jax`` forces the pure-JAX reference
@@ -17,7 +19,8 @@ Derivatives: :func:`shade_image` is a ``jax.custom_jvp``. Where only the materia
 carry tangents (the fits, with a given geometry pass and texture) the kernel also returns
 d colour / d parameters, written from the reference's derivative conventions (``csrc/shade.cc``;
 they agree with the reference's automatic derivatives to rounding, ``tests/test_kernel.py``).
-Where the rays, normals or texels carry tangents, the tangent is the reference's JVP. Forward
+Where the rays, normals, texels, the camera or the sphere carry tangents, the tangent is the
+reference's JVP. Forward
 and reverse mode work either way. Under ``vmap`` the call runs once per batch element.
 """
 
@@ -35,9 +38,23 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.custom_derivatives import SymbolicZero
 
 from .errors import InputError
+from .kernelcall import MODEL_CODES
+from .kernelcall import call as _call  # noqa: F401 (tests, benchmarks/stability.py)
+from .kernelcall import call_view as _call_view  # noqa: F401 (tests, benchmarks/stability.py)
+from .kernelcall import fused as _fused
+from .kernelcall import fused_jac as _fused_jac
+from .kernelcall import fused_view as _fused_view
+from .kernelcall import fused_view_jac as _fused_view_jac
+from .kernelcall import given_attributes as _given_attrs
+from .kernelcall import ray_inputs as _rays
+from .kernelcall import reference as _reference  # noqa: F401 (tests, benchmarks/stability.py)
+from .kernelcall import reference_view as _reference_view  # noqa: F401 (tests, benchmarks/stability.py)
+from .kernelcall import target_name as _target
+from .kernelcall import texture_inputs as _tables
+from .kernelcall import two_inputs as _geo
+from .kernelcall import view_inputs as _view_inputs
 
 __all__ = [
     "ALL_TARGETS",
@@ -76,7 +93,6 @@ _SYMBOLS = {
 }
 ALL_TARGETS = tuple(_SYMBOLS)
 _LIBRARY = "libdiffenv_kernels.so"
-MODEL_CODES = {"skybox": 0, "mirror": 1, "glass": 2, "fresnel": 3, "dielectric": 4}
 # The renderer's surface offset for the next hit inside an object (diffenv.shading.shade's rel_eps).
 REL_EPS = 1e-5
 
@@ -138,178 +154,19 @@ def covers(model: str, filter: str, dtype) -> bool:
     return model in MODEL_CODES and filter in ("nearest", "bilinear") and np.dtype(dtype) in TARGETS
 
 
-def _rays(directions, normal, mask, inside):
-    """The ray arrays as the kernel takes them: ``(spp, P, 3)`` and ``(spp, P)``."""
-    spp, n = directions.shape[0], int(np.prod(directions.shape[1:-1], dtype=np.int64))
-    return directions.reshape(spp, n, 3), normal.reshape(spp, n, 3), mask.reshape(spp, n), inside.reshape(spp, n)
-
-
-def _target(kind: str, cfg, dtype) -> str:
-    """The target's name: ``kind`` is ``shade``, ``shade_jac`` or ``normal``; ``cfg`` with the
-    two-interface fields takes the ``2`` variant."""
-    two = "2" if len(cfg) > 4 else ""
-    head, _, tail = kind.partition("_")
-    return f"diffenv_{head}{two}{'_' + tail if tail else ''}_{'f32' if np.dtype(dtype) == np.float32 else 'f64'}"
-
-
-def _attrs(cfg, directions) -> dict:
-    """The kernel's attributes for ``cfg`` and ``(spp, H, W, 3)`` directions."""
-    model, filter, tir, size = cfg[:4]
-    pixels = directions.shape[1:-1]
-    two = {}
-    if len(cfg) > 4:
-        bounces, exit_mode, rel_eps = cfg[4:]
-        two = dict(bounces=np.int64(bounces), exit=np.int64(1 if exit_mode == "fresnel" else 0), eps=np.float64(rel_eps))
-    return dict(
-        model=np.int64(MODEL_CODES[model]),
-        filter=np.int64(1 if filter == "bilinear" else 0),
-        tir=np.int64(1 if tir == "black" else 0),
-        size=np.int64(size),
-        spp=np.int64(directions.shape[0]),
-        width=np.int64(pixels[-1] if pixels else 1),
-        **two,
-    )
-
-
-def _tables(table) -> tuple:
-    """The kernel's two texture inputs: a padded ``(N, C)`` table and an empty ``(0, C)`` border,
-    or for ``table = (faces, border)`` the six unpadded faces ``(6 S S, C)`` and their one-texel
-    borders ``(6 (4 S + 4), C)`` (:func:`diffenv.sampling.border_texels`)."""
-    if isinstance(table, tuple):
-        return table
-    return table, jnp.zeros((0, table.shape[-1]), table.dtype)
-
-
-def _padded(table, size: int) -> jax.Array:
-    """The padded ``(N, C)`` table of either texture form (:func:`_tables`), for the reference."""
-    if not isinstance(table, tuple):
-        return table
-    from .sampling import assemble_padded
-
-    faces, border = table
-    C = faces.shape[-1]
-    return assemble_padded(faces.reshape(6, size, size, C), border.reshape(6, 4 * size + 4, C)).reshape(-1, C)
-
-
-def _geo(geo, directions) -> tuple:
-    """The two-interface inputs as the kernel takes them: ``(spp, P, 3)`` positions and the
-    ``(4,)`` sphere (none for one interface)."""
-    if not geo:
-        return ()
-    position, sphere = geo
-    return (position.reshape(directions.shape[0], -1, 3), sphere)
-
-
-def _call(cfg, directions, normal, mask, inside, table, geo, prm, jacobian: bool = False):
-    """The kernel: the ``(*pixels, 3)`` image, and with ``jacobian`` also ``(*pixels, 3, 6)``,
-    d image / d ``prm``. ``geo`` is ``()`` for one interface, ``(position, sphere)`` for two."""
-    pixels = directions.shape[1:-1]
-    n = int(np.prod(pixels, dtype=np.int64))
-    dtype = np.dtype(directions.dtype)
-    outs = [jax.ShapeDtypeStruct((n, 3), dtype)] + ([jax.ShapeDtypeStruct((n, 3, 6), dtype)] if jacobian else [])
-    call = jax.ffi.ffi_call(_target("shade_jac" if jacobian else "shade", cfg, dtype), outs, vmap_method="sequential")
-    res = call(*_rays(directions, normal, mask, inside), *_tables(table), prm, *_geo(geo, directions), **_attrs(cfg, directions))
-    img = res[0].reshape(*pixels, 3)
-    return (img, res[1].reshape(*pixels, 3, 6)) if jacobian else img
-
-
-def _reference(cfg, directions, normal, mask, inside, table, geo, prm):
-    """The pure-JAX image the kernel computes: the mean over samples of :func:`shade_channel`
-    (one interface) or of :func:`shade` with ``interfaces=2`` through the sphere."""
-    import equinox as eqx
-
-    from .geometry import Hits, Sphere
-    from .materials import Dielectric, Fresnel, Glass, Mirror, Skybox
-    from .sampling import Texture
-    from .shading import shade, shade_mean_image
-
-    model, filter, tir, size = cfg[:4]
-    params = {
-        "skybox": lambda: Skybox(),
-        "mirror": lambda: Mirror(),
-        "glass": lambda: Glass(prm[:3]),
-        "fresnel": lambda: Fresnel(prm[:3], prm[3], prm[4], prm[5]),
-        "dielectric": lambda: Dielectric(prm[:3]),
-    }[model]()
-    tex = Texture(_padded(table, size), (size,), (0,), filter)
-    z = jnp.zeros(mask.shape, directions.dtype)
-    position = geo[0] if geo else jnp.zeros_like(directions)
-    hits = Hits(mask, z, position, normal, inside, jnp.zeros(mask.shape, jnp.int32))
-    if not geo and model != "dielectric":
-        return shade_mean_image(params, tex, directions, hits, tir=tir)
-    if not geo:
-        return jnp.mean(shade(params, tex, directions, hits, tir=tir), axis=0)
-    bounces, exit_mode, rel_eps = cfg[4:]
-    sphere = eqx.tree_at(lambda s: (s.center, s.radius), Sphere(), (geo[1][:3], geo[1][3]))
-    opts = dict(tir=tir, interfaces=2, geometry=sphere, max_bounces=bounces, exit_mode=exit_mode, rel_eps=rel_eps)
-    return jnp.mean(shade(params, tex, directions, hits, **opts), axis=0)
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _fused(cfg, directions, normal, mask, inside, table, geo, prm):
-    return _call(cfg, directions, normal, mask, inside, table, geo, prm)
-
-
-def _is_zero(t) -> bool:
-    return isinstance(t, SymbolicZero) or getattr(t, "dtype", None) == jax.dtypes.float0
-
-
-def _instantiate(t, primal):
-    if not isinstance(t, SymbolicZero):
-        return t
-    if not jnp.issubdtype(primal.dtype, jnp.inexact):
-        return np.zeros(primal.shape, jax.dtypes.float0)
-    return jnp.zeros(primal.shape, primal.dtype)
-
-
-def _fused_jvp(cfg, primals, tangents):
-    """Only the parameters vary (the fits: a given pass and texture): the kernel's own Jacobian,
-    one pass for the image and all six derivatives. Otherwise the reference's JVP."""
-    model = cfg[0]
-    *others, t_prm = tangents
-    if all(_is_zero(t) for t in jax.tree.leaves(others, is_leaf=_is_zero)):
-        if model in ("skybox", "mirror") or isinstance(t_prm, SymbolicZero):
-            out = _fused(cfg, *primals)
-            return out, jnp.zeros_like(out)
-        out, jac = _fused_jac(cfg, *primals)
-        return out, jnp.einsum("...cj,j->...c", jac, t_prm)
-    out = _fused(cfg, *primals)
-    tangents = jax.tree.map(_instantiate, tangents, primals, is_leaf=_is_zero)
-    _, tangent = jax.jvp(functools.partial(_reference, cfg), primals, tangents)
-    return out, tangent
-
-
-_fused.defjvp(_fused_jvp, symbolic_zeros=True)
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _fused_jac(cfg, directions, normal, mask, inside, table, geo, prm):
-    """``(image, d image / d prm)`` by the kernel; its own derivatives (second order and beyond,
-    e.g. ``jax.hessian`` in the parameters) are the reference's."""
-    return _call(cfg, directions, normal, mask, inside, table, geo, prm, jacobian=True)
-
-
-@_fused_jac.defjvp
-def _fused_jac_jvp(cfg, primals, tangents):
-    def reference_pair(*args):
-        return _reference(cfg, *args), jax.jacfwd(lambda q: _reference(cfg, *args[:-1], q))(args[-1])
-
-    _, tangent = jax.jvp(reference_pair, primals, tangents)
-    return _fused_jac(cfg, *primals), tangent
-
-
 class Case(NamedTuple):
     """The kernel's inputs for one render: static ``cfg`` ``(model, filter, tir, size)`` (with
     two interfaces also ``max_bounces, exit, rel_eps``) and arrays."""
 
     cfg: tuple
-    directions: jax.Array  # (spp, H, W, 3)
-    normal: jax.Array  # (spp, H, W, 3) outward
-    mask: jax.Array  # (spp, H, W) bool
-    inside: jax.Array  # (spp, H, W) bool
+    directions: jax.Array | None  # (spp, H, W, 3); None with a view
+    normal: jax.Array | None  # (spp, H, W, 3) outward
+    mask: jax.Array | None  # (spp, H, W) bool
+    inside: jax.Array | None  # (spp, H, W) bool
     table: jax.Array | tuple  # (N, C) padded, or (faces (6 S S, C), border (6 (4 S + 4), C)) unpadded
     prm: jax.Array  # (6,): eta RGB, bias, scale, power
-    geo: tuple = ()  # two interfaces: (position (spp, H, W, 3), sphere (4,) centre and radius)
+    geo: tuple = ()  # two interfaces: (position (spp, H, W, 3), sphere (4,) centre and radius); () with a view
+    view: tuple = ()  # (camera, geometry): the kernel computes the rays and first hits (spp = 1)
 
 
 _NAMES = (("Fresnel", "fresnel"), ("Glass", "glass"), ("Mirror", "mirror"), ("Skybox", "skybox"), ("Dielectric", "dielectric"))
@@ -334,6 +191,11 @@ def case(scene, params, gp, tex=None) -> Case | None:
     refracting ones; with one float32 or float64 dtype for rays, normals, texels, parameters (and
     the sphere and hit points with two interfaces).
 
+    ``gp`` is a geometry pass, or ``None``: the kernel then computes the primary rays and first
+    hits itself (pixel centres at one sample per pixel; a :class:`~diffenv.Sphere` or no
+    geometry, whose camera and sphere have that dtype too), and ``None`` is returned where it
+    cannot (the caller then computes a pass and asks again).
+
     ``tex`` is a prepared :class:`~diffenv.sampling.Texture`, or ``None`` for the scene's cube map
     as it is: the kernel then reads the faces unpadded and only their one-texel borders are
     gathered (:func:`diffenv.sampling.border_texels`), so no padded copy is made per render.
@@ -342,7 +204,7 @@ def case(scene, params, gp, tex=None) -> Case | None:
     from .geometry import Sphere
     from .sampling import border_texels
 
-    if gp is None or not active():
+    if not active():
         return None
     filter = scene.filter if tex is None else tex.filter
     faces = scene.envmap.faces if tex is None else tex.table
@@ -351,12 +213,20 @@ def case(scene, params, gp, tex=None) -> Case | None:
         return None
     # Two interfaces change only the refraction (a skybox or a mirror has none).
     two = scene.interfaces == 2 and model in ("glass", "fresnel", "dielectric")
-    if two and type(scene.geometry) is not Sphere:
+    sphere = type(scene.geometry) is Sphere
+    if two and not sphere:
         return None
-    leaves = [gp.directions, gp.hits.normal, faces, *[x for x in jax.tree.leaves(params) if hasattr(x, "dtype")]]
-    arrays = [gp.directions, gp.hits.normal, faces]
-    if two:
-        arrays += [gp.hits.position, scene.geometry.center, scene.geometry.radius]
+    leaves = [faces, *[x for x in jax.tree.leaves(params) if hasattr(x, "dtype")]]
+    arrays = [faces]
+    if gp is None:
+        if scene.camera.spp != 1 or not (sphere or scene.geometry is None):
+            return None
+        arrays += [scene.camera.eye, scene.camera.basis]
+    else:
+        leaves += [gp.directions, gp.hits.normal]
+        arrays += [gp.directions, gp.hits.normal] + ([gp.hits.position] if two else [])
+    if sphere and (two or gp is None):
+        arrays += [scene.geometry.center, scene.geometry.radius]
     dtype = jnp.result_type(*leaves)
     if any(x.dtype != dtype for x in arrays) or not covers(model, filter, dtype):
         return None
@@ -366,21 +236,29 @@ def case(scene, params, gp, tex=None) -> Case | None:
     else:
         size, table = int(tex.sizes[0]), tex.table
     cfg = (model, filter, scene.tir, size)
-    geo = ()
     if two:
         cfg += (int(scene.max_bounces), scene.exit, REL_EPS)
+    prm = param_vector(params, dtype)
+    if gp is None:
+        return Case(cfg, None, None, None, None, table, prm, (), (scene.camera, scene.geometry))
+    geo = ()
+    if two:
         geo = (gp.hits.position, jnp.concatenate([scene.geometry.center.reshape(3), scene.geometry.radius.reshape(1)]))
-    return Case(cfg, gp.directions, gp.hits.normal, gp.hits.mask, gp.hits.inside, table, param_vector(params, dtype), geo)
+    return Case(cfg, gp.directions, gp.hits.normal, gp.hits.mask, gp.hits.inside, table, prm, geo)
 
 
 def image(c: Case) -> jax.Array:
     """The ``(H, W, 3)`` image of a :class:`Case` (differentiable: see the module docstring)."""
+    if c.view:
+        return _fused_view(c.cfg, c.view, c.table, c.prm)
     return _fused(c.cfg, c.directions, c.normal, c.mask, c.inside, c.table, c.geo, c.prm)
 
 
 def image_and_jacobian(c: Case) -> tuple[jax.Array, jax.Array]:
     """The ``(H, W, 3)`` image of a :class:`Case` and its ``(H, W, 3, 6)`` Jacobian in ``c.prm``,
     in one pass (differentiable: its own derivatives are the reference's)."""
+    if c.view:
+        return _fused_view_jac(c.cfg, c.view, c.table, c.prm)
     return _fused_jac(c.cfg, c.directions, c.normal, c.mask, c.inside, c.table, c.geo, c.prm)
 
 
@@ -391,14 +269,20 @@ def normal_terms(c: Case, target, sw) -> tuple[jax.Array, jax.Array, jax.Array]:
     ``target`` is ``(H, W, 3)``, ``sw`` ``(H, W)`` (the square roots of the pixel weights). Not
     differentiable itself (the fits only solve with it).
     """
-    pixels = c.directions.shape[1:-1]
-    n = int(np.prod(pixels, dtype=np.int64))
-    dtype = np.dtype(c.directions.dtype)
+    dtype = np.dtype(c.prm.dtype)
+    if c.view:
+        (d, nrm, m, i, vec, two), attrs = _view_inputs(c.cfg, c.view, dtype)
+        inputs = [d, nrm, m, i, *_tables(c.table), vec, c.prm, *two]
+        n = c.view[0].height * c.view[0].width
+    else:
+        n = int(np.prod(c.directions.shape[1:-1], dtype=np.int64))
+        view = jnp.zeros((0,), dtype)
+        inputs = [*_rays(c.directions, c.normal, c.mask, c.inside), *_tables(c.table), view, c.prm, *_geo(c.geo, c.directions)]
+        attrs = _given_attrs(c.cfg, c.directions)
     outs = [jax.ShapeDtypeStruct((1,), dtype), jax.ShapeDtypeStruct((6,), dtype), jax.ShapeDtypeStruct((6, 6), dtype)]
     call = jax.ffi.ffi_call(_target("normal", c.cfg, dtype), outs, vmap_method="sequential")
-    rays = _rays(c.directions, c.normal, c.mask, c.inside)
-    extra = (*_geo(c.geo, c.directions), jnp.asarray(target, dtype).reshape(n, 3), jnp.asarray(sw, dtype).reshape(n))
-    cost, g, H = call(*rays, *_tables(c.table), c.prm, *extra, **_attrs(c.cfg, c.directions))
+    extra = (jnp.asarray(target, dtype).reshape(n, 3), jnp.asarray(sw, dtype).reshape(n))
+    cost, g, H = call(*inputs, *extra, **attrs)
     return cost[0], g, H
 
 

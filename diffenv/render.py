@@ -14,6 +14,7 @@ from .camera import Camera
 from .cubemap import CubeMap
 from .errors import InputError
 from .geometry import Hits
+from .geometry.hits import first_hits
 from .limits import BOUNCES_MAX
 from .materials import MODELS, make_params
 from .optics import Light
@@ -117,14 +118,7 @@ def geometry_pass(scene: Scene) -> GeometryPass:
 
 
 def _first_hits(camera_geometry) -> GeometryPass:
-    camera, geometry = camera_geometry
-    origins, directions = camera.rays()
-    if geometry is None:
-        z = jnp.zeros(directions.shape[:-1], bool)
-        hits = Hits.build(z, jnp.zeros(z.shape, directions.dtype), origins, directions, jnp.zeros_like(directions))
-    else:
-        hits = geometry.intersect(origins, directions)
-    return GeometryPass(directions, hits)
+    return GeometryPass(*first_hits(camera_geometry))
 
 
 def prepare_texture(scene: Scene) -> Texture:
@@ -180,11 +174,15 @@ def _shade(scene: Scene, params, given_pass, texture, planes: bool, channels: tu
     the general ``(..., 3)`` shading runs.
     """
     params = make_params(scene.model, params)
-    gp = _geometry_once(scene) if given_pass is None else given_pass
     if texture is not None and texture.filter != scene.filter:
         raise InputError(f"texture was prepared for filter {texture.filter!r}, the scene uses {scene.filter!r}", field="texture")
-    # The kernel reads the cube map unpadded when no texture is given (kernel.case).
+    # Without a given pass the kernel computes the primary hits itself where it can; without a
+    # texture it reads the cube map unpadded (kernel.case).
+    gp = given_pass
     kc = kernel.case(scene, params, gp, texture)
+    if kc is None and gp is None:
+        gp = _geometry_once(scene)
+        kc = kernel.case(scene, params, gp, texture)
     if kc is not None:
         fused = kernel.image(kc)
         return tuple(fused[..., c] if c in channels else None for c in range(3)) if planes else fused

@@ -429,9 +429,10 @@ def test_a_library_that_cannot_be_loaded_warns_and_leaves_the_reference(monkeypa
         assert kernel._register.__wrapped__() is None
 
 
-def test_kernel_terms_need_a_geometry_pass_and_matching_dtypes(monkeypatch):
-    """Without a geometry pass the kernel does not apply (without a texture it reads the cube map
-    unpadded); targets of another dtype than the scene's take the reference (it promotes)."""
+def test_kernel_cases_and_targets_of_matching_dtypes(monkeypatch):
+    """Without a geometry pass the kernel computes the rays from the view (without a texture it
+    reads the cube map unpadded); targets of another dtype than the scene's take the reference
+    (it promotes)."""
     from fitting.normal import _kernel_terms
 
     monkeypatch.setenv(kernel.ENV, "auto")
@@ -439,7 +440,7 @@ def test_kernel_terms_need_a_geometry_pass_and_matching_dtypes(monkeypatch):
     gp, tex = jax.eval_shape(diffenv.geometry_pass, scene), jax.eval_shape(diffenv.prepare_texture, scene)
     c = kernel.case(scene, diffenv.Dispersion(), gp, None)
     assert c is not None and isinstance(c.table, tuple) and c.table[0].shape == (6 * 8 * 8, 3) and c.table[1].shape == (6 * 36, 3)
-    assert kernel.case(scene, diffenv.Dispersion(), None, tex) is None
+    assert kernel.case(scene, diffenv.Dispersion(), None, tex).view  # tests/test_kernel_view.py
     z = {"eta": jnp.array([0.66, 0.67, 0.68])}
     u, unravel = jax.flatten_util.ravel_pytree(z)
     t, sw = jnp.zeros((16, 20, 3)), jnp.ones((16, 20))

@@ -434,7 +434,8 @@ def test_render_computes_the_pass_and_texture_once_and_vmap_over_cameras_pads_th
         return diffenv.render(eqx.tree_at(lambda s: s.camera.eye, scene, eye), params)
 
     closed = jax.make_jaxpr(jax.vmap(one))(eyes)
-    assert sum(e.primitive.name == "cond" for e in closed.jaxpr.eqns) >= 1
+    # The reference's pass is a conditional; the kernel computes the sphere's hits itself.
+    assert sum(e.primitive.name == "cond" for e in closed.jaxpr.eqns) >= (1 if path == "jax" else 0)
     shapes = _shapes(closed.jaxpr)
     assert built in shapes  # built once ...
     assert (2, *built) not in shapes  # ... not per view

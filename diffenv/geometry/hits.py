@@ -8,7 +8,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ..safemath import dot
 
-__all__ = ["Hits", "EPS_T"]
+__all__ = ["Hits", "EPS_T", "first_hits"]
 
 # Relative offset for a new ray leaving a surface: hits closer than EPS_T * scene scale are ignored.
 EPS_T = 1e-6
@@ -46,3 +46,15 @@ class Hits(eqx.Module):
         if prim is None:
             prim = jnp.full(mask.shape, -1, jnp.int32)
         return Hits(mask, jnp.where(mask, t, inf), pos, n, inside, prim)
+
+
+def first_hits(camera_geometry) -> tuple:
+    """``(directions, hits)``: a camera's primary ray directions ``(spp, H, W, 3)`` and their first
+    :class:`Hits` on ``geometry`` (``camera_geometry = (camera, geometry)``; no geometry: every
+    ray misses)."""
+    camera, geometry = camera_geometry
+    origins, directions = camera.rays()
+    if geometry is None:
+        z = jnp.zeros(directions.shape[:-1], bool)
+        return directions, Hits.build(z, jnp.zeros(z.shape, directions.dtype), origins, directions, jnp.zeros_like(directions))
+    return directions, geometry.intersect(origins, directions)
