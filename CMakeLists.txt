@@ -19,9 +19,7 @@ add_library(diffenv_kernels SHARED csrc/shade.cc)
 set_target_properties(diffenv_kernels PROPERTIES CXX_STANDARD 17 CXX_STANDARD_REQUIRED ON SUFFIX ".so")
 target_include_directories(diffenv_kernels SYSTEM PRIVATE "${XLA_FFI_INCLUDE}")
 # No fast-math: the reference's IEEE semantics (NaN, infinity, signed zero, no reassociation).
-# -fno-trapping-math changes no result (FP exceptions are never trapped): it lets the compiler
-# evaluate both arms of a select, so the loops computing rays from a view vectorize.
-target_compile_options(diffenv_kernels PRIVATE -O3 -fno-math-errno -fno-trapping-math -ffp-contract=fast)
+target_compile_options(diffenv_kernels PRIVATE -O3 -fno-math-errno -ffp-contract=fast)
 include(CheckCXXCompilerFlag)
 check_cxx_compiler_flag(-march=native DIFFENV_HAS_MARCH_NATIVE)
 if(DIFFENV_NATIVE AND DIFFENV_HAS_MARCH_NATIVE)

@@ -44,12 +44,13 @@ enum Model : int64_t { kSkybox = 0, kMirror = 1, kGlass = 2, kFresnel = 3, kDiel
 
 template <typename T>
 struct Tap {
-  int64_t base;        // flat index in the table of the top-left texel (unless edge)
-  int64_t row;         // the table's row stride at base
-  int32_t face, r, c;  // that texel: face, row and column of the padded (S + 2)^2 face
-  bool edge;           // the tap reads the border of an unpadded table (Texture::texel per texel)
+  // The top-left texel: its flat index in the table, or with edge (a tap that reads the border of
+  // an unpadded table, Texture::texel per texel) its index (face * P + r) * P + c in the padded
+  // (P = S + 2)^2 faces. Kept small: a tile holds 4 taps for each of its 256 rays.
+  int64_t base;
   T au, av;      // bilinear weights (unused for nearest)
   T cu, cv;      // derivatives of the clamped weights in u, v: 1 inside (0, 1), 1/2 at 0 or 1 (jnp.clip's ties)
+  bool edge;
   bool zero;     // a zero direction samples to 0
 };
 
@@ -60,8 +61,8 @@ inline T clip_slope(T x) {
 
 // diffenv.faces.face_st_xyz then the filter's index arithmetic (diffenv.sampling).
 template <typename T>
-inline Tap<T> locate(T rx, T ry, T rz, int64_t S, bool bilinear) {
-  Tap<T> tap{0, S + 2, 0, 0, 0, false, T(0), T(0), T(0), T(0), !(rx != 0 || ry != 0 || rz != 0)};
+inline Tap<T> locate(T rx, T ry, T rz, int64_t S, bool bilinear, int64_t& face_out, int64_t& r_out, int64_t& c_out) {
+  Tap<T> tap{0, T(0), T(0), T(0), T(0), false, !(rx != 0 || ry != 0 || rz != 0)};
   // Rescale by a power of two near 1/max|r_i| (exact), as the reference does, so that 1/ma of a
   // tiny direction stays finite.
   // Only tiny directions need it: scaling by a power of two changes no value otherwise.
@@ -125,9 +126,7 @@ inline Tap<T> locate(T rx, T ry, T rz, int64_t S, bool bilinear) {
     r = to_index(std::floor(t * Sf), T(0), Sf - T(1)) + 1;
   }
   tap.base = (face * P + r) * P + c;
-  tap.face = int32_t(face);
-  tap.r = int32_t(r);
-  tap.c = int32_t(c);
+  face_out = face, r_out = r, c_out = c;
   return tap;
 }
 
@@ -156,35 +155,51 @@ struct Texture {
 
   // diffenv.faces.face_st_xyz then the filter's index arithmetic, for this layout.
   inline Tap<T> locate(T x, T y, T z) const {
-    Tap<T> tp = ::locate(x, y, z, S, bilinear);
+    int64_t f, r, c;
+    Tap<T> tp = ::locate(x, y, z, S, bilinear, f, r, c);
     if (border != nullptr) {
       const int64_t hi = bilinear ? S - 1 : S;  // a 2 x 2 block inside the face, or one texel
-      tp.edge = tp.r < 1 || tp.r > hi || tp.c < 1 || tp.c > hi;
-      tp.base = (int64_t(tp.face) * S + tp.r - 1) * S + tp.c - 1;
-      tp.row = S;
+      tp.edge = r < 1 || r > hi || c < 1 || c > hi;
+      if (!tp.edge) tp.base = (f * S + r - 1) * S + c - 1;  // else it stays the padded index
     }
     return tp;
   }
 
-  // The four texels of a bilinear tap: top-left, top-right, bottom-left, bottom-right.
-  inline void quad(const Tap<T>& tp, int64_t ch, T* g) const {
-    if (!tp.edge) {
-      const T* p = table + tp.base * nc + ch;
-      g[0] = p[0];
-      g[1] = p[nc];
-      g[2] = p[tp.row * nc];
-      g[3] = p[(tp.row + 1) * nc];
-      return;
-    }
-    g[0] = texel(tp.face, tp.r, tp.c, ch);
-    g[1] = texel(tp.face, tp.r, tp.c + 1, ch);
-    g[2] = texel(tp.face, tp.r + 1, tp.c, ch);
-    g[3] = texel(tp.face, tp.r + 1, tp.c + 1, ch);
+  // The table's row stride (texels) of a tap that is not an edge tap.
+  inline int64_t row() const { return border == nullptr ? S + 2 : S; }
+
+  // The texel at offset (dr, dc) from an edge tap's top-left texel. Out of line (and the edge
+  // quad below): edge taps are rare, and inlining them kept read() from being inlined (the
+  // padded path took 40% longer).
+  __attribute__((noinline)) T edge_texel(const Tap<T>& tp, int64_t dr, int64_t dc, int64_t ch) const {
+    const int64_t P = S + 2;
+    return texel(tp.base / (P * P), tp.base / P % P + dr, tp.base % P + dc, ch);
   }
 
-  inline T read(const Tap<T>& tp, int64_t ch) const {
+  // The four texels of a bilinear tap: top-left, top-right, bottom-left, bottom-right.
+  __attribute__((noinline)) void edge_quad(const Tap<T>& tp, int64_t ch, T* g) const {
+    g[0] = edge_texel(tp, 0, 0, ch);
+    g[1] = edge_texel(tp, 0, 1, ch);
+    g[2] = edge_texel(tp, 1, 0, ch);
+    g[3] = edge_texel(tp, 1, 1, ch);
+  }
+
+  __attribute__((always_inline)) inline void quad(const Tap<T>& tp, int64_t ch, T* g) const {
+    if (__builtin_expect(!tp.edge, 1)) {
+      const T* p = table + tp.base * nc + ch;
+      const int64_t w = row();
+      g[0] = p[0];
+      g[1] = p[nc];
+      g[2] = p[w * nc];
+      g[3] = p[(w + 1) * nc];
+      return;
+    }
+    edge_quad(tp, ch, g);
+  }
+
+  __attribute__((always_inline)) inline T read(const Tap<T>& tp, int64_t ch) const {
     if (tp.zero) return T(0);
-    if (!bilinear) return tp.edge ? texel(tp.face, tp.r, tp.c, ch) : table[tp.base * nc + ch];
+    if (!bilinear) return tp.edge ? edge_texel(tp, 0, 0, ch) : table[tp.base * nc + ch];
     T g[4];
     quad(tp, ch, g);
     const T top = g[0] * (T(1) - tp.au) + g[1] * tp.au;
@@ -398,7 +413,7 @@ inline void prefetch_tap(const Texture<T>& tex, const Tap<T>& tp) {
   const T* row = tex.table + tp.base * tex.nc;
   __builtin_prefetch(row);
   if (tex.bilinear) {
-    const int64_t next = tp.row * tex.nc;
+    const int64_t next = tex.row() * tex.nc;
     __builtin_prefetch(row + 2 * tex.nc - 1);  // a tap's two texels may straddle two cache lines
     __builtin_prefetch(row + next);
     __builtin_prefetch(row + next + 2 * tex.nc - 1);
