@@ -1204,17 +1204,24 @@ struct Inputs {
   ffi::Buffer<DT> table, border, view, params;
 };
 
+// Every target's texture and rays from its inputs (make_texture, make_rays); n is the ray count.
+template <ffi::DataType DT>
+ffi::Error texture_and_rays(Inputs<DT>& in, ffi::Buffer<DT>* position, const Attrs& a, Texture<ffi::NativeType<DT>>& tex,
+                            Rays<ffi::NativeType<DT>>& rays, int64_t& n) {
+  ffi::Error e = make_texture(in.table, in.border, a, tex);
+  if (e.failure()) return e;
+  return make_rays(in.dirs, in.normal, in.mask, in.inside, in.view, position, a, rays, n);
+}
+
 // The colour targets: jac (P, 3, 6) is null for the colours only; position is null and two off for
 // one interface.
 template <ffi::DataType DT>
 ffi::Error shade_call(ffi::ThreadPool& pool, Inputs<DT>& in, ffi::Buffer<DT>* position, ffi::ResultBuffer<DT>& out, ffi::NativeType<DT>* jac,
                       size_t n_jac, Attrs a, const Two<ffi::NativeType<DT>>& two) {
   Texture<ffi::NativeType<DT>> tex{};
-  ffi::Error e = make_texture(in.table, in.border, a, tex);
-  if (e.failure()) return e;
   Rays<ffi::NativeType<DT>> rays{};
   int64_t n = 0;
-  e = make_rays(in.dirs, in.normal, in.mask, in.inside, in.view, position, a, rays, n);
+  ffi::Error e = texture_and_rays(in, position, a, tex, rays, n);
   if (e.failure()) return e;
   return run(pool, rays, n, tex, in.params.typed_data(), in.params.element_count(), out->typed_data(), out->element_count(), jac, n_jac, a,
              two);
@@ -1226,11 +1233,9 @@ ffi::Error normal_call(ffi::ThreadPool& pool, Inputs<DT>& in, ffi::Buffer<DT>* p
                        ffi::ResultBuffer<DT>& cost, ffi::ResultBuffer<DT>& g, ffi::ResultBuffer<DT>& H, Attrs a,
                        const Two<ffi::NativeType<DT>>& two) {
   Texture<ffi::NativeType<DT>> tex{};
-  ffi::Error e = make_texture(in.table, in.border, a, tex);
-  if (e.failure()) return e;
   Rays<ffi::NativeType<DT>> rays{};
   int64_t n = 0;
-  e = make_rays(in.dirs, in.normal, in.mask, in.inside, in.view, position, a, rays, n);
+  ffi::Error e = texture_and_rays(in, position, a, tex, rays, n);
   if (e.failure()) return e;
   if (in.params.element_count() != 6 || target.element_count() != size_t(3 * (n / a.spp)) || sw.element_count() != size_t(n / a.spp) ||
       cost->element_count() != 1 || g->element_count() != 6 || H->element_count() != 36)
