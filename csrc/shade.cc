@@ -143,11 +143,11 @@ struct Texture {
   int64_t S;
   bool bilinear;
 
-  // Indices are in range by construction: face in [0, 6), row and column in [0, S + 2) (the caller
-  // checks the sizes of table and border).
+  // A texel of an unpadded table by its padded-face coordinates (only edge taps, which exist
+  // only with a border, read this way). Indices are in range by construction: face in [0, 6), row
+  // and column in [0, S + 2) (the caller checks the sizes of table and border).
   inline T texel(int64_t f, int64_t r, int64_t c, int64_t ch) const {
     const int64_t P = S + 2;
-    if (border == nullptr) return table[((f * P + r) * P + c) * nc + ch];
     if (r >= 1 && r <= S && c >= 1 && c <= S) return table[((f * S + r - 1) * S + c - 1) * nc + ch];
     const int64_t b = r == 0 ? c : (r == P - 1 ? P + 2 * S + c : P + 2 * (r - 1) + (c == 0 ? 0 : 1));
     return border[(f * (4 * S + 4) + b) * nc + ch];
@@ -645,10 +645,11 @@ struct Ray {
   bool hit, inside;
 };
 
-// Up to 16 rays of one image row, as separate components (a loop over them vectorizes).
+// Up to 16 rays of one image row, as separate components (a loop over them vectorizes); pos only
+// where computed from a camera.
 template <typename T>
 struct RowRays {
-  T d[3][16], n[3][16];
+  T d[3][16], n[3][16], pos[3][16];
   bool hit[16], inside[16];
 };
 
@@ -669,27 +670,16 @@ struct Rays {
       ry.inside = ins[k];
       return;
     }
-    const int64_t row = k / W, col = k - row * W;
-    const T x = (T(2) * (T(col) + T(0.5)) / T(W) - T(1)) * th * aspect;
-    const T y = (T(1) - T(2) * (T(row) + T(0.5)) / T(H)) * th;
-    T d[3];
-    for (int i = 0; i < 3; ++i) d[i] = x * basis[i] + y * basis[3 + i] - basis[6 + i];
-    const T len = std::sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);  // never zero: -b has length 1
-    for (int i = 0; i < 3; ++i) ry.d[i] = d[i] / len;
-    if (!object) {
-      for (int i = 0; i < 3; ++i) ry.pos[i] = eye[i] + T(0) * ry.d[i], ry.n[i] = T(i == 2 ? 1 : 0);
-      ry.hit = ry.inside = false;
-      return;
-    }
-    T Nin[3];
-    ry.hit = sphere_inner_hit(sphere, eye, ry.d, ry.pos, Nin);
-    for (int i = 0; i < 3; ++i) ry.n[i] = -Nin[i];  // outward, (0, 0, 1) where missed
-    ry.inside = ry.hit && dot3(ry.d, ry.n) > T(0);
+    RowRays<T> one;
+    row(k, 1, one);
+    for (int i = 0; i < 3; ++i) ry.d[i] = one.d[i][0], ry.n[i] = one.n[i][0], ry.pos[i] = one.pos[i][0];
+    ry.hit = one.hit[0];
+    ry.inside = one.inside[0];
   }
 
-  // Rays k0 .. k0 + m - 1 (m <= 16, one image row at spp = 1, or any rays given): what get gives,
-  // without the hit points (the one-interface colours do not read them). With a camera the same
-  // operations as get, written without branches so that the loop vectorizes.
+  // Rays k0 .. k0 + m - 1 (m <= 16, one image row at spp = 1, or any rays given); given rays
+  // without their hit points (the one-interface colours do not read them). From a camera: the
+  // reference's operations in its order, written without branches so that the loops vectorize.
   inline void row(int64_t k0, int64_t m, RowRays<T>& o) const {
     if (!camera) {
       for (int64_t i = 0; i < m; ++i) {
@@ -717,8 +707,11 @@ struct Rays {
       const T len = std::sqrt(d0 * d0 + d1 * d1 + d2 * d2);
       d0s[i] = d0 / len, d1s[i] = d1 / len, d2s[i] = d2 / len;
     }
-    if (!object) {
-      for (int64_t i = 0; i < m; ++i) o.n[0][i] = T(0), o.n[1][i] = T(0), o.n[2][i] = T(1), o.hit[i] = o.inside[i] = false;
+    if (!object) {  // every ray misses: Hits.build's neutral values
+      for (int64_t i = 0; i < m; ++i) {
+        o.n[0][i] = T(0), o.n[1][i] = T(0), o.n[2][i] = T(1), o.hit[i] = o.inside[i] = false;
+        for (int j = 0; j < 3; ++j) o.pos[j][i] = eye[j] + T(0) * o.d[j][i];
+      }
       return;
     }
     T* n0s = o.n[0];
@@ -736,7 +729,9 @@ struct Rays {
       const T t1 = ta > q ? ta : (q > ta ? q : (ta + q) * T(0.5));
       const bool h = (disc >= T(0)) & (t1 > T(0));
       const T tt = h ? (t0 > T(0) ? t0 : t1) : T(0);
-      const T n0 = ((eye[0] + tt * d0) - cx) / rad, n1 = ((eye[1] + tt * d1) - cy) / rad, n2 = ((eye[2] + tt * d2) - cz) / rad;
+      const T q0 = eye[0] + tt * d0, q1 = eye[1] + tt * d1, q2 = eye[2] + tt * d2;  // the hit (the eye where missed)
+      o.pos[0][i] = q0, o.pos[1][i] = q1, o.pos[2][i] = q2;
+      const T n0 = (q0 - cx) / rad, n1 = (q1 - cy) / rad, n2 = (q2 - cz) / rad;
       n0s[i] = h ? n0 : T(0);
       n1s[i] = h ? n1 : T(0);
       n2s[i] = h ? n2 : T(1);

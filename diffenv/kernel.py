@@ -47,13 +47,11 @@ from .kernelcall import fused as _fused
 from .kernelcall import fused_jac as _fused_jac
 from .kernelcall import fused_view as _fused_view
 from .kernelcall import fused_view_jac as _fused_view_jac
-from .kernelcall import given_attributes as _given_attrs
-from .kernelcall import ray_inputs as _rays
+from .kernelcall import given_inputs as _given_inputs
 from .kernelcall import reference as _reference  # noqa: F401 (tests, benchmarks/stability.py)
 from .kernelcall import reference_view as _reference_view  # noqa: F401 (tests, benchmarks/stability.py)
+from .kernelcall import sphere_vector as _sphere_vector
 from .kernelcall import target_name as _target
-from .kernelcall import texture_inputs as _tables
-from .kernelcall import two_inputs as _geo
 from .kernelcall import view_inputs as _view_inputs
 
 __all__ = [
@@ -243,7 +241,7 @@ def case(scene, params, gp, tex=None) -> Case | None:
         return Case(cfg, None, None, None, None, table, prm, (), (scene.camera, scene.geometry))
     geo = ()
     if two:
-        geo = (gp.hits.position, jnp.concatenate([scene.geometry.center.reshape(3), scene.geometry.radius.reshape(1)]))
+        geo = (gp.hits.position, _sphere_vector(scene.geometry))
     return Case(cfg, gp.directions, gp.hits.normal, gp.hits.mask, gp.hits.inside, table, prm, geo)
 
 
@@ -271,14 +269,10 @@ def normal_terms(c: Case, target, sw) -> tuple[jax.Array, jax.Array, jax.Array]:
     """
     dtype = np.dtype(c.prm.dtype)
     if c.view:
-        (d, nrm, m, i, vec, two), attrs = _view_inputs(c.cfg, c.view, dtype)
-        inputs = [d, nrm, m, i, *_tables(c.table), vec, c.prm, *two]
-        n = c.view[0].height * c.view[0].width
+        inputs, attrs, pixels = _view_inputs(c.cfg, c.view, c.table, c.prm)
     else:
-        n = int(np.prod(c.directions.shape[1:-1], dtype=np.int64))
-        view = jnp.zeros((0,), dtype)
-        inputs = [*_rays(c.directions, c.normal, c.mask, c.inside), *_tables(c.table), view, c.prm, *_geo(c.geo, c.directions)]
-        attrs = _given_attrs(c.cfg, c.directions)
+        inputs, attrs, pixels = _given_inputs(c.cfg, c.directions, c.normal, c.mask, c.inside, c.table, c.geo, c.prm)
+    n = int(np.prod(pixels, dtype=np.int64))
     outs = [jax.ShapeDtypeStruct((1,), dtype), jax.ShapeDtypeStruct((6,), dtype), jax.ShapeDtypeStruct((6, 6), dtype)]
     call = jax.ffi.ffi_call(_target("normal", c.cfg, dtype), outs, vmap_method="sequential")
     extra = (jnp.asarray(target, dtype).reshape(n, 3), jnp.asarray(sw, dtype).reshape(n))

@@ -26,10 +26,12 @@ __all__ = [
     "fused_view",
     "fused_view_jac",
     "given_attributes",
+    "given_inputs",
     "padded_table",
     "ray_inputs",
     "reference",
     "reference_view",
+    "sphere_vector",
     "target_name",
     "texture_inputs",
     "two_inputs",
@@ -112,49 +114,57 @@ def two_inputs(geo, directions) -> tuple:
     return (position.reshape(directions.shape[0], -1, 3), sphere)
 
 
-def call(cfg, directions, normal, mask, inside, table, geo, prm, jacobian: bool = False):
-    """The kernel: the ``(*pixels, 3)`` image, and with ``jacobian`` also ``(*pixels, 3, 6)``,
-    d image / d ``prm``. ``geo`` is ``()`` for one interface, ``(position, sphere)`` for two."""
-    pixels = directions.shape[1:-1]
-    n = int(np.prod(pixels, dtype=np.int64))
-    dtype = np.dtype(directions.dtype)
-    outs = [jax.ShapeDtypeStruct((n, 3), dtype)] + ([jax.ShapeDtypeStruct((n, 3, 6), dtype)] if jacobian else [])
-    call = jax.ffi.ffi_call(target_name("shade_jac" if jacobian else "shade", cfg, dtype), outs, vmap_method="sequential")
-    view = jnp.zeros((0,), dtype)  # the rays are given
+def sphere_vector(sphere) -> jax.Array:
+    """A sphere as the kernel takes it: ``(4,)`` centre and radius."""
+    return jnp.concatenate([sphere.center.reshape(3), sphere.radius.reshape(1)])
+
+
+def given_inputs(cfg, directions, normal, mask, inside, table, geo, prm) -> tuple[list, dict, tuple]:
+    """Every target's leading inputs (rays, texture, an empty view, params, and for two
+    interfaces position and sphere), its attributes and the pixel shape, for given rays; ``geo`` is
+    ``()`` for one interface, ``(position, sphere)`` for two."""
+    view = jnp.zeros((0,), directions.dtype)  # the rays are given
     rays = ray_inputs(directions, normal, mask, inside)
-    res = call(*rays, *texture_inputs(table), view, prm, *two_inputs(geo, directions), **given_attributes(cfg, directions))
-    img = res[0].reshape(*pixels, 3)
-    return (img, res[1].reshape(*pixels, 3, 6)) if jacobian else img
+    inputs = [*rays, *texture_inputs(table), view, prm, *two_inputs(geo, directions)]
+    return inputs, given_attributes(cfg, directions), directions.shape[1:-1]
 
 
-def view_inputs(cfg, view, dtype) -> tuple[list, dict]:
-    """The ray inputs and attributes where the kernel computes the rays from ``view = (camera,
-    geometry)`` (a :class:`~diffenv.Sphere` or ``None``): empty ray arrays, the ``(12,)`` or
-    ``(16,)`` view vector (eye, basis, then the sphere's centre and radius), and for two
+def view_inputs(cfg, view, table, prm) -> tuple[list, dict, tuple]:
+    """:func:`given_inputs` where the kernel computes the rays from ``view = (camera, geometry)``
+    (a :class:`~diffenv.Sphere` or ``None``; one sample per pixel): empty ray arrays, the ``(12,)``
+    or ``(16,)`` view vector (eye, basis, then the sphere's centre and radius), and for two
     interfaces an empty position and the ``(4,)`` sphere."""
     camera, geometry = view
-    parts = [camera.eye.reshape(3), camera.basis.reshape(9)]
-    if geometry is not None:
-        parts += [geometry.center.reshape(3), geometry.radius.reshape(1)]
+    dtype = prm.dtype
+    parts = [camera.eye.reshape(3), camera.basis.reshape(9)] + ([sphere_vector(geometry)] if geometry is not None else [])
     vec = jnp.concatenate([jnp.asarray(x, dtype) for x in parts])
     empty3, empty = jnp.zeros((0, 3), dtype), jnp.zeros((0,), bool)
     two = [empty3, vec[12:]] if len(cfg) > 4 else []
     th, aspect = math.tan(math.radians(camera.fov_y) / 2), camera.width / camera.height
-    return [empty3, empty3, empty, empty, vec, two], attributes(cfg, 1, camera.height, camera.width, th, aspect)
+    inputs = [empty3, empty3, empty, empty, *texture_inputs(table), vec, prm, *two]
+    return inputs, attributes(cfg, 1, camera.height, camera.width, th, aspect), (camera.height, camera.width)
+
+
+def _image_call(cfg, inputs, attrs, pixels, dtype, jacobian):
+    n = int(np.prod(pixels, dtype=np.int64))
+    outs = [jax.ShapeDtypeStruct((n, 3), dtype)] + ([jax.ShapeDtypeStruct((n, 3, 6), dtype)] if jacobian else [])
+    res = jax.ffi.ffi_call(target_name("shade_jac" if jacobian else "shade", cfg, dtype), outs, vmap_method="sequential")(*inputs, **attrs)
+    img = res[0].reshape(*pixels, 3)
+    return (img, res[1].reshape(*pixels, 3, 6)) if jacobian else img
+
+
+def call(cfg, directions, normal, mask, inside, table, geo, prm, jacobian: bool = False):
+    """The kernel: the ``(*pixels, 3)`` image, and with ``jacobian`` also ``(*pixels, 3, 6)``,
+    d image / d ``prm``. ``geo`` is ``()`` for one interface, ``(position, sphere)`` for two."""
+    inputs, attrs, pixels = given_inputs(cfg, directions, normal, mask, inside, table, geo, prm)
+    return _image_call(cfg, inputs, attrs, pixels, np.dtype(directions.dtype), jacobian)
 
 
 def call_view(cfg, view, table, prm, jacobian: bool = False):
     """:func:`call` with the rays and first hits computed in the kernel from ``view = (camera,
     geometry)`` (one sample per pixel: :func:`view_rays`)."""
-    camera = view[0]
-    H, W = camera.height, camera.width
-    dtype = np.dtype(prm.dtype)
-    outs = [jax.ShapeDtypeStruct((H * W, 3), dtype)] + ([jax.ShapeDtypeStruct((H * W, 3, 6), dtype)] if jacobian else [])
-    call = jax.ffi.ffi_call(target_name("shade_jac" if jacobian else "shade", cfg, dtype), outs, vmap_method="sequential")
-    (d, n, m, i, vec, two), attrs = view_inputs(cfg, view, dtype)
-    res = call(d, n, m, i, *texture_inputs(table), vec, prm, *two, **attrs)
-    img = res[0].reshape(H, W, 3)
-    return (img, res[1].reshape(H, W, 3, 6)) if jacobian else img
+    inputs, attrs, pixels = view_inputs(cfg, view, table, prm)
+    return _image_call(cfg, inputs, attrs, pixels, np.dtype(prm.dtype), jacobian)
 
 
 def view_rays(cfg, view) -> tuple:
@@ -165,8 +175,7 @@ def view_rays(cfg, view) -> tuple:
     directions, h = first_hits(view)
     geo = ()
     if len(cfg) > 4:
-        sphere = view[1]
-        geo = (h.position, jnp.concatenate([sphere.center.reshape(3), sphere.radius.reshape(1)]))
+        geo = (h.position, sphere_vector(view[1]))
     return (directions, h.normal, h.mask, h.inside), geo
 
 

@@ -62,7 +62,9 @@ def _cases(scene, params):
         oc = np.asarray(scene.camera.eye, np.float64) - np.asarray(scene.geometry.center, np.float64)
         perp = oc - np.sum(oc * d, -1, keepdims=True) * d
         disc = float(scene.geometry.radius) ** 2 - np.sum(perp * perp, -1)
-        assert np.abs(disc).min() > 1e-3 and gp.hits.mask.any() and (~gp.hits.mask).any() or scene.camera.fov_y > 90
+        assert np.abs(disc).min() > 1e-3 and gp.hits.mask.any()
+        outside = float(np.sum(oc * oc)) > float(scene.geometry.radius) ** 2
+        assert bool((~gp.hits.mask).any()) == outside  # from outside the limb and misses are in view
     return view, given
 
 
@@ -126,9 +128,9 @@ def test_the_view_is_used_only_where_the_kernel_can_compute_the_rays(monkeypatch
     f32_sphere = eqx.tree_at(lambda s: s.geometry, scene, _cast(scene.geometry, jnp.float32))
     for other in (jittered, torus, f32_sphere):
         assert kernel.case(other, p, None) is None
-        assert kernel.case(other, p, diffenv.geometry_pass(other)) is not None or other is f32_sphere
-        text = str(jax.make_jaxpr(lambda s: diffenv.render(s, p))(other))
-        assert "diffenv_shade" in text or other is f32_sphere
+    for other in (jittered, torus):  # the pass in JAX, then the kernel shades it
+        assert kernel.case(other, p, diffenv.geometry_pass(other)) is not None
+        assert "diffenv_shade" in str(jax.make_jaxpr(lambda s: diffenv.render(s, p))(other))
 
 
 def _render_derivatives(mode, monkeypatch, scene, p, w):
@@ -169,10 +171,10 @@ def test_normal_terms_from_the_view_equal_those_from_the_given_rays():
 
 def test_the_kernel_refuses_a_view_of_the_wrong_size_or_with_ray_inputs():
     view, given = _cases(_scene("mirror"), PARAMS["mirror"])
-    (d, n, m, i, vec, two), attrs = kernel._view_inputs(view.cfg, view.view, np.dtype(np.float64))
+    inputs, attrs, _ = kernel._view_inputs(view.cfg, view.view, view.table, view.prm)
     call = jax.ffi.ffi_call(kernel._target("shade", view.cfg, np.float64), jax.ShapeDtypeStruct((19 * 23, 3), np.float64))
-    tables = kernel._tables(view.table)
+    short_view = [*inputs[:6], inputs[6][:5], *inputs[7:]]  # inputs: dirs, normal, mask, inside, table, border, view, params
     with pytest.raises(Exception, match=r"the view must be eye, basis \(12\) and a sphere \(16\)"):
-        jax.block_until_ready(call(d, n, m, i, *tables, vec[:5], view.prm, **attrs))
+        jax.block_until_ready(call(*short_view, **attrs))
     with pytest.raises(Exception, match="rays from a view need spp 1, a height and no ray inputs"):
-        jax.block_until_ready(call(given.directions.reshape(-1, 3), n, m, i, *tables, vec, view.prm, **attrs))
+        jax.block_until_ready(call(given.directions.reshape(-1, 3), *inputs[1:], **attrs))

@@ -434,8 +434,10 @@ def test_render_computes_the_pass_and_texture_once_and_vmap_over_cameras_pads_th
         return diffenv.render(eqx.tree_at(lambda s: s.camera.eye, scene, eye), params)
 
     closed = jax.make_jaxpr(jax.vmap(one))(eyes)
-    # The reference's pass is a conditional; the kernel computes the sphere's hits itself.
-    assert sum(e.primitive.name == "cond" for e in closed.jaxpr.eqns) >= (1 if path == "jax" else 0)
+    # The reference's pass and texture are conditionals; the kernel computes the sphere's hits
+    # itself and gathers the border outside any conditional.
+    conds = sum(e.primitive.name == "cond" for e in closed.jaxpr.eqns)
+    assert conds >= 1 if path == "jax" else conds == 0
     shapes = _shapes(closed.jaxpr)
     assert built in shapes  # built once ...
     assert (2, *built) not in shapes  # ... not per view
