@@ -338,9 +338,8 @@ inline S safe_pow_s(const S& x, const S& p) {
 template <typename S>
 inline S fresnel_s(const S& base, const S& bias, const S& scale, const S& power) {
   using T = decltype(value(base));
-  const bool big = !std::isfinite(value(safe_pow_s(base, power)));
-  S w = bias + scale * safe_pow_s(big ? S(1) : base, power);
-  if (big) w = value(scale) > 0 ? S(1) : (value(scale) < 0 ? S(0) : bias);
+  const S pw = safe_pow_s(base, power);  // once: where it overflows w takes its limit instead
+  const S w = std::isfinite(value(pw)) ? bias + scale * pw : (value(scale) > 0 ? S(1) : (value(scale) < 0 ? S(0) : bias));
   return value(w) < T(0) ? S(0) : (value(w) > T(1) ? S(1) : w);
 }
 
@@ -543,17 +542,15 @@ inline void shade_ray_jac(const Texture<T>& tex, const T* I, const T* n_out, boo
   if (model == kFresnel) {
     const T bias = prm[3], scale = prm[4], power = prm[5];
     const T base = T(1) + d;
-    const bool big = !std::isfinite(safe_pow_s(base, power));
-    const T xb = big ? T(1) : base;
-    const T pw = safe_pow_s(xb, power);
-    if (big) {
+    const T pw = safe_pow_s(base, power);
+    if (!std::isfinite(pw)) {
       w = scale > 0 ? T(1) : (scale < 0 ? T(0) : bias);
       dw[0] = scale == 0 ? T(1) : T(0);
     } else {
       w = bias + scale * pw;
       dw[0] = T(1);
       dw[1] = pw;
-      dw[2] = xb > 0 ? scale * (pw * std::log(xb)) : T(0);
+      dw[2] = base > 0 ? scale * (pw * std::log(base)) : T(0);
     }
     if (w < 0 || w > 1) {
       w = w < 0 ? T(0) : T(1);
@@ -740,6 +737,243 @@ struct Rays {
     }
   }
 };
+
+// ---- The colour path over a tile, as separate components -----------------------------------------
+// The operations of locate_ray, Texture::locate, prefetch_ray and read_ray in their order, written
+// as loops over the up to 16 rays of a tile row without branches, so that the compiler vectorizes
+// them (called per ray, the locates were a third of a render). The tile is 16 x 16 rays.
+
+constexpr int kTileRays = 256;
+
+// The loops below select between values computed on both sides; -fno-trapping-math lets GCC keep
+// them so (with trapping math it moves a guarded division back under its condition, and the loop
+// stays scalar). Values are unchanged: no operation is reassociated or contracted differently, and
+// nothing here reads the floating-point exception flags. Only this section (globally, the option
+// slowed the scalar shading).
+#pragma GCC push_options
+#pragma GCC optimize("no-trapping-math")
+
+// fabs, floor and sqrt as builtins: the std:: functions, compiled outside this section, would not
+// be inlined into it.
+template <typename T>
+inline T abs_b(T x) {
+  if constexpr (std::is_same_v<T, float>) return __builtin_fabsf(x); else return __builtin_fabs(x);
+}
+template <typename T>
+inline T floor_b(T x) {
+  if constexpr (std::is_same_v<T, float>) return __builtin_floorf(x); else return __builtin_floor(x);
+}
+template <typename T>
+inline T sqrt_b(T x) {
+  if constexpr (std::is_same_v<T, float>) return __builtin_sqrtf(x); else return __builtin_sqrt(x);
+}
+
+// Located taps of a tile (Tap without the clamp slopes, which only the Jacobians read; the flags
+// as 0 or 1 in T, a width the loops below vectorize).
+template <typename T>
+struct TileTaps {
+  int32_t base[kTileRays];  // < 6 (S + 2)^2 < 2^31 (diffenv.limits.FACE_SIZE_MAX)
+  T au[kTileRays], av[kTileRays], edge[kTileRays], zero[kTileRays];
+
+  inline Tap<T> tap(int i) const { return Tap<T>{base[i], au[i], av[i], T(0), T(0), edge[i] != T(0), zero[i] != T(0)}; }
+  inline void set(int i, const Tap<T>& tp) {
+    base[i] = int32_t(tp.base), au[i] = tp.au, av[i] = tp.av, edge[i] = T(tp.edge), zero[i] = T(tp.zero);
+  }
+};
+
+// A tile's rays, located: the reflection (or background) taps a, one refraction tap per channel t,
+// the Fresnel weights w, and per ray its kind and TIR bits (as RayTaps).
+template <typename T>
+struct TileRays {
+  TileTaps<T> a, t[3];
+  T w[kTileRays];
+  uint8_t kind[kTileRays], tir[kTileRays];
+};
+
+// Texture::locate of the directions (x, y, z)[i], i < m <= 16, into slots off + i of o, for a
+// face size S >= 2. Written for GCC 12's vectorizer: restrict pointers, selects between values
+// computed unconditionally, std::max and std::min by value (their references kept the loop
+// scalar), flags of the lanes' width, and index checks as one unsigned comparison.
+template <bool kBilinear, bool kUnpadded, typename T>
+inline void locate_row(const Texture<T>& tex, const T* __restrict x, const T* __restrict y, const T* __restrict z, int m, TileTaps<T>& o,
+                       int off) {
+  const int32_t S = int32_t(tex.S), P = S + 2;
+  const T Sf = T(tex.S);
+  const uint32_t lim = uint32_t((kBilinear ? S - 1 : S) - 1);  // r, c in [1, hi]: the block is inside the face
+  int32_t* __restrict base = o.base + off;
+  T* __restrict aus = o.au + off;
+  T* __restrict avs = o.av + off;
+  T* __restrict edges = o.edge + off;
+  T* __restrict zeros = o.zero + off;
+  auto vmax = [](T a, T b) { return a < b ? b : a; };  // std::max
+  auto vmin = [](T a, T b) { return b < a ? b : a; };  // std::min
+  int tiny = 0;
+  for (int i = 0; i < m; ++i) {
+    const T rx = x[i], ry = y[i], rz = z[i], nx = -rx, ny = -ry, nz = -rz;
+    const T ax = abs_b(rx), ay = abs_b(ry), az = abs_b(rz);
+    const T mm = vmax(vmax(ax, ay), az);
+    tiny |= (mm < T(1e-18)) & (mm > T(0));  // rescaled below, per ray, as ::locate does
+    const T zsum = ax + ay + az;             // 0 exactly for a zero direction (NaN is not zero)
+    zeros[i] = zsum == T(0) ? T(1) : T(0);
+    const bool is_x = (ax >= ay) & (ax >= az);
+    const bool is_y = !is_x & (ay >= az);
+    const bool is_z = !is_x & !is_y;
+    const bool px = rx >= T(0), py = ry >= T(0), pz = rz >= T(0);
+    const int32_t face = 2 * (int32_t(!is_x) + int32_t(is_z)) + int32_t((is_x & !px) | (is_y & !py) | (is_z & !pz));
+    const T sx = px ? nz : rz, sz = pz ? rx : nx;
+    const T syz = is_y ? rx : sz;
+    const T sc = is_x ? sx : syz;
+    const T ty = py ? rz : nz;
+    const T tc = is_y ? ty : ny;
+    const T myz = is_y ? ay : az;
+    const T ma = is_x ? ax : myz;
+    const T q = T(1) / (ma > T(0) ? ma : T(1));
+    const T inv = ma > T(0) ? q : T(0);
+    const T s = (sc * inv + T(1)) * T(0.5);
+    const T t = (tc * inv + T(1)) * T(0.5);
+    T cu, cv;  // ::locate's to_index arguments, clamped (a NaN stays NaN and reads texel 0)
+    if (kBilinear) {
+      const T u = s * Sf - T(0.5);
+      const T v = t * Sf - T(0.5);
+      const T fu0 = vmin(vmax(floor_b(u), T(-1)), Sf - T(1));
+      const T fv0 = vmin(vmax(floor_b(v), T(-1)), Sf - T(1));
+      aus[i] = vmin(vmax(u - fu0, T(0)), T(1));
+      avs[i] = vmin(vmax(v - fv0, T(0)), T(1));
+      cu = fu0, cv = fv0;  // already in [-1, S - 1]
+    } else {
+      cu = vmin(vmax(floor_b(s * Sf), T(0)), Sf - T(1));
+      cv = vmin(vmax(floor_b(t * Sf), T(0)), Sf - T(1));
+      aus[i] = avs[i] = T(0);
+    }
+    const int32_t c = int32_t(cu == cu ? cu : T(0)) + 1;
+    const int32_t r = int32_t(cv == cv ? cv : T(0)) + 1;
+    const int32_t padded = (face * P + r) * P + c;
+    if (kUnpadded) {
+      const int32_t edge = int32_t(uint32_t(r - 1) > lim) | int32_t(uint32_t(c - 1) > lim);
+      const int32_t inner = (face * S + r - 1) * S + c - 1;
+      edges[i] = T(edge);
+      base[i] = edge ? padded : inner;
+    } else {
+      edges[i] = T(0);
+      base[i] = padded;
+    }
+  }
+  if (tiny)  // a tiny, non-zero direction (never from unit rays): ::locate's exact rescaling
+    for (int i = 0; i < m; ++i) {
+      const T mm = std::max(std::max(abs_b(x[i]), abs_b(y[i])), abs_b(z[i]));
+      if (mm < T(1e-18) && mm > T(0)) o.set(off + i, tex.locate(x[i], y[i], z[i]));
+    }
+}
+
+template <typename T>
+inline void locate_dirs(const Texture<T>& tex, const T* x, const T* y, const T* z, int m, TileTaps<T>& o, int off) {
+  const bool unpadded = tex.border != nullptr;
+  if (tex.S < 2) {  // every bilinear tap of a 1 x 1 face reads the border: per ray
+    for (int i = 0; i < m; ++i) o.set(off + i, tex.locate(x[i], y[i], z[i]));
+  } else if (tex.bilinear) {
+    if (unpadded)
+      locate_row<true, true>(tex, x, y, z, m, o, off);
+    else
+      locate_row<true, false>(tex, x, y, z, m, o, off);
+  } else if (unpadded) {
+    locate_row<false, true>(tex, x, y, z, m, o, off);
+  } else {
+    locate_row<false, false>(tex, x, y, z, m, o, off);
+  }
+}
+
+// locate_ray for the m <= 16 rays of one tile row rr, into slots off + i of o (the flags as T
+// for the vectorizer, as in locate_row).
+template <typename T>
+inline void locate_rays(const Texture<T>& tex, const RowRays<T>& rr, int m, const T* prm, int64_t model, TileRays<T>& o, int off) {
+  for (int i = 0; i < m; ++i) o.kind[off + i] = 0, o.tir[off + i] = 0, o.w[off + i] = T(0);
+  if (model == kSkybox) {
+    locate_dirs(tex, rr.d[0], rr.d[1], rr.d[2], m, o.a, off);
+    return;
+  }
+  T hit[16], ins[16];
+  for (int i = 0; i < m; ++i) hit[i] = rr.hit[i] ? T(1) : T(0), ins[i] = rr.inside[i] ? T(1) : T(0);
+  T N[3][16], D[16], A[3][16];
+  for (int i = 0; i < m; ++i) {
+    const T sgn = ins[i] != T(0) ? T(-1) : T(1);
+    const T n0 = rr.n[0][i] * sgn, n1 = rr.n[1][i] * sgn, n2 = rr.n[2][i] * sgn;
+    const T I0 = rr.d[0][i], I1 = rr.d[1][i], I2 = rr.d[2][i];
+    const T d = n0 * I0 + n1 * I1 + n2 * I2;
+    const T two_d = T(2) * d;
+    const T R0 = I0 - two_d * n0, R1 = I1 - two_d * n1, R2 = I2 - two_d * n2;
+    const bool h = hit[i] != T(0);
+    A[0][i] = h ? R0 : I0;
+    A[1][i] = h ? R1 : I1;
+    A[2][i] = h ? R2 : I2;
+    N[0][i] = n0, N[1][i] = n1, N[2][i] = n2, D[i] = d;
+  }
+  locate_dirs(tex, A[0], A[1], A[2], m, o.a, off);
+  if (model == kMirror) return;
+  for (int c = 0; c < 3; ++c) {
+    const T e_out = prm[c], e_in = e_out != 0 ? T(1) / e_out : T(1);
+    T Tr[3][16], tir[16];
+    for (int i = 0; i < m; ++i) {
+      const T e = ins[i] != T(0) ? e_in : e_out, d = D[i];
+      const T k = T(1) - e * e * (T(1) - d * d);
+      tir[i] = k < T(0) ? T(1) : T(0);
+      const T f = e * d + sqrt_b(k > T(0) ? k : T(0));  // sqrt(0) = 0 where k <= 0 (unused at TIR)
+      Tr[0][i] = e * rr.d[0][i] - f * N[0][i];
+      Tr[1][i] = e * rr.d[1][i] - f * N[1][i];
+      Tr[2][i] = e * rr.d[2][i] - f * N[2][i];
+    }
+    for (int i = 0; i < m; ++i) o.tir[off + i] |= uint8_t((tir[i] != T(0) ? 1u : 0u) << c);
+    locate_dirs(tex, Tr[0], Tr[1], Tr[2], m, o.t[c], off);
+  }
+  const uint8_t kind = model == kFresnel ? 2 : 1;
+  for (int i = 0; i < m; ++i) {
+    const bool h = rr.hit[i];
+    o.kind[off + i] = h ? kind : 0;
+    o.tir[off + i] = h ? o.tir[off + i] : 0;
+  }
+  if (model == kFresnel)  // pow does not vectorize: once per hit
+    for (int i = 0; i < m; ++i)
+      if (rr.hit[i]) o.w[off + i] = fresnel_s(T(1) + D[i], prm[3], prm[4], prm[5]);
+}
+
+template <typename T>
+inline void prefetch_taps(const Texture<T>& tex, const TileTaps<T>& tt, int i) {
+  if (tt.zero[i] != T(0) || tt.edge[i] != T(0)) return;  // a border tap (rare) is not prefetched
+  const T* row = tex.table + int64_t(tt.base[i]) * tex.nc;
+  __builtin_prefetch(row);
+  if (tex.bilinear) {
+    const int64_t next = tex.row() * tex.nc;
+    __builtin_prefetch(row + 2 * tex.nc - 1);  // a tap's two texels may straddle two cache lines
+    __builtin_prefetch(row + next);
+    __builtin_prefetch(row + next + 2 * tex.nc - 1);
+  }
+}
+
+// prefetch_ray then read_ray of tile slot i.
+template <typename T>
+inline void prefetch_tile_ray(const Texture<T>& tex, const TileRays<T>& o, int i) {
+  prefetch_taps(tex, o.a, i);
+  if (o.kind[i] == 0) return;
+  for (int c = 0; c < 3; ++c)
+    if (!(o.tir[i] >> c & 1)) prefetch_taps(tex, o.t[c], i);
+}
+
+template <typename T>
+inline void read_tile_ray(const Texture<T>& tex, const TileRays<T>& o, int i, bool tir_black, T* col) {
+  const Tap<T> ta = o.a.tap(i);
+  T A[3];
+  for (int c = 0; c < 3; ++c) A[c] = tex.read(ta, c);
+  if (o.kind[i] == 0) {
+    for (int c = 0; c < 3; ++c) col[c] = A[c];
+    return;
+  }
+  const T w = o.w[i];
+  for (int c = 0; c < 3; ++c) {
+    const T v = (o.tir[i] >> c & 1) ? (tir_black ? T(0) : A[c]) : tex.read(o.t[c].tap(i), c);
+    col[c] = o.kind[i] == 2 ? w * A[c] + (T(1) - w) * v : v;
+  }
+}
+
+#pragma GCC pop_options
 
 // diffenv.inside.through_xyz for one ray entering at p along the unit dir: the exit direction
 // (out) and weight. A ray stops at its exit or when it finds no surface (lost); one still inside
@@ -1015,29 +1249,27 @@ ffi::Error run(ffi::ThreadPool& pool, const Rays<T>& rays, int64_t n, const Text
   const int64_t H = P / width;
   const int64_t nbands = (H + kTile - 1) / kTile;
   if (jac == nullptr && !two.on && model != kDielectric) {
-    // Colours only: per tile and sample, locate every ray's taps and prefetch their texels, then
-    // read them (the reads of one ray no longer wait for its own locates).
+    // Colours only: per tile and sample, locate every ray's taps (a tile row at a time, in
+    // vectorized loops: locate_rays) and prefetch their texels, then read them (the reads of one
+    // ray no longer wait for its own locates).
     parallel_chunks(pool, nbands, [=](int64_t band) {
-      RayTaps<T> taps[kTile * kTile];
+      TileRays<T> taps;
       T acc[kTile * kTile][3];
       const int64_t r0 = band * kTile, r1 = std::min(H, r0 + kTile);
       for (int64_t c0 = 0; c0 < width; c0 += kTile) {
         const int64_t c1 = std::min(width, c0 + kTile), tw = c1 - c0;
-        const int64_t m = (r1 - r0) * tw;
+        const int m = int((r1 - r0) * tw);
         // Tile slot i = (row - r0) * tw + (column - c0), walked row by row (no integer division).
         for (int64_t s = 0; s < spp; ++s) {
-          for (int64_t row = r0, i = 0; row < r1; ++row) {
+          for (int64_t row = r0, i = 0; row < r1; ++row, i += tw) {
             RowRays<T> rr;
             rays.row(s * P + row * width + c0, tw, rr);
-            for (int64_t j = 0; j < tw; ++j, ++i) {
-              const T d[3] = {rr.d[0][j], rr.d[1][j], rr.d[2][j]}, nrm[3] = {rr.n[0][j], rr.n[1][j], rr.n[2][j]};
-              locate_ray(tex, d, nrm, rr.hit[j], rr.inside[j], prm, model, taps[i]);
-              prefetch_ray(tex, taps[i]);
-            }
+            locate_rays(tex, rr, int(tw), prm, model, taps, int(i));
           }
-          for (int64_t i = 0; i < m; ++i) {
+          for (int i = 0; i < m; ++i) prefetch_tile_ray(tex, taps, i);
+          for (int i = 0; i < m; ++i) {
             T col[3];
-            read_ray(tex, taps[i], black, col);
+            read_tile_ray(tex, taps, i, black, col);
             for (int c = 0; c < 3; ++c) acc[i][c] = s == 0 ? col[c] : acc[i][c] + col[c];
           }
         }

@@ -192,6 +192,42 @@ def test_unpadded_faces_with_their_border_give_the_padded_tables_image(edges, fi
     assert float(np.abs(jv_padded).max()) > 0
 
 
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_tiny_directions_and_one_texel_faces_take_the_per_ray_locate(dtype):
+    """The tile's vectorized locate hands two cases to the per-ray one, into the tile's slots:
+    directions below 1e-18 (::locate's exact power-of-two rescaling) and faces of one texel (every
+    bilinear tap reads the border). Both give the reference's image (to the rounding of a bilinear
+    weight: the two locates may contract a*b + c differently), from the unpadded texture (what
+    render() passes) and the padded one alike. (Subnormal directions cannot be told apart here:
+    XLA's CPU threads flush them to zero.)"""
+    dt = jnp.dtype(dtype)
+    eps = float(jnp.finfo(dt).eps)
+    d, hits = _rays(dt, spp=1, h=6, w=16)
+    scale = np.ones(d.shape[:-1])
+    scale[0, 0, ::2] = 2.0**-70  # every other ray of the first row: tiny, in one tile row with unit ones
+    tiny = d * jnp.asarray(scale[..., None], dt)
+    prm = jnp.asarray([0.64, 0.67, 0.7, 0.05, 1.2, 3.0], dt)
+    args = (hits.normal, hits.mask, hits.inside)
+    for size in (1, 2, 5):
+        env = diffenv.procedural_envmap(size, "checker", dtype=dt)
+        faces, border = env.faces.reshape(-1, 3), diffenv.sampling.border_texels(env.faces, "clamp").reshape(-1, 3)
+        for filt in ("nearest", "bilinear"):
+            tex = prepare(env, filt, "clamp")
+            cfg = ("skybox", filt, "reflect", size)
+            got = np.asarray(kernel._call(cfg, tiny, *args, (faces, border), (), prm))
+            np.testing.assert_array_equal(np.asarray(kernel._call(cfg, tiny, *args, tex.table, (), prm)), got)
+            ref = np.asarray(_reference(cfg, tiny, *args, tex.table, (), prm))
+            np.testing.assert_array_equal(ref, np.asarray(_reference(cfg, d, *args, tex.table, (), prm)))  # the rescaling is exact
+            np.testing.assert_allclose(got, ref, rtol=0, atol=8 * eps)
+            fres = ("fresnel", filt, "reflect", size)  # the other models' tile path, one-texel faces included
+            np.testing.assert_allclose(
+                np.asarray(kernel._call(fres, d, *args, (faces, border), (), prm)),
+                np.asarray(_reference(fres, d, *args, tex.table, (), prm)),
+                rtol=0,
+                atol=1e-6 if dt == jnp.float32 else 1e-12,
+            )
+
+
 def test_the_kernel_refuses_texture_buffers_of_the_wrong_size():
     """A table or border that does not match the face size is an error from the kernel itself
     (no read out of bounds), naming what it expected."""
