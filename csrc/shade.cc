@@ -1315,23 +1315,41 @@ ffi::Error normal_terms(ffi::ThreadPool& pool, const Rays<T>& rays, int64_t n, c
   constexpr int kTerms = 1 + 6 + 36;
   std::vector<double> part(size_t(nbands) * kTerms, 0.0);
   double* parts = part.data();
+  // One interface: each kRows x kRows tile first locates its rays' taps (the colour path's
+  // vectorized locate) and prefetches their texels, so that the per-pixel Jacobians read them from
+  // the cache. The sums run tile by tile, the same order whatever the thread count.
+  const bool fetch = !two.on && model != kDielectric;
   parallel_chunks(pool, nbands, [=](int64_t band) {
     double* acc = parts + band * kTerms;
     const int64_t r0 = band * kRows, r1 = std::min(H_, r0 + kRows);
-    for (int64_t p = r0 * width; p < r1 * width; ++p) {
-      T col[3], jac[3][6];
-      pixel_mean(tex, rays, prm, model, black, two, p, P, spp, col, jac);
-      const double w = double(sw[p]);
-      for (int c = 0; c < 3; ++c) {
-        const double res = w * (double(col[c]) - double(target[3 * p + c]));
-        double row[6];
-        for (int j = 0; j < 6; ++j) row[j] = w * double(jac[c][j]);
-        acc[0] += 0.5 * res * res;
-        for (int j = 0; j < 6; ++j) {
-          acc[1 + j] += row[j] * res;
-          for (int k = 0; k < 6; ++k) acc[7 + 6 * j + k] += row[j] * row[k];
+    TileRays<T> taps;
+    for (int64_t c0 = 0; c0 < width; c0 += kRows) {
+      const int64_t c1 = std::min(width, c0 + kRows), tw = c1 - c0;
+      if (fetch)
+        for (int64_t s = 0; s < spp; ++s) {
+          for (int64_t row = r0, i = 0; row < r1; ++row, i += tw) {
+            RowRays<T> rr;
+            rays.row(s * P + row * width + c0, tw, rr);
+            locate_rays(tex, rr, int(tw), prm, model, taps, int(i));
+          }
+          for (int i = 0, m = int((r1 - r0) * tw); i < m; ++i) prefetch_tile_ray(tex, taps, i);
         }
-      }
+      for (int64_t row = r0; row < r1; ++row)
+        for (int64_t p = row * width + c0, end = p + tw; p < end; ++p) {
+          T col[3], jac[3][6];
+          pixel_mean(tex, rays, prm, model, black, two, p, P, spp, col, jac);
+          const double w = double(sw[p]);
+          for (int c = 0; c < 3; ++c) {
+            const double res = w * (double(col[c]) - double(target[3 * p + c]));
+            double rw[6];
+            for (int j = 0; j < 6; ++j) rw[j] = w * double(jac[c][j]);
+            acc[0] += 0.5 * res * res;
+            for (int j = 0; j < 6; ++j) {
+              acc[1 + j] += rw[j] * res;
+              for (int k = 0; k < 6; ++k) acc[7 + 6 * j + k] += rw[j] * rw[k];
+            }
+          }
+        }
     }
   });
   double tot[kTerms] = {};

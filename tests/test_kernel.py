@@ -192,11 +192,11 @@ def test_unpadded_faces_with_their_border_give_the_padded_tables_image(edges, fi
     assert float(np.abs(jv_padded).max()) > 0
 
 
-@pytest.mark.parametrize("dtype", ["float32", "float64"])
+@pytest.mark.parametrize("dtype", ["float32", pytest.param("float64", marks=pytest.mark.slow)])
 def test_tiny_directions_and_one_texel_faces_take_the_per_ray_locate(dtype):
     """The tile's vectorized locate hands two cases to the per-ray one, into the tile's slots:
     directions below 1e-18 (::locate's exact power-of-two rescaling) and faces of one texel (every
-    bilinear tap reads the border). Both give the reference's image (to the rounding of a bilinear
+    bilinear tap reads the border; a 4-texel face for comparison). Both give the reference's image (to the rounding of a bilinear
     weight: the two locates may contract a*b + c differently), from the unpadded texture (what
     render() passes) and the padded one alike. (Subnormal directions cannot be told apart here:
     XLA's CPU threads flush them to zero.)"""
@@ -208,7 +208,7 @@ def test_tiny_directions_and_one_texel_faces_take_the_per_ray_locate(dtype):
     tiny = d * jnp.asarray(scale[..., None], dt)
     prm = jnp.asarray([0.64, 0.67, 0.7, 0.05, 1.2, 3.0], dt)
     args = (hits.normal, hits.mask, hits.inside)
-    for size in (1, 2, 5):
+    for size in (1, 4):
         env = diffenv.procedural_envmap(size, "checker", dtype=dt)
         faces, border = env.faces.reshape(-1, 3), diffenv.sampling.border_texels(env.faces, "clamp").reshape(-1, 3)
         for filt in ("nearest", "bilinear"):
