@@ -362,8 +362,8 @@ inline void normalize_s(S* v) {
 }
 
 // A ray's lookups, located but not yet read: the reflection (or background) tap and one
-// refraction tap per channel. Splitting the work lets a tile locate all its taps, prefetch their
-// texels and only then read them (the texel loads miss the cache otherwise: 19 MB at 512^2).
+// refraction tap per channel (shade_ray, per ray; the colour path's tiles keep theirs as separate
+// components in TileRays, locate them all, prefetch their texels and only then read them).
 template <typename T>
 struct RayTaps {
   Tap<T> a;     // along the reflection (hits) or the ray (misses, skybox)
@@ -404,27 +404,6 @@ inline void locate_ray(const Texture<T>& tex, const T* I, const T* n_out, bool h
       rt.t[c] = tex.locate(e * I[0] - f * N[0], e * I[1] - f * N[1], e * I[2] - f * N[2]);
     }
   }
-}
-
-template <typename T>
-inline void prefetch_tap(const Texture<T>& tex, const Tap<T>& tp) {
-  if (tp.zero || tp.edge) return;  // a border tap (rare) is not prefetched
-  const T* row = tex.table + tp.base * tex.nc;
-  __builtin_prefetch(row);
-  if (tex.bilinear) {
-    const int64_t next = tex.row() * tex.nc;
-    __builtin_prefetch(row + 2 * tex.nc - 1);  // a tap's two texels may straddle two cache lines
-    __builtin_prefetch(row + next);
-    __builtin_prefetch(row + next + 2 * tex.nc - 1);
-  }
-}
-
-template <typename T>
-inline void prefetch_ray(const Texture<T>& tex, const RayTaps<T>& rt) {
-  prefetch_tap(tex, rt.a);
-  if (rt.kind == 0) return;
-  for (int c = 0; c < 3; ++c)
-    if (!(rt.tir >> c & 1)) prefetch_tap(tex, rt.t[c]);
 }
 
 template <typename T>
@@ -739,7 +718,7 @@ struct Rays {
 };
 
 // ---- The colour path over a tile, as separate components -----------------------------------------
-// The operations of locate_ray, Texture::locate, prefetch_ray and read_ray in their order, written
+// The operations of locate_ray, Texture::locate and read_ray in their order, written
 // as loops over the up to 16 rays of a tile row without branches, so that the compiler vectorizes
 // them (called per ray, the locates were a third of a render). The tile is 16 x 16 rays.
 
@@ -948,7 +927,7 @@ inline void prefetch_taps(const Texture<T>& tex, const TileTaps<T>& tt, int i) {
   }
 }
 
-// prefetch_ray then read_ray of tile slot i.
+// The prefetches of tile slot i's texels (a border tap, rare, is not prefetched), then read_ray of it.
 template <typename T>
 inline void prefetch_tile_ray(const Texture<T>& tex, const TileRays<T>& o, int i) {
   prefetch_taps(tex, o.a, i);
