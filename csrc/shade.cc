@@ -474,12 +474,11 @@ inline void st_gradient(T rx, T ry, T rz, T* ds, T* dt) {
   }
 }
 
-// One channel's lookup along r and its gradient g = d value / d r (zero for nearest and for the
-// zero direction, as the reference's derivatives).
+// One channel's lookup along r (tp: its tap, located along r) and its gradient g = d value / d r
+// (zero for nearest and for the zero direction, as the reference's derivatives).
 template <typename T>
-inline T lookup_gradient(const Texture<T>& tex, T rx, T ry, T rz, int64_t ch, T* g) {
+inline T lookup_gradient(const Texture<T>& tex, const Tap<T>& tp, T rx, T ry, T rz, int64_t ch, T* g) {
   g[0] = g[1] = g[2] = T(0);
-  const Tap<T> tp = tex.locate(rx, ry, rz);
   const T val = tex.read(tp, ch);
   if (tp.zero || !tex.bilinear) return val;
   T q[4];
@@ -499,13 +498,24 @@ inline T lookup_gradient(const Texture<T>& tex, T rx, T ry, T rz, int64_t ch, T*
 // shade_ray and the Jacobian jac[c][j] = d col[c] / d prm[j] (prm = eta_0..2, bias, scale, power)
 // of the reference's derivatives (the documented conventions: the clamp's derivative 1 on [0, 1],
 // safe_pow's zero power derivative at base 0, zero at TIR and where pow overflows).
+// Where shade_ray_jac's taps come from: located per ray here, or a tile's (LocatedInTile).
 template <typename T>
+struct LocatePerRay {
+  inline void colour(const Texture<T>& tex, const T* I, const T* n_out, bool hit, bool inside, const T* prm, int64_t model, bool black,
+                     T* col) const {
+    shade_ray(tex, I, n_out, hit, inside, prm, model, black, col);
+  }
+  inline Tap<T> reflection(const Texture<T>& tex, const T* r) const { return tex.locate(r[0], r[1], r[2]); }
+  inline Tap<T> refraction(const Texture<T>& tex, int, const T* r) const { return tex.locate(r[0], r[1], r[2]); }
+};
+
+template <typename T, typename Loc = LocatePerRay<T>>
 inline void shade_ray_jac(const Texture<T>& tex, const T* I, const T* n_out, bool hit, bool inside, const T* prm, int64_t model,
-                          bool tir_black, T* col, T (*jac)[6]) {
+                          bool tir_black, T* col, T (*jac)[6], const Loc& loc = Loc()) {
   for (int c = 0; c < 3; ++c)
     for (int j = 0; j < 6; ++j) jac[c][j] = T(0);
   if (model == kSkybox || model == kMirror || !hit) {
-    shade_ray(tex, I, n_out, hit, inside, prm, model, tir_black, col);
+    loc.colour(tex, I, n_out, hit, inside, prm, model, tir_black, col);
     return;
   }
   const T sgn = inside ? T(-1) : T(1);
@@ -514,7 +524,7 @@ inline void shade_ray_jac(const Texture<T>& tex, const T* I, const T* n_out, boo
   const T two_d = T(2) * d;
   T Ad[3];
   for (int i = 0; i < 3; ++i) Ad[i] = I[i] - two_d * N[i];
-  const Tap<T> ta = tex.locate(Ad[0], Ad[1], Ad[2]);
+  const Tap<T> ta = loc.reflection(tex, Ad);
   T A[3];
   for (int c = 0; c < 3; ++c) A[c] = tex.read(ta, c);
   T w = T(0), dw[3] = {T(0), T(0), T(0)};
@@ -554,7 +564,8 @@ inline void shade_ray_jac(const Texture<T>& tex, const T* I, const T* n_out, boo
       const T dsq = k > 0 ? dk / (T(2) * sq) : T(0);
       const T df = d * de + dsq;
       T g[3];
-      v = lookup_gradient(tex, e * I[0] - f * N[0], e * I[1] - f * N[1], e * I[2] - f * N[2], c, g);
+      const T r[3] = {e * I[0] - f * N[0], e * I[1] - f * N[1], e * I[2] - f * N[2]};
+      v = lookup_gradient(tex, loc.refraction(tex, c, r), r[0], r[1], r[2], c, g);
       for (int i = 0; i < 3; ++i) dv += g[i] * (de * I[i] - df * N[i]);
     }
     if (model == kFresnel) {
@@ -747,16 +758,16 @@ inline T sqrt_b(T x) {
   if constexpr (std::is_same_v<T, float>) return __builtin_sqrtf(x); else return __builtin_sqrt(x);
 }
 
-// Located taps of a tile (Tap without the clamp slopes, which only the Jacobians read; the flags
-// as 0 or 1 in T, a width the loops below vectorize).
+// Located taps of a tile (Tap as separate components; the flags as 0 or 1 in T, a width the loops
+// below vectorize).
 template <typename T>
 struct TileTaps {
   int32_t base[kTileRays];  // < 6 (S + 2)^2 < 2^31 (diffenv.limits.FACE_SIZE_MAX)
-  T au[kTileRays], av[kTileRays], edge[kTileRays], zero[kTileRays];
+  T au[kTileRays], av[kTileRays], cu[kTileRays], cv[kTileRays], edge[kTileRays], zero[kTileRays];
 
-  inline Tap<T> tap(int i) const { return Tap<T>{base[i], au[i], av[i], T(0), T(0), edge[i] != T(0), zero[i] != T(0)}; }
+  inline Tap<T> tap(int i) const { return Tap<T>{base[i], au[i], av[i], cu[i], cv[i], edge[i] != T(0), zero[i] != T(0)}; }
   inline void set(int i, const Tap<T>& tp) {
-    base[i] = int32_t(tp.base), au[i] = tp.au, av[i] = tp.av, edge[i] = T(tp.edge), zero[i] = T(tp.zero);
+    base[i] = int32_t(tp.base), au[i] = tp.au, av[i] = tp.av, cu[i] = tp.cu, cv[i] = tp.cv, edge[i] = T(tp.edge), zero[i] = T(tp.zero);
   }
 };
 
@@ -782,6 +793,8 @@ inline void locate_row(const Texture<T>& tex, const T* __restrict x, const T* __
   int32_t* __restrict base = o.base + off;
   T* __restrict aus = o.au + off;
   T* __restrict avs = o.av + off;
+  T* __restrict cus = o.cu + off;
+  T* __restrict cvs = o.cv + off;
   T* __restrict edges = o.edge + off;
   T* __restrict zeros = o.zero + off;
   auto vmax = [](T a, T b) { return a < b ? b : a; };  // std::max
@@ -816,13 +829,17 @@ inline void locate_row(const Texture<T>& tex, const T* __restrict x, const T* __
       const T v = t * Sf - T(0.5);
       const T fu0 = vmin(vmax(floor_b(u), T(-1)), Sf - T(1));
       const T fv0 = vmin(vmax(floor_b(v), T(-1)), Sf - T(1));
-      aus[i] = vmin(vmax(u - fu0, T(0)), T(1));
-      avs[i] = vmin(vmax(v - fv0, T(0)), T(1));
+      const T au = u - fu0, av = v - fv0;
+      aus[i] = vmin(vmax(au, T(0)), T(1));
+      avs[i] = vmin(vmax(av, T(0)), T(1));
+      // clip_slope: 1 inside (0, 1), 1/2 at 0 or 1 (exclusive cases: the sum is exact)
+      cus[i] = ((au > T(0)) & (au < T(1)) ? T(1) : T(0)) + ((au == T(0)) | (au == T(1)) ? T(0.5) : T(0));
+      cvs[i] = ((av > T(0)) & (av < T(1)) ? T(1) : T(0)) + ((av == T(0)) | (av == T(1)) ? T(0.5) : T(0));
       cu = fu0, cv = fv0;  // already in [-1, S - 1]
     } else {
       cu = vmin(vmax(floor_b(s * Sf), T(0)), Sf - T(1));
       cv = vmin(vmax(floor_b(t * Sf), T(0)), Sf - T(1));
-      aus[i] = avs[i] = T(0);
+      aus[i] = avs[i] = cus[i] = cvs[i] = T(0);
     }
     const int32_t c = int32_t(cu == cu ? cu : T(0)) + 1;
     const int32_t r = int32_t(cv == cv ? cv : T(0)) + 1;
@@ -954,6 +971,54 @@ inline void read_tile_ray(const Texture<T>& tex, const TileRays<T>& o, int i, bo
 
 #pragma GCC pop_options
 
+// shade_ray_jac's taps from a tile: slot i of o, located by locate_rays. A refraction the tile
+// found in TIR but shade_ray_jac does not (k within a rounding of 0) is located here instead.
+template <typename T>
+struct LocatedInTile {
+  const TileRays<T>* o;
+  int i;
+  inline void colour(const Texture<T>& tex, const T*, const T*, bool, bool, const T*, int64_t, bool black, T* col) const {
+    read_tile_ray(tex, *o, i, black, col);
+  }
+  inline Tap<T> reflection(const Texture<T>&, const T*) const { return o->a.tap(i); }
+  inline Tap<T> refraction(const Texture<T>& tex, int c, const T* r) const {
+    return (o->tir[i] >> c & 1) ? tex.locate(r[0], r[1], r[2]) : o->t[c].tap(i);
+  }
+};
+
+// pixel_mean with Jacobians for the tile of rows r0 <= row < r1 and columns c0 <= col < c0 + tw
+// (one interface, not the dielectric): per sample, the tile's taps are located (locate_rays) and
+// their texels prefetched, then each ray's colour and Jacobian computed from them (shade_ray_jac),
+// summed over the samples in pixel_mean's order and divided by their count. Slot i = (row - r0) *
+// tw + (column - c0) of col (3 per slot) and jac (18 per slot).
+template <typename T>
+inline void tile_jacobians(const Texture<T>& tex, const Rays<T>& rays, const T* prm, int64_t model, bool black, int64_t P, int64_t width,
+                           int64_t spp, int64_t r0, int64_t r1, int64_t c0, int64_t tw, TileRays<T>& taps, T* col, T* jac) {
+  const int m = int((r1 - r0) * tw);
+  for (int64_t s = 0; s < spp; ++s) {
+    RowRays<T> rr[16];
+    for (int64_t row = r0, i = 0; row < r1; ++row, i += tw) {
+      rays.row(s * P + row * width + c0, tw, rr[row - r0]);
+      locate_rays(tex, rr[row - r0], int(tw), prm, model, taps, int(i));
+    }
+    for (int i = 0; i < m; ++i) prefetch_tile_ray(tex, taps, i);
+    for (int i = 0; i < m; ++i) {
+      const RowRays<T>& q = rr[i / tw];
+      const int64_t j = i % tw;
+      const T I[3] = {q.d[0][j], q.d[1][j], q.d[2][j]}, n[3] = {q.n[0][j], q.n[1][j], q.n[2][j]};
+      T cr[3], jr[3][6];
+      shade_ray_jac(tex, I, n, q.hit[j], q.inside[j], prm, model, black, cr, jr, LocatedInTile<T>{&taps, i});
+      for (int c = 0; c < 3; ++c) {
+        col[3 * i + c] = s == 0 ? cr[c] : col[3 * i + c] + cr[c];
+        for (int k = 0; k < 6; ++k) jac[18 * i + 6 * c + k] = s == 0 ? jr[c][k] : jac[18 * i + 6 * c + k] + jr[c][k];
+      }
+    }
+  }
+  const T count = T(spp);
+  for (int i = 0; i < 3 * m; ++i) col[i] /= count;
+  for (int i = 0; i < 18 * m; ++i) jac[i] /= count;
+}
+
 // diffenv.inside.through_xyz for one ray entering at p along the unit dir: the exit direction
 // (out) and weight. A ray stops at its exit or when it finds no surface (lost); one still inside
 // after `bounces` internal reflections leaves along its last direction (weight 0 with tir black).
@@ -995,7 +1060,7 @@ inline T lookup_s(const Texture<T>& tex, const T* r, int64_t ch) {
 template <typename T>
 inline Dual<T> lookup_s(const Texture<T>& tex, const Dual<T>* r, int64_t ch) {
   T g[3];
-  Dual<T> out(lookup_gradient(tex, r[0].v, r[1].v, r[2].v, ch, g));
+  Dual<T> out(lookup_gradient(tex, tex.locate(r[0].v, r[1].v, r[2].v), r[0].v, r[1].v, r[2].v, ch, g));
   for (int i = 0; i < 4; ++i) out.d[i] = g[0] * r[0].d[i] + g[1] * r[1].d[i] + g[2] * r[2].d[i];
   return out;
 }
@@ -1260,6 +1325,26 @@ ffi::Error run(ffi::ThreadPool& pool, const Rays<T>& rays, int64_t n, const Text
     });
     return ffi::Error::Success();
   }
+  if (jac != nullptr && !two.on && model != kDielectric) {
+    // Colours and Jacobians, one interface: tile_jacobians (the taps located in vectorized loops).
+    parallel_chunks(pool, nbands, [=](int64_t band) {
+      TileRays<T> taps;
+      std::vector<T> buf(size_t(kTile * kTile) * 21);
+      T* col = buf.data();
+      T* jc = col + 3 * kTile * kTile;
+      const int64_t r0 = band * kTile, r1 = std::min(H, r0 + kTile);
+      for (int64_t c0 = 0; c0 < width; c0 += kTile) {
+        const int64_t tw = std::min(width, c0 + kTile) - c0;
+        tile_jacobians(tex, rays, prm, model, black, P, width, spp, r0, r1, c0, tw, taps, col, jc);
+        for (int64_t row = r0, i = 0; row < r1; ++row)
+          for (int64_t p = row * width + c0, end = p + tw; p < end; ++p, ++i) {
+            for (int c = 0; c < 3; ++c) o[3 * p + c] = col[3 * i + c];
+            for (int k = 0; k < 18; ++k) jac[18 * p + k] = jc[18 * i + k];
+          }
+      }
+    });
+    return ffi::Error::Success();
+  }
   parallel_chunks(pool, nbands, [=](int64_t band) {
     const int64_t r0 = band * kTile, r1 = std::min(H, r0 + kTile);
     for (int64_t c0 = 0; c0 < width; c0 += kTile) {
@@ -1294,41 +1379,44 @@ ffi::Error normal_terms(ffi::ThreadPool& pool, const Rays<T>& rays, int64_t n, c
   constexpr int kTerms = 1 + 6 + 36;
   std::vector<double> part(size_t(nbands) * kTerms, 0.0);
   double* parts = part.data();
-  // One interface: each kRows x kRows tile first locates its rays' taps (the colour path's
-  // vectorized locate) and prefetches their texels, so that the per-pixel Jacobians read them from
-  // the cache. The sums run tile by tile, the same order whatever the thread count.
-  const bool fetch = !two.on && model != kDielectric;
+  // One interface (not the dielectric): tile by tile (tile_jacobians: the taps located in the
+  // colour path's vectorized loops and prefetched before the Jacobians read them). The sums run
+  // tile by tile, pixel by pixel, in the same order whatever the thread count.
+  const bool tiles = !two.on && model != kDielectric;
+  static_assert(kRows * kRows == kTileRays, "a band's tiles are kRows x kRows");
   parallel_chunks(pool, nbands, [=](int64_t band) {
     double* acc = parts + band * kTerms;
+    auto add = [acc, sw, target](int64_t p, const T* col, const T* jac) {
+      const double w = double(sw[p]);
+      for (int c = 0; c < 3; ++c) {
+        const double res = w * (double(col[c]) - double(target[3 * p + c]));
+        double rw[6];
+        for (int j = 0; j < 6; ++j) rw[j] = w * double(jac[6 * c + j]);
+        acc[0] += 0.5 * res * res;
+        for (int j = 0; j < 6; ++j) {
+          acc[1 + j] += rw[j] * res;
+          for (int k = 0; k < 6; ++k) acc[7 + 6 * j + k] += rw[j] * rw[k];
+        }
+      }
+    };
     const int64_t r0 = band * kRows, r1 = std::min(H_, r0 + kRows);
+    if (!tiles) {
+      for (int64_t p = r0 * width; p < r1 * width; ++p) {
+        T col[3], jac[3][6];
+        pixel_mean(tex, rays, prm, model, black, two, p, P, spp, col, jac);
+        add(p, col, &jac[0][0]);
+      }
+      return;
+    }
     TileRays<T> taps;
+    std::vector<T> buf(size_t(kTileRays) * 21);
+    T* col = buf.data();
+    T* jac = col + 3 * kTileRays;
     for (int64_t c0 = 0; c0 < width; c0 += kRows) {
-      const int64_t c1 = std::min(width, c0 + kRows), tw = c1 - c0;
-      if (fetch)
-        for (int64_t s = 0; s < spp; ++s) {
-          for (int64_t row = r0, i = 0; row < r1; ++row, i += tw) {
-            RowRays<T> rr;
-            rays.row(s * P + row * width + c0, tw, rr);
-            locate_rays(tex, rr, int(tw), prm, model, taps, int(i));
-          }
-          for (int i = 0, m = int((r1 - r0) * tw); i < m; ++i) prefetch_tile_ray(tex, taps, i);
-        }
-      for (int64_t row = r0; row < r1; ++row)
-        for (int64_t p = row * width + c0, end = p + tw; p < end; ++p) {
-          T col[3], jac[3][6];
-          pixel_mean(tex, rays, prm, model, black, two, p, P, spp, col, jac);
-          const double w = double(sw[p]);
-          for (int c = 0; c < 3; ++c) {
-            const double res = w * (double(col[c]) - double(target[3 * p + c]));
-            double rw[6];
-            for (int j = 0; j < 6; ++j) rw[j] = w * double(jac[c][j]);
-            acc[0] += 0.5 * res * res;
-            for (int j = 0; j < 6; ++j) {
-              acc[1 + j] += rw[j] * res;
-              for (int k = 0; k < 6; ++k) acc[7 + 6 * j + k] += rw[j] * rw[k];
-            }
-          }
-        }
+      const int64_t tw = std::min(width, c0 + kRows) - c0;
+      tile_jacobians(tex, rays, prm, model, black, P, width, spp, r0, r1, c0, tw, taps, col, jac);
+      for (int64_t row = r0, i = 0; row < r1; ++row)
+        for (int64_t p = row * width + c0, end = p + tw; p < end; ++p, ++i) add(p, col + 3 * i, jac + 18 * i);
     }
   });
   double tot[kTerms] = {};
