@@ -733,7 +733,9 @@ struct Rays {
 // as loops over the up to 16 rays of a tile row without branches, so that the compiler vectorizes
 // them (called per ray, the locates were a third of a render). The tile is 16 x 16 rays.
 
-constexpr int kTileRays = 256;
+constexpr int kTileSide = 16;  // a tile is kTileSide x kTileSide rays
+constexpr int kTileRays = kTileSide * kTileSide;
+static_assert(kTileSide <= 16, "a tile row fits one RowRays");
 
 // The loops below select between values computed on both sides; -fno-trapping-math lets GCC keep
 // them so (with trapping math it moves a guarded division back under its condition, and the loop
@@ -986,22 +988,30 @@ struct LocatedInTile {
   }
 };
 
-// pixel_mean with Jacobians for the tile of rows r0 <= row < r1 and columns c0 <= col < c0 + tw
-// (one interface, not the dielectric): per sample, the tile's taps are located (locate_rays) and
-// their texels prefetched, then each ray's colour and Jacobian computed from them (shade_ray_jac),
-// summed over the samples in pixel_mean's order and divided by their count. Slot i = (row - r0) *
-// tw + (column - c0) of col (3 per slot) and jac (18 per slot).
+// Sample s of the tile of rows r0 <= row < r1 and columns c0 <= col < c0 + tw (at most kTileSide
+// each): its rays (rr, one RowRays per row), their taps located (locate_rays) into slot
+// i = (row - r0) * tw + (col - c0) of taps, and the taps' texels prefetched.
+template <typename T>
+inline void locate_tile(const Texture<T>& tex, const Rays<T>& rays, const T* prm, int64_t model, int64_t s, int64_t P, int64_t width,
+                        int64_t r0, int64_t r1, int64_t c0, int64_t tw, TileRays<T>& taps, RowRays<T>* rr) {
+  for (int64_t row = r0, i = 0; row < r1; ++row, i += tw) {
+    rays.row(s * P + row * width + c0, tw, rr[row - r0]);
+    locate_rays(tex, rr[row - r0], int(tw), prm, model, taps, int(i));
+  }
+  for (int i = 0, m = int((r1 - r0) * tw); i < m; ++i) prefetch_tile_ray(tex, taps, i);
+}
+
+// pixel_mean with Jacobians for a tile (locate_tile's; one interface, not the dielectric): per
+// sample, each ray's colour and Jacobian computed from the tile's taps (shade_ray_jac), summed over
+// the samples in pixel_mean's order and divided by their count, into slot i of col (3 per slot)
+// and jac (18 per slot).
 template <typename T>
 inline void tile_jacobians(const Texture<T>& tex, const Rays<T>& rays, const T* prm, int64_t model, bool black, int64_t P, int64_t width,
                            int64_t spp, int64_t r0, int64_t r1, int64_t c0, int64_t tw, TileRays<T>& taps, T* col, T* jac) {
   const int m = int((r1 - r0) * tw);
   for (int64_t s = 0; s < spp; ++s) {
-    RowRays<T> rr[16];
-    for (int64_t row = r0, i = 0; row < r1; ++row, i += tw) {
-      rays.row(s * P + row * width + c0, tw, rr[row - r0]);
-      locate_rays(tex, rr[row - r0], int(tw), prm, model, taps, int(i));
-    }
-    for (int i = 0; i < m; ++i) prefetch_tile_ray(tex, taps, i);
+    RowRays<T> rr[kTileSide];
+    locate_tile(tex, rays, prm, model, s, P, width, r0, r1, c0, tw, taps, rr);
     for (int i = 0; i < m; ++i) {
       const RowRays<T>& q = rr[i / tw];
       const int64_t j = i % tw;
@@ -1017,6 +1027,23 @@ inline void tile_jacobians(const Texture<T>& tex, const Rays<T>& rays, const T* 
   const T count = T(spp);
   for (int i = 0; i < 3 * m; ++i) col[i] /= count;
   for (int i = 0; i < 18 * m; ++i) jac[i] /= count;
+}
+
+// tile_jacobians over the tiles of the band of rows r0 <= row < r1 (at most kTileSide), calling
+// use(p, colour (3), Jacobian (18)) per pixel p, tile by tile and row by row within a tile.
+template <typename T, typename F>
+inline void band_jacobians(const Texture<T>& tex, const Rays<T>& rays, const T* prm, int64_t model, bool black, int64_t P, int64_t width,
+                           int64_t spp, int64_t r0, int64_t r1, F use) {
+  TileRays<T> taps;
+  std::vector<T> buf(size_t(kTileRays) * 21);
+  T* col = buf.data();
+  T* jac = col + 3 * kTileRays;
+  for (int64_t c0 = 0; c0 < width; c0 += kTileSide) {
+    const int64_t tw = std::min<int64_t>(width, c0 + kTileSide) - c0;
+    tile_jacobians(tex, rays, prm, model, black, P, width, spp, r0, r1, c0, tw, taps, col, jac);
+    for (int64_t row = r0, i = 0; row < r1; ++row)
+      for (int64_t p = row * width + c0, end = p + tw; p < end; ++p, ++i) use(p, col + 3 * i, jac + 18 * i);
+  }
 }
 
 // diffenv.inside.through_xyz for one ray entering at p along the unit dir: the exit direction
@@ -1289,7 +1316,7 @@ ffi::Error run(ffi::ThreadPool& pool, const Rays<T>& rays, int64_t n, const Text
   const bool black = a.tir == 1;
   // Pixels go in bands of kTile rows, each band in kTile x kTile tiles: neighbouring pixels look up
   // neighbouring texels, and a tile's texels stay in cache (row order cost 1.3-2x at 512^2).
-  constexpr int64_t kTile = 16;
+  constexpr int64_t kTile = kTileSide;
   const int64_t H = P / width;
   const int64_t nbands = (H + kTile - 1) / kTile;
   if (jac == nullptr && !two.on && model != kDielectric) {
@@ -1305,12 +1332,8 @@ ffi::Error run(ffi::ThreadPool& pool, const Rays<T>& rays, int64_t n, const Text
         const int m = int((r1 - r0) * tw);
         // Tile slot i = (row - r0) * tw + (column - c0), walked row by row (no integer division).
         for (int64_t s = 0; s < spp; ++s) {
-          for (int64_t row = r0, i = 0; row < r1; ++row, i += tw) {
-            RowRays<T> rr;
-            rays.row(s * P + row * width + c0, tw, rr);
-            locate_rays(tex, rr, int(tw), prm, model, taps, int(i));
-          }
-          for (int i = 0; i < m; ++i) prefetch_tile_ray(tex, taps, i);
+          RowRays<T> rr[kTile];
+          locate_tile(tex, rays, prm, model, s, P, width, r0, r1, c0, tw, taps, rr);
           for (int i = 0; i < m; ++i) {
             T col[3];
             read_tile_ray(tex, taps, i, black, col);
@@ -1328,20 +1351,11 @@ ffi::Error run(ffi::ThreadPool& pool, const Rays<T>& rays, int64_t n, const Text
   if (jac != nullptr && !two.on && model != kDielectric) {
     // Colours and Jacobians, one interface: tile_jacobians (the taps located in vectorized loops).
     parallel_chunks(pool, nbands, [=](int64_t band) {
-      TileRays<T> taps;
-      std::vector<T> buf(size_t(kTile * kTile) * 21);
-      T* col = buf.data();
-      T* jc = col + 3 * kTile * kTile;
       const int64_t r0 = band * kTile, r1 = std::min(H, r0 + kTile);
-      for (int64_t c0 = 0; c0 < width; c0 += kTile) {
-        const int64_t tw = std::min(width, c0 + kTile) - c0;
-        tile_jacobians(tex, rays, prm, model, black, P, width, spp, r0, r1, c0, tw, taps, col, jc);
-        for (int64_t row = r0, i = 0; row < r1; ++row)
-          for (int64_t p = row * width + c0, end = p + tw; p < end; ++p, ++i) {
-            for (int c = 0; c < 3; ++c) o[3 * p + c] = col[3 * i + c];
-            for (int k = 0; k < 18; ++k) jac[18 * p + k] = jc[18 * i + k];
-          }
-      }
+      band_jacobians(tex, rays, prm, model, black, P, width, spp, r0, r1, [=](int64_t p, const T* col, const T* jc) {
+        for (int c = 0; c < 3; ++c) o[3 * p + c] = col[c];
+        for (int k = 0; k < 18; ++k) jac[18 * p + k] = jc[k];
+      });
     });
     return ffi::Error::Success();
   }
@@ -1374,7 +1388,7 @@ ffi::Error normal_terms(ffi::ThreadPool& pool, const Rays<T>& rays, int64_t n, c
                         const T* sw, T* cost, T* g, T* H, Attrs a, const Two<T>& two) {
   const int64_t P = n / a.spp, width = a.width, H_ = P / width, spp = a.spp, model = a.model;
   const bool black = a.tir == 1;
-  constexpr int64_t kRows = 16;
+  constexpr int64_t kRows = kTileSide;
   const int64_t nbands = (H_ + kRows - 1) / kRows;
   constexpr int kTerms = 1 + 6 + 36;
   std::vector<double> part(size_t(nbands) * kTerms, 0.0);
@@ -1383,7 +1397,6 @@ ffi::Error normal_terms(ffi::ThreadPool& pool, const Rays<T>& rays, int64_t n, c
   // colour path's vectorized loops and prefetched before the Jacobians read them). The sums run
   // tile by tile, pixel by pixel, in the same order whatever the thread count.
   const bool tiles = !two.on && model != kDielectric;
-  static_assert(kRows * kRows == kTileRays, "a band's tiles are kRows x kRows");
   parallel_chunks(pool, nbands, [=](int64_t band) {
     double* acc = parts + band * kTerms;
     auto add = [acc, sw, target](int64_t p, const T* col, const T* jac) {
@@ -1408,16 +1421,7 @@ ffi::Error normal_terms(ffi::ThreadPool& pool, const Rays<T>& rays, int64_t n, c
       }
       return;
     }
-    TileRays<T> taps;
-    std::vector<T> buf(size_t(kTileRays) * 21);
-    T* col = buf.data();
-    T* jac = col + 3 * kTileRays;
-    for (int64_t c0 = 0; c0 < width; c0 += kRows) {
-      const int64_t tw = std::min(width, c0 + kRows) - c0;
-      tile_jacobians(tex, rays, prm, model, black, P, width, spp, r0, r1, c0, tw, taps, col, jac);
-      for (int64_t row = r0, i = 0; row < r1; ++row)
-        for (int64_t p = row * width + c0, end = p + tw; p < end; ++p, ++i) add(p, col + 3 * i, jac + 18 * i);
-    }
+    band_jacobians(tex, rays, prm, model, black, P, width, spp, r0, r1, add);
   });
   double tot[kTerms] = {};
   for (int64_t b = 0; b < nbands; ++b)
