@@ -364,6 +364,12 @@ inline void normalize_s(S* v) {
 // A ray's lookups, located but not yet read: the reflection (or background) tap and one
 // refraction tap per channel (shade_ray, per ray; the colour path's tiles keep theirs as separate
 // components in TileRays, locate them all, prefetch their texels and only then read them).
+// Whether a ray's colour reads its reflection (or background) tap: always but for glass (kind 1),
+// whose colour reads it only in a channel in TIR that shows the reflection (not black). The
+// reflection of a sphere samples the whole map, so its texels are mostly cache misses, and
+// reading them for nothing cost glass renders about a third of their time.
+inline bool needs_a(uint8_t kind, uint8_t tir, bool tir_black) { return kind != 1 || (tir != 0 && !tir_black); }
+
 template <typename T>
 struct RayTaps {
   Tap<T> a;     // along the reflection (hits) or the ray (misses, skybox)
@@ -408,8 +414,9 @@ inline void locate_ray(const Texture<T>& tex, const T* I, const T* n_out, bool h
 
 template <typename T>
 inline void read_ray(const Texture<T>& tex, const RayTaps<T>& rt, bool tir_black, T* col) {
-  T A[3];
-  for (int c = 0; c < 3; ++c) A[c] = tex.read(rt.a, c);
+  T A[3] = {T(0), T(0), T(0)};
+  if (needs_a(rt.kind, rt.tir, tir_black))
+    for (int c = 0; c < 3; ++c) A[c] = tex.read(rt.a, c);
   if (rt.kind == 0) {
     for (int c = 0; c < 3; ++c) col[c] = A[c];
     return;
@@ -524,9 +531,17 @@ inline void shade_ray_jac(const Texture<T>& tex, const T* I, const T* n_out, boo
   const T two_d = T(2) * d;
   T Ad[3];
   for (int i = 0; i < 3; ++i) Ad[i] = I[i] - two_d * N[i];
-  const Tap<T> ta = loc.reflection(tex, Ad);
-  T A[3];
-  for (int c = 0; c < 3; ++c) A[c] = tex.read(ta, c);
+  // The reflection's colour, read where it is used (needs_a): the Fresnel blend, or a channel in
+  // TIR that shows it.
+  T A[3] = {T(0), T(0), T(0)};
+  bool have_a = false;
+  auto read_a = [&]() {
+    if (have_a) return;
+    const Tap<T> ta = loc.reflection(tex, Ad);
+    for (int c = 0; c < 3; ++c) A[c] = tex.read(ta, c);
+    have_a = true;
+  };
+  if (model == kFresnel) read_a();
   T w = T(0), dw[3] = {T(0), T(0), T(0)};
   if (model == kFresnel) {
     const T bias = prm[3], scale = prm[4], power = prm[5];
@@ -556,6 +571,7 @@ inline void shade_ray_jac(const Texture<T>& tex, const T* I, const T* n_out, boo
     const T k = T(1) - e * e * (T(1) - d * d);
     T v, dv = T(0);
     if (k < 0) {
+      if (!tir_black) read_a();
       v = tir_black ? T(0) : A[c];
     } else {
       const T sq = k > 0 ? std::sqrt(k) : T(0);
@@ -620,6 +636,46 @@ struct Two {
   bool exit_fresnel;
 };
 
+// The unit directions of m <= 16 camera rays of one image row, columns c0 .. c0 + m - 1, at height
+// y (diffenv.Camera.rays at pixel centres; th = tan(fov_y / 2), aspect = width / height). Outside the
+// no-trapping-math section below: there, GCC 12 leaves this loop scalar.
+template <typename T>
+__attribute__((noinline)) void camera_dirs(const T* basis, T y, T th, T aspect, int64_t W, int32_t c0, int32_t m, T* __restrict d0s,
+                                           T* __restrict d1s, T* __restrict d2s) {
+  const T b0 = basis[0], b1 = basis[1], b2 = basis[2], u0 = basis[3], u1 = basis[4], u2 = basis[5];
+  const T w0 = basis[6], w1 = basis[7], w2 = basis[8];
+  for (int32_t i = 0; i < m; ++i) {  // image sizes are far below 2^31 (diffenv.limits)
+    const T x = (T(2) * (T(c0 + i) + T(0.5)) / T(W) - T(1)) * th * aspect;
+    const T d0 = x * b0 + y * u0 - w0, d1 = x * b1 + y * u1 - w1, d2 = x * b2 + y * u2 - w2;
+    const T len = std::sqrt(d0 * d0 + d1 * d1 + d2 * d2);
+    d0s[i] = d0 / len, d1s[i] = d1 / len, d2s[i] = d2 / len;
+  }
+}
+
+// The loops below select between values computed on both sides; -fno-trapping-math lets GCC keep
+// them so (with trapping math it moves a guarded division back under its condition, and the loop
+// stays scalar). Values are unchanged: no operation is reassociated or contracted differently, and
+// nothing here reads the floating-point exception flags. Only this section, from the rays to the
+// tile's reads (globally, the option slowed the scalar shading; the camera's sphere hits in
+// Rays::row stayed scalar without it).
+#pragma GCC push_options
+#pragma GCC optimize("no-trapping-math")
+
+// fabs, floor and sqrt as builtins: the std:: functions, compiled outside this section, would not
+// be inlined into it.
+template <typename T>
+inline T abs_b(T x) {
+  if constexpr (std::is_same_v<T, float>) return __builtin_fabsf(x); else return __builtin_fabs(x);
+}
+template <typename T>
+inline T floor_b(T x) {
+  if constexpr (std::is_same_v<T, float>) return __builtin_floorf(x); else return __builtin_floor(x);
+}
+template <typename T>
+inline T sqrt_b(T x) {
+  if constexpr (std::is_same_v<T, float>) return __builtin_sqrtf(x); else return __builtin_sqrt(x);
+}
+
 // ---- The rays the shading reads ----------------------------------------------------------------
 // Given per ray (diffenv.geometry_pass's directions and hits), or computed here per pixel at
 // spp = 1 from the camera (diffenv.Camera.rays at pixel centres) and, where the scene has one, a
@@ -679,21 +735,13 @@ struct Rays {
     }
     const int64_t rw = k0 / W, c0 = k0 - rw * W;
     const T y = (T(1) - T(2) * (T(rw) + T(0.5)) / T(H)) * th;
-    const T b0 = basis[0], b1 = basis[1], b2 = basis[2], u0 = basis[3], u1 = basis[4], u2 = basis[5];
-    const T w0 = basis[6], w1 = basis[7], w2 = basis[8];
     const T cx = sphere.c[0], cy = sphere.c[1], cz = sphere.c[2], rad = sphere.r;
     const T ox = eye[0] - cx, oy = eye[1] - cy, oz = eye[2] - cz;
     const T r2 = rad * rad, cc = (ox * ox + oy * oy + oz * oz) - r2;
     T* d0s = o.d[0];
     T* d1s = o.d[1];
     T* d2s = o.d[2];
-    const int32_t c0i = int32_t(c0);  // image sizes are far below 2^31 (diffenv.limits)
-    for (int32_t i = 0; i < int32_t(m); ++i) {
-      const T x = (T(2) * (T(c0i + i) + T(0.5)) / T(W) - T(1)) * th * aspect;
-      const T d0 = x * b0 + y * u0 - w0, d1 = x * b1 + y * u1 - w1, d2 = x * b2 + y * u2 - w2;
-      const T len = std::sqrt(d0 * d0 + d1 * d1 + d2 * d2);
-      d0s[i] = d0 / len, d1s[i] = d1 / len, d2s[i] = d2 / len;
-    }
+    camera_dirs(basis, y, th, aspect, W, int32_t(c0), int32_t(m), d0s, d1s, d2s);  // c0, m < 2^31 (diffenv.limits)
     if (!object) {  // every ray misses: Hits.build's neutral values
       for (int64_t i = 0; i < m; ++i) {
         o.n[0][i] = T(0), o.n[1][i] = T(0), o.n[2][i] = T(1), o.hit[i] = o.inside[i] = false;
@@ -709,7 +757,7 @@ struct Rays {
       const T b = ox * d0 + oy * d1 + oz * d2;
       const T p0 = ox - b * d0, p1 = oy - b * d1, p2 = oz - b * d2;
       const T disc = r2 - (p0 * p0 + p1 * p1 + p2 * p2);
-      const T sq = std::sqrt(disc > T(0) ? disc : T(0));  // safe_sqrt: 0 where disc <= 0
+      const T sq = sqrt_b(disc > T(0) ? disc : T(0));  // safe_sqrt: 0 where disc <= 0
       const T q = -b - (b >= T(0) ? T(1) : T(-1)) * sq;
       const T ta = q != T(0) ? cc / (q != T(0) ? q : T(1)) : T(0);
       const T t0 = ta < q ? ta : (q < ta ? q : (ta + q) * T(0.5));  // min_s, max_s
@@ -737,29 +785,6 @@ constexpr int kTileSide = 16;  // a tile is kTileSide x kTileSide rays
 constexpr int kTileRays = kTileSide * kTileSide;
 static_assert(kTileSide <= 16, "a tile row fits one RowRays");
 
-// The loops below select between values computed on both sides; -fno-trapping-math lets GCC keep
-// them so (with trapping math it moves a guarded division back under its condition, and the loop
-// stays scalar). Values are unchanged: no operation is reassociated or contracted differently, and
-// nothing here reads the floating-point exception flags. Only this section (globally, the option
-// slowed the scalar shading).
-#pragma GCC push_options
-#pragma GCC optimize("no-trapping-math")
-
-// fabs, floor and sqrt as builtins: the std:: functions, compiled outside this section, would not
-// be inlined into it.
-template <typename T>
-inline T abs_b(T x) {
-  if constexpr (std::is_same_v<T, float>) return __builtin_fabsf(x); else return __builtin_fabs(x);
-}
-template <typename T>
-inline T floor_b(T x) {
-  if constexpr (std::is_same_v<T, float>) return __builtin_floorf(x); else return __builtin_floor(x);
-}
-template <typename T>
-inline T sqrt_b(T x) {
-  if constexpr (std::is_same_v<T, float>) return __builtin_sqrtf(x); else return __builtin_sqrt(x);
-}
-
 // Located taps of a tile (Tap as separate components; the flags as 0 or 1 in T, a width the loops
 // below vectorize).
 template <typename T>
@@ -786,7 +811,7 @@ struct TileRays {
 // face size S >= 2. Written for GCC 12's vectorizer: restrict pointers, selects between values
 // computed unconditionally, std::max and std::min by value (their references kept the loop
 // scalar), flags of the lanes' width, and index checks as one unsigned comparison.
-template <bool kBilinear, bool kUnpadded, typename T>
+template <bool kBilinear, bool kUnpadded, bool kSlopes, typename T>
 inline void locate_row(const Texture<T>& tex, const T* __restrict x, const T* __restrict y, const T* __restrict z, int m, TileTaps<T>& o,
                        int off) {
   const int32_t S = int32_t(tex.S), P = S + 2;
@@ -834,9 +859,12 @@ inline void locate_row(const Texture<T>& tex, const T* __restrict x, const T* __
       const T au = u - fu0, av = v - fv0;
       aus[i] = vmin(vmax(au, T(0)), T(1));
       avs[i] = vmin(vmax(av, T(0)), T(1));
-      // clip_slope: 1 inside (0, 1), 1/2 at 0 or 1 (exclusive cases: the sum is exact)
-      cus[i] = ((au > T(0)) & (au < T(1)) ? T(1) : T(0)) + ((au == T(0)) | (au == T(1)) ? T(0.5) : T(0));
-      cvs[i] = ((av > T(0)) & (av < T(1)) ? T(1) : T(0)) + ((av == T(0)) | (av == T(1)) ? T(0.5) : T(0));
+      if (kSlopes) {  // clip_slope: 1 inside (0, 1), 1/2 at 0 or 1 (exclusive cases: the sum is exact)
+        cus[i] = ((au > T(0)) & (au < T(1)) ? T(1) : T(0)) + ((au == T(0)) | (au == T(1)) ? T(0.5) : T(0));
+        cvs[i] = ((av > T(0)) & (av < T(1)) ? T(1) : T(0)) + ((av == T(0)) | (av == T(1)) ? T(0.5) : T(0));
+      } else {  // the colours do not read them
+        cus[i] = cvs[i] = T(0);
+      }
       cu = fu0, cv = fv0;  // already in [-1, S - 1]
     } else {
       cu = vmin(vmax(floor_b(s * Sf), T(0)), Sf - T(1));
@@ -863,30 +891,32 @@ inline void locate_row(const Texture<T>& tex, const T* __restrict x, const T* __
     }
 }
 
+// locate_row for any face size; the clamp slopes cu, cv (the Jacobians') where slopes, else 0.
 template <typename T>
-inline void locate_dirs(const Texture<T>& tex, const T* x, const T* y, const T* z, int m, TileTaps<T>& o, int off) {
+inline void locate_dirs(const Texture<T>& tex, const T* x, const T* y, const T* z, int m, bool slopes, TileTaps<T>& o, int off) {
   const bool unpadded = tex.border != nullptr;
   if (tex.S < 2) {  // every bilinear tap of a 1 x 1 face reads the border: per ray
     for (int i = 0; i < m; ++i) o.set(off + i, tex.locate(x[i], y[i], z[i]));
   } else if (tex.bilinear) {
     if (unpadded)
-      locate_row<true, true>(tex, x, y, z, m, o, off);
+      slopes ? locate_row<true, true, true>(tex, x, y, z, m, o, off) : locate_row<true, true, false>(tex, x, y, z, m, o, off);
     else
-      locate_row<true, false>(tex, x, y, z, m, o, off);
+      slopes ? locate_row<true, false, true>(tex, x, y, z, m, o, off) : locate_row<true, false, false>(tex, x, y, z, m, o, off);
   } else if (unpadded) {
-    locate_row<false, true>(tex, x, y, z, m, o, off);
+    locate_row<false, true, false>(tex, x, y, z, m, o, off);
   } else {
-    locate_row<false, false>(tex, x, y, z, m, o, off);
+    locate_row<false, false, false>(tex, x, y, z, m, o, off);
   }
 }
 
 // locate_ray for the m <= 16 rays of one tile row rr, into slots off + i of o (the flags as T
 // for the vectorizer, as in locate_row).
 template <typename T>
-inline void locate_rays(const Texture<T>& tex, const RowRays<T>& rr, int m, const T* prm, int64_t model, TileRays<T>& o, int off) {
+inline void locate_rays(const Texture<T>& tex, const RowRays<T>& rr, int m, const T* prm, int64_t model, bool slopes, TileRays<T>& o,
+                        int off) {
   for (int i = 0; i < m; ++i) o.kind[off + i] = 0, o.tir[off + i] = 0, o.w[off + i] = T(0);
   if (model == kSkybox) {
-    locate_dirs(tex, rr.d[0], rr.d[1], rr.d[2], m, o.a, off);
+    locate_dirs(tex, rr.d[0], rr.d[1], rr.d[2], m, slopes, o.a, off);
     return;
   }
   T hit[16], ins[16];
@@ -905,8 +935,10 @@ inline void locate_rays(const Texture<T>& tex, const RowRays<T>& rr, int m, cons
     A[2][i] = h ? R2 : I2;
     N[0][i] = n0, N[1][i] = n1, N[2][i] = n2, D[i] = d;
   }
-  locate_dirs(tex, A[0], A[1], A[2], m, o.a, off);
-  if (model == kMirror) return;
+  locate_dirs(tex, A[0], A[1], A[2], m, slopes, o.a, off);
+  bool any = false;  // a row that misses the object reads no refraction (kind 0): none located
+  for (int i = 0; i < m; ++i) any |= rr.hit[i];
+  if (model == kMirror || !any) return;
   for (int c = 0; c < 3; ++c) {
     const T e_out = prm[c], e_in = e_out != 0 ? T(1) / e_out : T(1);
     T Tr[3][16], tir[16];
@@ -920,7 +952,7 @@ inline void locate_rays(const Texture<T>& tex, const RowRays<T>& rr, int m, cons
       Tr[2][i] = e * rr.d[2][i] - f * N[2][i];
     }
     for (int i = 0; i < m; ++i) o.tir[off + i] |= uint8_t((tir[i] != T(0) ? 1u : 0u) << c);
-    locate_dirs(tex, Tr[0], Tr[1], Tr[2], m, o.t[c], off);
+    locate_dirs(tex, Tr[0], Tr[1], Tr[2], m, slopes, o.t[c], off);
   }
   const uint8_t kind = model == kFresnel ? 2 : 1;
   for (int i = 0; i < m; ++i) {
@@ -948,8 +980,8 @@ inline void prefetch_taps(const Texture<T>& tex, const TileTaps<T>& tt, int i) {
 
 // The prefetches of tile slot i's texels (a border tap, rare, is not prefetched), then read_ray of it.
 template <typename T>
-inline void prefetch_tile_ray(const Texture<T>& tex, const TileRays<T>& o, int i) {
-  prefetch_taps(tex, o.a, i);
+inline void prefetch_tile_ray(const Texture<T>& tex, const TileRays<T>& o, int i, bool tir_black) {
+  if (needs_a(o.kind[i], o.tir[i], tir_black)) prefetch_taps(tex, o.a, i);
   if (o.kind[i] == 0) return;
   for (int c = 0; c < 3; ++c)
     if (!(o.tir[i] >> c & 1)) prefetch_taps(tex, o.t[c], i);
@@ -957,9 +989,11 @@ inline void prefetch_tile_ray(const Texture<T>& tex, const TileRays<T>& o, int i
 
 template <typename T>
 inline void read_tile_ray(const Texture<T>& tex, const TileRays<T>& o, int i, bool tir_black, T* col) {
-  const Tap<T> ta = o.a.tap(i);
-  T A[3];
-  for (int c = 0; c < 3; ++c) A[c] = tex.read(ta, c);
+  T A[3] = {T(0), T(0), T(0)};
+  if (needs_a(o.kind[i], o.tir[i], tir_black)) {
+    const Tap<T> ta = o.a.tap(i);
+    for (int c = 0; c < 3; ++c) A[c] = tex.read(ta, c);
+  }
   if (o.kind[i] == 0) {
     for (int c = 0; c < 3; ++c) col[c] = A[c];
     return;
@@ -990,15 +1024,16 @@ struct LocatedInTile {
 
 // Sample s of the tile of rows r0 <= row < r1 and columns c0 <= col < c0 + tw (at most kTileSide
 // each): its rays (rr, one RowRays per row), their taps located (locate_rays) into slot
-// i = (row - r0) * tw + (col - c0) of taps, and the taps' texels prefetched.
+// i = (row - r0) * tw + (col - c0) of taps (with the clamp slopes where slopes: the Jacobians'),
+// and the texels that the colours read prefetched (needs_a).
 template <typename T>
-inline void locate_tile(const Texture<T>& tex, const Rays<T>& rays, const T* prm, int64_t model, int64_t s, int64_t P, int64_t width,
-                        int64_t r0, int64_t r1, int64_t c0, int64_t tw, TileRays<T>& taps, RowRays<T>* rr) {
+inline void locate_tile(const Texture<T>& tex, const Rays<T>& rays, const T* prm, int64_t model, bool black, bool slopes, int64_t s, int64_t P,
+                        int64_t width, int64_t r0, int64_t r1, int64_t c0, int64_t tw, TileRays<T>& taps, RowRays<T>* rr) {
   for (int64_t row = r0, i = 0; row < r1; ++row, i += tw) {
     rays.row(s * P + row * width + c0, tw, rr[row - r0]);
-    locate_rays(tex, rr[row - r0], int(tw), prm, model, taps, int(i));
+    locate_rays(tex, rr[row - r0], int(tw), prm, model, slopes, taps, int(i));
   }
-  for (int i = 0, m = int((r1 - r0) * tw); i < m; ++i) prefetch_tile_ray(tex, taps, i);
+  for (int i = 0, m = int((r1 - r0) * tw); i < m; ++i) prefetch_tile_ray(tex, taps, i, black);
 }
 
 // pixel_mean with Jacobians for a tile (locate_tile's; one interface, not the dielectric): per
@@ -1011,7 +1046,7 @@ inline void tile_jacobians(const Texture<T>& tex, const Rays<T>& rays, const T* 
   const int m = int((r1 - r0) * tw);
   for (int64_t s = 0; s < spp; ++s) {
     RowRays<T> rr[kTileSide];
-    locate_tile(tex, rays, prm, model, s, P, width, r0, r1, c0, tw, taps, rr);
+    locate_tile(tex, rays, prm, model, black, true, s, P, width, r0, r1, c0, tw, taps, rr);
     for (int i = 0; i < m; ++i) {
       const RowRays<T>& q = rr[i / tw];
       const int64_t j = i % tw;
@@ -1333,7 +1368,7 @@ ffi::Error run(ffi::ThreadPool& pool, const Rays<T>& rays, int64_t n, const Text
         // Tile slot i = (row - r0) * tw + (column - c0), walked row by row (no integer division).
         for (int64_t s = 0; s < spp; ++s) {
           RowRays<T> rr[kTile];
-          locate_tile(tex, rays, prm, model, s, P, width, r0, r1, c0, tw, taps, rr);
+          locate_tile(tex, rays, prm, model, black, false, s, P, width, r0, r1, c0, tw, taps, rr);
           for (int i = 0; i < m; ++i) {
             T col[3];
             read_tile_ray(tex, taps, i, black, col);
@@ -1342,7 +1377,7 @@ ffi::Error run(ffi::ThreadPool& pool, const Rays<T>& rays, int64_t n, const Text
         }
         for (int64_t row = r0, i = 0; row < r1; ++row) {
           for (int64_t p = row * width + c0, end = p + tw; p < end; ++p, ++i)
-            for (int c = 0; c < 3; ++c) o[3 * p + c] = acc[i][c] / count;
+            for (int c = 0; c < 3; ++c) o[3 * p + c] = spp == 1 ? acc[i][c] : acc[i][c] / count;  // x / 1 == x
         }
       }
     });
