@@ -28,6 +28,7 @@
 #include <cmath>
 #include <condition_variable>
 #include <cstdint>
+#include <cstring>
 #include <limits>
 #include <memory>
 #include <mutex>
@@ -486,13 +487,13 @@ inline void st_gradient(T rx, T ry, T rz, T* ds, T* dt) {
 template <typename T>
 inline T lookup_gradient(const Texture<T>& tex, const Tap<T>& tp, T rx, T ry, T rz, int64_t ch, T* g) {
   g[0] = g[1] = g[2] = T(0);
-  const T val = tex.read(tp, ch);
-  if (tp.zero || !tex.bilinear) return val;
-  T q[4];
+  if (tp.zero || !tex.bilinear) return tex.read(tp, ch);
+  T q[4];  // the quad read once: the value as Texture::read computes it, and its slopes
   tex.quad(tp, ch, q);
   const T g00 = q[0], g01 = q[1], g10 = q[2], g11 = q[3];
   const T top = g00 * (T(1) - tp.au) + g01 * tp.au;
   const T bot = g10 * (T(1) - tp.au) + g11 * tp.au;
+  const T val = top * (T(1) - tp.av) + bot * tp.av;
   const T Sf = T(tex.S);
   const T dval_ds = ((g01 - g00) * (T(1) - tp.av) + (g11 - g10) * tp.av) * tp.cu * Sf;
   const T dval_dt = (bot - top) * tp.cv * Sf;
@@ -1047,9 +1048,8 @@ inline void tile_jacobians(const Texture<T>& tex, const Rays<T>& rays, const T* 
   for (int64_t s = 0; s < spp; ++s) {
     RowRays<T> rr[kTileSide];
     locate_tile(tex, rays, prm, model, black, true, s, P, width, r0, r1, c0, tw, taps, rr);
-    for (int i = 0; i < m; ++i) {
-      const RowRays<T>& q = rr[i / tw];
-      const int64_t j = i % tw;
+    for (int i = 0, row = 0, j = 0; i < m; ++i, j = j + 1 == tw ? 0 : j + 1, row += j == 0) {
+      const RowRays<T>& q = rr[row];
       const T I[3] = {q.d[0][j], q.d[1][j], q.d[2][j]}, n[3] = {q.n[0][j], q.n[1][j], q.n[2][j]};
       T cr[3], jr[3][6];
       shade_ray_jac(tex, I, n, q.hit[j], q.inside[j], prm, model, black, cr, jr, LocatedInTile<T>{&taps, i});
@@ -1059,26 +1059,10 @@ inline void tile_jacobians(const Texture<T>& tex, const Rays<T>& rays, const T* 
       }
     }
   }
+  if (spp == 1) return;  // x / 1 == x
   const T count = T(spp);
   for (int i = 0; i < 3 * m; ++i) col[i] /= count;
   for (int i = 0; i < 18 * m; ++i) jac[i] /= count;
-}
-
-// tile_jacobians over the tiles of the band of rows r0 <= row < r1 (at most kTileSide), calling
-// use(p, colour (3), Jacobian (18)) per pixel p, tile by tile and row by row within a tile.
-template <typename T, typename F>
-inline void band_jacobians(const Texture<T>& tex, const Rays<T>& rays, const T* prm, int64_t model, bool black, int64_t P, int64_t width,
-                           int64_t spp, int64_t r0, int64_t r1, F use) {
-  TileRays<T> taps;
-  std::vector<T> buf(size_t(kTileRays) * 21);
-  T* col = buf.data();
-  T* jac = col + 3 * kTileRays;
-  for (int64_t c0 = 0; c0 < width; c0 += kTileSide) {
-    const int64_t tw = std::min<int64_t>(width, c0 + kTileSide) - c0;
-    tile_jacobians(tex, rays, prm, model, black, P, width, spp, r0, r1, c0, tw, taps, col, jac);
-    for (int64_t row = r0, i = 0; row < r1; ++row)
-      for (int64_t p = row * width + c0, end = p + tw; p < end; ++p, ++i) use(p, col + 3 * i, jac + 18 * i);
-  }
 }
 
 // diffenv.inside.through_xyz for one ray entering at p along the unit dir: the exit direction
@@ -1300,6 +1284,30 @@ inline void pixel_mean(const Texture<T>& tex, const Rays<T>& rays, const T* prm,
   }
 }
 
+// The colours and Jacobians of the tiles of the band of rows r0 <= row < r1 (at most kTileSide):
+// tile_jacobians, or where tiles is false (two interfaces, the dielectric) pixel_mean per pixel.
+// Calls use(c0, tw, col, jac) per tile, left to right: slot i = (row - r0) * tw + (column - c0)
+// holds 3 colours in col and 18 Jacobian entries in jac.
+template <typename T, typename F>
+inline void band_jacobians(const Texture<T>& tex, const Rays<T>& rays, const T* prm, int64_t model, bool black, const Two<T>& two,
+                           bool tiles, int64_t P, int64_t width, int64_t spp, int64_t r0, int64_t r1, F use) {
+  TileRays<T> taps;
+  std::vector<T> buf(size_t(kTileRays) * 21);
+  T* col = buf.data();
+  T* jac = col + 3 * kTileRays;
+  for (int64_t c0 = 0; c0 < width; c0 += kTileSide) {
+    const int64_t tw = std::min<int64_t>(width, c0 + kTileSide) - c0;
+    if (tiles) {
+      tile_jacobians(tex, rays, prm, model, black, P, width, spp, r0, r1, c0, tw, taps, col, jac);
+    } else {
+      for (int64_t row = r0, i = 0; row < r1; ++row)
+        for (int64_t p = row * width + c0, end = p + tw; p < end; ++p, ++i)
+          pixel_mean(tex, rays, prm, model, black, two, p, P, spp, col + 3 * i, reinterpret_cast<T(*)[6]>(jac + 18 * i));
+    }
+    use(c0, tw, col, jac);
+  }
+}
+
 // Runs body(chunk) for chunk in [0, nchunks) on the caller and up to workers - 1 tasks of XLA's
 // intra-op pool. Chunks are claimed from a shared counter, so the caller never waits for a task
 // that has not started: it finishes every unclaimed chunk itself, then waits for the claimed ones.
@@ -1387,9 +1395,12 @@ ffi::Error run(ffi::ThreadPool& pool, const Rays<T>& rays, int64_t n, const Text
     // Colours and Jacobians, one interface: tile_jacobians (the taps located in vectorized loops).
     parallel_chunks(pool, nbands, [=](int64_t band) {
       const int64_t r0 = band * kTile, r1 = std::min(H, r0 + kTile);
-      band_jacobians(tex, rays, prm, model, black, P, width, spp, r0, r1, [=](int64_t p, const T* col, const T* jc) {
-        for (int c = 0; c < 3; ++c) o[3 * p + c] = col[c];
-        for (int k = 0; k < 18; ++k) jac[18 * p + k] = jc[k];
+      band_jacobians(tex, rays, prm, model, black, two, true, P, width, spp, r0, r1, [=](int64_t c0, int64_t tw, const T* col, const T* jc) {
+        for (int64_t row = r0, i = 0; row < r1; ++row)
+          for (int64_t p = row * width + c0, end = p + tw; p < end; ++p, ++i) {
+            for (int c = 0; c < 3; ++c) o[3 * p + c] = col[3 * i + c];
+            for (int k = 0; k < 18; ++k) jac[18 * p + k] = jc[18 * i + k];
+          }
       });
     });
     return ffi::Error::Success();
@@ -1415,6 +1426,75 @@ ffi::Error run(ffi::ThreadPool& pool, const Rays<T>& rays, int64_t n, const Text
   return ffi::Error::Success();
 }
 
+// The normal-equation sums of a tile (band_jacobians' slots): per pixel p and channel c, the
+// residual r = w (colour - target) and the derivatives e = w d colour / d eta_c and f_k =
+// w d colour / d prm_{3 + k} (bias, scale, power), with w = sw[p], all in double. A channel's
+// colour depends on no other channel's eta: every path leaves those Jacobian entries exactly 0,
+// so J^T J has no eta-eta cross terms and the channels' own-eta sums run over their rows alone.
+// Into acc (kSums: cost, J^T r (6), J^T J's upper triangle row by row): cost += sum r^2 / 2,
+// (J^T r)_c += sum_c e r, (J^T r)_{3 + k} += sum f_k r, (J^T J)_cc += sum_c e^2, (J^T J)_{c, 3 + k}
+// += sum_c e f_k, (J^T J)_{3 + j, 3 + k} += sum f_j f_k. Each sum runs in 4 lanes (the pixels
+// padded with zeros to a multiple of 4), and the lanes are added in a fixed order.
+// rows: scratch for 15 * kTileRays doubles.
+constexpr int kSums = 1 + 6 + 21;
+typedef double v4d __attribute__((vector_size(32)));
+
+constexpr int upper(int j, int k) { return 7 + j * 6 - j * (j - 1) / 2 + (k - j); }  // acc's slot of (J^T J)_jk, j <= k
+
+inline v4d load4(const double* p) {
+  v4d v;
+  std::memcpy(&v, p, sizeof v);
+  return v;
+}
+inline double lanes(const v4d& v) { return (v[0] + v[1]) + (v[2] + v[3]); }
+
+template <typename T>
+inline void tile_normal_sums(const T* col, const T* jac, const T* sw, const T* target, int64_t width, int64_t r0, int64_t r1, int64_t c0,
+                             int64_t tw, double* rows, double* acc) {
+  const int64_t m = (r1 - r0) * tw, m4 = (m + 3) / 4 * 4, n = 3 * m4;
+  // Row blocks of n = 3 m4 (channel c's pixels at c m4 ..): r, e, f_0, f_1, f_2.
+  double *R = rows, *E = rows + n, *F[3] = {rows + 2 * n, rows + 3 * n, rows + 4 * n};
+  for (int64_t row = r0, i = 0; row < r1; ++row)
+    for (int64_t p = row * width + c0, end = p + tw; p < end; ++p, ++i) {
+      const double w = double(sw[p]);
+      for (int c = 0; c < 3; ++c) {
+        const T* jc = jac + 18 * i + 6 * c;
+        R[c * m4 + i] = w * (double(col[3 * i + c]) - double(target[3 * p + c]));
+        E[c * m4 + i] = w * double(jc[c]);
+        for (int k = 0; k < 3; ++k) F[k][c * m4 + i] = w * double(jc[3 + k]);
+      }
+    }
+  for (int c = 0; c < 3; ++c)
+    for (int64_t i = m; i < m4; ++i) {
+      R[c * m4 + i] = E[c * m4 + i] = 0.0;
+      for (int k = 0; k < 3; ++k) F[k][c * m4 + i] = 0.0;
+    }
+  const v4d zero = {0.0, 0.0, 0.0, 0.0};
+  v4d rr = zero, fr[3] = {zero, zero, zero}, ff[6] = {zero, zero, zero, zero, zero, zero};
+  for (int64_t q = 0; q < n; q += 4) {  // the sums over every channel
+    const v4d r = load4(R + q), f0 = load4(F[0] + q), f1 = load4(F[1] + q), f2 = load4(F[2] + q);
+    rr += 0.5 * r * r;
+    fr[0] += f0 * r, fr[1] += f1 * r, fr[2] += f2 * r;
+    ff[0] += f0 * f0, ff[1] += f0 * f1, ff[2] += f0 * f2, ff[3] += f1 * f1, ff[4] += f1 * f2, ff[5] += f2 * f2;
+  }
+  acc[0] += lanes(rr);
+  for (int k = 0; k < 3; ++k) acc[1 + 3 + k] += lanes(fr[k]);
+  for (int j = 0, t = 0; j < 3; ++j)
+    for (int k = j; k < 3; ++k, ++t) acc[upper(3 + j, 3 + k)] += lanes(ff[t]);
+  for (int c = 0; c < 3; ++c) {  // each channel's own eta
+    v4d ee = zero, er = zero, ef[3] = {zero, zero, zero};
+    for (int64_t q = c * m4, end = q + m4; q < end; q += 4) {
+      const v4d e = load4(E + q);
+      ee += e * e;
+      er += e * load4(R + q);
+      for (int k = 0; k < 3; ++k) ef[k] += e * load4(F[k] + q);
+    }
+    acc[1 + c] += lanes(er);
+    acc[upper(c, c)] += lanes(ee);
+    for (int k = 0; k < 3; ++k) acc[upper(c, 3 + k)] += lanes(ef[k]);
+  }
+}
+
 // The fit's normal-equation terms of one view: r = sw * (colour - target) per pixel and channel,
 // J = sw * d colour / d prm; cost = r.r / 2, g = J^T r (6), H = J^T J (6 x 6). Summed in double,
 // per band of rows and then band after band (the same sums whatever the thread count).
@@ -1428,35 +1508,22 @@ ffi::Error normal_terms(ffi::ThreadPool& pool, const Rays<T>& rays, int64_t n, c
   constexpr int kTerms = 1 + 6 + 36;
   std::vector<double> part(size_t(nbands) * kTerms, 0.0);
   double* parts = part.data();
-  // One interface (not the dielectric): tile by tile (tile_jacobians: the taps located in the
-  // colour path's vectorized loops and prefetched before the Jacobians read them). The sums run
-  // tile by tile, pixel by pixel, in the same order whatever the thread count.
+  // Tile by tile (band_jacobians: for one interface, not the dielectric, the taps located in the
+  // colour path's vectorized loops and prefetched before the Jacobians read them); each tile's
+  // sums in tile_normal_sums' fixed order, then tile after tile: the same sums whatever the
+  // thread count.
   const bool tiles = !two.on && model != kDielectric;
   parallel_chunks(pool, nbands, [=](int64_t band) {
-    double* acc = parts + band * kTerms;
-    auto add = [acc, sw, target](int64_t p, const T* col, const T* jac) {
-      const double w = double(sw[p]);
-      for (int c = 0; c < 3; ++c) {
-        const double res = w * (double(col[c]) - double(target[3 * p + c]));
-        double rw[6];
-        for (int j = 0; j < 6; ++j) rw[j] = w * double(jac[6 * c + j]);
-        acc[0] += 0.5 * res * res;
-        for (int j = 0; j < 6; ++j) {
-          acc[1 + j] += rw[j] * res;
-          for (int k = 0; k < 6; ++k) acc[7 + 6 * j + k] += rw[j] * rw[k];
-        }
-      }
-    };
+    double acc[kSums] = {};
+    std::vector<double> rows(size_t(15 * kTileRays));
     const int64_t r0 = band * kRows, r1 = std::min(H_, r0 + kRows);
-    if (!tiles) {
-      for (int64_t p = r0 * width; p < r1 * width; ++p) {
-        T col[3], jac[3][6];
-        pixel_mean(tex, rays, prm, model, black, two, p, P, spp, col, jac);
-        add(p, col, &jac[0][0]);
-      }
-      return;
-    }
-    band_jacobians(tex, rays, prm, model, black, P, width, spp, r0, r1, add);
+    band_jacobians(tex, rays, prm, model, black, two, tiles, P, width, spp, r0, r1, [&](int64_t c0, int64_t tw, const T* col, const T* jac) {
+      tile_normal_sums(col, jac, sw, target, width, r0, r1, c0, tw, rows.data(), acc);
+    });
+    double* out = parts + band * kTerms;  // H's lower triangle a copy of the upper
+    for (int k = 0; k < 7; ++k) out[k] = acc[k];
+    for (int j = 0; j < 6; ++j)
+      for (int k = j; k < 6; ++k) out[7 + 6 * j + k] = out[7 + 6 * k + j] = acc[upper(j, k)];
   });
   double tot[kTerms] = {};
   for (int64_t b = 0; b < nbands; ++b)
