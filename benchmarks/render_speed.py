@@ -5,8 +5,9 @@
 Prints a markdown table: per model, compile seconds, steady-state median and spread (ms) of the
 ``(H, W, 3)`` render and of the three channel planes (``render_planes``), and the ratio to the
 mirror render; then the 6-parameter forward-mode Jacobian as the fit computes it (planes plus six
-tangents) and ``jacfwd`` of the image, relative to one forward render (the issue-6 target is
-<= 3x); last, round-robin, what one uncached ``render(scene, params)`` pays for: ``camera.rays()``,
+tangents), ``jacfwd`` of the image and the fit's per-view normal equations, timed round-robin
+with one forward render and relative to it (issue 13's target for the normal equations is
+<= 2x); last, round-robin, what one uncached ``render(scene, params)`` pays for: ``camera.rays()``,
 the geometry pass and the cube-map padding, each as its own jitted call. Elsewhere the geometry
 pass and the padded cube map are prepared once, outside the timings; the
 timings come from the harness's one timing loop (``diffenv_cli.harness.timing.time_call``).
@@ -117,23 +118,22 @@ def main():
         return view_terms(lambda zz: diffenv.Dispersion(**zz), u, (scene, (g, t, target, weight), unravel), per_channel_eta)
 
     theta = jnp.asarray([0.65, 0.66, 0.67, 0.1, 0.9, 2.0], dtype=dt)
-    _, mf, _ = timed(jax.jit(planes), theta, gp, tex)
-    _, mi, _ = timed(jax.jit(image), theta, gp, tex)
-    cj, mj, _ = timed(jax.jit(fit_jacobian), theta, gp, tex)
-    ch, mh, _ = timed(jax.jit(jax.jacfwd(image)), theta, gp, tex)
-    cb, mb, _ = timed(jax.jit(lambda u, g, t: fit_terms(u, g, t, True)), u, gp, tex)
-    cd, md, _ = timed(jax.jit(lambda u, g, t: fit_terms(u, g, t, False)), u, gp, tex)
-    body = [
-        ["forward dispersion, 3 planes", "-", f"{mf * 1e3:.1f}", "1.00"],
-        ["forward dispersion, (H, W, 3)", "-", f"{mi * 1e3:.1f}", f"{mi / mf:.2f}"],
-    ]
-    for what, c, m in [
-        ("planes + 6 forward tangents (no accumulation)", cj, mj),
-        ("jacfwd of the (H, W, 3) image over 6 parameters", ch, mh),
-        ("fit's per-view normal equations, the three eta entries as one tangent (per-channel eta; the default)", cb, mb),
-        ("fit's per-view normal equations, dense Jacobian (6 tangents)", cd, md),
-    ]:
-        body.append([what, f"{c:.2f}", f"{m * 1e3:.1f}", f"{m / mf:.2f}"])
+    # Round-robin, as below: background load slows the forward and the Jacobians alike, so the
+    # ratios hold on a noisy machine (timed one after the other, they moved by 2x between runs).
+    fns = {
+        "forward dispersion, 3 planes": (jax.jit(planes), theta),
+        "forward dispersion, (H, W, 3)": (jax.jit(image), theta),
+        "planes + 6 forward tangents (no accumulation)": (jax.jit(fit_jacobian), theta),
+        "jacfwd of the (H, W, 3) image over 6 parameters": (jax.jit(jax.jacfwd(image)), theta),
+        "fit's per-view normal equations, the three eta entries as one tangent (per-channel eta; the default)": (
+            jax.jit(lambda u, g, t: fit_terms(u, g, t, True)),
+            u,
+        ),
+        "fit's per-view normal equations, dense Jacobian (6 tangents)": (jax.jit(lambda u, g, t: fit_terms(u, g, t, False)), u),
+    }
+    timings = time_calls({k: (lambda f=f, x=x: f(x, gp, tex)) for k, (f, x) in fns.items()}, args.repeats)
+    mf = timings["forward dispersion, 3 planes"].median_s
+    body = [[k, f"{t.first_s:.2f}", f"{t.median_s * 1e3:.1f}", f"{t.median_s / mf:.2f}"] for k, t in timings.items()]
     print()
     print(markdown_table(["what", "compile s", "median ms", "ratio to the forward planes"], body))
 
