@@ -433,6 +433,47 @@ def test_normal_terms_equal_the_reference_view_terms(monkeypatch, texture):
             np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-13 * float(np.abs(b).max()))
 
 
+def test_normal_terms_of_partial_tiles_keep_their_structure(monkeypatch):
+    """A 19 x 13 view at 1 spp: tiles of 16 x 13 and 3 x 13 pixels (so the kernel's per-tile sums
+    pad their four lanes with zeros), and tile rows that miss the sphere. The kernel's
+    ``(cost, g, H)`` against the reference's; ``H`` exactly symmetric; and no eta-eta cross term:
+    a channel's colour depends on its own eta alone, so those entries of ``J^T J`` are sums of
+    exact zeros in the reference and the kernel does not form them."""
+    from fitting.normal import view_terms
+
+    cam = diffenv.Camera.look_at((0.0, 0.5, 4.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 40.0, 19, 13)
+    scene = diffenv.Scene(cam, diffenv.Sphere(), diffenv.procedural_envmap(8, "studio"), "dispersion", edges="seamless")
+    gp = diffenv.geometry_pass(scene)
+    hit = np.asarray(gp.hits.mask)[0]
+    assert hit.any() and not hit[:, 16:].any()  # the 3-wide tiles miss the sphere
+    target = jnp.asarray(np.random.default_rng(7).uniform(size=(13, 19, 3)))
+    w = jnp.asarray(np.random.default_rng(8).uniform(0.5, 1.0, size=(13, 19, 1)))
+    z = {"eta": jnp.array([0.64, 0.66, 0.68]), "bias": jnp.asarray(0.1), "scale": jnp.asarray(0.9), "power": jnp.asarray(2.0)}
+    u, unravel = jax.flatten_util.ravel_pytree(z)
+    marks = {k: jnp.full_like(v, 1.0 if k == "eta" else 0.0) for k, v in z.items()}
+    eta = np.flatnonzero(np.asarray(jax.flatten_util.ravel_pytree(marks)[0]))
+
+    def terms(u, per_channel):
+        return view_terms(lambda zz: diffenv.Dispersion(**zz), u, (scene, (gp, None, target, w), unravel), per_channel)
+
+    monkeypatch.setenv(kernel.ENV, "auto")
+    assert "diffenv_normal" in str(jax.make_jaxpr(lambda v: terms(v, True))(u))
+    got = jax.jit(lambda v: terms(v, True))(u)
+    H = np.asarray(got[2])
+    np.testing.assert_array_equal(H, H.T)
+    for i, j in ((0, 1), (0, 2), (1, 2)):
+        assert H[eta[i], eta[j]] == 0.0
+    assert np.all(np.diag(H) > 0)
+    monkeypatch.setenv(kernel.ENV, "jax")
+    for per_channel in (True, False):
+        want = jax.jit(lambda v, pc=per_channel: terms(v, pc))(u)
+        if not per_channel:  # the dense reference's cross terms: sums of exact zeros
+            for i, j in ((0, 1), (0, 2), (1, 2)):
+                assert np.asarray(want[2])[eta[i], eta[j]] == 0.0
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-13 * float(np.abs(b).max()))
+
+
 @pytest.mark.slow
 def test_second_derivatives_in_the_parameters_equal_the_reference(monkeypatch):
     """``jax.hessian`` through the kernel's Jacobian (its JVP is the reference's) equals the reference's."""
