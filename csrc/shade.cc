@@ -208,6 +208,23 @@ struct Texture {
     return top * (T(1) - tp.av) + bot * tp.av;
   }
 
+  // read(tp, c) for the channels c = 0, 1, 2 at once (the same operations per channel; the tap's
+  // checks and address once).
+  __attribute__((always_inline)) inline void read3(const Tap<T>& tp, T* out) const {
+    if (tp.zero || !bilinear || tp.edge) {
+      for (int c = 0; c < 3; ++c) out[c] = read(tp, c);
+      return;
+    }
+    const T* p = table + tp.base * nc;
+    const int64_t w = row() * nc;
+    const T au = tp.au, av = tp.av;
+    for (int c = 0; c < 3; ++c) {
+      const T top = p[c] * (T(1) - au) + p[nc + c] * au;
+      const T bot = p[w + c] * (T(1) - au) + p[w + nc + c] * au;
+      out[c] = top * (T(1) - av) + bot * av;
+    }
+  }
+
   inline T lookup(T x, T y, T z, int64_t ch) const { return read(locate(x, y, z), ch); }
 };
 
@@ -416,8 +433,7 @@ inline void locate_ray(const Texture<T>& tex, const T* I, const T* n_out, bool h
 template <typename T>
 inline void read_ray(const Texture<T>& tex, const RayTaps<T>& rt, bool tir_black, T* col) {
   T A[3] = {T(0), T(0), T(0)};
-  if (needs_a(rt.kind, rt.tir, tir_black))
-    for (int c = 0; c < 3; ++c) A[c] = tex.read(rt.a, c);
+  if (needs_a(rt.kind, rt.tir, tir_black)) tex.read3(rt.a, A);
   if (rt.kind == 0) {
     for (int c = 0; c < 3; ++c) col[c] = A[c];
     return;
@@ -538,8 +554,7 @@ inline void shade_ray_jac(const Texture<T>& tex, const T* I, const T* n_out, boo
   bool have_a = false;
   auto read_a = [&]() {
     if (have_a) return;
-    const Tap<T> ta = loc.reflection(tex, Ad);
-    for (int c = 0; c < 3; ++c) A[c] = tex.read(ta, c);
+    tex.read3(loc.reflection(tex, Ad), A);
     have_a = true;
   };
   if (model == kFresnel) read_a();
@@ -991,10 +1006,7 @@ inline void prefetch_tile_ray(const Texture<T>& tex, const TileRays<T>& o, int i
 template <typename T>
 inline void read_tile_ray(const Texture<T>& tex, const TileRays<T>& o, int i, bool tir_black, T* col) {
   T A[3] = {T(0), T(0), T(0)};
-  if (needs_a(o.kind[i], o.tir[i], tir_black)) {
-    const Tap<T> ta = o.a.tap(i);
-    for (int c = 0; c < 3; ++c) A[c] = tex.read(ta, c);
-  }
+  if (needs_a(o.kind[i], o.tir[i], tir_black)) tex.read3(o.a.tap(i), A);
   if (o.kind[i] == 0) {
     for (int c = 0; c < 3; ++c) col[c] = A[c];
     return;
