@@ -198,14 +198,21 @@ struct Texture {
     edge_quad(tp, ch, g);
   }
 
+  // The bilinear blend of a quad g (top-left, top-right, bottom-left, bottom-right) at weights
+  // (au, av), with its two rows' blends in top and bot (read, read3 and lookup_gradient all blend
+  // here, so their values agree bit for bit).
+  static inline T blend(const T* g, T au, T av, T& top, T& bot) {
+    top = g[0] * (T(1) - au) + g[1] * au;
+    bot = g[2] * (T(1) - au) + g[3] * au;
+    return top * (T(1) - av) + bot * av;
+  }
+
   __attribute__((always_inline)) inline T read(const Tap<T>& tp, int64_t ch) const {
     if (tp.zero) return T(0);
     if (!bilinear) return tp.edge ? edge_texel(tp, 0, 0, ch) : table[tp.base * nc + ch];
-    T g[4];
+    T g[4], top, bot;
     quad(tp, ch, g);
-    const T top = g[0] * (T(1) - tp.au) + g[1] * tp.au;
-    const T bot = g[2] * (T(1) - tp.au) + g[3] * tp.au;
-    return top * (T(1) - tp.av) + bot * tp.av;
+    return blend(g, tp.au, tp.av, top, bot);
   }
 
   // read(tp, c) for the channels c = 0, 1, 2 at once (the same operations per channel; the tap's
@@ -217,11 +224,10 @@ struct Texture {
     }
     const T* p = table + tp.base * nc;
     const int64_t w = row() * nc;
-    const T au = tp.au, av = tp.av;
     for (int c = 0; c < 3; ++c) {
-      const T top = p[c] * (T(1) - au) + p[nc + c] * au;
-      const T bot = p[w + c] * (T(1) - au) + p[w + nc + c] * au;
-      out[c] = top * (T(1) - av) + bot * av;
+      const T g[4] = {p[c], p[nc + c], p[w + c], p[w + nc + c]};
+      T top, bot;
+      out[c] = blend(g, tp.au, tp.av, top, bot);
     }
   }
 
@@ -507,9 +513,8 @@ inline T lookup_gradient(const Texture<T>& tex, const Tap<T>& tp, T rx, T ry, T 
   T q[4];  // the quad read once: the value as Texture::read computes it, and its slopes
   tex.quad(tp, ch, q);
   const T g00 = q[0], g01 = q[1], g10 = q[2], g11 = q[3];
-  const T top = g00 * (T(1) - tp.au) + g01 * tp.au;
-  const T bot = g10 * (T(1) - tp.au) + g11 * tp.au;
-  const T val = top * (T(1) - tp.av) + bot * tp.av;
+  T top, bot;
+  const T val = Texture<T>::blend(q, tp.au, tp.av, top, bot);
   const T Sf = T(tex.S);
   const T dval_ds = ((g01 - g00) * (T(1) - tp.av) + (g11 - g10) * tp.av) * tp.cu * Sf;
   const T dval_dt = (bot - top) * tp.cv * Sf;
