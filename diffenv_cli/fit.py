@@ -80,21 +80,25 @@ def _load_previous(path: Path, model: str) -> dict:
 
 
 def _plot_cost(history, path):
-    try:
-        import matplotlib
+    """Write the cost per residual evaluation to ``path`` (PNG); False when matplotlib is absent.
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+    Through ``matplotlib.figure.Figure`` and the Agg canvas, with fixed margins: ``pyplot`` and
+    ``tight_layout`` took 1.4 s of a 3.5 s warm fit command, this about 0.7 s.
+    """
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
     except ImportError:
         return False
-    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
+    fig = Figure(figsize=(5, 3.2), dpi=100)
+    FigureCanvasAgg(fig)
+    fig.subplots_adjust(left=0.17, right=0.96, bottom=0.16, top=0.9)
+    ax = fig.add_subplot()
     ax.semilogy([max(h, 1e-300) for h in history], lw=1.2)
     ax.set_xlabel("residual evaluation")
     ax.set_ylabel("cost 0.5*sum(r^2)")
     ax.set_title("fit progress")
-    fig.tight_layout()
     fig.savefig(path)
-    plt.close(fig)
     return True
 
 
