@@ -201,7 +201,7 @@ struct Texture {
   // The bilinear blend of a quad g (top-left, top-right, bottom-left, bottom-right) at weights
   // (au, av), with its two rows' blends in top and bot (read, read3 and lookup_gradient all blend
   // here, so their values agree bit for bit).
-  static inline T blend(const T* g, T au, T av, T& top, T& bot) {
+  __attribute__((always_inline)) static inline T blend(const T* g, T au, T av, T& top, T& bot) {
     top = g[0] * (T(1) - au) + g[1] * au;
     bot = g[2] * (T(1) - au) + g[3] * au;
     return top * (T(1) - av) + bot * av;
@@ -813,7 +813,7 @@ struct TileTaps {
   int32_t base[kTileRays];  // < 6 (S + 2)^2 < 2^31 (diffenv.limits.FACE_SIZE_MAX)
   T au[kTileRays], av[kTileRays], cu[kTileRays], cv[kTileRays], edge[kTileRays], zero[kTileRays];
 
-  inline Tap<T> tap(int i) const { return Tap<T>{base[i], au[i], av[i], cu[i], cv[i], edge[i] != T(0), zero[i] != T(0)}; }
+  __attribute__((always_inline)) inline Tap<T> tap(int i) const { return Tap<T>{base[i], au[i], av[i], cu[i], cv[i], edge[i] != T(0), zero[i] != T(0)}; }
   inline void set(int i, const Tap<T>& tp) {
     base[i] = int32_t(tp.base), au[i] = tp.au, av[i] = tp.av, cu[i] = tp.cu, cv[i] = tp.cv, edge[i] = T(tp.edge), zero[i] = T(tp.zero);
   }
