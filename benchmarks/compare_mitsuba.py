@@ -1,6 +1,6 @@
 """diffenv against Mitsuba 3: the same glass sphere in the same environment, timed in one process.
 
-    python benchmarks/compare_mitsuba.py [--size 512] [--cube 512] [--repeats 15] [--depth 3]
+    python benchmarks/compare_mitsuba.py [--size 512] [--cube 512] [--repeats 15] [--depth 3] [--equirect W]
 
 Renders a unit sphere at the origin, seen from (0, 0.5, 4) with a 40 degree vertical field of
 view, lit by the procedural "studio" cube map, with (a) diffenv's ``dispersion`` model forward
@@ -94,8 +94,19 @@ def main():
     ap.add_argument("--cube", type=int, default=512, help="cube-map face size")
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--depth", type=int, default=3, help="Mitsuba path max_depth")
+    ap.add_argument(
+        "--equirect",
+        type=int,
+        default=None,
+        help="width of Mitsuba's lat-long map (height half of it); default 2 x --cube. 4 x --cube matches "
+        "the cube map's texel density at the equator (a 512^2 cube map has 1.57M texels, a 1024 x 512 "
+        "lat-long map 0.52M, a 2048 x 1024 one 2.1M)",
+    )
     args = ap.parse_args()
     mi, dr = load_mitsuba()
+    ew = 2 * args.cube if args.equirect is None else args.equirect
+    if ew < 2 or ew % 2:
+        ap.error(f"--equirect must be an even width >= 2, got {ew}")
 
     import equinox as eqx
     import jax
@@ -148,7 +159,7 @@ def main():
                     "bsdf": {"type": "dielectric", "int_ior": 1.0 / eta_green, "ext_ior": 1.0},
                 },
                 # Same lat-long mapping as Mitsuba's envmap: no to_world rotation needed (see docstring).
-                "env": {"type": "envmap", "bitmap": mi.Bitmap(env.to_equirect(args.cube, 2 * args.cube).astype(np.float32))},
+                "env": {"type": "envmap", "bitmap": mi.Bitmap(env.to_equirect(ew // 2, ew).astype(np.float32))},
             }
         )
 
@@ -177,7 +188,7 @@ def main():
     )
     print(
         f"{n}x{n}, cube {args.cube}^2, float32, 1 spp; diffenv dispersion eta {[round(float(e), 3) for e in params.eta]}; "
-        f"mitsuba path max_depth {args.depth}, dielectric int_ior {1 / eta_green:.4f} (scene setup incl. to_equirect {load_s:.2f} s)\n"
+        f"mitsuba path max_depth {args.depth}, lat-long map {ew} x {ew // 2}, dielectric int_ior {1 / eta_green:.4f} (scene setup incl. to_equirect {load_s:.2f} s)\n"
     )
     mts = timings["mitsuba"].median_s
     body = [

@@ -1008,10 +1008,10 @@ inline void prefetch_tile_ray(const Texture<T>& tex, const TileRays<T>& o, int i
     if (!(o.tir[i] >> c & 1)) prefetch_taps(tex, o.t[c], i);
 }
 
+// read_tile_ray's colour of tile slot i from its reflection (or background) value A (zeros where
+// not needs_a).
 template <typename T>
-inline void read_tile_ray(const Texture<T>& tex, const TileRays<T>& o, int i, bool tir_black, T* col) {
-  T A[3] = {T(0), T(0), T(0)};
-  if (needs_a(o.kind[i], o.tir[i], tir_black)) tex.read3(o.a.tap(i), A);
+inline void finish_tile_ray(const Texture<T>& tex, const TileRays<T>& o, int i, bool tir_black, const T* A, T* col) {
   if (o.kind[i] == 0) {
     for (int c = 0; c < 3; ++c) col[c] = A[c];
     return;
@@ -1021,6 +1021,27 @@ inline void read_tile_ray(const Texture<T>& tex, const TileRays<T>& o, int i, bo
     const T v = (o.tir[i] >> c & 1) ? (tir_black ? T(0) : A[c]) : tex.read(o.t[c].tap(i), c);
     col[c] = o.kind[i] == 2 ? w * A[c] + (T(1) - w) * v : v;
   }
+}
+
+template <typename T>
+inline void read_tile_ray(const Texture<T>& tex, const TileRays<T>& o, int i, bool tir_black, T* col) {
+  T A[3] = {T(0), T(0), T(0)};
+  if (needs_a(o.kind[i], o.tir[i], tir_black)) tex.read3(o.a.tap(i), A);
+  finish_tile_ray(tex, o, i, tir_black, A, col);
+}
+
+// read_tile_ray of the m slots of a tile into col, the reflection (or background) taps first, in a
+// loop of their own. Those taps are mostly cache misses (a sphere's reflection samples the whole
+// map); read one ray at a time, between the ray's other work, few of them were in flight at once
+// (prefetching them did not help). Their own loop is short, so the processor keeps many in flight:
+// the README render took 20% less time on one core.
+template <typename T>
+inline void read_tile(const Texture<T>& tex, const TileRays<T>& o, int m, bool tir_black, T (*A)[3], T (*col)[3]) {
+  for (int i = 0; i < m; ++i) {
+    A[i][0] = A[i][1] = A[i][2] = T(0);
+    if (needs_a(o.kind[i], o.tir[i], tir_black)) tex.read3(o.a.tap(i), A[i]);
+  }
+  for (int i = 0; i < m; ++i) finish_tile_ray(tex, o, i, tir_black, A[i], col[i]);
 }
 
 #pragma GCC pop_options
@@ -1385,7 +1406,7 @@ ffi::Error run(ffi::ThreadPool& pool, const Rays<T>& rays, int64_t n, const Text
     // ray no longer wait for its own locates).
     parallel_chunks(pool, nbands, [=](int64_t band) {
       TileRays<T> taps;
-      T acc[kTile * kTile][3];
+      T acc[kTile * kTile][3], A[kTile * kTile][3], col[kTile * kTile][3];
       const int64_t r0 = band * kTile, r1 = std::min(H, r0 + kTile);
       for (int64_t c0 = 0; c0 < width; c0 += kTile) {
         const int64_t c1 = std::min(width, c0 + kTile), tw = c1 - c0;
@@ -1394,11 +1415,9 @@ ffi::Error run(ffi::ThreadPool& pool, const Rays<T>& rays, int64_t n, const Text
         for (int64_t s = 0; s < spp; ++s) {
           RowRays<T> rr[kTile];
           locate_tile(tex, rays, prm, model, black, false, s, P, width, r0, r1, c0, tw, taps, rr);
-          for (int i = 0; i < m; ++i) {
-            T col[3];
-            read_tile_ray(tex, taps, i, black, col);
-            for (int c = 0; c < 3; ++c) acc[i][c] = s == 0 ? col[c] : acc[i][c] + col[c];
-          }
+          read_tile(tex, taps, m, black, A, col);
+          for (int i = 0; i < m; ++i)
+            for (int c = 0; c < 3; ++c) acc[i][c] = s == 0 ? col[i][c] : acc[i][c] + col[i][c];
         }
         for (int64_t row = r0, i = 0; row < r1; ++row) {
           for (int64_t p = row * width + c0, end = p + tw; p < end; ++p, ++i)
