@@ -534,7 +534,8 @@ struct LocatePerRay {
                      T* col) const {
     shade_ray(tex, I, n_out, hit, inside, prm, model, black, col);
   }
-  inline Tap<T> reflection(const Texture<T>& tex, const T* r) const { return tex.locate(r[0], r[1], r[2]); }
+  // The reflection's colour (along r) into A.
+  inline void reflection(const Texture<T>& tex, const T* r, bool, T* A) const { tex.read3(tex.locate(r[0], r[1], r[2]), A); }
   inline Tap<T> refraction(const Texture<T>& tex, int, const T* r) const { return tex.locate(r[0], r[1], r[2]); }
 };
 
@@ -559,7 +560,7 @@ inline void shade_ray_jac(const Texture<T>& tex, const T* I, const T* n_out, boo
   bool have_a = false;
   auto read_a = [&]() {
     if (have_a) return;
-    tex.read3(loc.reflection(tex, Ad), A);
+    loc.reflection(tex, Ad, tir_black, A);
     have_a = true;
   };
   if (model == kFresnel) read_a();
@@ -999,7 +1000,7 @@ inline void prefetch_taps(const Texture<T>& tex, const TileTaps<T>& tt, int i) {
   }
 }
 
-// The prefetches of tile slot i's texels (a border tap, rare, is not prefetched), then read_ray of it.
+// The prefetches of tile slot i's texels (a border tap, rare, is not prefetched).
 template <typename T>
 inline void prefetch_tile_ray(const Texture<T>& tex, const TileRays<T>& o, int i, bool tir_black) {
   if (needs_a(o.kind[i], o.tir[i], tir_black)) prefetch_taps(tex, o.a, i);
@@ -1008,8 +1009,8 @@ inline void prefetch_tile_ray(const Texture<T>& tex, const TileRays<T>& o, int i
     if (!(o.tir[i] >> c & 1)) prefetch_taps(tex, o.t[c], i);
 }
 
-// read_tile_ray's colour of tile slot i from its reflection (or background) value A (zeros where
-// not needs_a).
+// The colour of tile slot i (read_ray's, from the tile's taps) given its reflection (or background)
+// value A (read_reflections': zeros where not needs_a).
 template <typename T>
 inline void finish_tile_ray(const Texture<T>& tex, const TileRays<T>& o, int i, bool tir_black, const T* A, T* col) {
   if (o.kind[i] == 0) {
@@ -1023,39 +1024,47 @@ inline void finish_tile_ray(const Texture<T>& tex, const TileRays<T>& o, int i, 
   }
 }
 
+// The reflection (or background) values of a tile's m slots into A, zeros where the colour does
+// not use them (needs_a), in a loop of their own. Those taps are mostly cache misses (a sphere's
+// reflection samples the whole map). Read one ray at a time, between the ray's other work, few of
+// them were in flight at once, and prefetching them did not help; this loop is short, so the
+// processor keeps many in flight (the README render took 20% less time on one core, a third less on
+// two). The colours (read_tile) and the Jacobians (tile_jacobians) read them so.
 template <typename T>
-inline void read_tile_ray(const Texture<T>& tex, const TileRays<T>& o, int i, bool tir_black, T* col) {
-  T A[3] = {T(0), T(0), T(0)};
-  if (needs_a(o.kind[i], o.tir[i], tir_black)) tex.read3(o.a.tap(i), A);
-  finish_tile_ray(tex, o, i, tir_black, A, col);
-}
-
-// read_tile_ray of the m slots of a tile into col, the reflection (or background) taps first, in a
-// loop of their own. Those taps are mostly cache misses (a sphere's reflection samples the whole
-// map); read one ray at a time, between the ray's other work, few of them were in flight at once
-// (prefetching them did not help). Their own loop is short, so the processor keeps many in flight:
-// the README render took 20% less time on one core.
-template <typename T>
-inline void read_tile(const Texture<T>& tex, const TileRays<T>& o, int m, bool tir_black, T (*A)[3], T (*col)[3]) {
+inline void read_reflections(const Texture<T>& tex, const TileRays<T>& o, int m, bool tir_black, T (*A)[3]) {
   for (int i = 0; i < m; ++i) {
     A[i][0] = A[i][1] = A[i][2] = T(0);
     if (needs_a(o.kind[i], o.tir[i], tir_black)) tex.read3(o.a.tap(i), A[i]);
   }
+}
+
+// The colours of a tile's m slots into col (A: read_reflections' values).
+template <typename T>
+inline void read_tile(const Texture<T>& tex, const TileRays<T>& o, int m, bool tir_black, T (*A)[3], T (*col)[3]) {
+  read_reflections(tex, o, m, tir_black, A);
   for (int i = 0; i < m; ++i) finish_tile_ray(tex, o, i, tir_black, A[i], col[i]);
 }
 
 #pragma GCC pop_options
 
-// shade_ray_jac's taps from a tile: slot i of o, located by locate_rays. A refraction the tile
-// found in TIR but shade_ray_jac does not (k within a rounding of 0) is located here instead.
+// shade_ray_jac's taps from a tile: slot i of o, located by locate_rays, with the reflection values
+// A that read_reflections read (zeros where the tile's colour does not use them). A refraction the
+// tile found in TIR but shade_ray_jac does not (k within a rounding of 0) is located here instead,
+// and a reflection the tile did not read (its TIR the other way round) is read here.
 template <typename T>
 struct LocatedInTile {
   const TileRays<T>* o;
+  const T (*A)[3];
   int i;
   inline void colour(const Texture<T>& tex, const T*, const T*, bool, bool, const T*, int64_t, bool black, T* col) const {
-    read_tile_ray(tex, *o, i, black, col);
+    finish_tile_ray(tex, *o, i, black, A[i], col);
   }
-  inline Tap<T> reflection(const Texture<T>&, const T*) const { return o->a.tap(i); }
+  inline void reflection(const Texture<T>& tex, const T*, bool black, T* out) const {
+    if (needs_a(o->kind[i], o->tir[i], black))
+      for (int c = 0; c < 3; ++c) out[c] = A[i][c];
+    else
+      tex.read3(o->a.tap(i), out);
+  }
   inline Tap<T> refraction(const Texture<T>& tex, int c, const T* r) const {
     return (o->tir[i] >> c & 1) ? tex.locate(r[0], r[1], r[2]) : o->t[c].tap(i);
   }
@@ -1085,12 +1094,14 @@ inline void tile_jacobians(const Texture<T>& tex, const Rays<T>& rays, const T* 
   const int m = int((r1 - r0) * tw);
   for (int64_t s = 0; s < spp; ++s) {
     RowRays<T> rr[kTileSide];
+    T A[kTileRays][3];
     locate_tile(tex, rays, prm, model, black, true, s, P, width, r0, r1, c0, tw, taps, rr);
+    read_reflections(tex, taps, m, black, A);
     for (int i = 0, row = 0, j = 0; i < m; ++i, j = j + 1 == tw ? 0 : j + 1, row += j == 0) {
       const RowRays<T>& q = rr[row];
       const T I[3] = {q.d[0][j], q.d[1][j], q.d[2][j]}, n[3] = {q.n[0][j], q.n[1][j], q.n[2][j]};
       T cr[3], jr[3][6];
-      shade_ray_jac(tex, I, n, q.hit[j], q.inside[j], prm, model, black, cr, jr, LocatedInTile<T>{&taps, i});
+      shade_ray_jac(tex, I, n, q.hit[j], q.inside[j], prm, model, black, cr, jr, LocatedInTile<T>{&taps, A, i});
       for (int c = 0; c < 3; ++c) {
         col[3 * i + c] = s == 0 ? cr[c] : col[3 * i + c] + cr[c];
         for (int k = 0; k < 6; ++k) jac[18 * i + 6 * c + k] = s == 0 ? jr[c][k] : jac[18 * i + 6 * c + k] + jr[c][k];
