@@ -360,11 +360,14 @@ inline S safe_pow_s(const S& x, const S& p) {
 // diffenv.safemath.safe_pow then diffenv.optics.fresnel_from_base: pow overflow gives w its limit
 // (constant in scale), and the clamp has derivative 1 on [0, 1].
 template <typename S>
-inline S fresnel_s(const S& base, const S& bias, const S& scale, const S& power) {
-  using T = decltype(value(base));
-  const S pw = safe_pow_s(base, power);  // once: where it overflows w takes its limit instead
+inline S fresnel_from_pow(const S& pw, const S& bias, const S& scale) {
+  using T = decltype(value(pw));
   const S w = std::isfinite(value(pw)) ? bias + scale * pw : (value(scale) > 0 ? S(1) : (value(scale) < 0 ? S(0) : bias));
   return value(w) < T(0) ? S(0) : (value(w) > T(1) ? S(1) : w);
+}
+template <typename S>
+inline S fresnel_s(const S& base, const S& bias, const S& scale, const S& power) {
+  return fresnel_from_pow(safe_pow_s(base, power), bias, scale);  // pow once: where it overflows w takes its limit
 }
 
 // diffenv.optics.refract_xyz: T (zero at TIR) and whether the ray is in TIR.
@@ -537,6 +540,8 @@ struct LocatePerRay {
   // The reflection's colour (along r) into A.
   inline void reflection(const Texture<T>& tex, const T* r, bool, T* A) const { tex.read3(tex.locate(r[0], r[1], r[2]), A); }
   inline Tap<T> refraction(const Texture<T>& tex, int, const T* r) const { return tex.locate(r[0], r[1], r[2]); }
+  // safe_pow(base, power) of the Fresnel weight.
+  inline T power(T base, T p) const { return safe_pow_s(base, p); }
 };
 
 template <typename T, typename Loc = LocatePerRay<T>>
@@ -568,7 +573,7 @@ inline void shade_ray_jac(const Texture<T>& tex, const T* I, const T* n_out, boo
   if (model == kFresnel) {
     const T bias = prm[3], scale = prm[4], power = prm[5];
     const T base = T(1) + d;
-    const T pw = safe_pow_s(base, power);
+    const T pw = loc.power(base, power);
     if (!std::isfinite(pw)) {
       w = scale > 0 ? T(1) : (scale < 0 ? T(0) : bias);
       dw[0] = scale == 0 ? T(1) : T(0);
@@ -825,7 +830,7 @@ struct TileTaps {
 template <typename T>
 struct TileRays {
   TileTaps<T> a, t[3];
-  T w[kTileRays];
+  T w[kTileRays], pw[kTileRays];  // pw: safe_pow(1 + d, power) of a Fresnel hit (the Jacobians read it)
   uint8_t kind[kTileRays], tir[kTileRays];
 };
 
@@ -984,7 +989,11 @@ inline void locate_rays(const Texture<T>& tex, const RowRays<T>& rr, int m, cons
   }
   if (model == kFresnel)  // pow does not vectorize: once per hit
     for (int i = 0; i < m; ++i)
-      if (rr.hit[i]) o.w[off + i] = fresnel_s(T(1) + D[i], prm[3], prm[4], prm[5]);
+      if (rr.hit[i]) {
+        const T pw = safe_pow_s(T(1) + D[i], prm[5]);
+        o.pw[off + i] = pw;
+        o.w[off + i] = fresnel_from_pow(pw, prm[3], prm[4]);
+      }
 }
 
 template <typename T>
@@ -1068,6 +1077,8 @@ struct LocatedInTile {
   inline Tap<T> refraction(const Texture<T>& tex, int c, const T* r) const {
     return (o->tir[i] >> c & 1) ? tex.locate(r[0], r[1], r[2]) : o->t[c].tap(i);
   }
+  // locate_rays' pow of the same base (its d is computed with the same operations).
+  inline T power(T, T) const { return o->pw[i]; }
 };
 
 // Sample s of the tile of rows r0 <= row < r1 and columns c0 <= col < c0 + tw (at most kTileSide
