@@ -360,7 +360,7 @@ inline S safe_pow_s(const S& x, const S& p) {
 // diffenv.safemath.safe_pow then diffenv.optics.fresnel_from_base: pow overflow gives w its limit
 // (constant in scale), and the clamp has derivative 1 on [0, 1].
 template <typename S>
-inline S fresnel_from_pow(const S& pw, const S& bias, const S& scale) {
+__attribute__((always_inline)) inline S fresnel_from_pow(const S& pw, const S& bias, const S& scale) {
   using T = decltype(value(pw));
   const S w = std::isfinite(value(pw)) ? bias + scale * pw : (value(scale) > 0 ? S(1) : (value(scale) < 0 ? S(0) : bias));
   return value(w) < T(0) ? S(0) : (value(w) > T(1) ? S(1) : w);
