@@ -1,6 +1,6 @@
 """diffenv against Mitsuba 3: the same glass sphere in the same environment, timed in one process.
 
-    python benchmarks/compare_mitsuba.py [--size 512] [--cube 512] [--repeats 15] [--depth 3] [--equirect W]
+    python benchmarks/compare_mitsuba.py [--size 512] [--cube 512] [--repeats 15] [--depth 3] [--settle 1] [--equirect W]
 
 Renders a unit sphere at the origin, seen from (0, 0.5, 4) with a 40 degree vertical field of
 view, lit by the procedural "studio" cube map, with (a) diffenv's ``dispersion`` model forward
@@ -18,7 +18,9 @@ params)``; ``diffenv (prepared texture)`` also reuses the padded cube map
 planes (``diffenv.render_planes``); ``mitsuba`` is ``mi.render(scene, seed=i, spp=1)`` forced with ``dr.eval``.
 "compile s" is the first call (JAX trace + XLA compile; Dr.Jit trace + LLVM compile, or a hit in
 its on-disk kernel cache ~/.drjit); "median ms" and "spread ms" (max - min) are over --repeats
-steady-state calls, interleaved across renderers so that background load hits all rows alike
+steady-state calls, interleaved across renderers (each round in a rotated order) so that background load
+hits all rows alike, each after --settle untimed calls of the same renderer (its steady state: Dr.Jit's
+threads spin for a while after a Mitsuba render, and the render timed next was up to 1.5x slower)
 (the harness's timing loop, ``diffenv_cli.harness.timing.time_calls``).
 
 Installing Mitsuba (the script prints one line and exits 0 when it is missing):
@@ -94,6 +96,13 @@ def main():
     ap.add_argument("--cube", type=int, default=512, help="cube-map face size")
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--depth", type=int, default=3, help="Mitsuba path max_depth")
+    ap.add_argument(
+        "--settle",
+        type=int,
+        default=1,
+        help="untimed calls of a renderer before each timed one (Dr.Jit's threads spin for a while after a "
+        "render and slowed the render after it); 0 for none",
+    )
     ap.add_argument(
         "--equirect",
         type=int,
@@ -177,7 +186,7 @@ def main():
         return jax.block_until_ready(x) if not isinstance(x, mi.TensorXf) else dr.sync_thread()
 
     # First calls (compile), then interleaved steady-state repeats.
-    timings = time_calls(runs, args.repeats, sync=force)
+    timings = time_calls(runs, args.repeats, sync=force, settle=args.settle)
     images = {k: np.asarray(t.result) for k, t in timings.items()}
 
     ncpu = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
@@ -188,7 +197,8 @@ def main():
     )
     print(
         f"{n}x{n}, cube {args.cube}^2, float32, 1 spp; diffenv dispersion eta {[round(float(e), 3) for e in params.eta]}; "
-        f"mitsuba path max_depth {args.depth}, lat-long map {ew} x {ew // 2}, dielectric int_ior {1 / eta_green:.4f} (scene setup incl. to_equirect {load_s:.2f} s)\n"
+        f"mitsuba path max_depth {args.depth}, lat-long map {ew} x {ew // 2}, "
+        f"dielectric int_ior {1 / eta_green:.4f} (scene setup incl. to_equirect {load_s:.2f} s)\n"
     )
     mts = timings["mitsuba"].median_s
     body = [

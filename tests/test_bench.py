@@ -24,20 +24,33 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
 # -- the timing loop ---------------------------------------------------------------------------
-def test_time_calls_runs_the_first_calls_then_round_robin():
+def test_time_calls_runs_the_first_calls_then_rotated_rounds():
     calls = []
-    fns = {"a": lambda: calls.append("a") or 1, "b": lambda: calls.append("b") or 2}
+    fns = {"a": lambda: calls.append("a") or 1, "b": lambda: calls.append("b") or 2, "c": lambda: calls.append("c") or 3}
     synced = []
-    t = harness.time_calls(fns, 3, sync=synced.append)
-    assert calls == ["a", "b"] + ["a", "b"] * 3  # first calls, then interleaved rounds
-    assert synced == [1, 2] + [1, 2] * 3  # every call synchronised with its own output
-    assert list(t) == ["a", "b"]
-    assert (t["a"].result, t["b"].result) == (1, 2)
+    t = harness.time_calls(fns, 4, sync=synced.append)
+    # first calls in order, then rounds that each start one function later
+    assert calls == ["a", "b", "c"] + ["a", "b", "c"] + ["b", "c", "a"] + ["c", "a", "b"] + ["a", "b", "c"]
+    assert synced == [{"a": 1, "b": 2, "c": 3}[k] for k in calls]  # every call synchronised with its own output
+    assert list(t) == ["a", "b", "c"]
+    assert (t["a"].result, t["b"].result, t["c"].result) == (1, 2, 3)
     for v in t.values():
-        assert v.first_s >= 0 and len(v.times_s) == 3
+        assert v.first_s >= 0 and len(v.times_s) == 4
         assert v.min_s <= v.q1_s <= v.median_s <= v.q3_s <= v.max_s
+    assert harness.time_calls({}, 2) == {}
     with pytest.raises(ValueError):
         harness.time_calls(fns, -1)
+    with pytest.raises(ValueError):
+        harness.time_calls(fns, 1, settle=-1)
+
+
+def test_time_calls_settles_each_function_before_timing_it():
+    calls = []
+    fns = {"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}
+    t = harness.time_calls(fns, 2, sync=lambda _: None, settle=2)
+    # first calls, then per round and function two untimed calls before the timed one
+    assert calls == ["a", "b"] + ["a"] * 3 + ["b"] * 3 + ["b"] * 3 + ["a"] * 3
+    assert all(len(v.times_s) == 2 for v in t.values())
 
 
 def test_time_call_passes_arguments_and_keeps_the_first_result():

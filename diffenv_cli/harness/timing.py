@@ -120,24 +120,35 @@ class Timing:
         }
 
 
-def time_calls(fns: Mapping[str, Callable[[], Any]], repeats: int, *, sync: Callable = block) -> dict[str, Timing]:
+def time_calls(fns: Mapping[str, Callable[[], Any]], repeats: int, *, sync: Callable = block, settle: int = 0) -> dict[str, Timing]:
     """Time zero-argument functions: each one's first call, then ``repeats`` round-robin rounds.
 
     The first calls run one after the other in ``fns``' order (compilation apart from the
-    steady state); then every round calls each function once, in the same order, so that load
-    from other work on the machine slows every function alike. Each call is synchronised with
+    steady state); then every round calls each function once, so that load from other work on the
+    machine slows every function alike. Round ``r`` starts at function ``r mod n`` of the ``n``
+    (a rotation of ``fns``' order), so that no function always follows the same one: a call
+    pays for what the one before left in the caches and thread pools (a Mitsuba render, say). Each call is synchronised with
     ``sync`` (see the module docstring). Returns ``{name: Timing}`` in ``fns``' order, each with
-    ``repeats`` steady times and its first call's output as ``result``.
+    ``repeats`` steady times and its first call's output as ``result``. With ``settle`` > 0, each
+    timed call comes after that many untimed calls of the same function: the steady state of each
+    one, not what the one before left behind (Dr.Jit's threads spin for a while after a Mitsuba
+    render and slowed whatever ran next by up to half).
 
     Raises:
         ValueError: ``repeats`` is negative.
     """
     if repeats < 0:
         raise ValueError(f"repeats must be >= 0, got {repeats}")
+    if settle < 0:
+        raise ValueError(f"settle must be >= 0, got {settle}")
     first = {k: timed(fn, sync=sync) for k, fn in fns.items()}
     times: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(repeats):
-        for k, fn in fns.items():
+    items = list(fns.items())
+    for r in range(repeats):
+        start = r % len(items) if items else 0
+        for k, fn in items[start:] + items[:start]:
+            for _ in range(settle):
+                sync(fn())
             times[k].append(timed(fn, sync=sync)[1])
     return {k: Timing(first[k][1], tuple(times[k]), first[k][0]) for k in fns}
 
