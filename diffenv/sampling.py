@@ -96,7 +96,11 @@ def border_texels(faces: Float[Array, "6 S S C"], edges: str) -> Float[Array, "6
     S, C = faces.shape[1], faces.shape[-1]
     idx, wts = _border_taps(S, edges)
     flat = faces.reshape(6 * S * S, C)
-    return jnp.einsum("kj,kjc->kc", jnp.asarray(wts, faces.dtype), flat[jnp.asarray(idx)]).reshape(6, 4 * S + 4, C)
+    g = flat[jnp.asarray(idx)]  # (K, 3, C)
+    w = jnp.asarray(wts, faces.dtype)[:, :, None]
+    # The weighted sum over the three taps written out, so that XLA fuses it with the gather (as an
+    # einsum it was a batched dot of K 1x3 by 3xC products: 0.17-0.25 ms against 0.07 ms at 512^2).
+    return (w[:, 0] * g[:, 0] + w[:, 1] * g[:, 1] + w[:, 2] * g[:, 2]).reshape(6, 4 * S + 4, C)
 
 
 def assemble_padded(faces: Float[Array, "6 S S C"], border: Float[Array, "6 4S+4 C"]) -> Float[Array, "6 S+2 S+2 C"]:
