@@ -1567,7 +1567,7 @@ ffi::Error normal_terms(ffi::ThreadPool& pool, const Rays<T>& rays, int64_t n, c
   std::vector<double> part(size_t(nbands) * kTerms, 0.0);
   double* parts = part.data();
   // Tile by tile (band_jacobians: for one interface, not the dielectric, the taps located in the
-  // colour path's vectorized loops and prefetched before the Jacobians read them); each tile's
+  // colour path's vectorized loops, prefetched, and the reflections read before the Jacobians); each tile's
   // sums in tile_normal_sums' fixed order, then tile after tile: the same sums whatever the
   // thread count.
   const bool tiles = !two.on && model != kDielectric;

@@ -135,7 +135,7 @@ def time_calls(fns: Mapping[str, Callable[[], Any]], repeats: int, *, sync: Call
     render and slowed whatever ran next by up to half).
 
     Raises:
-        ValueError: ``repeats`` is negative.
+        ValueError: ``repeats`` or ``settle`` is negative.
     """
     if repeats < 0:
         raise ValueError(f"repeats must be >= 0, got {repeats}")
