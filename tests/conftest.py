@@ -2,6 +2,7 @@
 
 import os
 import signal
+import threading
 import warnings
 from pathlib import Path
 
@@ -18,11 +19,23 @@ os.environ.setdefault("DIFFENV_NO_CACHE", "1")
 # clean clones took 556 s without it and 574-694 s with it, so the gain is within the noise there.
 # XLA's HLO passes still run; only speed and rounding (e.g. FMA contraction) can differ from a
 # user's default build, and every check is stated up to rounding.
+# XLA's older CPU fusion emitters (--xla_cpu_use_fusion_emitters=false) compile the many small
+# programs of the tests faster: a small Jacobian 0.04 s against 0.11 s, a two-interface jacfwd
+# 3.5-4.5 s against 4.2-5.3 s; the default run took 347 s against 480-495 s (2026-12-24, same
+# hour, dev tree). One float32 test had asserted a hit/miss decided by the rounding (mended).
 # DIFFENV_TEST_FULL_OPT=1 tests the default pipeline instead.
 if os.environ.get("DIFFENV_TEST_FULL_OPT") != "1":
     os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+        os.environ.get("XLA_FLAGS", "")
+        + " --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true --xla_cpu_use_fusion_emitters=false"
     ).strip()
+
+
+# A run started as a background job of a non-interactive shell (``pytest ... &`` in a script)
+# inherits SIGINT ignored, and Python then leaves it ignored: ``_thread.interrupt_main`` does
+# nothing, and the Ctrl-C tests would wait forever. The tests run with Python's own handler.
+if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(autouse=True)
