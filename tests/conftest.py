@@ -4,6 +4,7 @@ import os
 import signal
 import threading
 import warnings
+from importlib.metadata import version
 from pathlib import Path
 
 import jax
@@ -24,10 +25,12 @@ os.environ.setdefault("DIFFENV_NO_CACHE", "1")
 # 3.5-4.5 s against 4.2-5.3 s; the default run took 347 s against 480-495 s (2026-12-24, same
 # hour, dev tree). One float32 test had asserted a hit/miss decided by the rounding (mended).
 # DIFFENV_TEST_FULL_OPT=1 tests the default pipeline instead.
+# XLA aborts the process on a flag it does not know, so that one is passed only to the jaxlib
+# versions it was measured with (a newer jaxlib compiles with its default emitters).
 if os.environ.get("DIFFENV_TEST_FULL_OPT") != "1":
+    _emitters = " --xla_cpu_use_fusion_emitters=false" if version("jaxlib").startswith("0.10.") else ""
     os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "")
-        + " --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true --xla_cpu_use_fusion_emitters=false"
+        os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true" + _emitters
     ).strip()
 
 
