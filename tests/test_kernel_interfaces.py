@@ -108,8 +108,10 @@ def test_float64_values_and_jacobian_equal_the_reference(model, exit, tir, filt,
             np.testing.assert_allclose(img, _ref_jit(c, prm), rtol=0, atol=1e-12)
             R = _ref_jac(c, prm)
             assert np.all(np.isfinite(J))
-            # The dielectric's chain of internal reflections compounds the rounding (measured 1.6e-12).
-            rel = 1e-11 if model == "dielectric" else 1e-12
+            # The dielectric's chain of internal reflections compounds the rounding: the reference
+            # alone, compiled by XLA's two CPU fusion emitters, differs from itself by up to 1.3e-11
+            # (glass etas, nearest; the kernel is 4e-12 from one and 1.3e-11 from the other).
+            rel = 3e-11 if model == "dielectric" else 1e-12
             np.testing.assert_allclose(J, R, rtol=1e-10, atol=rel * max(1.0, float(np.abs(R).max())))
 
 
