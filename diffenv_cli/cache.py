@@ -3,9 +3,10 @@
 The first ``diffenv fit`` or ``diffenv render`` of a scene spends most of its time compiling
 XLA programs; with the cache, a later run of the same shapes loads them instead. The folder is
 ``$DIFFENV_CACHE_DIR``, else ``$XDG_CACHE_HOME/diffenv/jax``, else ``~/.cache/diffenv/jax``.
-``--no-cache`` on any subcommand, or ``DIFFENV_NO_CACHE=1``, turns it off; a
-``JAX_COMPILATION_CACHE_DIR`` the user set already is respected as it is. The library never
-turns the cache on by itself: this is the command line's choice.
+``--no-cache`` on any subcommand, or ``DIFFENV_NO_CACHE=1``, turns it off (a
+``JAX_COMPILATION_CACHE_DIR`` the user set included, for that command); when the cache is on, a
+``JAX_COMPILATION_CACHE_DIR`` the user set already is used as it is. The library never turns the
+cache on by itself: this is the command line's choice.
 
 Beside it, in ``FOLDER/exported``, the command line keeps the exported programs of
 :mod:`diffenv.exported` (the fit's large programs, stored before tracing, so that a warm run
@@ -49,6 +50,7 @@ def enable(no_cache: bool = False) -> Path | None:
     (the command still runs, only without the cache).
     """
     if no_cache or _off():
+        _jax_cache_off()
         _exported(None)
         return None
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
@@ -75,6 +77,18 @@ def enable(no_cache: bool = False) -> Path | None:
             os.environ[k.upper()] = str(v)
     _exported(folder / EXPORTED)
     return folder
+
+
+def _jax_cache_off() -> None:
+    """No persistent cache for this process, not even one that ``JAX_COMPILATION_CACHE_DIR`` names
+    (JAX reads it at import, so it is dropped from the environment, or unset in JAX's config when
+    JAX is imported already)."""
+    os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
+    if "jax" in sys.modules:
+        import jax
+
+        if jax.config.jax_compilation_cache_dir is not None:
+            jax.config.update("jax_compilation_cache_dir", None)
 
 
 def _exported(path: Path | None) -> None:

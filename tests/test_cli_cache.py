@@ -56,3 +56,18 @@ def test_the_default_folder_is_under_the_user_cache(monkeypatch, tmp_path):
     monkeypatch.delenv("DIFFENV_CACHE_DIR", raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     assert cache.cache_dir() == tmp_path / "diffenv" / "jax"
+
+
+def test_a_jax_cache_folder_the_user_set_is_used_and_no_cache_turns_it_off_too(tmp_path):
+    """``JAX_COMPILATION_CACHE_DIR`` set by the user: the CLI's compiled programs go there, and
+    ``--no-cache`` keeps it empty (JAX would otherwise read it at import)."""
+    env = {k: v for k, v in os.environ.items() if k != "DIFFENV_NO_CACHE"}
+    env |= {"DIFFENV_CACHE_DIR": str(tmp_path / "ours"), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
+    scene = str(ROOT / "examples" / "sphere.json")
+    for extra, user in (("--no-cache", tmp_path / "off"), (None, tmp_path / "on")):
+        env["JAX_COMPILATION_CACHE_DIR"] = str(user)
+        cmd = [sys.executable, "-m", "diffenv_cli", "render", scene, "-o", str(user.with_suffix(".png")), "--size", "12x10"]
+        r = subprocess.run(cmd + ([extra] if extra else []), env=env, capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        filled = user.is_dir() and any(p.is_file() for p in user.rglob("*"))
+        assert filled is (extra is None), f"{extra or 'cache on'}: {sorted(user.rglob('*')) if user.is_dir() else 'no folder'}"
