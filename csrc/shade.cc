@@ -277,11 +277,11 @@ struct Dual {
 };
 
 template <typename T>
-inline T value(T x) {
+__attribute__((always_inline)) inline T value(T x) {
   return x;
 }
 template <typename T>
-inline T value(const Dual<T>& x) {
+__attribute__((always_inline)) inline T value(const Dual<T>& x) {
   return x.v;
 }
 template <typename T>
@@ -309,8 +309,13 @@ inline Dual<T> sqrt_pos(const Dual<T>& x) {
 
 // x**p for x > 0 (diffenv.safemath.safe_pow's positive branch).
 template <typename T>
-inline T pow_pos(T x, T p) {
-  return std::pow(x, p);
+__attribute__((always_inline)) inline T pow_pos(T x, T p) {
+  // The builtins, not std::pow: called from the no-trapping-math section, std::pow's float
+  // overload stays an out-of-line wrapper (reached through the PLT).
+  if constexpr (std::is_same_v<T, float>)
+    return __builtin_powf(x, p);
+  else
+    return __builtin_pow(x, p);
 }
 template <typename T>
 inline Dual<T> pow_pos(const Dual<T>& x, const Dual<T>& p) {
@@ -352,7 +357,7 @@ inline S inv_or_one(const S& x) {
 }
 
 template <typename S>
-inline S safe_pow_s(const S& x, const S& p) {
+__attribute__((always_inline)) inline S safe_pow_s(const S& x, const S& p) {
   using T = decltype(value(x));
   return value(x) > 0 ? pow_pos(x, p) : S(value(p) == 0 ? T(1) : T(0));
 }
@@ -362,7 +367,7 @@ inline S safe_pow_s(const S& x, const S& p) {
 template <typename S>
 __attribute__((always_inline)) inline S fresnel_from_pow(const S& pw, const S& bias, const S& scale) {
   using T = decltype(value(pw));
-  const S w = std::isfinite(value(pw)) ? bias + scale * pw : (value(scale) > 0 ? S(1) : (value(scale) < 0 ? S(0) : bias));
+  const S w = __builtin_isfinite(value(pw)) ? bias + scale * pw : (value(scale) > 0 ? S(1) : (value(scale) < 0 ? S(0) : bias));
   return value(w) < T(0) ? S(0) : (value(w) > T(1) ? S(1) : w);
 }
 template <typename S>
@@ -574,7 +579,7 @@ inline void shade_ray_jac(const Texture<T>& tex, const T* I, const T* n_out, boo
     const T bias = prm[3], scale = prm[4], power = prm[5];
     const T base = T(1) + d;
     const T pw = loc.power(base, power);
-    if (!std::isfinite(pw)) {
+    if (!__builtin_isfinite(pw)) {
       w = scale > 0 ? T(1) : (scale < 0 ? T(0) : bias);
       dw[0] = scale == 0 ? T(1) : T(0);
     } else {
