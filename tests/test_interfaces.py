@@ -389,10 +389,6 @@ def test_torus_tir_policy_on_trapped_rays():
     assert np.all(img_r[trapped].max(-1) > 0)
 
 
-# 13-18 s. The default run renders a torus with two interfaces in
-# test_torus_tir_policy_on_trapped_rays, and its eta gradient in
-# test_eta_gradient_is_finite_with_misses_and_internal_tir[torus].
-@pytest.mark.slow
 def test_torus_interfaces2_renders_finite_and_exits_on_surface():
     sc = _torus_scene("fresnel", exit="fresnel", max_bounces=2)
     img = render(sc, {"eta": 1 / 1.5})

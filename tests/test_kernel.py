@@ -150,9 +150,14 @@ def _edge_rays(dtype, n=4000, size=16, seed=5):
 
 
 @grid(
-    # The default run: both edge modes, both filters and both dtypes in two combinations (the
-    # README's seamless bilinear float32 among them).
-    {("seamless", "bilinear", "float32"), ("clamp", "nearest", "float64")},
+    # The default run: each edge mode with each filter, both dtypes (the README's seamless
+    # bilinear float32 among them).
+    {
+        ("seamless", "bilinear", "float32"),
+        ("clamp", "nearest", "float64"),
+        ("clamp", "bilinear", "float64"),
+        ("seamless", "nearest", "float64"),
+    },
     edges=["clamp", "seamless"],
     filt=["nearest", "bilinear"],
     dtype=["float32", "float64"],
