@@ -312,6 +312,7 @@ template <typename T>
 __attribute__((always_inline)) inline T pow_pos(T x, T p) {
   // The builtins, not std::pow: called from the no-trapping-math section, std::pow's float
   // overload stays an out-of-line wrapper (reached through the PLT).
+  static_assert(std::is_same_v<T, float> || std::is_same_v<T, double>);
   if constexpr (std::is_same_v<T, float>)
     return __builtin_powf(x, p);
   else

@@ -3,10 +3,11 @@
 The first ``diffenv fit`` or ``diffenv render`` of a scene spends most of its time compiling
 XLA programs; with the cache, a later run of the same shapes loads them instead. The folder is
 ``$DIFFENV_CACHE_DIR``, else ``$XDG_CACHE_HOME/diffenv/jax``, else ``~/.cache/diffenv/jax``.
-``--no-cache`` on any subcommand, or ``DIFFENV_NO_CACHE=1``, turns it off (a
-``JAX_COMPILATION_CACHE_DIR`` the user set included, for that command); when the cache is on, a
-``JAX_COMPILATION_CACHE_DIR`` the user set already is used as it is. The library never turns the
-cache on by itself: this is the command line's choice.
+``--no-cache`` on any subcommand, or ``DIFFENV_NO_CACHE=1``, turns it off, a
+``JAX_COMPILATION_CACHE_DIR`` the user set included (for the rest of the process, when ``main()``
+is called from Python); when the cache is on, a ``JAX_COMPILATION_CACHE_DIR`` the user set already
+is used as it is, with JAX's own thresholds (``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS``). The
+library never turns the cache on by itself: this is the command line's choice.
 
 Beside it, in ``FOLDER/exported``, the command line keeps the exported programs of
 :mod:`diffenv.exported` (the fit's large programs, stored before tracing, so that a warm run
@@ -80,15 +81,18 @@ def enable(no_cache: bool = False) -> Path | None:
 
 
 def _jax_cache_off() -> None:
-    """No persistent cache for this process, not even one that ``JAX_COMPILATION_CACHE_DIR`` names
-    (JAX reads it at import, so it is dropped from the environment, or unset in JAX's config when
-    JAX is imported already)."""
+    """No persistent cache for the rest of this process, not even one that
+    ``JAX_COMPILATION_CACHE_DIR`` names: JAX reads it at import, so it is dropped from the
+    environment; when JAX is imported already, its folder is unset and JAX's cache state reset
+    (a cache JAX opened at an earlier compile would otherwise stay in use)."""
     os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
     if "jax" in sys.modules:
         import jax
+        from jax.experimental.compilation_cache import compilation_cache
 
         if jax.config.jax_compilation_cache_dir is not None:
             jax.config.update("jax_compilation_cache_dir", None)
+            compilation_cache.reset_cache()
 
 
 def _exported(path: Path | None) -> None:

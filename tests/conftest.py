@@ -78,7 +78,11 @@ _PRESENT = {"skybox_dir": (SHARED_SKYBOX / "posx.png").is_file(), "teapot_path":
 
 def pytest_report_header(config):
     missing = [str(v["shared"]) for k, v in DATA_SETS.items() if not _PRESENT[k]]
-    return f"shared real data: {'absent (' + ', '.join(missing) + '): those variants are not collected' if missing else 'present'}"
+    pipeline = os.environ.get("XLA_FLAGS", "") or "XLA's default"
+    return [
+        f"shared real data: {'absent (' + ', '.join(missing) + '): those variants are not collected' if missing else 'present'}",
+        f"XLA flags: {pipeline}",
+    ]
 
 
 def pytest_generate_tests(metafunc):

@@ -71,3 +71,31 @@ def test_a_jax_cache_folder_the_user_set_is_used_and_no_cache_turns_it_off_too(t
         assert r.returncode == 0, r.stderr
         filled = user.is_dir() and any(p.is_file() for p in user.rglob("*"))
         assert filled is (extra is None), f"{extra or 'cache on'}: {sorted(user.rglob('*')) if user.is_dir() else 'no folder'}"
+
+
+def test_no_cache_called_from_python_closes_a_cache_jax_already_used(monkeypatch, tmp_path):
+    """``main()`` from Python after JAX compiled with a persistent cache: ``--no-cache`` (here
+    ``enable(no_cache=True)``) unsets the folder and resets JAX's cache, so a new program is not
+    written there."""
+    import jax
+    import jax.numpy as jnp
+    from jax.experimental.compilation_cache import compilation_cache as cc
+
+    before = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
+    folder = tmp_path / "user"
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(folder))
+    try:
+        jax.config.update("jax_compilation_cache_dir", str(folder))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        cc.reset_cache()
+        jax.jit(lambda x: x * 3.0 + 1.0)(jnp.arange(5.0)).block_until_ready()
+        written = sorted(folder.rglob("*"))
+        assert written, "the cache was not in use before --no-cache"
+        assert cache.enable(no_cache=True) is None
+        assert jax.config.jax_compilation_cache_dir is None and "JAX_COMPILATION_CACHE_DIR" not in os.environ
+        jax.jit(lambda x: x * 5.0 - 2.0)(jnp.arange(7.0)).block_until_ready()
+        assert sorted(folder.rglob("*")) == written
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before[0])
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", before[1])
+        cc.reset_cache()

@@ -240,9 +240,9 @@ def test_torus_grazing_rays_are_finite(dtype):
     assert r.value[0].dtype == dtype
     # An exactly tangent ray is a double root of the quartic (no sign change): the bisection may
     # report a miss there, unlike the sphere's tangent hit; either way nothing is NaN.
-    # 1e-7 is many float64 ulps from the silhouette but one float32 ulp at 1.4 (1.2e-7): there the
-    # hit or miss is the rounding's (XLA's CPU emitters differ on rays 1 and 5), so only float64
-    # checks which side a ray falls on.
+    # 1e-7 is many float64 ulps from the silhouette but under one float32 ulp at 1.4 (1.19e-7):
+    # there the hit or miss is the rounding's (XLA's CPU emitters differ on rays 1 and 5), so only
+    # float64 checks which side a ray falls on.
     if dtype == jnp.float64:
         mask = np.asarray(r.value[3])
         assert np.all(mask[[2, 6, 9]] == 1), f"1e-7 inside the silhouette is a hit: {mask}"
