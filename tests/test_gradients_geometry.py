@@ -11,6 +11,7 @@ scene scales 1e-3 and 1e3 are named tests.
 import functools
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -219,12 +220,12 @@ def test_torus_grads_match_fd():
     check_grads(torus_fn, args, **FD64, name="torus", basis=(0, 2, 3))
 
 
-def grazing_torus_rays():
+def grazing_torus_rays(eps=1e-7):
     """Rays along -z tangent to the outer equator and to the top of the tube (axis +y torus
-    coordinates), exactly and within 1e-7 either side."""
+    coordinates), exactly, within ``eps`` either side, and 1e-12 off."""
     rows_o = []
     for x, y in ((1.4, 0.0), (1.0, 0.4), (-1.4, 0.0), (0.6, 0.0)):
-        for off in (0.0, 1e-7, -1e-7, 1e-12):
+        for off in (0.0, eps, -eps, 1e-12):
             rows_o.append([x + (off if y == 0 else 0.0), y + (off if y != 0 else 0.0), 5.0])
     o = np.asarray(rows_o)
     return o, np.tile([0.0, 0.0, -1.0], (len(o), 1))
@@ -241,12 +242,16 @@ def test_torus_grazing_rays_are_finite(dtype):
     # An exactly tangent ray is a double root of the quartic (no sign change): the bisection may
     # report a miss there, unlike the sphere's tangent hit; either way nothing is NaN.
     # 1e-7 is many float64 ulps from the silhouette but under one float32 ulp at 1.4 (1.19e-7):
-    # there the hit or miss is the rounding's (XLA's CPU emitters differ on rays 1 and 5), so only
-    # float64 checks which side a ray falls on.
+    # there the hit or miss is the rounding's (XLA's CPU emitters differ on rays 1 and 5), so
+    # float32 checks the sides 1e-3 away (about 8000 of its ulps) instead.
+    eps = 1e-7 if dtype == jnp.float64 else 1e-3
     if dtype == jnp.float64:
         mask = np.asarray(r.value[3])
-        assert np.all(mask[[2, 6, 9]] == 1), f"1e-7 inside the silhouette is a hit: {mask}"
-        assert np.all(mask[[1, 5, 10]] == 0), f"1e-7 outside the silhouette is a miss: {mask}"
+    else:
+        o3, d3 = grazing_torus_rays(eps)
+        mask = np.asarray(jax.jit(torus_fn)(*args[:4], jnp.asarray(o3, dtype), jnp.asarray(d3, dtype))[-1])
+    assert np.all(mask[[2, 6, 9]] == 1), f"{eps} inside the silhouette is a hit: {mask}"
+    assert np.all(mask[[1, 5, 10]] == 0), f"{eps} outside the silhouette is a miss: {mask}"
 
 
 @pytest.mark.slow
