@@ -99,3 +99,29 @@ def test_no_cache_called_from_python_closes_a_cache_jax_already_used(monkeypatch
         jax.config.update("jax_compilation_cache_dir", before[0])
         jax.config.update("jax_persistent_cache_min_compile_time_secs", before[1])
         cc.reset_cache()
+
+
+def test_the_cache_called_from_python_after_a_compile_takes_effect(monkeypatch, tmp_path):
+    """``main()`` from Python after JAX compiled without a cache: ``enable()`` points JAX at the
+    folder, and the next new program is written there (JAX opens its cache at the first compile
+    with a folder set; closing one, as ``--no-cache`` does, needs the reset of the test above)."""
+    import jax
+    import jax.numpy as jnp
+    from jax.experimental.compilation_cache import compilation_cache as cc
+
+    from diffenv import exported
+
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+    monkeypatch.delenv("DIFFENV_NO_CACHE", raising=False)
+    monkeypatch.setenv("DIFFENV_CACHE_DIR", str(tmp_path / "c"))
+    before = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs, exported.folder())
+    try:
+        jax.jit(lambda x: x * 7.0 + 3.0)(jnp.arange(4.0)).block_until_ready()  # JAX has compiled, no cache
+        assert cache.enable() == tmp_path / "c"
+        jax.jit(lambda x: x * 11.0 - 5.0)(jnp.arange(6.0)).block_until_ready()
+        assert [p for p in (tmp_path / "c").iterdir() if p.is_file()], "nothing was cached after enable()"
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before[0])
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", before[1])
+        exported.enable(before[2])
+        cc.reset_cache()
