@@ -21,12 +21,11 @@ os.environ.setdefault("DIFFENV_NO_CACHE", "1")
 # XLA's HLO passes still run; only speed and rounding (e.g. FMA contraction) can differ from a
 # user's default build, and every check is stated up to rounding.
 # XLA's older CPU fusion emitters (--xla_cpu_use_fusion_emitters=false) compile the many small
-# programs of the tests faster: a small Jacobian 0.04 s against 0.11 s, a two-interface jacfwd
-# 3.5-4.5 s against 4.2-5.3 s; the default run took 347 s against 480-495 s (2026-12-24, same
-# hour, dev tree). One float32 test had asserted a hit/miss decided by the rounding (mended).
+# programs of the tests faster: the README test command took 347 s with them against 480 s and
+# 495 s without (2026-12-24, dev tree, one run each). XLA aborts the process on a flag it does
+# not know, so this one is passed only to the jaxlib versions it was measured with (a newer
+# jaxlib compiles with its default emitters; the run's header prints the flags).
 # DIFFENV_TEST_FULL_OPT=1 tests the default pipeline instead.
-# XLA aborts the process on a flag it does not know, so that one is passed only to the jaxlib
-# versions it was measured with (a newer jaxlib compiles with its default emitters).
 if os.environ.get("DIFFENV_TEST_FULL_OPT") != "1":
     _emitters = " --xla_cpu_use_fusion_emitters=false" if version("jaxlib").startswith("0.10.") else ""
     os.environ["XLA_FLAGS"] = (

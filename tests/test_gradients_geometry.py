@@ -244,11 +244,10 @@ def test_torus_grazing_rays_are_finite(dtype):
     # 1e-7 is many float64 ulps from the silhouette but under one float32 ulp at 1.4 (1.19e-7):
     # there the hit or miss is the rounding's (XLA's CPU emitters differ on rays 1 and 5), so
     # float32 checks the sides 1e-3 away (about 8000 of its ulps) instead.
-    eps = 1e-7 if dtype == jnp.float64 else 1e-3
     if dtype == jnp.float64:
-        mask = np.asarray(r.value[3])
+        eps, mask = 1e-7, np.asarray(r.value[3])
     else:
-        o3, d3 = grazing_torus_rays(eps)
+        eps, (o3, d3) = 1e-3, grazing_torus_rays(1e-3)
         mask = np.asarray(jax.jit(torus_fn)(*args[:4], jnp.asarray(o3, dtype), jnp.asarray(d3, dtype))[-1])
     assert np.all(mask[[2, 6, 9]] == 1), f"{eps} inside the silhouette is a hit: {mask}"
     assert np.all(mask[[1, 5, 10]] == 0), f"{eps} outside the silhouette is a miss: {mask}"
