@@ -484,32 +484,32 @@ inline void st_gradient(T rx, T ry, T rz, T* ds, T* dt) {
   const T ax = std::fabs(r[0]), ay = std::fabs(r[1]), az = std::fabs(r[2]);
   const bool is_x = (ax >= ay) && (ax >= az);
   const bool is_y = !is_x && (ay >= az);
-  // sc = cs * r[is], tc = ct * r[it], ma = |r[a]|.
-  int a, is, it;
-  T cs, ct;
-  if (is_x) {
-    a = 0, is = 2, it = 1, cs = r[0] >= 0 ? T(-1) : T(1), ct = T(-1);
-  } else if (is_y) {
-    a = 1, is = 0, it = 2, cs = T(1), ct = r[1] >= 0 ? T(1) : T(-1);
-  } else {
-    a = 2, is = 0, it = 1, cs = r[2] >= 0 ? T(1) : T(-1), ct = T(-1);
-  }
-  const T ma = std::fabs(r[a]);
+  // sc = cs * r[is], tc = ct * r[it], ma = |r[a]|; ds is non-zero at is and a, dt at it and a.
+  // Kept in registers (a variable index put them in memory: each += waited on a store).
+  // The faces: x (a 0, is 2, it 1), y (a 1, is 0, it 2), z (a 2, is 0, it 1).
+  const T cs = is_x ? (r[0] >= 0 ? T(-1) : T(1)) : (is_y ? T(1) : (r[2] >= 0 ? T(1) : T(-1)));
+  const T ct = is_y ? (r[1] >= 0 ? T(1) : T(-1)) : T(-1);
+  const T ra = is_x ? r[0] : (is_y ? r[1] : r[2]);
+  const T ris = is_x ? r[2] : r[0], rit = is_y ? r[2] : r[1];
+  const T ma = std::fabs(ra);
   const T inv = T(1) / ma;
-  const T sgn = r[a] >= 0 ? T(1) : T(-1);  // jnp.abs's derivative (1 at 0)
-  const T dinv = -(inv * inv) * sgn;       // d(1/ma)/dr[a]
-  const T sc = cs * r[is], tc = ct * r[it];
-  for (int j = 0; j < 3; ++j) {
-    ds[j] = T(0);
-    dt[j] = T(0);
-  }
-  ds[is] += cs * inv;
-  dt[it] += ct * inv;
-  ds[a] += sc * dinv;
-  dt[a] += tc * dinv;
-  for (int j = 0; j < 3; ++j) {
-    ds[j] *= T(0.5) * k;
-    dt[j] *= T(0.5) * k;
+  const T sgn = ra >= 0 ? T(1) : T(-1);  // jnp.abs's derivative (1 at 0)
+  const T dinv = -(inv * inv) * sgn;     // d(1/ma)/dr[a]
+  const T sc = cs * ris, tc = ct * rit;
+  // 0 + x as the sums into zeroed entries did (a -0 product becomes +0), then the factor 0.5 k.
+  const T h = T(0.5) * k;
+  const T s_is = (T(0) + cs * inv) * h, s_a = (T(0) + sc * dinv) * h;
+  const T t_it = (T(0) + ct * inv) * h, t_a = (T(0) + tc * dinv) * h;
+  const T zero = T(0) * h;
+  if (is_x) {
+    ds[0] = s_a, ds[1] = zero, ds[2] = s_is;
+    dt[0] = t_a, dt[1] = t_it, dt[2] = zero;
+  } else if (is_y) {
+    ds[0] = s_is, ds[1] = s_a, ds[2] = zero;
+    dt[0] = zero, dt[1] = t_a, dt[2] = t_it;
+  } else {
+    ds[0] = s_is, ds[1] = zero, ds[2] = s_a;
+    dt[0] = zero, dt[1] = t_it, dt[2] = t_a;
   }
 }
 
@@ -536,27 +536,13 @@ inline T lookup_gradient(const Texture<T>& tex, const Tap<T>& tp, T rx, T ry, T 
 // shade_ray and the Jacobian jac[c][j] = d col[c] / d prm[j] (prm = eta_0..2, bias, scale, power)
 // of the reference's derivatives (the documented conventions: the clamp's derivative 1 on [0, 1],
 // safe_pow's zero power derivative at base 0, zero at TIR and where pow overflows).
-// Where shade_ray_jac's taps come from: located per ray here, or a tile's (LocatedInTile).
 template <typename T>
-struct LocatePerRay {
-  inline void colour(const Texture<T>& tex, const T* I, const T* n_out, bool hit, bool inside, const T* prm, int64_t model, bool black,
-                     T* col) const {
-    shade_ray(tex, I, n_out, hit, inside, prm, model, black, col);
-  }
-  // The reflection's colour (along r) into A.
-  inline void reflection(const Texture<T>& tex, const T* r, bool, T* A) const { tex.read3(tex.locate(r[0], r[1], r[2]), A); }
-  inline Tap<T> refraction(const Texture<T>& tex, int, const T* r) const { return tex.locate(r[0], r[1], r[2]); }
-  // safe_pow(base, power) of the Fresnel weight.
-  inline T power(T base, T p) const { return safe_pow_s(base, p); }
-};
-
-template <typename T, typename Loc = LocatePerRay<T>>
 inline void shade_ray_jac(const Texture<T>& tex, const T* I, const T* n_out, bool hit, bool inside, const T* prm, int64_t model,
-                          bool tir_black, T* col, T (*jac)[6], const Loc& loc = Loc()) {
+                          bool tir_black, T* col, T (*jac)[6]) {
   for (int c = 0; c < 3; ++c)
     for (int j = 0; j < 6; ++j) jac[c][j] = T(0);
   if (model == kSkybox || model == kMirror || !hit) {
-    loc.colour(tex, I, n_out, hit, inside, prm, model, tir_black, col);
+    shade_ray(tex, I, n_out, hit, inside, prm, model, tir_black, col);
     return;
   }
   const T sgn = inside ? T(-1) : T(1);
@@ -571,7 +557,7 @@ inline void shade_ray_jac(const Texture<T>& tex, const T* I, const T* n_out, boo
   bool have_a = false;
   auto read_a = [&]() {
     if (have_a) return;
-    loc.reflection(tex, Ad, tir_black, A);
+    tex.read3(tex.locate(Ad[0], Ad[1], Ad[2]), A);
     have_a = true;
   };
   if (model == kFresnel) read_a();
@@ -579,7 +565,7 @@ inline void shade_ray_jac(const Texture<T>& tex, const T* I, const T* n_out, boo
   if (model == kFresnel) {
     const T bias = prm[3], scale = prm[4], power = prm[5];
     const T base = T(1) + d;
-    const T pw = loc.power(base, power);
+    const T pw = safe_pow_s(base, power);
     if (!__builtin_isfinite(pw)) {
       w = scale > 0 ? T(1) : (scale < 0 ? T(0) : bias);
       dw[0] = scale == 0 ? T(1) : T(0);
@@ -614,7 +600,7 @@ inline void shade_ray_jac(const Texture<T>& tex, const T* I, const T* n_out, boo
       const T df = d * de + dsq;
       T g[3];
       const T r[3] = {e * I[0] - f * N[0], e * I[1] - f * N[1], e * I[2] - f * N[2]};
-      v = lookup_gradient(tex, loc.refraction(tex, c, r), r[0], r[1], r[2], c, g);
+      v = lookup_gradient(tex, tex.locate(r[0], r[1], r[2]), r[0], r[1], r[2], c, g);
       for (int i = 0; i < 3; ++i) dv += g[i] * (de * I[i] - df * N[i]);
     }
     if (model == kFresnel) {
@@ -1060,32 +1046,167 @@ inline void read_tile(const Texture<T>& tex, const TileRays<T>& o, int m, bool t
   for (int i = 0; i < m; ++i) finish_tile_ray(tex, o, i, tir_black, A[i], col[i]);
 }
 
-#pragma GCC pop_options
-
-// shade_ray_jac's taps from a tile: slot i of o, located by locate_rays, with the reflection values
-// A that read_reflections read (zeros where the tile's colour does not use them). A refraction the
-// tile found in TIR but shade_ray_jac does not (k within a rounding of 0) is located here instead,
-// and a reflection the tile did not read (its TIR the other way round) is read here.
+// shade_ray_jac for the m <= 16 rays of tile row rr (slots off + i of o, located by locate_rays
+// with slopes; A: read_reflections' values), in loops the compiler vectorizes: the reads (the texel quads, their value and slopes along s and t) and the
+// Fresnel weight ray by ray, then per channel the refraction's derivative along eta (its
+// direction's, d(s, t)/dr's, and the value's), as separate components and without branches.
+// The operations are shade_ray_jac's in its order; the decisions are the tile's (its TIR bits, as
+// the colours take them; per ray, shade_ray_jac re-derives them, and a k within a rounding of 0
+// can fall on the other side). A tiny refracted direction (never from unit rays) takes st_gradient's
+// exact rescaling, ray by ray. Into out: per channel c the colour, d colour / d eta_c and
+// d colour / d (bias, scale, power) (the other etas' entries are 0).
 template <typename T>
-struct LocatedInTile {
-  const TileRays<T>* o;
-  const T (*A)[3];
-  int i;
-  inline void colour(const Texture<T>& tex, const T*, const T*, bool, bool, const T*, int64_t, bool black, T* col) const {
-    finish_tile_ray(tex, *o, i, black, A[i], col);
-  }
-  inline void reflection(const Texture<T>& tex, const T*, bool black, T* out) const {
-    if (needs_a(o->kind[i], o->tir[i], black))
-      for (int c = 0; c < 3; ++c) out[c] = A[i][c];
-    else
-      tex.read3(o->a.tap(i), out);
-  }
-  inline Tap<T> refraction(const Texture<T>& tex, int c, const T* r) const {
-    return (o->tir[i] >> c & 1) ? tex.locate(r[0], r[1], r[2]) : o->t[c].tap(i);
-  }
-  // locate_rays' pow of the same base (its d is computed with the same operations).
-  inline T power(T, T) const { return o->pw[i]; }
+struct RowJacobians {
+  T col[3][16], eta[3][16], f[3][3][16];
 };
+
+template <typename T>
+inline void jacobian_row(const Texture<T>& tex, const RowRays<T>& rr, int m, const T* prm, bool black, const TileRays<T>& o, int off,
+                         const T (*A)[3], RowJacobians<T>& out) {
+  bool any = false;  // a row that misses the object: its colours are A, its derivatives 0
+  for (int i = 0; i < m; ++i) any |= o.kind[off + i] != 0;
+  if (!any) {
+    for (int i = 0; i < m; ++i)
+      for (int c = 0; c < 3; ++c) {
+        out.col[c][i] = A[off + i][c];
+        out.eta[c][i] = out.f[c][0][i] = out.f[c][1][i] = out.f[c][2][i] = T(0);
+      }
+    return;
+  }
+  T N[3][16], D[16], ins[16], Ac[3][16];
+  for (int i = 0; i < m; ++i) {
+    ins[i] = rr.inside[i] ? T(1) : T(0);
+    for (int c = 0; c < 3; ++c) Ac[c][i] = A[off + i][c];
+  }
+  for (int i = 0; i < m; ++i) {
+    const T sgn = ins[i] != T(0) ? T(-1) : T(1);
+    N[0][i] = rr.n[0][i] * sgn, N[1][i] = rr.n[1][i] * sgn, N[2][i] = rr.n[2][i] * sgn;
+    D[i] = N[0][i] * rr.d[0][i] + N[1][i] * rr.d[1][i] + N[2][i] * rr.d[2][i];
+  }
+  // Ray by ray: each channel's value V and slopes DS, DT (d value / d s, d t; 0 where the value has
+  // none: nearest, a zero direction, TIR), and the Fresnel weight W and its derivatives DW.
+  T V[3][16], DS[3][16], DT[3][16], W[16], DW[3][16], kind[16], use[3][16], tirc[3][16];
+  const T Sf = T(tex.S);
+  for (int i = 0; i < m; ++i) {
+    const int slot = off + i;
+    const uint8_t kd = o.kind[slot], tb = o.tir[slot];
+    kind[i] = T(kd);
+    W[i] = DW[0][i] = DW[1][i] = DW[2][i] = T(0);
+    for (int c = 0; c < 3; ++c) {
+      V[c][i] = DS[c][i] = DT[c][i] = T(0);
+      tirc[c][i] = (tb >> c & 1) ? T(1) : T(0);
+      use[c][i] = T(0);
+      if (kd == 0 || (tb >> c & 1)) continue;
+      const Tap<T> tp = o.t[c].tap(slot);
+      if (tp.zero || !tex.bilinear) {
+        V[c][i] = tex.read(tp, c);
+        continue;
+      }
+      T q[4], top, bot;
+      tex.quad(tp, c, q);
+      V[c][i] = Texture<T>::blend(q, tp.au, tp.av, top, bot);
+      DS[c][i] = ((q[1] - q[0]) * (T(1) - tp.av) + (q[3] - q[2]) * tp.av) * tp.cu * Sf;
+      DT[c][i] = (bot - top) * tp.cv * Sf;
+      use[c][i] = T(1);
+    }
+    if (kd == 2) {
+      const T bias = prm[3], scale = prm[4], base = T(1) + D[i], pw = o.pw[slot];
+      T w, dw0, dw1 = T(0), dw2 = T(0);
+      if (!__builtin_isfinite(pw)) {
+        w = scale > 0 ? T(1) : (scale < 0 ? T(0) : bias);
+        dw0 = scale == 0 ? T(1) : T(0);
+      } else {
+        w = bias + scale * pw;
+        dw0 = T(1);
+        dw1 = pw;
+        if (base > 0) {
+          if constexpr (std::is_same_v<T, float>) dw2 = scale * (pw * __builtin_logf(base));
+          else dw2 = scale * (pw * __builtin_log(base));
+        }
+      }
+      if (w < 0 || w > 1) {
+        w = w < 0 ? T(0) : T(1);
+        dw0 = dw1 = dw2 = T(0);
+      }
+      W[i] = w, DW[0][i] = dw0, DW[1][i] = dw1, DW[2][i] = dw2;
+    }
+  }
+  for (int c = 0; c < 3; ++c) {
+    const T eta = prm[c];
+    const T e_in = eta != 0 ? T(1) / eta : T(1), de_in = eta != 0 ? -(T(1) / (eta * eta)) : T(0);
+    T DV[16], tiny[16];
+    for (int i = 0; i < m; ++i) {
+      const bool in = ins[i] != T(0);
+      const T e = in ? e_in : eta, de = in ? de_in : T(1), d = D[i];
+      const T k = T(1) - e * e * (T(1) - d * d);
+      const bool kp = k > T(0);
+      const T sq = kp ? sqrt_b(kp ? k : T(0)) : T(0);
+      const T f = e * d + sq;
+      const T dk = -(T(2) * e) * (T(1) - d * d) * de;
+      const T dsq = kp ? dk / (kp ? T(2) * sq : T(1)) : T(0);
+      const T df = d * de + dsq;
+      const T I0 = rr.d[0][i], I1 = rr.d[1][i], I2 = rr.d[2][i];
+      const T n0 = N[0][i], n1 = N[1][i], n2 = N[2][i];
+      const T r0 = e * I0 - f * n0, r1 = e * I1 - f * n1, r2 = e * I2 - f * n2;
+      // st_gradient(r) at k = 1 (tiny directions are redone below).
+      const T ax = abs_b(r0), ay = abs_b(r1), az = abs_b(r2);
+      const T mm = ax < ay ? (ay < az ? az : ay) : (ax < az ? az : ax);
+      tiny[i] = (mm < T(1e-18)) & (mm > T(0)) ? T(1) : T(0);
+      const bool is_x = (ax >= ay) & (ax >= az);
+      const bool is_y = !is_x & (ay >= az);
+      const T cs = is_x ? (r0 >= T(0) ? T(-1) : T(1)) : (is_y ? T(1) : (r2 >= T(0) ? T(1) : T(-1)));
+      const T ct = is_y ? (r1 >= T(0) ? T(1) : T(-1)) : T(-1);
+      const T ra = is_x ? r0 : (is_y ? r1 : r2);
+      const T ris = is_x ? r2 : r0, rit = is_y ? r2 : r1;
+      const T ma = abs_b(ra);
+      const T inv = T(1) / (ma > T(0) ? ma : T(1));  // ma = 0 only for a zero direction (no slopes)
+      const T sgn = ra >= T(0) ? T(1) : T(-1);
+      const T dinv = -(inv * inv) * sgn;
+      const T sc = cs * ris, tc = ct * rit;
+      const T h = T(0.5);  // 0.5 k at k = 1
+      const T s_is = (T(0) + cs * inv) * h, s_a = (T(0) + sc * dinv) * h;
+      const T t_it = (T(0) + ct * inv) * h, t_a = (T(0) + tc * dinv) * h;
+      const T z0 = T(0) * h;
+      const T ds0 = is_x ? s_a : s_is, ds1 = is_x ? z0 : (is_y ? s_a : z0), ds2 = is_x ? s_is : (is_y ? z0 : s_a);
+      const T dt0 = is_x ? t_a : z0, dt1 = is_x ? t_it : (is_y ? t_a : t_it), dt2 = is_x ? z0 : (is_y ? t_it : t_a);
+      const T a = DS[c][i], b = DT[c][i];
+      const T g0 = a * ds0 + b * dt0, g1 = a * ds1 + b * dt1, g2 = a * ds2 + b * dt2;
+      T dv = T(0);
+      dv += g0 * (de * I0 - df * n0);
+      dv += g1 * (de * I1 - df * n1);
+      dv += g2 * (de * I2 - df * n2);
+      DV[i] = use[c][i] != T(0) ? dv : T(0);
+    }
+    for (int i = 0; i < m; ++i)
+      if (tiny[i] != T(0) && use[c][i] != T(0)) {  // st_gradient's rescaling, as shade_ray_jac
+        const bool in = ins[i] != T(0);
+        const T e = in ? e_in : eta, de = in ? de_in : T(1), d = D[i];
+        const T k = T(1) - e * e * (T(1) - d * d);
+        const T sq = k > 0 ? sqrt_b(k) : T(0);
+        const T f = e * d + sq;
+        const T dk = -(T(2) * e) * (T(1) - d * d) * de;
+        const T dsq = k > 0 ? dk / (T(2) * sq) : T(0);
+        const T df = d * de + dsq;
+        const T I[3] = {rr.d[0][i], rr.d[1][i], rr.d[2][i]}, n[3] = {N[0][i], N[1][i], N[2][i]};
+        const T r[3] = {e * I[0] - f * n[0], e * I[1] - f * n[1], e * I[2] - f * n[2]};
+        T ds[3], dt[3], dv = T(0);
+        st_gradient(r[0], r[1], r[2], ds, dt);
+        for (int j = 0; j < 3; ++j) dv += (DS[c][i] * ds[j] + DT[c][i] * dt[j]) * (de * I[j] - df * n[j]);
+        DV[i] = dv;
+      }
+    for (int i = 0; i < m; ++i) {
+      const T a = Ac[c][i];
+      const T v = tirc[c][i] != T(0) ? (black ? T(0) : a) : V[c][i];
+      const T dv = DV[i], w = W[i];
+      const bool fres = kind[i] == T(2), hitk = kind[i] != T(0);
+      out.col[c][i] = hitk ? (fres ? w * a + (T(1) - w) * v : v) : a;
+      out.eta[c][i] = hitk ? (fres ? (T(1) - w) * dv : dv) : T(0);
+      for (int q = 0; q < 3; ++q) out.f[c][q][i] = fres ? DW[q][i] * (a - v) : T(0);
+    }
+  }
+}
+
+#pragma GCC pop_options
 
 // Sample s of the tile of rows r0 <= row < r1 and columns c0 <= col < c0 + tw (at most kTileSide
 // each): its rays (rr, one RowRays per row), their taps located (locate_rays) into slot
@@ -1102,9 +1223,9 @@ inline void locate_tile(const Texture<T>& tex, const Rays<T>& rays, const T* prm
 }
 
 // pixel_mean with Jacobians for a tile (locate_tile's; one interface, not the dielectric): per
-// sample, each ray's colour and Jacobian computed from the tile's taps (shade_ray_jac), summed over
-// the samples in pixel_mean's order and divided by their count, into slot i of col (3 per slot)
-// and jac (18 per slot).
+// sample, each ray's colour and Jacobian computed from the tile's taps a tile row at a time
+// (jacobian_row, shade_ray_jac's operations), summed over the samples in pixel_mean's order and
+// divided by their count, into slot i of col (3 per slot) and jac (18 per slot).
 template <typename T>
 inline void tile_jacobians(const Texture<T>& tex, const Rays<T>& rays, const T* prm, int64_t model, bool black, int64_t P, int64_t width,
                            int64_t spp, int64_t r0, int64_t r1, int64_t c0, int64_t tw, TileRays<T>& taps, T* col, T* jac) {
@@ -1114,15 +1235,18 @@ inline void tile_jacobians(const Texture<T>& tex, const Rays<T>& rays, const T* 
     T A[kTileRays][3];
     locate_tile(tex, rays, prm, model, black, true, s, P, width, r0, r1, c0, tw, taps, rr);
     read_reflections(tex, taps, m, black, A);
-    for (int i = 0, row = 0, j = 0; i < m; ++i, j = j + 1 == tw ? 0 : j + 1, row += j == 0) {
-      const RowRays<T>& q = rr[row];
-      const T I[3] = {q.d[0][j], q.d[1][j], q.d[2][j]}, n[3] = {q.n[0][j], q.n[1][j], q.n[2][j]};
-      T cr[3], jr[3][6];
-      shade_ray_jac(tex, I, n, q.hit[j], q.inside[j], prm, model, black, cr, jr, LocatedInTile<T>{&taps, A, i});
-      for (int c = 0; c < 3; ++c) {
-        col[3 * i + c] = s == 0 ? cr[c] : col[3 * i + c] + cr[c];
-        for (int k = 0; k < 6; ++k) jac[18 * i + 6 * c + k] = s == 0 ? jr[c][k] : jac[18 * i + 6 * c + k] + jr[c][k];
-      }
+    for (int row = 0, i0 = 0; row < int(r1 - r0); ++row, i0 += int(tw)) {
+      RowJacobians<T> o;
+      jacobian_row(tex, rr[row], int(tw), prm, black, taps, i0, A, o);
+      for (int i = 0; i < int(tw); ++i)
+        for (int c = 0; c < 3; ++c) {
+          T* cp = col + 3 * (i0 + i) + c;
+          T* jp = jac + 18 * (i0 + i) + 6 * c;
+          const T jc[6] = {c == 0 ? o.eta[c][i] : T(0), c == 1 ? o.eta[c][i] : T(0), c == 2 ? o.eta[c][i] : T(0),
+                           o.f[c][0][i], o.f[c][1][i], o.f[c][2][i]};
+          *cp = s == 0 ? o.col[c][i] : *cp + o.col[c][i];
+          for (int k = 0; k < 6; ++k) jp[k] = s == 0 ? jc[k] : jp[k] + jc[k];
+        }
     }
   }
   if (spp == 1) return;  // x / 1 == x

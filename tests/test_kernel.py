@@ -235,6 +235,35 @@ def test_tiny_directions_and_one_texel_faces_take_the_per_ray_locate(dtype):
             )
 
 
+@pytest.mark.parametrize("dtype", ["float32", pytest.param("float64", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("model", ["glass", "fresnel"])
+def test_tiny_refractions_take_the_exact_rescaling_in_the_jacobian(model, dtype):
+    """Rays whose direction and normal are both scaled below 1e-18 (2^-70 in float32, 2^-600 in
+    float64) refract to a direction as tiny: without the power-of-two rescaling of d(s, t)/dr,
+    1 / |r|^2 overflows. The tile's vectorized Jacobian hands those rays to the exact rescaling,
+    and the colours and derivatives equal the reference's (jacfwd), to float32's rounding of a
+    bilinear weight and slope (the tolerance, relative to the largest entry)."""
+    dt = jnp.dtype(dtype)
+    d, hits = _rays(dt, spp=1, h=6, w=16)
+    scale = np.ones(d.shape[:-1])
+    scale[0, :, ::2] = 2.0**-70 if dt == jnp.float32 else 2.0**-600  # every other ray of each row
+    s = jnp.asarray(scale[..., None], dt)
+    args = (d * s, hits.normal * s, hits.mask, hits.inside)
+    env = diffenv.procedural_envmap(8, "studio", dtype=dt)
+    tex = prepare(env, "bilinear", "clamp")
+    prm = jnp.asarray([0.64, 0.67, 0.7, 0.05, 0.5, 3.0], dt)  # w = 0.55 at 1 + d = 1: both terms seen
+    cfg = (model, "bilinear", "reflect", 8)
+    img, J = jax.jit(lambda p: kernel._call(cfg, *args, tex.table, (), p, jacobian=True))(prm)
+    R = jax.jit(jax.jacfwd(lambda p: kernel._reference(cfg, *args, tex.table, (), p)))(prm)
+    ref = kernel._reference(cfg, *args, tex.table, (), prm)
+    tol = 1e-5 if dt == jnp.float32 else 1e-12
+    assert np.all(np.isfinite(J))
+    np.testing.assert_allclose(img, ref, rtol=0, atol=tol)
+    np.testing.assert_allclose(J, R, rtol=0, atol=tol * float(np.abs(R).max()))
+    tiny_eta = np.asarray(J)[:, ::2][..., [0, 1, 2], [0, 1, 2]]  # d colour_c / d eta_c of the tiny rays (J: (H, W, 3, 6))
+    assert np.count_nonzero(tiny_eta) > 10  # the tiny rays refract (not all in TIR or missed)
+
+
 def test_the_kernel_refuses_texture_buffers_of_the_wrong_size():
     """A table or border that does not match the face size is an error from the kernel itself
     (no read out of bounds), naming what it expected."""
