@@ -533,87 +533,6 @@ inline T lookup_gradient(const Texture<T>& tex, const Tap<T>& tp, T rx, T ry, T 
   return val;
 }
 
-// shade_ray and the Jacobian jac[c][j] = d col[c] / d prm[j] (prm = eta_0..2, bias, scale, power)
-// of the reference's derivatives (the documented conventions: the clamp's derivative 1 on [0, 1],
-// safe_pow's zero power derivative at base 0, zero at TIR and where pow overflows).
-template <typename T>
-inline void shade_ray_jac(const Texture<T>& tex, const T* I, const T* n_out, bool hit, bool inside, const T* prm, int64_t model,
-                          bool tir_black, T* col, T (*jac)[6]) {
-  for (int c = 0; c < 3; ++c)
-    for (int j = 0; j < 6; ++j) jac[c][j] = T(0);
-  if (model == kSkybox || model == kMirror || !hit) {
-    shade_ray(tex, I, n_out, hit, inside, prm, model, tir_black, col);
-    return;
-  }
-  const T sgn = inside ? T(-1) : T(1);
-  const T N[3] = {n_out[0] * sgn, n_out[1] * sgn, n_out[2] * sgn};
-  const T d = N[0] * I[0] + N[1] * I[1] + N[2] * I[2];
-  const T two_d = T(2) * d;
-  T Ad[3];
-  for (int i = 0; i < 3; ++i) Ad[i] = I[i] - two_d * N[i];
-  // The reflection's colour, read where it is used (needs_a): the Fresnel blend, or a channel in
-  // TIR that shows it.
-  T A[3] = {T(0), T(0), T(0)};
-  bool have_a = false;
-  auto read_a = [&]() {
-    if (have_a) return;
-    tex.read3(tex.locate(Ad[0], Ad[1], Ad[2]), A);
-    have_a = true;
-  };
-  if (model == kFresnel) read_a();
-  T w = T(0), dw[3] = {T(0), T(0), T(0)};
-  if (model == kFresnel) {
-    const T bias = prm[3], scale = prm[4], power = prm[5];
-    const T base = T(1) + d;
-    const T pw = safe_pow_s(base, power);
-    if (!__builtin_isfinite(pw)) {
-      w = scale > 0 ? T(1) : (scale < 0 ? T(0) : bias);
-      dw[0] = scale == 0 ? T(1) : T(0);
-    } else {
-      w = bias + scale * pw;
-      dw[0] = T(1);
-      dw[1] = pw;
-      dw[2] = base > 0 ? scale * (pw * std::log(base)) : T(0);
-    }
-    if (w < 0 || w > 1) {
-      w = w < 0 ? T(0) : T(1);
-      dw[0] = dw[1] = dw[2] = T(0);
-    }
-  }
-  for (int c = 0; c < 3; ++c) {
-    const T eta = prm[c];
-    T e = eta, de = T(1);
-    if (inside) {
-      e = eta != 0 ? T(1) / eta : T(1);
-      de = eta != 0 ? -(T(1) / (eta * eta)) : T(0);
-    }
-    const T k = T(1) - e * e * (T(1) - d * d);
-    T v, dv = T(0);
-    if (k < 0) {
-      if (!tir_black) read_a();
-      v = tir_black ? T(0) : A[c];
-    } else {
-      const T sq = k > 0 ? std::sqrt(k) : T(0);
-      const T f = e * d + sq;
-      const T dk = -(T(2) * e) * (T(1) - d * d) * de;
-      const T dsq = k > 0 ? dk / (T(2) * sq) : T(0);
-      const T df = d * de + dsq;
-      T g[3];
-      const T r[3] = {e * I[0] - f * N[0], e * I[1] - f * N[1], e * I[2] - f * N[2]};
-      v = lookup_gradient(tex, tex.locate(r[0], r[1], r[2]), r[0], r[1], r[2], c, g);
-      for (int i = 0; i < 3; ++i) dv += g[i] * (de * I[i] - df * N[i]);
-    }
-    if (model == kFresnel) {
-      col[c] = w * A[c] + (T(1) - w) * v;
-      jac[c][c] = (T(1) - w) * dv;
-      for (int j = 0; j < 3; ++j) jac[c][3 + j] = dw[j] * (A[c] - v);
-    } else {
-      col[c] = v;
-      jac[c][c] = dv;
-    }
-  }
-}
-
 // ---- Two interfaces (interfaces=2) on a sphere -------------------------------------------------
 // The reference (diffenv.shading._two_interfaces, diffenv.inside.through_xyz and chain_xyz) written
 // once for a scalar S (see the scalar helpers above).
@@ -1046,14 +965,18 @@ inline void read_tile(const Texture<T>& tex, const TileRays<T>& o, int m, bool t
   for (int i = 0; i < m; ++i) finish_tile_ray(tex, o, i, tir_black, A[i], col[i]);
 }
 
-// shade_ray_jac for the m <= 16 rays of tile row rr (slots off + i of o, located by locate_rays
-// with slopes; A: read_reflections' values), in loops the compiler vectorizes: the reads (the texel quads, their value and slopes along s and t) and the
-// Fresnel weight ray by ray, then per channel the refraction's derivative along eta (its
-// direction's, d(s, t)/dr's, and the value's), as separate components and without branches.
-// The operations are shade_ray_jac's in its order; the decisions are the tile's (its TIR bits, as
-// the colours take them; per ray, shade_ray_jac re-derives them, and a k within a rounding of 0
-// can fall on the other side). A tiny refracted direction (never from unit rays) takes st_gradient's
-// exact rescaling, ray by ray. Into out: per channel c the colour, d colour / d eta_c and
+// The colours and their Jacobian d col[c] / d prm[j] (prm = eta_0..2, bias, scale, power) of the
+// m <= 16 rays of tile row rr (slots off + i of o, located by locate_rays with slopes; A:
+// read_reflections' values), in loops the compiler vectorizes: the reads (the texel quads, their
+// value and slopes along s and t) and the Fresnel weight ray by ray, then per channel the
+// refraction's derivative along eta (its direction's, d(s, t)/dr's, and the value's), as separate
+// components and without branches.
+// The derivatives are the reference's, with its conventions (docs/conventions.md §6.3: the clamp's
+// derivative 1 on [0, 1], safe_pow's zero power derivative at base 0, zero at TIR, where pow
+// overflows, and for a lookup without slopes: nearest, a zero direction). The TIR decisions are the
+// tile's, as the colours take them (k is computed here with the same operations as in
+// locate_rays). A tiny refracted direction (never from unit rays) takes st_gradient's exact
+// rescaling, ray by ray. Into out: per channel c the colour, d colour / d eta_c and
 // d colour / d (bias, scale, power) (the other etas' entries are 0).
 template <typename T>
 struct RowJacobians {
@@ -1063,7 +986,7 @@ struct RowJacobians {
 template <typename T>
 inline void jacobian_row(const Texture<T>& tex, const RowRays<T>& rr, int m, const T* prm, bool black, const TileRays<T>& o, int off,
                          const T (*A)[3], RowJacobians<T>& out) {
-  bool any = false;  // a row that misses the object: its colours are A, its derivatives 0
+  bool any = false;  // a row without a refracting hit (misses, a skybox, a mirror): colours A, derivatives 0
   for (int i = 0; i < m; ++i) any |= o.kind[off + i] != 0;
   if (!any) {
     for (int i = 0; i < m; ++i)
@@ -1159,7 +1082,7 @@ inline void jacobian_row(const Texture<T>& tex, const RowRays<T>& rr, int m, con
       const T ra = is_x ? r0 : (is_y ? r1 : r2);
       const T ris = is_x ? r2 : r0, rit = is_y ? r2 : r1;
       const T ma = abs_b(ra);
-      const T inv = T(1) / (ma > T(0) ? ma : T(1));  // ma = 0 only for a zero direction (no slopes)
+      const T inv = T(1) / (ma > T(0) ? ma : T(1));  // ma = 0 (or NaN) only for a zero (or NaN) direction
       const T sgn = ra >= T(0) ? T(1) : T(-1);
       const T dinv = -(inv * inv) * sgn;
       const T sc = cs * ris, tc = ct * rit;
@@ -1178,7 +1101,7 @@ inline void jacobian_row(const Texture<T>& tex, const RowRays<T>& rr, int m, con
       DV[i] = use[c][i] != T(0) ? dv : T(0);
     }
     for (int i = 0; i < m; ++i)
-      if (tiny[i] != T(0) && use[c][i] != T(0)) {  // st_gradient's rescaling, as shade_ray_jac
+      if (tiny[i] != T(0) && use[c][i] != T(0)) {  // st_gradient's rescaling
         const bool in = ins[i] != T(0);
         const T e = in ? e_in : eta, de = in ? de_in : T(1), d = D[i];
         const T k = T(1) - e * e * (T(1) - d * d);
@@ -1224,7 +1147,7 @@ inline void locate_tile(const Texture<T>& tex, const Rays<T>& rays, const T* prm
 
 // pixel_mean with Jacobians for a tile (locate_tile's; one interface, not the dielectric): per
 // sample, each ray's colour and Jacobian computed from the tile's taps a tile row at a time
-// (jacobian_row, shade_ray_jac's operations), summed over the samples in pixel_mean's order and
+// (jacobian_row), summed over the samples in pixel_mean's order and
 // divided by their count, into slot i of col (3 per slot) and jac (18 per slot).
 template <typename T>
 inline void tile_jacobians(const Texture<T>& tex, const Rays<T>& rays, const T* prm, int64_t model, bool black, int64_t P, int64_t width,
@@ -1435,8 +1358,9 @@ inline void shade_dielectric_ray(const Texture<T>& tex, const T* I_, const T* n_
 
 // The mean over a pixel's samples (rays s * P + p for s < spp) of the colours and, where jac is
 // not null, of their Jacobian: shade_dielectric_ray for a hit of the dielectric, shade_ray2 for a
-// hit of glass or Fresnel with two interfaces, else shade_ray / shade_ray_jac (misses included:
-// their colour is the background along the ray, with zero derivative).
+// hit of glass or Fresnel with two interfaces, else shade_ray (misses included: their colour is
+// the background along the ray, with zero derivative). With jac, only the dielectric and two
+// interfaces come here (one interface's Jacobians are the tiles', jacobian_row).
 template <typename T>
 inline void pixel_mean(const Texture<T>& tex, const Rays<T>& rays, const T* prm, int64_t model, bool black, const Two<T>& two, int64_t p,
                        int64_t P, int64_t spp, T* col, T (*jac)[6]) {
@@ -1457,8 +1381,10 @@ inline void pixel_mean(const Texture<T>& tex, const Rays<T>& rays, const T* prm,
         shade_ray(tex, ry.d, ry.n, ry.hit, ry.inside, prm, model, black, cr);
     } else if (second) {
       shade_ray2<Dual<T>>(tex, ry.d, ry.n, ry.pos, ry.inside, prm, model, black, two, cr, jr);
-    } else {
-      shade_ray_jac(tex, ry.d, ry.n, ry.hit, ry.inside, prm, model, black, cr, jr);
+    } else {  // a miss (the dielectric's and two interfaces' hits are traced above)
+      shade_ray(tex, ry.d, ry.n, ry.hit, ry.inside, prm, model, black, cr);
+      for (int c = 0; c < 3; ++c)
+        for (int j = 0; j < 6; ++j) jr[c][j] = T(0);
     }
     for (int c = 0; c < 3; ++c) {
       col[c] = s == 0 ? cr[c] : col[c] + cr[c];
