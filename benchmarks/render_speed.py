@@ -8,7 +8,8 @@ mirror render; then the 6-parameter forward-mode Jacobian as the fit computes it
 tangents), ``jacfwd`` of the image and the fit's per-view normal equations, timed round-robin
 with one forward render and relative to it (issue 13's target for the normal equations is
 <= 2x); last, round-robin, what one uncached ``render(scene, params)`` pays for: ``camera.rays()``,
-the geometry pass and the cube-map padding, each as its own jitted call. Elsewhere the geometry
+the geometry pass and the cube-map padding, each as its own jitted call, and the same call with
+``interfaces=2`` (the refractions traced out through the sphere; issue 13's target is <= 3x). Elsewhere the geometry
 pass and the padded cube map are prepared once, outside the timings; the
 timings come from the harness's one timing loop (``diffenv_cli.harness.timing.time_call``).
 """
@@ -143,8 +144,10 @@ def main():
     rays = eqx.filter_jit(lambda c: c.rays())
     trace = eqx.filter_jit(diffenv.geometry_pass)
     pad = eqx.filter_jit(diffenv.prepare_texture)
+    scene2 = diffenv.Scene(cam, sphere, env, "dispersion", edges="seamless", interfaces=2)
     parts = {
         "the README call, render(scene, params)": lambda: readme(scene, params),
+        "the README call with interfaces=2 (issue 13: at most 3x)": lambda: readme(scene2, params),
         "camera.rays()": lambda: rays(scene.camera),
         "geometry_pass(scene)": lambda: trace(scene),
         "prepare_texture(scene)": lambda: pad(scene),

@@ -1253,13 +1253,16 @@ inline void shade_ray2(const Texture<T>& tex, const T* I_, const T* n_out, const
   const S fres[3] = {seeded(S(prm[3]), 1), seeded(S(prm[4]), 2), seeded(S(prm[5]), 3)};
   const bool fresnel = model == kFresnel;
   const S w = fresnel ? fresnel_s(S(T(1) + value(d)), fres[0], fres[1], fres[2]) : S(0);
+  T A3[3];  // the reflection's colour: read3 for the Fresnel blend; glass reads it only at TIR
+  if (fresnel) tex.read3(en.ta, A3);
   for (int c = 0; c < 3; ++c) {
-    const T A = tex.read(en.ta, c);
     const S eta = seeded(S(prm[c]), 0);
     const S e = inside ? inv_or_one(eta) : eta;
     S Tdir[3];
     S v;
-    if (refract_s(I, N, e, d, Tdir)) {
+    const bool tir = refract_s(I, N, e, d, Tdir);
+    const T A = fresnel ? A3[c] : (tir && !black ? tex.read(en.ta, c) : T(0));
+    if (tir) {
       v = S(black ? T(0) : A);
     } else if (inside) {  // arrived from inside: it has just left, along the refraction
       v = lookup_s(tex, Tdir, c);
@@ -1360,13 +1363,21 @@ inline void shade_dielectric_ray(const Texture<T>& tex, const T* I_, const T* n_
 // not null, of their Jacobian: shade_dielectric_ray for a hit of the dielectric, shade_ray2 for a
 // hit of glass or Fresnel with two interfaces, else shade_ray (misses included: their colour is
 // the background along the ray, with zero derivative). With jac, only the dielectric and two
-// interfaces come here (one interface's Jacobians are the tiles', jacobian_row).
+// interfaces come here (one interface's Jacobians are the tiles', jacobian_row). rr: null, or
+// with rays from a camera (spp 1) the pixel's image row from Rays::row, the pixel in lane `lane`
+// (the rays of a row computed at once, in vectorized loops, not one call per pixel).
 template <typename T>
 inline void pixel_mean(const Texture<T>& tex, const Rays<T>& rays, const T* prm, int64_t model, bool black, const Two<T>& two, int64_t p,
-                       int64_t P, int64_t spp, T* col, T (*jac)[6]) {
+                       int64_t P, int64_t spp, T* col, T (*jac)[6], const RowRays<T>* rr = nullptr, int lane = 0) {
   for (int64_t s = 0; s < spp; ++s) {
     Ray<T> ry;
-    rays.get(s * P + p, ry);
+    if (rr != nullptr) {
+      for (int i = 0; i < 3; ++i) ry.d[i] = rr->d[i][lane], ry.n[i] = rr->n[i][lane], ry.pos[i] = rr->pos[i][lane];
+      ry.hit = rr->hit[lane];
+      ry.inside = rr->inside[lane];
+    } else {
+      rays.get(s * P + p, ry);
+    }
     const bool second = two.on && ry.hit && (model == kGlass || model == kFresnel);
     T cr[3], jr[3][6];
     if (model == kDielectric && ry.hit) {
@@ -1416,9 +1427,13 @@ inline void band_jacobians(const Texture<T>& tex, const Rays<T>& rays, const T* 
     if (tiles) {
       tile_jacobians(tex, rays, prm, model, black, P, width, spp, r0, r1, c0, tw, taps, col, jac);
     } else {
-      for (int64_t row = r0, i = 0; row < r1; ++row)
+      for (int64_t row = r0, i = 0; row < r1; ++row) {
+        RowRays<T> rr;  // a camera's rays (spp 1) a row at a time
+        if (rays.camera) rays.row(row * width + c0, tw, rr);
         for (int64_t p = row * width + c0, end = p + tw; p < end; ++p, ++i)
-          pixel_mean(tex, rays, prm, model, black, two, p, P, spp, col + 3 * i, reinterpret_cast<T(*)[6]>(jac + 18 * i));
+          pixel_mean(tex, rays, prm, model, black, two, p, P, spp, col + 3 * i, reinterpret_cast<T(*)[6]>(jac + 18 * i),
+                     rays.camera ? &rr : nullptr, int(p - row * width - c0));
+      }
     }
     use(c0, tw, col, jac);
   }
@@ -1524,10 +1539,13 @@ ffi::Error run(ffi::ThreadPool& pool, const Rays<T>& rays, int64_t n, const Text
     for (int64_t c0 = 0; c0 < width; c0 += kTile) {
       const int64_t c1 = std::min(width, c0 + kTile);
       for (int64_t row = r0; row < r1; ++row) {
+        RowRays<T> rr;  // a camera's rays (spp 1) a row at a time
+        if (rays.camera) rays.row(row * width + c0, c1 - c0, rr);
         for (int64_t cl = c0; cl < c1; ++cl) {
           const int64_t p = row * width + cl;
           T col[3], jc[3][6];
-          pixel_mean(tex, rays, prm, model, black, two, p, P, spp, col, jac == nullptr ? nullptr : jc);
+          pixel_mean(tex, rays, prm, model, black, two, p, P, spp, col, jac == nullptr ? nullptr : jc, rays.camera ? &rr : nullptr,
+                     int(cl - c0));
           for (int c = 0; c < 3; ++c) {
             o[3 * p + c] = col[c];
             if (jac != nullptr)
