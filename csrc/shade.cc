@@ -1282,6 +1282,77 @@ inline void shade_ray2(const Texture<T>& tex, const T* I_, const T* n_out, const
   }
 }
 
+// shade_ray2's colours (S = T) for the m <= 16 rays of one image row rr from a camera (misses
+// included: the background along the ray) into col: first each hit ray's trace ray by ray (the
+// refraction, and from outside the exit through the sphere, with its weight), then the
+// reflections' and the exits' taps located in the vectorized loops of the one-interface tiles
+// (locate_dirs) and their texels prefetched, and only then read (ray by ray, each lookup waited
+// for its texels). Values are shade_ray2's: the same operations, and the tiles' locate is
+// Texture::locate's.
+template <typename T>
+inline void two_row_colours(const Texture<T>& tex, const RowRays<T>& rr, int m, const T* prm, int64_t model, bool black, const Two<T>& two,
+                            TileRays<T>& o, T (*col)[3]) {
+  const bool fresnel = model == kFresnel;
+  T R[3][16], X[3][3][16], wt[3][16], W[16];
+  uint8_t mode[3][16];  // per channel: 0 the reflection (TIR), 1 a lookup along X times wt
+  for (int i = 0; i < m; ++i) {
+    const T I_[3] = {rr.d[0][i], rr.d[1][i], rr.d[2][i]};
+    W[i] = T(0);
+    for (int c = 0; c < 3; ++c) {
+      mode[c][i] = 0, wt[c][i] = T(0);
+      for (int j = 0; j < 3; ++j) X[c][j][i] = I_[j];  // located, never read, where mode is 0
+    }
+    if (!rr.hit[i]) {  // the background along the ray
+      for (int j = 0; j < 3; ++j) R[j][i] = I_[j];
+      continue;
+    }
+    const bool inside = rr.inside[i];
+    const T sgn = inside ? T(-1) : T(1);
+    const T N[3] = {rr.n[0][i] * sgn, rr.n[1][i] * sgn, rr.n[2][i] * sgn};
+    const T d = N[0] * I_[0] + N[1] * I_[1] + N[2] * I_[2];
+    const T two_d = T(2) * d;
+    for (int j = 0; j < 3; ++j) R[j][i] = I_[j] - two_d * N[j];
+    const T P[3] = {rr.pos[0][i], rr.pos[1][i], rr.pos[2][i]};
+    const T fres[3] = {prm[3], prm[4], prm[5]};
+    if (fresnel) W[i] = fresnel_s(T(T(1) + d), fres[0], fres[1], fres[2]);
+    for (int c = 0; c < 3; ++c) {
+      const T e = inside ? inv_or_one(prm[c]) : prm[c];
+      T Tdir[3];
+      if (refract_s(I_, N, e, d, Tdir)) continue;  // TIR: the reflection
+      mode[c][i] = 1;
+      if (inside) {  // arrived from inside: it has just left, along the refraction
+        for (int j = 0; j < 3; ++j) X[c][j][i] = Tdir[j];
+        wt[c][i] = T(1);
+      } else {
+        normalize_s(Tdir);
+        T out[3];
+        wt[c][i] = through_s(two, P, Tdir, inv_or_one(e), two.exit_fresnel && fresnel ? fres : nullptr, black, out);
+        for (int j = 0; j < 3; ++j) X[c][j][i] = out[j];
+      }
+    }
+  }
+  locate_dirs(tex, R[0], R[1], R[2], m, false, o.a, 0);
+  for (int c = 0; c < 3; ++c) locate_dirs(tex, X[c][0], X[c][1], X[c][2], m, false, o.t[c], 0);
+  for (int i = 0; i < m; ++i) {
+    prefetch_taps(tex, o.a, i);
+    for (int c = 0; c < 3; ++c)
+      if (mode[c][i]) prefetch_taps(tex, o.t[c], i);
+  }
+  for (int i = 0; i < m; ++i) {
+    T A[3];
+    tex.read3(o.a.tap(i), A);
+    if (!rr.hit[i]) {
+      for (int c = 0; c < 3; ++c) col[i][c] = A[c];
+      continue;
+    }
+    for (int c = 0; c < 3; ++c) {
+      T v = mode[c][i] ? tex.read(o.t[c].tap(i), c) * wt[c][i] : (black ? T(0) : A[c]);
+      if (fresnel) v = W[i] * A[c] + (T(1) - W[i]) * v;
+      col[i][c] = v;
+    }
+  }
+}
+
 // diffenv.optics.fresnel_dielectric_cos: the exact unpolarised reflectance from d = dot(N, I).
 template <typename S>
 inline S fresnel_dielectric_s(const S& d, const S& eta) {
@@ -1531,6 +1602,25 @@ ffi::Error run(ffi::ThreadPool& pool, const Rays<T>& rays, int64_t n, const Text
             for (int k = 0; k < 18; ++k) jac[18 * p + k] = jc[18 * i + k];
           }
       });
+    });
+    return ffi::Error::Success();
+  }
+  if (jac == nullptr && two.on && rays.camera && (model == kGlass || model == kFresnel)) {
+    // Colours with two interfaces from a camera: a tile row at a time (two_row_colours).
+    parallel_chunks(pool, nbands, [=](int64_t band) {
+      TileRays<T> taps;
+      const int64_t r0 = band * kTile, r1 = std::min(H, r0 + kTile);
+      for (int64_t c0 = 0; c0 < width; c0 += kTile) {
+        const int64_t c1 = std::min(width, c0 + kTile);
+        for (int64_t row = r0; row < r1; ++row) {
+          RowRays<T> rr;
+          T col[kTileSide][3];
+          rays.row(row * width + c0, c1 - c0, rr);
+          two_row_colours(tex, rr, int(c1 - c0), prm, model, black, two, taps, col);
+          for (int64_t cl = c0; cl < c1; ++cl)
+            for (int c = 0; c < 3; ++c) o[3 * (row * width + cl) + c] = col[cl - c0][c];
+        }
+      }
     });
     return ffi::Error::Success();
   }
