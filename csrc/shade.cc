@@ -1129,6 +1129,49 @@ inline void jacobian_row(const Texture<T>& tex, const RowRays<T>& rr, int m, con
   }
 }
 
+// through_s's first step for m <= 16 rays from p along the unit cur (inv_eta: 1 / eta of the exit),
+// as separate components and without branches: the sphere's inner hit (sphere_inner_hit), the exit
+// refraction (refract_s) and its normalization (normalize_s), with their operations in their order.
+// Per ray: state 0 lost (out = cur), 1 leaves (out the exit direction, d its cosine for the
+// Fresnel weight), 2 reflects internally (the caller traces it again, ray by ray).
+template <typename T>
+inline void exit_first_step(const Sphere<T>& sp, int m, const T (*p)[16], const T (*cur)[16], T inv_eta, T (*out)[16], T* dexit,
+                            T* state) {
+  const T r2 = sp.r * sp.r, ie = inv_eta;
+  for (int i = 0; i < m; ++i) {
+    const T c0 = cur[0][i], c1 = cur[1][i], c2 = cur[2][i];
+    const T o0 = p[0][i] - sp.c[0], o1 = p[1][i] - sp.c[1], o2 = p[2][i] - sp.c[2];
+    const T b = o0 * c0 + o1 * c1 + o2 * c2;
+    const T q0 = o0 - b * c0, q1 = o1 - b * c1, q2 = o2 - b * c2;
+    const T disc = r2 - (q0 * q0 + q1 * q1 + q2 * q2);
+    const T sq = disc > T(0) ? sqrt_b(disc > T(0) ? disc : T(0)) : T(0);
+    const T cc = (o0 * o0 + o1 * o1 + o2 * o2) - r2;
+    const T q = -b - (b >= T(0) ? T(1) : T(-1)) * sq;
+    const T ta = q != T(0) ? cc / (q != T(0) ? q : T(1)) : T(0);
+    const T t0 = ta < q ? ta : (q < ta ? q : (ta + q) * T(0.5));
+    const T t1 = ta > q ? ta : (q > ta ? q : (ta + q) * T(0.5));
+    const bool mask = (disc >= T(0)) & (t1 > sp.t_min);
+    const T t = t0 > sp.t_min ? t0 : t1;
+    const T tt = mask ? t : T(0);
+    const T h0 = p[0][i] + tt * c0, h1 = p[1][i] + tt * c1, h2 = p[2][i] + tt * c2;
+    const T n0 = mask ? -((h0 - sp.c[0]) / sp.r) : T(0), n1 = mask ? -((h1 - sp.c[1]) / sp.r) : T(0);
+    const T n2 = mask ? -((h2 - sp.c[2]) / sp.r) : T(-1);
+    const T d = n0 * c0 + n1 * c1 + n2 * c2;
+    const T k = T(1) - ie * ie * (T(1) - d * d);
+    const bool tir = k < T(0);
+    const T f = ie * d + (k > T(0) ? sqrt_b(k > T(0) ? k : T(0)) : T(0));
+    const T e0 = tir ? T(0) : ie * c0 - f * n0, e1 = tir ? T(0) : ie * c1 - f * n1, e2 = tir ? T(0) : ie * c2 - f * n2;
+    const T s2 = e0 * e0 + e1 * e1 + e2 * e2;
+    const T inv = s2 > T(0) ? T(1) / sqrt_b(s2 > T(0) ? s2 : T(1)) : T(0);
+    const bool leaves = mask & !tir;
+    out[0][i] = leaves ? e0 * inv : c0;
+    out[1][i] = leaves ? e1 * inv : c1;
+    out[2][i] = leaves ? e2 * inv : c2;
+    dexit[i] = d;
+    state[i] = !mask ? T(0) : (tir ? T(2) : T(1));
+  }
+}
+
 #pragma GCC pop_options
 
 // Sample s of the tile of rows r0 <= row < r1 and columns c0 <= col < c0 + tw (at most kTileSide
@@ -1294,7 +1337,7 @@ inline void two_row_colours(const Texture<T>& tex, const RowRays<T>& rr, int m, 
                             TileRays<T>& o, T (*col)[3]) {
   const bool fresnel = model == kFresnel;
   T R[3][16], X[3][3][16], wt[3][16], W[16];
-  uint8_t mode[3][16];  // per channel: 0 the reflection (TIR), 1 a lookup along X times wt
+  uint8_t mode[3][16];  // per channel: 0 the reflection (TIR), 1 a lookup along X times wt (2: to trace)
   for (int i = 0; i < m; ++i) {
     const T I_[3] = {rr.d[0][i], rr.d[1][i], rr.d[2][i]};
     W[i] = T(0);
@@ -1312,9 +1355,7 @@ inline void two_row_colours(const Texture<T>& tex, const RowRays<T>& rr, int m, 
     const T d = N[0] * I_[0] + N[1] * I_[1] + N[2] * I_[2];
     const T two_d = T(2) * d;
     for (int j = 0; j < 3; ++j) R[j][i] = I_[j] - two_d * N[j];
-    const T P[3] = {rr.pos[0][i], rr.pos[1][i], rr.pos[2][i]};
-    const T fres[3] = {prm[3], prm[4], prm[5]};
-    if (fresnel) W[i] = fresnel_s(T(T(1) + d), fres[0], fres[1], fres[2]);
+    if (fresnel) W[i] = fresnel_s(T(T(1) + d), prm[3], prm[4], prm[5]);
     for (int c = 0; c < 3; ++c) {
       const T e = inside ? inv_or_one(prm[c]) : prm[c];
       T Tdir[3];
@@ -1323,12 +1364,39 @@ inline void two_row_colours(const Texture<T>& tex, const RowRays<T>& rr, int m, 
       if (inside) {  // arrived from inside: it has just left, along the refraction
         for (int j = 0; j < 3; ++j) X[c][j][i] = Tdir[j];
         wt[c][i] = T(1);
-      } else {
+      } else {  // the trace to the exit, below
         normalize_s(Tdir);
-        T out[3];
-        wt[c][i] = through_s(two, P, Tdir, inv_or_one(e), two.exit_fresnel && fresnel ? fres : nullptr, black, out);
-        for (int j = 0; j < 3; ++j) X[c][j][i] = out[j];
+        mode[c][i] = 2;
+        for (int j = 0; j < 3; ++j) X[c][j][i] = Tdir[j];
       }
+    }
+  }
+  // The traces to the exit: their first step for the row at once, and ray by ray those that
+  // reflect internally (or every one, with no step allowed).
+  T Pr[3][16];
+  for (int j = 0; j < 3; ++j)
+    for (int i = 0; i < m; ++i) Pr[j][i] = rr.pos[j][i];
+  const T fres[3] = {prm[3], prm[4], prm[5]};
+  for (int c = 0; c < 3; ++c) {
+    bool any = false;
+    for (int i = 0; i < m; ++i) any |= mode[c][i] == 2;
+    if (!any) continue;
+    const T ie = inv_or_one(prm[c]);  // from outside e = eta: the exit's 1 / e
+    T out[3][16], dx[16], st[16];
+    if (two.bounces >= 0) exit_first_step(two.sphere, m, Pr, X[c], ie, out, dx, st);
+    for (int i = 0; i < m; ++i) {
+      if (mode[c][i] != 2) continue;
+      mode[c][i] = 1;
+      if (two.bounces < 0 || st[i] == T(2)) {
+        const T P[3] = {Pr[0][i], Pr[1][i], Pr[2][i]}, dir[3] = {X[c][0][i], X[c][1][i], X[c][2][i]};
+        T o3[3];
+        wt[c][i] = through_s(two, P, dir, ie, two.exit_fresnel && fresnel ? fres : nullptr, black, o3);
+        for (int j = 0; j < 3; ++j) X[c][j][i] = o3[j];
+        continue;
+      }
+      // through_s's weight 1, times 1 - F where it leaves with the exit's Fresnel weight
+      wt[c][i] = st[i] == T(1) && two.exit_fresnel && fresnel ? T(1) * (T(1) - fresnel_s(T(T(1) + dx[i]), fres[0], fres[1], fres[2])) : T(1);
+      for (int j = 0; j < 3; ++j) X[c][j][i] = out[j][i];
     }
   }
   locate_dirs(tex, R[0], R[1], R[2], m, false, o.a, 0);
