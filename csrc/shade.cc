@@ -1057,7 +1057,7 @@ inline void jacobian_row(const Texture<T>& tex, const RowRays<T>& rr, int m, con
   for (int c = 0; c < 3; ++c) {
     const T eta = prm[c];
     const T e_in = eta != 0 ? T(1) / eta : T(1), de_in = eta != 0 ? -(T(1) / (eta * eta)) : T(0);
-    T DV[16], tiny[16];
+    T DV[16], tiny[16], Rd[3][16], Xd[3][16];  // r and d r / d eta per ray, for the tiny ones
     for (int i = 0; i < m; ++i) {
       const bool in = ins[i] != T(0);
       const T e = in ? e_in : eta, de = in ? de_in : T(1), d = D[i];
@@ -1071,6 +1071,8 @@ inline void jacobian_row(const Texture<T>& tex, const RowRays<T>& rr, int m, con
       const T I0 = rr.d[0][i], I1 = rr.d[1][i], I2 = rr.d[2][i];
       const T n0 = N[0][i], n1 = N[1][i], n2 = N[2][i];
       const T r0 = e * I0 - f * n0, r1 = e * I1 - f * n1, r2 = e * I2 - f * n2;
+      const T x0 = de * I0 - df * n0, x1 = de * I1 - df * n1, x2 = de * I2 - df * n2;
+      Rd[0][i] = r0, Rd[1][i] = r1, Rd[2][i] = r2, Xd[0][i] = x0, Xd[1][i] = x1, Xd[2][i] = x2;
       // st_gradient(r) at k = 1 (tiny directions are redone below).
       const T ax = abs_b(r0), ay = abs_b(r1), az = abs_b(r2);
       const T mm = ax < ay ? (ay < az ? az : ay) : (ax < az ? az : ax);
@@ -1095,26 +1097,16 @@ inline void jacobian_row(const Texture<T>& tex, const RowRays<T>& rr, int m, con
       const T a = DS[c][i], b = DT[c][i];
       const T g0 = a * ds0 + b * dt0, g1 = a * ds1 + b * dt1, g2 = a * ds2 + b * dt2;
       T dv = T(0);
-      dv += g0 * (de * I0 - df * n0);
-      dv += g1 * (de * I1 - df * n1);
-      dv += g2 * (de * I2 - df * n2);
+      dv += g0 * x0;
+      dv += g1 * x1;
+      dv += g2 * x2;
       DV[i] = use[c][i] != T(0) ? dv : T(0);
     }
     for (int i = 0; i < m; ++i)
       if (tiny[i] != T(0) && use[c][i] != T(0)) {  // st_gradient's rescaling
-        const bool in = ins[i] != T(0);
-        const T e = in ? e_in : eta, de = in ? de_in : T(1), d = D[i];
-        const T k = T(1) - e * e * (T(1) - d * d);
-        const T sq = k > 0 ? sqrt_b(k) : T(0);
-        const T f = e * d + sq;
-        const T dk = -(T(2) * e) * (T(1) - d * d) * de;
-        const T dsq = k > 0 ? dk / (T(2) * sq) : T(0);
-        const T df = d * de + dsq;
-        const T I[3] = {rr.d[0][i], rr.d[1][i], rr.d[2][i]}, n[3] = {N[0][i], N[1][i], N[2][i]};
-        const T r[3] = {e * I[0] - f * n[0], e * I[1] - f * n[1], e * I[2] - f * n[2]};
         T ds[3], dt[3], dv = T(0);
-        st_gradient(r[0], r[1], r[2], ds, dt);
-        for (int j = 0; j < 3; ++j) dv += (DS[c][i] * ds[j] + DT[c][i] * dt[j]) * (de * I[j] - df * n[j]);
+        st_gradient(Rd[0][i], Rd[1][i], Rd[2][i], ds, dt);
+        for (int j = 0; j < 3; ++j) dv += (DS[c][i] * ds[j] + DT[c][i] * dt[j]) * Xd[j][i];
         DV[i] = dv;
       }
     for (int i = 0; i < m; ++i) {
