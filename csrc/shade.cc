@@ -1364,7 +1364,7 @@ inline void two_row_colours(const Texture<T>& tex, const RowRays<T>& rr, int m, 
     }
   }
   // The traces to the exit: their first step for the row at once, and ray by ray those that
-  // reflect internally (or every one, with no step allowed).
+  // reflect internally (bounces >= 0: make_two refuses others).
   T Pr[3][16];
   for (int j = 0; j < 3; ++j)
     for (int i = 0; i < m; ++i) Pr[j][i] = rr.pos[j][i];
@@ -1375,11 +1375,11 @@ inline void two_row_colours(const Texture<T>& tex, const RowRays<T>& rr, int m, 
     if (!any) continue;
     const T ie = inv_or_one(prm[c]);  // from outside e = eta: the exit's 1 / e
     T out[3][16], dx[16], st[16];
-    if (two.bounces >= 0) exit_first_step(two.sphere, m, Pr, X[c], ie, out, dx, st);
+    exit_first_step(two.sphere, m, Pr, X[c], ie, out, dx, st);
     for (int i = 0; i < m; ++i) {
       if (mode[c][i] != 2) continue;
       mode[c][i] = 1;
-      if (two.bounces < 0 || st[i] == T(2)) {
+      if (st[i] == T(2)) {
         const T P[3] = {Pr[0][i], Pr[1][i], Pr[2][i]}, dir[3] = {X[c][0][i], X[c][1][i], X[c][2][i]};
         T o3[3];
         wt[c][i] = through_s(two, P, dir, ie, two.exit_fresnel && fresnel ? fres : nullptr, black, o3);
@@ -1387,20 +1387,24 @@ inline void two_row_colours(const Texture<T>& tex, const RowRays<T>& rr, int m, 
         continue;
       }
       // through_s's weight 1, times 1 - F where it leaves with the exit's Fresnel weight
-      wt[c][i] = st[i] == T(1) && two.exit_fresnel && fresnel ? T(1) * (T(1) - fresnel_s(T(T(1) + dx[i]), fres[0], fres[1], fres[2])) : T(1);
+      wt[c][i] = st[i] == T(1) && two.exit_fresnel && fresnel ? T(1) - fresnel_s(T(T(1) + dx[i]), fres[0], fres[1], fres[2]) : T(1);
       for (int j = 0; j < 3; ++j) X[c][j][i] = out[j][i];
     }
   }
   locate_dirs(tex, R[0], R[1], R[2], m, false, o.a, 0);
   for (int c = 0; c < 3; ++c) locate_dirs(tex, X[c][0], X[c][1], X[c][2], m, false, o.t[c], 0);
+  // The reflection (or background) is read where the colour uses it (as needs_a): a miss, the
+  // Fresnel blend, or glass in a channel in TIR that shows the reflection.
+  bool reads_a[16];
   for (int i = 0; i < m; ++i) {
-    prefetch_taps(tex, o.a, i);
+    reads_a[i] = !rr.hit[i] || fresnel || (!black && (mode[0][i] == 0 || mode[1][i] == 0 || mode[2][i] == 0));
+    if (reads_a[i]) prefetch_taps(tex, o.a, i);
     for (int c = 0; c < 3; ++c)
       if (mode[c][i]) prefetch_taps(tex, o.t[c], i);
   }
   for (int i = 0; i < m; ++i) {
-    T A[3];
-    tex.read3(o.a.tap(i), A);
+    T A[3] = {T(0), T(0), T(0)};
+    if (reads_a[i]) tex.read3(o.a.tap(i), A);
     if (!rr.hit[i]) {
       for (int c = 0; c < 3; ++c) col[i][c] = A[c];
       continue;
