@@ -298,8 +298,11 @@ def _write_files(tmp: Path, data: dict, res, sf, targets, masks) -> None:
     for i, (img, t) in enumerate(zip(renders, targets, strict=True)):
         img = np.asarray(img)
         write_image(tmp / f"fit_view{i}.png", img)
-        write_image(tmp / f"residual_view{i}.png", 0.5 + (img - t))
-        np.save(tmp / f"residual_view{i}.npy", (img - t).astype(np.float32))
+        # A target's NaN/Inf (allowed where its mask's weight is 0) has no residual: NaN in the
+        # .npy, mid-grey (0) in the picture.
+        r = img - np.asarray(t)
+        write_image(tmp / f"residual_view{i}.png", 0.5 + np.where(np.isfinite(r), r, 0.0))
+        np.save(tmp / f"residual_view{i}.npy", np.where(np.isfinite(r), r, np.nan).astype(np.float32))
     _plot_cost(res.history, tmp / "cost.png")
 
 

@@ -94,9 +94,10 @@ def load_folder(folder: Path) -> FitFolder:
 
     Raises :class:`diffenv.InputError` naming the file (and field) for: a target that is not RGB
     (grey, grey+alpha, an RGBA image whose alpha is not opaque everywhere: give a mask instead),
-    holds NaN/Inf or does not match its camera; a mask that does not match its camera or selects
+    or does not match its camera; a mask that does not match its camera or selects
     no pixel (``cameras[i].mask``); a ``truth.json`` that is not JSON, not an object, or whose
-    ``params`` is not an object of names to numbers or lists of numbers.
+    ``params`` is not an object of names to numbers or lists of numbers. NaN/Inf in a target are
+    checked by the fit (:meth:`fitting.Problem.build`): allowed only where the mask's weight is 0.
     """
     import numpy as np
 
@@ -122,8 +123,6 @@ def load_folder(folder: Path) -> FitFolder:
         if img is None:
             raise InputError("missing field 'image' (each camera needs its target image)", path=scene_path, field=f"cameras[{i}].image")
         t = _read_target(img, sf.target_encoding, scene_path)
-        if not np.all(np.isfinite(t)):
-            raise InputError(f"target holds {int((~np.isfinite(t)).sum())} NaN/Inf value(s)", path=img)
         H, W = sc.camera.height, sc.camera.width
         if t.shape[:2] != (H, W):
             raise InputError(f"image is {t.shape[1]}x{t.shape[0]} but its camera is {W}x{H}", path=img)

@@ -69,7 +69,8 @@ class Problem(eqx.Module):
         is not the environment map. ``model`` re-shades every scene with it.
 
         Raises :class:`InputError` when the counts differ, a target or mask does not match its
-        camera, a target holds NaN/Inf, a mask weight is negative or not finite, a mask selects
+        camera, a target holds NaN/Inf where its weight is > 0 (where it is 0 such values are
+        allowed, and taken as 0), a mask weight is negative or not finite, a mask selects
         no pixel (``masks[i]``: every weight 0), or the object covers no pixel of a view where
         its mask selects (``scenes[i]``: such a view has no pixel a material parameter changes).
         """
@@ -103,8 +104,6 @@ class Problem(eqx.Module):
                 raise InputError(f"expected an RGB image (H, W, 3), got shape {t.shape}", field=f"targets[{i}]")
             if t.shape[:2] != (H, W):
                 raise InputError(f"target is {t.shape[1]}x{t.shape[0]} but its camera is {W}x{H}", field=f"targets[{i}]")
-            if not np.all(np.isfinite(t)):
-                raise InputError(f"target holds {int((~np.isfinite(t)).sum())} NaN/Inf value(s)", field=f"targets[{i}]")
             masked = m
             if m is None:
                 m = np.ones((H, W, 1))
@@ -118,6 +117,19 @@ class Problem(eqx.Module):
             if not np.all(np.isfinite(m)) or np.any(m < 0):
                 raise InputError("mask weights must be finite and >= 0", field=f"masks[{i}]")
             m = m.mean(axis=-1, keepdims=True)
+            # NaN/Inf (an HDR capture's dead or clipped pixels) may stay where the weight is 0: those
+            # pixels never enter a residual, and are set to 0 so that no product with their weight
+            # is NaN. Where a pixel carries weight, it is an error.
+            finite = np.isfinite(t)
+            if not np.all(finite):
+                bad = int((~finite & (m > 0)).sum())
+                if bad:
+                    where = "no mask, so every pixel weighs 1" if masked is None else "where the mask gives weight"
+                    raise InputError(
+                        f"target holds {bad} NaN/Inf value(s) ({where}); give those pixels weight 0 in a mask to fit the rest",
+                        field=f"targets[{i}]",
+                    )
+                t = np.where(finite, t, 0.0)
             # An empty selection would "fit" with rmse 0: nothing of this view constrains anything.
             if not np.any(m > 0):
                 raise InputError("mask selects no pixel (every weight is 0)", field=f"masks[{i}]")

@@ -367,6 +367,17 @@ def c_target_nan(d):
     return _fit(d)
 
 
+def c_target_nan_under_weight(d):
+    a = np.full((8, 8, 3), 0.5)
+    a[2, 3, 1] = np.inf
+    np.save(d / "view0.npy", a)
+    m = np.zeros((8, 8))
+    m[2, 3] = 1.0
+    _png(d / "mask0.png", m)
+    _scene(d, _cam(image="view0.npy", mask="mask0.png"))
+    return _fit(d)
+
+
 def c_target_garbage(d):
     (d / "view0.png").write_bytes(b"\x89PNG not really")
     return _fit(d)
@@ -601,6 +612,7 @@ CLI_CASES = [
     ("target wrong size", c_target_wrong_size, ["view0.png", "8x6"]),
     ("target grey", c_target_grey, ["view0.png", "channel"]),
     ("target NaN", c_target_nan, ["view0.npy", "NaN"]),
+    ("target Inf where the mask weighs", c_target_nan_under_weight, ["view0.npy", "NaN/Inf", "mask"]),
     ("target garbage", c_target_garbage, ["view0.png"]),
     ("mask wrong size", c_mask_wrong_size, ["mask0.png", "4x4"]),
     ("mask all zero", c_mask_all_zero, ["mask0.png"]),

@@ -116,6 +116,27 @@ def test_fit_writes_result_and_images(folder, capsys):
     assert_near_truth(json.loads((out / "result.json").read_text())["params"])
 
 
+def test_non_finite_target_pixels_under_a_zero_mask_are_left_out(folder, capsys):
+    """An HDR capture's dead pixels (NaN, Inf) in the background, masked out: the fit runs and
+    recovers the truth, and their residual is NaN in the .npy (it has none) and mid-grey in the
+    picture; every other residual is finite."""
+    t = np.load(folder / "view0.npy")
+    t[0:3, 0:4] = np.nan
+    t[31, 31] = [np.inf, -np.inf, np.nan]
+    np.save(folder / "view0.npy", t)
+    mask = np.full((32, 32), 255, np.uint8)
+    mask[0:3, 0:4] = mask[31, 31] = 0
+    iio.imwrite(folder / "mask0.png", mask)
+    _set_camera(folder, mask="mask0.png")
+    assert main(["fit", str(folder), "-q", "--strategy", "local", "--init", "eta=0.65,0.68,0.69"]) == 0, capsys.readouterr().err
+    out = folder / "fit"
+    assert_near_truth(json.loads((out / "result.json").read_text())["params"])
+    r = np.load(out / "residual_view0.npy")
+    np.testing.assert_array_equal(~np.isfinite(r).all(axis=-1), mask == 0)
+    png = iio.imread(out / "residual_view0.png")[..., :3].astype(int)
+    assert np.all(np.abs(png[mask == 0] - 128) <= 1)
+
+
 @pytest.mark.slow  # --fix, --out in the default run via test_fit_resume, test_fit_faults, test_bad_input; solvers via test_fitting
 def test_out_fix_init_solver(folder, tmp_path):
     out = tmp_path / "elsewhere"
@@ -158,6 +179,12 @@ def _nan_target(folder):
     np.save(folder / "view0.npy", t)
 
 
+def _nan_under_mask(folder):
+    _nan_target(folder)
+    iio.imwrite(folder / "mask0.png", np.full((32, 32), 255, np.uint8))
+    _set_camera(folder, mask="mask0.png")
+
+
 def _small_target(folder):
     np.save(folder / "view0.npy", np.zeros((16, 16, 3), np.float32))
 
@@ -172,6 +199,7 @@ BAD_INPUTS = {
     "size_mismatch": (_small_target, [], "16x16"),
     "garbage_png": (_write_garbage_png, [], "view0.png"),
     "nan_target": (_nan_target, [], "NaN"),
+    "nan_target_under_weight": (_nan_under_mask, [], "view0.npy: target holds 1 NaN/Inf value(s) (where the mask gives weight)"),
     "mask_size": (_bad_mask, [], "mask"),
     "unknown_fix": (lambda f: None, ["--fix", "w=0.5"], "'w'"),
     "init_out_of_bounds": (lambda f: None, ["--init", "bias=1.5"], "--init bias"),

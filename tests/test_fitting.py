@@ -333,6 +333,9 @@ def test_masked_pixels_do_not_influence_the_fit(disp_target):
     garbage = disp_target.copy()
     rng = np.random.default_rng(3)
     garbage[mask == 0] = rng.uniform(-50.0, 50.0, (int((mask == 0).sum()), 3))
+    # An HDR capture's dead or clipped pixels: NaN/Inf are allowed where the weight is 0.
+    garbage[6, 21] = [math.nan, math.inf, -math.inf]
+    garbage[0, 0, 1] = math.nan
     sc = scene("dispersion")
     clean = fitting.fit(sc, disp_target, init=DISP_STARTS[1], masks=[mask])
     dirty = fitting.fit(sc, garbage, init=DISP_STARTS[1], masks=[mask[..., None]])
@@ -342,7 +345,8 @@ def test_masked_pixels_do_not_influence_the_fit(disp_target):
         np.testing.assert_allclose(np.asarray(dirty.params_dict[k]), np.asarray(clean.params_dict[k]), rtol=0, atol=1e-12, err_msg=k)
     assert dirty.num_residuals == int(mask.sum()) * 3
     # Without the mask the garbage ruins the fit (the check above is not vacuous).
-    assert fitting.fit(sc, garbage, init=DISP_STARTS[1], strategy="local").rmse > 1.0
+    # (The NaN/Inf replaced: unmasked, they are an error, test_nan_target_raises.)
+    assert fitting.fit(sc, np.nan_to_num(garbage, posinf=50.0, neginf=-50.0), init=DISP_STARTS[1], strategy="local").rmse > 1.0
 
 
 def test_mask_of_wrong_size_raises(disp_target):
@@ -364,6 +368,21 @@ def test_nan_target_raises(disp_target):
     bad[1, 2, 0] = math.nan
     with pytest.raises(InputError, match="NaN"):
         fitting.fit(scene("dispersion"), bad)
+
+
+def test_nan_target_where_the_mask_gives_weight_raises(disp_target):
+    """A non-finite value is allowed only where the weight is 0: a mask that weighs its pixel (here
+    a 3-channel mask whose mean there is 1/3) does not hide it."""
+    bad = disp_target.copy()
+    bad[1, 2, 0] = math.inf
+    mask = np.ones((SIZE, SIZE, 3))
+    mask[1, 2] = [0.0, 0.0, 1.0]
+    with pytest.raises(InputError, match="1 NaN/Inf value.*where the mask gives weight") as e:
+        fitting.Problem.build(scene("dispersion"), bad, [mask])
+    assert e.value.field == "targets[0]"
+    mask[1, 2] = 0.0
+    problem = fitting.Problem.build(scene("dispersion"), bad, [mask])
+    assert np.all(np.isfinite(np.asarray(problem.targets[0])))
 
 
 # -- solvers and strategies ----------------------------------------------------------------------
