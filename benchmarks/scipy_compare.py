@@ -18,8 +18,11 @@ perturbed by a few percent. The numpy side precomputes everything the parameters
 (rays, hits, the reflected colour, the background) and renders only the pixels that hit. Prints
 the medians over ``--repeats`` processes per row (and of the setup, launch to the fit call:
 imports, loading, building scenes or views), the ratio of diffenv's first call to scipy and the
-issue-13 target (<= 0.5). Evaluations: scipy's ``nfev`` and ``njev`` (each Jacobian 6 renders);
-diffenv's residual evaluations in its local solves (``len(history)``), besides its eta scans.
+issue-13 target (<= 0.5), and (c) the first call of (a) in a process whose caches an earlier
+process filled (``diffenv_cli.cache.enable``: JAX's persistent compilation cache and
+:mod:`diffenv.exported`, as ``diffenv fit`` keeps them), which no longer compiles.
+Evaluations: scipy's ``nfev`` and ``njev`` (each Jacobian 6 renders); diffenv's residual
+evaluations in its local solves (``len(history)``), besides its eta scans.
 """
 
 from __future__ import annotations
@@ -138,8 +141,12 @@ def render(view, x):
 
 # -- the timed children ---------------------------------------------------------------------------
 DIFFENV_CHILD = r"""
-import json, sys, time
+import json, os, sys, time
 t_launch = float(sys.argv[2])
+if len(sys.argv) > 3:  # the command line's caches (JAX's and diffenv.exported's) in this folder
+    os.environ["DIFFENV_CACHE_DIR"] = sys.argv[3]
+    from diffenv_cli import cache
+    cache.enable()
 import jax
 jax.config.update("jax_enable_x64", True)
 import numpy as np
@@ -248,9 +255,15 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         data = Path(tmp) / "problem.npz"
         np.savez(data, faces=faces, targets=np.stack(targets), eyes=np.array(EYES), fov=FOV, size=SIZE)
-        runs = {"diffenv": [], "default": [], "near": []}
+        runs = {"diffenv": [], "cached": [], "default": [], "near": []}
+        # With the caches a user can turn on (diffenv.exported.enable and JAX's persistent cache, as
+        # the command line does), filled by one untimed process first: what keeping programs
+        # across processes would leave of a first fit.
+        cache = str(Path(tmp) / "cache")
+        run_child(DIFFENV_CHILD, str(data), cache)
         for i in range(args.repeats):
             runs["diffenv"].append(run_child(DIFFENV_CHILD, str(data)))
+            runs["cached"].append(run_child(DIFFENV_CHILD, str(data), cache))
             for key, x0 in (("default", DEFAULT_START), ("near", NEAR_START)):
                 runs[key].append(run_child(SCIPY_CHILD, str(data), str(Path(__file__).resolve()), json.dumps(x0.tolist()))[0])
             print(f"repeat {i + 1}/{args.repeats} done", file=sys.stderr, flush=True)
@@ -272,6 +285,7 @@ def main():
     body = [
         row("diffenv first call (whole process)", first, diffenv_evals),
         row("diffenv steady (2nd call, same process)", steady, diffenv_evals),
+        row("diffenv first call, caches filled by an earlier process (whole process)", [r[0] for r in runs["cached"]], diffenv_evals),
         row("scipy from default start (whole process)", runs["default"], scipy_evals),
         row("scipy from near truth (whole process)", runs["near"], scipy_evals),
     ]
@@ -281,6 +295,9 @@ def main():
     for key, label in (("default", "default start"), ("near", "near truth")):
         ratio = t_first / statistics.median(r["seconds"] for r in runs[key])
         print(f"diffenv first / scipy {label}: {ratio:.2f} (target <= 0.5: {'met' if ratio <= 0.5 else 'not met'})")
+    cached = statistics.median(r[0]["seconds"] for r in runs["cached"]) / statistics.median(r["seconds"] for r in runs["default"])
+    note = "not the target's measurement: this first fit compiles nothing"
+    print(f"with the caches filled ({note}): {cached:.2f} of scipy from the default start")
 
 
 if __name__ == "__main__":
