@@ -146,7 +146,8 @@ t_launch = float(sys.argv[2])
 if len(sys.argv) > 3:  # the command line's caches (JAX's and diffenv.exported's) in this folder
     os.environ["DIFFENV_CACHE_DIR"] = sys.argv[3]
     from diffenv_cli import cache
-    cache.enable()
+    if cache.enable() is None:
+        sys.exit("the caches did not turn on")
 import jax
 jax.config.update("jax_enable_x64", True)
 import numpy as np
@@ -189,10 +190,11 @@ print(json.dumps([dict(seconds=t1 - t_launch, setup=t0 - t_launch, x=res.x.tolis
 def run_child(code, *args):
     """Run ``code`` in a fresh interpreter; its last stdout line is a JSON list of rows.
 
-    The JAX and XLA settings of this environment are left out (``JAX_COMPILATION_CACHE_DIR``
-    alone would turn JAX's persistent cache on, and later repeats would not compile).
+    The JAX, XLA and diffenv cache settings of this environment are left out
+    (``JAX_COMPILATION_CACHE_DIR`` alone would turn JAX's persistent cache on, and later repeats
+    would not compile; ``DIFFENV_NO_CACHE`` would turn off the caches of the cached row).
     """
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_"))}
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_", "DIFFENV_"))}
     out = subprocess.run([sys.executable, "-c", code, *args[:1], repr(time.time()), *args[1:]], capture_output=True, text=True, env=env)
     if out.returncode != 0:
         sys.exit(f"child failed:\n{out.stderr[-3000:]}")
@@ -296,7 +298,7 @@ def main():
         ratio = t_first / statistics.median(r["seconds"] for r in runs[key])
         print(f"diffenv first / scipy {label}: {ratio:.2f} (target <= 0.5: {'met' if ratio <= 0.5 else 'not met'})")
     cached = statistics.median(r[0]["seconds"] for r in runs["cached"]) / statistics.median(r["seconds"] for r in runs["default"])
-    note = "not the target's measurement: this first fit compiles nothing"
+    note = "not the target's measurement: this first fit loads its programs from the caches"
     print(f"with the caches filled ({note}): {cached:.2f} of scipy from the default start")
 
 

@@ -69,10 +69,12 @@ class Problem(eqx.Module):
         is not the environment map. ``model`` re-shades every scene with it.
 
         Raises :class:`InputError` when the counts differ, a target or mask does not match its
-        camera, a target holds NaN/Inf where its weight is > 0 (where it is 0 such values are
-        allowed, and taken as 0), a mask weight is negative or not finite, a mask selects
-        no pixel (``masks[i]``: every weight 0), or the object covers no pixel of a view where
-        its mask selects (``scenes[i]``: such a view has no pixel a material parameter changes).
+        camera, a target holds NaN/Inf (or, in float32, a value beyond its range) where its
+        weight is > 0 (where it is 0 any value is allowed, and taken as 0), a mask weight is
+        negative or not finite, a mask selects no pixel (``masks[i]``: every weight 0), or the
+        object covers no pixel of a view where its mask selects (``scenes[i]``: such a view has
+        no pixel a material parameter changes). Every target and mask is checked before any
+        view's geometry pass is computed.
         """
         if isinstance(scenes, diffenv.Scene):
             scenes = [scenes]
@@ -96,7 +98,9 @@ class Problem(eqx.Module):
         if model is not None:
             scenes = [with_model(s, model) for s in scenes]
         dtype = jnp.result_type(float)
-        tg, wt, ps = [], [], []
+        # Every target and mask is checked before any geometry pass is computed (and compiled), so
+        # that a bad last view fails at once.
+        tg, wt, given = [], [], []
         for i, (s, t, m) in enumerate(zip(scenes, targets, masks, strict=True)):
             t = np.asarray(t, dtype=np.float64)
             H, W = s.camera.height, s.camera.width
@@ -104,7 +108,7 @@ class Problem(eqx.Module):
                 raise InputError(f"expected an RGB image (H, W, 3), got shape {t.shape}", field=f"targets[{i}]")
             if t.shape[:2] != (H, W):
                 raise InputError(f"target is {t.shape[1]}x{t.shape[0]} but its camera is {W}x{H}", field=f"targets[{i}]")
-            masked = m
+            given.append(m is not None)
             if m is None:
                 m = np.ones((H, W, 1))
             m = np.asarray(m, dtype=np.float64)
@@ -117,31 +121,33 @@ class Problem(eqx.Module):
             if not np.all(np.isfinite(m)) or np.any(m < 0):
                 raise InputError("mask weights must be finite and >= 0", field=f"masks[{i}]")
             m = m.mean(axis=-1, keepdims=True)
-            # NaN/Inf (an HDR capture's dead or clipped pixels) may stay where the weight is 0: those
-            # pixels never enter a residual, and are set to 0 so that no product with their weight
-            # is NaN. Where a pixel carries weight, it is an error.
-            finite = np.isfinite(t)
-            if not np.all(finite):
-                bad = int((~finite & (m > 0)).sum())
-                if bad:
-                    where = "no mask, so every pixel weighs 1" if masked is None else "where the mask gives weight"
-                    raise InputError(
-                        f"target holds {bad} NaN/Inf value(s) ({where}); give those pixels weight 0 in a mask to fit the rest",
-                        field=f"targets[{i}]",
-                    )
-                t = np.where(finite, t, 0.0)
             # An empty selection would "fit" with rmse 0: nothing of this view constrains anything.
             if not np.any(m > 0):
                 raise InputError("mask selects no pixel (every weight is 0)", field=f"masks[{i}]")
+            # A pixel of weight 0 never enters a residual: its value may be anything, NaN/Inf
+            # included (an HDR capture's dead or clipped pixels), and is set to 0, so that no
+            # product with its weight is NaN. Where a pixel carries weight, a value that is not
+            # finite in the fit's float type is an error.
+            tc = np.asarray(np.where(m > 0, t, 0.0), dtype=dtype)
+            bad = ~np.isfinite(tc)
+            if np.any(bad):
+                where = "where the mask gives weight" if given[-1] else "no mask, so every pixel weighs 1"
+                big = " or beyond the range of " + np.dtype(dtype).name if np.any(bad & np.isfinite(t)) else ""
+                raise InputError(
+                    f"target holds {int(bad.sum())} NaN/Inf value(s){big} ({where}); give those pixels weight 0 in a mask to fit the rest",
+                    field=f"targets[{i}]",
+                )
+            tg.append(jnp.asarray(tc))
+            wt.append(jnp.asarray(m, dtype))
+        ps = []
+        for i, (s, m) in enumerate(zip(scenes, wt, strict=True)):
             gp = _geometry_pass(s)
             # Where the object is not seen the render is the environment alone, which no material
             # parameter changes: a view without the object (where the mask selects) says nothing.
-            seen = np.asarray(gp.hits.mask).any(axis=0) & (m[..., 0] > 0)
+            seen = np.asarray(gp.hits.mask).any(axis=0) & (np.asarray(m)[..., 0] > 0)
             if not np.any(seen):
-                where = "" if masked is None else " where the mask selects"
+                where = " where the mask selects" if given[i] else ""
                 raise InputError(f"the object covers no pixel of this view{where}", field=f"scenes[{i}]")
-            tg.append(jnp.asarray(t, dtype))
-            wt.append(jnp.asarray(m, dtype))
             ps.append(gp)
         return cls(tuple(scenes), tuple(ps), tuple(tg), tuple(wt), _textures(scenes))
 

@@ -75,7 +75,8 @@ def fit(
 
     Args:
         scenes: one :class:`diffenv.Scene` per view, or a single scene for one (or every) view.
-        targets: matching images ``(H, W, 3)`` (floats, same value convention as the cube map).
+        targets: matching images ``(H, W, 3)`` (floats, same value convention as the cube map);
+            NaN/Inf only where ``masks`` gives weight 0 (:meth:`Problem.build`).
         model: the shading model; ``None`` takes the scenes' model; ``"auto"`` fits glass,
             fresnel and dispersion and keeps the one with the lowest BIC (see ``selection``).
         init: start values by material name (defaults: eta 0.72, bias 0.1, scale 1, power 2, ...):

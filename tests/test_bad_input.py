@@ -612,7 +612,7 @@ CLI_CASES = [
     ("target wrong size", c_target_wrong_size, ["view0.png", "8x6"]),
     ("target grey", c_target_grey, ["view0.png", "channel"]),
     ("target NaN", c_target_nan, ["view0.npy", "NaN"]),
-    ("target Inf where the mask weighs", c_target_nan_under_weight, ["view0.npy", "NaN/Inf", "mask"]),
+    ("target Inf where the mask weighs", c_target_nan_under_weight, ["view0.npy", "NaN/Inf", "where the mask gives weight"]),
     ("target garbage", c_target_garbage, ["view0.png"]),
     ("mask wrong size", c_mask_wrong_size, ["mask0.png", "4x4"]),
     ("mask all zero", c_mask_all_zero, ["mask0.png"]),

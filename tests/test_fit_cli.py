@@ -132,7 +132,8 @@ def test_non_finite_target_pixels_under_a_zero_mask_are_left_out(folder, capsys)
     out = folder / "fit"
     assert_near_truth(json.loads((out / "result.json").read_text())["params"])
     r = np.load(out / "residual_view0.npy")
-    np.testing.assert_array_equal(~np.isfinite(r).all(axis=-1), mask == 0)
+    np.testing.assert_array_equal(np.isnan(r).all(axis=-1), mask == 0)
+    assert np.all(np.isfinite(r[mask > 0]))
     png = iio.imread(out / "residual_view0.png")[..., :3].astype(int)
     assert np.all(np.abs(png[mask == 0] - 128) <= 1)
 

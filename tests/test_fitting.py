@@ -21,6 +21,8 @@ import math
 import time
 
 import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 import pytest
@@ -383,6 +385,38 @@ def test_nan_target_where_the_mask_gives_weight_raises(disp_target):
     mask[1, 2] = 0.0
     problem = fitting.Problem.build(scene("dispersion"), bad, [mask])
     assert np.all(np.isfinite(np.asarray(problem.targets[0])))
+
+
+def test_targets_are_checked_before_any_geometry_pass(disp_target, monkeypatch):
+    """A bad target in the last view fails before the earlier views' passes are computed (each
+    compiles a program: seconds at 256x256)."""
+    import fitting.problem
+
+    def no_pass(scene):
+        raise AssertionError("a geometry pass was computed before the targets were checked")
+
+    monkeypatch.setattr(fitting.problem, "_geometry_pass", no_pass)
+    bad = disp_target.copy()
+    bad[4, 4, 2] = math.nan
+    with pytest.raises(InputError) as e:
+        fitting.Problem.build([scene("dispersion")] * 2, [disp_target, bad])
+    assert e.value.field == "targets[1]"
+
+
+def test_float32_targets_beyond_its_range_are_an_error_only_where_weighed(disp_target):
+    """In float32 a finite 1e39 becomes Inf: an error where the pixel weighs, and 0 (no NaN cost)
+    where its weight is 0."""
+    with jax.enable_x64(False):
+        sc = jax.tree.map(lambda x: x.astype(jnp.float32) if eqx.is_inexact_array(x) else x, scene("dispersion"))
+        big = disp_target.copy()
+        big[2, 2] = 1e39
+        with pytest.raises(InputError, match="beyond the range of float32"):
+            fitting.Problem.build(sc, big)
+        mask = np.ones((SIZE, SIZE))
+        mask[2, 2] = 0.0
+        problem = fitting.Problem.build(sc, big, [mask])
+        assert problem.targets[0].dtype == jnp.float32
+        assert np.all(np.isfinite(np.asarray(problem.targets[0])))
 
 
 # -- solvers and strategies ----------------------------------------------------------------------
