@@ -1,4 +1,4 @@
-"""The fused CPU kernel with two interfaces through a sphere (csrc/shade.cc ``shade_ray2``, and
+"""The fused CPU kernel with two interfaces through a sphere (csrc/pixel.h ``shade_ray2``, and
 ``shade_dielectric_ray`` for the dielectric's chain) against the pure-JAX reference
 (``diffenv.shading.shade`` with ``interfaces=2``).
 

@@ -1,5 +1,5 @@
 """The fused CPU kernel computing the primary rays and first hits itself: ``render(scene, params)``
-without a geometry pass, at one sample per pixel, for a sphere or no geometry (csrc/shade.cc
+without a geometry pass, at one sample per pixel, for a sphere or no geometry (csrc/tiles.h
 ``Rays``; ``diffenv.kernel.case`` with ``gp=None``).
 
 The kernel evaluates ``Camera.rays`` at pixel centres and ``Sphere.intersect_xyz`` /
