@@ -24,7 +24,8 @@ _CHANNEL_NAMES = {1: "grey", 2: "grey and alpha", 4: "RGBA"}
 
 
 def _read_target(path: Path, encoding: str = "linear", scene_path: Path | None = None):
-    """A target image as linear RGB ``(H, W, 3)``; grey, grey+alpha or a translucent RGBA is an error.
+    """A target image as linear RGB ``(H, W, 3)``; grey, grey+alpha or a translucent RGBA is an error
+    (a NaN alpha marks a dead pixel: its colour is NaN).
 
     ``encoding="srgb"`` (the scene file's ``targets.encoding``) decodes an integer image's sRGB
     values to linear; a float image (``.npy``, ``.exr``, ``.hdr``, ``.pfm``) is linear already, so
@@ -46,11 +47,14 @@ def _read_target(path: Path, encoding: str = "linear", scene_path: Path | None =
     c = t.shape[-1]
     if c == 4:
         # An opaque alpha carries nothing; a translucent one would weigh pixels, which is a mask's job.
-        if not np.all(t[..., 3] >= 1.0):
+        # A NaN alpha marks a dead pixel (as an HDR capture's may be NaN in every channel): its colour
+        # is taken as NaN, which the fit allows only where the mask gives weight 0.
+        dead = np.isnan(t[..., 3])
+        if not np.all((t[..., 3] >= 1.0) | dead):
             raise InputError(
                 "target has an alpha channel that is not opaque everywhere; give the weights as a mask (cameras[i].mask)", path=path
             )
-        t = t[..., :3]
+        t = np.where(dead[..., None], np.nan, t[..., :3])
     elif c != 3:
         name = f" ({_CHANNEL_NAMES[c]})" if c in _CHANNEL_NAMES else ""
         raise InputError(f"target has {c} channel{'s' if c != 1 else ''}{name}; expected RGB", path=path)

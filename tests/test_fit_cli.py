@@ -117,13 +117,18 @@ def test_fit_writes_result_and_images(folder, capsys):
 
 
 def test_non_finite_target_pixels_under_a_zero_mask_are_left_out(folder, capsys):
-    """An HDR capture's dead pixels (NaN, Inf) in the background, masked out: the fit runs and
-    recovers the truth, and their residual is NaN in the .npy (it has none) and mid-grey in the
-    picture; every other residual is finite."""
+    """An HDR capture's dead pixels (NaN, Inf, or a NaN alpha) in the background, masked out: the
+    fit runs and recovers the truth, and their residual is NaN in the .npy (it has none) and
+    mid-grey in the picture; every other residual is finite."""
     t = np.load(folder / "view0.npy")
     t[0:3, 0:4] = np.nan
     t[31, 31] = [np.inf, -np.inf, np.nan]
-    np.save(folder / "view0.npy", t)
+    # RGBA, opaque but for a NaN alpha at the dead pixels (their colour then counts as NaN).
+    alpha = np.ones((32, 32, 1), t.dtype)
+    alpha[0:3, 0:4] = np.nan
+    alpha[31, 31] = np.nan
+    t[0, 0] = 0.5  # a finite colour under a NaN alpha is dead too
+    np.save(folder / "view0.npy", np.concatenate([t, alpha], axis=-1))
     mask = np.full((32, 32), 255, np.uint8)
     mask[0:3, 0:4] = mask[31, 31] = 0
     iio.imwrite(folder / "mask0.png", mask)
@@ -186,6 +191,13 @@ def _nan_under_mask(folder):
     _set_camera(folder, mask="mask0.png")
 
 
+def _nan_alpha(folder):
+    t = np.load(folder / "view0.npy")
+    alpha = np.ones((32, 32, 1), t.dtype)
+    alpha[5, 6] = np.nan
+    np.save(folder / "view0.npy", np.concatenate([t, alpha], axis=-1))
+
+
 def _small_target(folder):
     np.save(folder / "view0.npy", np.zeros((16, 16, 3), np.float32))
 
@@ -200,6 +212,7 @@ BAD_INPUTS = {
     "size_mismatch": (_small_target, [], "16x16"),
     "garbage_png": (_write_garbage_png, [], "view0.png"),
     "nan_target": (_nan_target, [], "NaN"),
+    "nan_alpha_unmasked": (_nan_alpha, [], "view0.npy: target holds 3 NaN/Inf value(s) (no mask"),
     "nan_target_under_weight": (_nan_under_mask, [], "view0.npy: target holds 1 NaN/Inf value(s) (where the mask gives weight)"),
     "mask_size": (_bad_mask, [], "mask"),
     "unknown_fix": (lambda f: None, ["--fix", "w=0.5"], "'w'"),
