@@ -118,20 +118,25 @@ ffi::Error run(ffi::ThreadPool& pool, const Rays<T>& rays, int64_t n, const Text
     });
     return ffi::Error::Success();
   }
-  if (jac == nullptr && two.on && rays.camera && (model == kGlass || model == kFresnel)) {
-    // Colours with two interfaces from a camera: a tile row at a time (two_row_colours).
+  if (jac == nullptr && two.on && (model == kGlass || model == kFresnel)) {
+    // Colours with two interfaces, from a camera or given rays (a geometry pass): a tile row at a
+    // time (two_row_colours), per sample, summed in pixel_mean's order and divided by the count.
     parallel_chunks(pool, nbands, [=](int64_t band) {
       TileRays<T> taps;
       const int64_t r0 = band * kTile, r1 = std::min(H, r0 + kTile);
       for (int64_t c0 = 0; c0 < width; c0 += kTile) {
         const int64_t c1 = std::min(width, c0 + kTile);
         for (int64_t row = r0; row < r1; ++row) {
-          RowRays<T> rr;
-          T col[kTileSide][3];
-          rays.row(row * width + c0, c1 - c0, rr);
-          two_row_colours(tex, rr, int(c1 - c0), prm, model, black, two, taps, col);
+          T acc[kTileSide][3], col[kTileSide][3];
+          for (int64_t s = 0; s < spp; ++s) {  // a camera's rays: spp 1
+            RowRays<T> rr;
+            rays.row(s * P + row * width + c0, c1 - c0, rr);
+            two_row_colours(tex, rr, int(c1 - c0), prm, model, black, two, taps, col);
+            for (int64_t i = 0; i < c1 - c0; ++i)
+              for (int c = 0; c < 3; ++c) acc[i][c] = s == 0 ? col[i][c] : acc[i][c] + col[i][c];
+          }
           for (int64_t cl = c0; cl < c1; ++cl)
-            for (int c = 0; c < 3; ++c) o[3 * (row * width + cl) + c] = col[cl - c0][c];
+            for (int c = 0; c < 3; ++c) o[3 * (row * width + cl) + c] = acc[cl - c0][c] / count;  // x / 1 == x
         }
       }
     });

@@ -99,7 +99,7 @@ struct Rays {
   }
 
   // Rays k0 .. k0 + m - 1 (m <= 16, one image row at spp = 1, or any rays given); given rays
-  // without their hit points (the one-interface colours do not read them). From a camera: the
+  // with their hit points where they have them (two interfaces). From a camera: the
   // reference's operations in its order, written without branches so that the loops vectorize.
   inline void row(int64_t k0, int64_t m, RowRays<T>& o) const {
     if (!camera) {
@@ -109,6 +109,9 @@ struct Rays {
         o.hit[i] = hit[k];
         o.inside[i] = ins[k];
       }
+      if (pos != nullptr)  // two interfaces: the hit points too
+        for (int64_t i = 0; i < m; ++i)
+          for (int j = 0; j < 3; ++j) o.pos[j][i] = pos[3 * (k0 + i) + j];
       return;
     }
     const int64_t rw = k0 / W, c0 = k0 - rw * W;
