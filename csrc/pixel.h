@@ -119,13 +119,13 @@ inline void shade_ray2(const Texture<T>& tex, const T* I_, const T* n_out, const
   }
 }
 
-// shade_ray2's colours (S = T) for the m <= 16 rays of one image row rr from a camera (misses
-// included: the background along the ray) into col: first each hit ray's trace ray by ray (the
-// refraction, and from outside the exit through the sphere, with its weight), then the
-// reflections' and the exits' taps located in the vectorized loops of the one-interface tiles
-// (locate_dirs) and their texels prefetched, and only then read (ray by ray, each lookup waited
-// for its texels). Values are shade_ray2's: the same operations, and the tiles' locate is
-// Texture::locate's.
+// shade_ray2's colours for the m <= 16 rays of one image row rr (from a camera, or given rays of
+// one sample; misses included: the background along the ray) into col: first each hit ray's
+// trace ray by ray (the refraction, and from outside the exit through the sphere, with its
+// weight), then the reflections' and the exits' taps located in the vectorized loops of the
+// one-interface tiles (locate_dirs) and their texels prefetched, and only then read (ray by ray,
+// each lookup waited for its texels). Values are shade_ray2's: the same operations, and the
+// tiles' locate is Texture::locate's.
 template <typename T>
 inline void two_row_colours(const Texture<T>& tex, const RowRays<T>& rr, int m, const T* prm, int64_t model, bool black, const Two<T>& two,
                             TileRays<T>& o, T (*col)[3]) {
@@ -167,9 +167,7 @@ inline void two_row_colours(const Texture<T>& tex, const RowRays<T>& rr, int m, 
   }
   // The traces to the exit: their first step for the row at once, and ray by ray those that
   // reflect internally (bounces >= 0: make_two refuses others).
-  T Pr[3][16];
-  for (int j = 0; j < 3; ++j)
-    for (int i = 0; i < m; ++i) Pr[j][i] = rr.pos[j][i];
+  const T (*Pr)[16] = rr.pos;  // the hit points
   const T fres[3] = {prm[3], prm[4], prm[5]};
   for (int c = 0; c < 3; ++c) {
     bool any = false;
@@ -297,10 +295,11 @@ inline void shade_dielectric_ray(const Texture<T>& tex, const T* I_, const T* n_
 }
 
 // The mean over a pixel's samples (rays s * P + p for s < spp) of the colours and, where jac is
-// not null, of their Jacobian: shade_dielectric_ray for a hit of the dielectric, shade_ray2 for a
-// hit of glass or Fresnel with two interfaces, else shade_ray (misses included: their colour is
-// the background along the ray, with zero derivative). With jac, only the dielectric and two
-// interfaces come here (one interface's Jacobians are the tiles', jacobian_row). rr: null, or
+// not null, of their Jacobian: shade_dielectric_ray for a hit of the dielectric, shade_ray2 (with
+// dual numbers) for a hit of glass or Fresnel with two interfaces, else shade_ray (misses
+// included: their colour is the background along the ray, with zero derivative). What comes here
+// (run, band_jacobians): the dielectric, and with jac two interfaces; one interface's colours and
+// Jacobians, and two interfaces' colours alone, are the tiles' and tile rows'. rr: null, or
 // with rays from a camera (spp 1) the pixel's image row from Rays::row, the pixel in lane `lane`
 // (the rays of a row computed at once, in vectorized loops, not one call per pixel).
 template <typename T>
@@ -322,17 +321,13 @@ inline void pixel_mean(const Texture<T>& tex, const Rays<T>& rays, const T* prm,
         shade_dielectric_ray<T>(tex, ry.d, ry.n, ry.pos, ry.inside, prm, black, two, cr, jr);
       else
         shade_dielectric_ray<Dual<T>>(tex, ry.d, ry.n, ry.pos, ry.inside, prm, black, two, cr, jr);
-    } else if (jac == nullptr) {  // a miss of any model gets its background here
-      if (second)
-        shade_ray2<T>(tex, ry.d, ry.n, ry.pos, ry.inside, prm, model, black, two, cr, jr);
-      else
-        shade_ray(tex, ry.d, ry.n, ry.hit, ry.inside, prm, model, black, cr);
-    } else if (second) {
+    } else if (second) {  // with jac: run() takes the colours alone a tile row at a time (two_row_colours)
       shade_ray2<Dual<T>>(tex, ry.d, ry.n, ry.pos, ry.inside, prm, model, black, two, cr, jr);
-    } else {  // a miss (the dielectric's and two interfaces' hits are traced above)
+    } else {  // a miss of any model (its background), or a skybox or mirror hit: no derivative
       shade_ray(tex, ry.d, ry.n, ry.hit, ry.inside, prm, model, black, cr);
-      for (int c = 0; c < 3; ++c)
-        for (int j = 0; j < 6; ++j) jr[c][j] = T(0);
+      if (jac != nullptr)
+        for (int c = 0; c < 3; ++c)
+          for (int j = 0; j < 6; ++j) jr[c][j] = T(0);
     }
     for (int c = 0; c < 3; ++c) {
       col[c] = s == 0 ? cr[c] : col[c] + cr[c];

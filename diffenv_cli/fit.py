@@ -300,8 +300,9 @@ def _write_files(tmp: Path, data: dict, res, sf, targets, masks) -> None:
         write_image(tmp / f"fit_view{i}.png", img)
         # A target's NaN/Inf (allowed where its mask's weight is 0) has no residual: NaN in the
         # .npy, mid-grey (0) in the picture.
-        r = np.where(np.isfinite(t), img - np.asarray(t), np.nan)
-        write_image(tmp / f"residual_view{i}.png", 0.5 + np.where(np.isfinite(t), r, 0.0))
+        ok = np.isfinite(t)
+        r = np.where(ok, img - t, np.nan)
+        write_image(tmp / f"residual_view{i}.png", 0.5 + np.where(ok, r, 0.0))
         np.save(tmp / f"residual_view{i}.npy", r.astype(np.float32))
     _plot_cost(res.history, tmp / "cost.png")
 

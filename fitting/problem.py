@@ -138,18 +138,18 @@ class Problem(eqx.Module):
                     field=f"targets[{i}]",
                 )
             tg.append(jnp.asarray(tc))
-            wt.append(jnp.asarray(m, dtype))
+            wt.append(m)
         ps = []
         for i, (s, m) in enumerate(zip(scenes, wt, strict=True)):
             gp = _geometry_pass(s)
             # Where the object is not seen the render is the environment alone, which no material
             # parameter changes: a view without the object (where the mask selects) says nothing.
-            seen = np.asarray(gp.hits.mask).any(axis=0) & (np.asarray(m)[..., 0] > 0)
+            seen = np.asarray(gp.hits.mask).any(axis=0) & (m[..., 0] > 0)
             if not np.any(seen):
                 where = " where the mask selects" if given[i] else ""
                 raise InputError(f"the object covers no pixel of this view{where}", field=f"scenes[{i}]")
             ps.append(gp)
-        return cls(tuple(scenes), tuple(ps), tuple(tg), tuple(wt), _textures(scenes))
+        return cls(tuple(scenes), tuple(ps), tuple(tg), tuple(jnp.asarray(m, dtype) for m in wt), _textures(scenes))
 
     @property
     def model(self) -> str:

@@ -1,4 +1,5 @@
-"""The fused CPU kernel with two interfaces through a sphere (csrc/pixel.h ``shade_ray2``, and
+"""The fused CPU kernel with two interfaces through a sphere (csrc/pixel.h: ``two_row_colours``
+for the colours, ``shade_ray2`` with dual numbers for the Jacobian targets, and
 ``shade_dielectric_ray`` for the dielectric's chain) against the pure-JAX reference
 (``diffenv.shading.shade`` with ``interfaces=2``).
 
