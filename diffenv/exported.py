@@ -9,7 +9,9 @@ JAX's cache), the first call of each argument structure exports the function
 (:func:`jax.export.export`) and writes the serialized StableHLO to the folder, and a later
 process that meets the same key loads it and calls it without tracing the Python function
 (compiling it goes through JAX's persistent cache as usual). With no folder set (the library's
-default) a wrapped function is exactly ``equinox.filter_jit`` of it.
+default) a wrapped function is exactly ``equinox.filter_jit`` of it. Here and below,
+``equinox.filter_jit`` stands for :func:`diffenv.compileopts.filter_jit`: every program, loaded
+or traced, compiles with :data:`diffenv.compileopts.COMPILER_OPTIONS`.
 
 Only what can be keyed exactly is cached; everything else runs through ``equinox.filter_jit``
 as if no folder were set, so that a key never stands for two programs:
@@ -69,7 +71,7 @@ from typing import Any, Callable
 import equinox as eqx
 import jax
 
-from . import exportkey, kernel
+from . import compileopts, exportkey, kernel
 
 __all__ = ["enable", "filter_jit", "folder"]
 
@@ -179,7 +181,7 @@ class _Program:
 class _ExportedJit:
     def __init__(self, fn: Callable):
         self._fn = fn
-        self._jit = eqx.filter_jit(fn)
+        self._jit = compileopts.filter_jit(fn)
         self._name = f"{fn.__module__}:{fn.__qualname__}"
         self._programs: dict[str, _Program | None] = {}
         functools.update_wrapper(self, fn)
@@ -302,7 +304,7 @@ class _ExportedJit:
             return exp.call(*dyn)
 
         call.__name__ = call.__qualname__ = self._fn.__name__ + "_exported"
-        return jax.jit(call)
+        return jax.jit(call, compiler_options=compileopts.COMPILER_OPTIONS)
 
 
 def _cacheable(fn: Any) -> bool:
@@ -322,5 +324,5 @@ def filter_jit(fn: Callable) -> Callable:
     ``equinox.filter_jit``.
     """
     if not _cacheable(fn):
-        return eqx.filter_jit(fn)
+        return compileopts.filter_jit(fn)
     return _ExportedJit(fn)

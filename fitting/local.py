@@ -17,7 +17,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-import equinox as eqx
 import jax
 import jax.flatten_util
 import jax.numpy as jnp
@@ -26,7 +25,7 @@ import optimistix as optx
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 import diffenv
-from diffenv import exported
+from diffenv import compileopts, exported
 
 from .normal import NormalLM, Views, masked, normal_equations
 from .options import check_solver
@@ -77,7 +76,7 @@ def robust(loss: str, r2: Float[ArrayLike, "*batch"], delta: float) -> Float[Arr
     return delta * delta * jnp.log1p(r2 / (delta * delta))
 
 
-@eqx.filter_jit
+@compileopts.filter_jit
 def _solve(problem, z0, fixed, space, solver, max_steps, loss, delta):
     def residuals(z, args):
         prob, fx = args

@@ -185,8 +185,9 @@ def test_a_damaged_program_file_is_a_miss(folder):
     data[-1] ^= 1
     blob.write_bytes(bytes(data))
     TRACES["n"] = 0
-    _same(exported.filter_jit(_poly)(x, c, 3, "abc"), eqx.filter_jit(_poly)(x, c, 3, "abc"))
+    got = exported.filter_jit(_poly)(x, c, 3, "abc")
     assert TRACES["n"] == 1  # its recorded SHA-256 no longer matched: exported again
+    _same(got, eqx.filter_jit(_poly)(x, c, 3, "abc"))
 
 
 def test_an_unreadable_file_is_a_miss(folder):
