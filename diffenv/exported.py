@@ -194,7 +194,7 @@ class _ExportedJit:
         if root is None or jax.config.jax_disable_jit or jax.device_count() != 1 or jax.default_backend() != "cpu":
             return self._jit(*args, **kwargs)
         leaves, treedef = jax.tree.flatten((args, kwargs))
-        if any(isinstance(x, jax.core.Tracer) for x in leaves):  # inside another transformation
+        if compileopts.in_transformation() or any(isinstance(x, jax.core.Tracer) for x in leaves):  # inside another transformation
             return self._jit(*args, **kwargs)
         try:
             for x in leaves:
