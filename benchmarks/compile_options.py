@@ -12,8 +12,8 @@ then take). The workloads:
   ``benchmarks/scipy_compare.py``: the first call (tracing and compilation included) and the
   second call of the same process;
 * ``geometry pass (torus)`` / ``(sphere)``: :func:`diffenv.geometry_pass` at 256² (float32)
-  through :func:`diffenv.compileopts.filter_jit`, the way the fits compile it: the first call and
-  the median of 15 more.
+  through :func:`diffenv.compileopts.filter_jit` inside :func:`diffenv.compileopts.applied`, the
+  way a fit the kernel does the work of compiles it: the first call and the median of 15 more.
 
 Prints per row and setting the medians over ``--repeats`` processes of the first call, of XLA's
 backend compilation within it (JAX's ``/jax/core/compile/backend_compile_duration`` events),
@@ -59,7 +59,9 @@ else:
     cam = diffenv.Camera.look_at((0, 0.5, 4), (0, 0, 0), (0, 1, 0), 40.0, 256, 256)
     scene = diffenv.Scene(cam, geo, env, "dispersion")
     gp = compileopts.filter_jit(diffenv.geometry_pass)
-    call = lambda: gp(scene)
+    def call():
+        with compileopts.applied():  # as inside a fit the kernel does the work of (fitting.solve.kernel_fit)
+            return gp(scene)
     repeats = 15
 compile_s[0] = 0.0
 t0 = time.perf_counter()

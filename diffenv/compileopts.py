@@ -1,21 +1,30 @@
-"""The XLA options diffenv compiles its own programs with (the fits', the command line's).
+"""The XLA options diffenv compiles its own programs with, where it knows they pay.
 
-jaxlib 0.10's CPU backend has two fusion emitters. Its default, the newer one, compiles diffenv's
-programs more slowly and, for the pure-JAX geometry, runs them more slowly too. Measured on the
-2-core machine on 2026-12-24 (``benchmarks/compile_options.py`` prints the table):
+jaxlib 0.10's CPU backend has two fusion emitters. Its default, the newer one, compiles the fits'
+programs more slowly, and where the fused kernel does the per-pixel work (the programs around it
+are small) runs them more slowly too; where the pure-JAX reference does the per-pixel work at
+scale, the older one can run slower. Measured on the 2-core machine on 2026-12-24:
 
 * the 6-parameter dispersion fit of ``benchmarks/scipy_compare.py`` (2 views of 96², float64,
-  a procedural map): its first call 2.37 s -> 1.88 s, of which XLA's compilation 1.45 s ->
-  0.94 s, and its steady call 168 ms -> 145 ms;
-* the torus' geometry pass at 256² (float32): 1.68 s -> 1.15 s the first call, 63.7 ms ->
-  13.7 ms steady; the sphere's 0.35 s -> 0.21 s, 0.9 ms -> 0.8 ms.
+  kernel path; ``benchmarks/compile_options.py``): first call 2.37 s -> 1.88 s, of which XLA's
+  compilation 1.45 s -> 0.94 s, and its steady call 168 ms -> 145 ms with the older emitters;
+* the torus's geometry pass at 256² (float32, pure JAX; same script): 1.68 s -> 1.15 s the first
+  call, 63.7 ms -> 13.7 ms steady;
+* the photo-like fit of ``benchmarks/physical_fits.py --only sphere_photo --fit "pose free"``
+  (the dielectric's two interfaces with the pose free, so the pure-JAX reference computes every
+  Jacobian, 2 views of 96² at 16 spp): 141-143 s with the default emitters, 186-193 s with the
+  older ones (at 4 spp the older ones were 7% faster).
 
-So :data:`COMPILER_OPTIONS` turns the older emitters on for the programs diffenv jits itself
-(:func:`filter_jit`, and through it :func:`diffenv.exported.filter_jit`), only on the jaxlib
+So :data:`COMPILER_OPTIONS` (the older emitters) is applied only inside :func:`applied`, and
+:func:`fitting.fit` applies it where the fused kernel does the fit's per-pixel work
+(:func:`fitting.solve.kernel_fit`: no pose among the free parameters, a model and filter the
+kernel covers, no lights, and a sphere or no geometry, or a torus or plane with one
+interface); everywhere else diffenv's programs compile with JAX's defaults. Only on the jaxlib
 versions this was measured on (a newer jaxlib may not know the option: XLA refuses an unknown
-one). Where the user's own ``XLA_FLAGS`` set ``--xla_cpu_use_fusion_emitters``, their value is
-the option's (a value other than true/false/1/0 leaves the options empty, and XLA's own flag
-parsing has the last word). A function the user jits (``equinox.filter_jit(diffenv.render)``)
+one). Where the user's own ``XLA_FLAGS`` set ``--xla_cpu_use_fusion_emitters`` (whatever its
+value), the options are empty: that flag chooses the emitters of every program already, and the
+same value passed again per program would only keep a second copy of each program apart in
+JAX's caches. A function the user jits (``equinox.filter_jit(diffenv.render)``)
 compiles as JAX's defaults or the user's flags say. The option names the CPU backend's emitters
 (no GPU was lent to test another backend with it).
 
@@ -29,6 +38,8 @@ if a later JAX drops it, :data:`COMPILER_OPTIONS` is empty (JAX's defaults, neve
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import functools
 import os
 import re
@@ -42,10 +53,9 @@ try:  # not public (see the module docstring); without it, no options
 except ImportError:  # pragma: no cover - a JAX without it
     _trace_state_clean = None
 
-__all__ = ["COMPILER_OPTIONS", "filter_jit", "in_transformation"]
+__all__ = ["COMPILER_OPTIONS", "applied", "filter_jit", "in_transformation", "is_applied"]
 
 _EMITTERS = "xla_cpu_use_fusion_emitters"
-_BOOLS = {"true": True, "1": True, "false": False, "0": False}
 
 
 def _options() -> dict[str, Any]:
@@ -58,15 +68,36 @@ def _options() -> dict[str, Any]:
         return {}
     if not jaxlib.startswith("0.10."):
         return {}
-    given = re.findall(r"--" + _EMITTERS + r"(?:=(\S*))?(?:\s|$)", os.environ.get("XLA_FLAGS", ""))
-    if not given:
-        return {_EMITTERS: False}
-    value = _BOOLS.get((given[-1] or "true").lower())  # the last one counts; a bare flag is true
-    return {} if value is None else {_EMITTERS: value}
+    if re.search(r"--" + _EMITTERS + r"(?:=\S*)?(?:\s|$)", os.environ.get("XLA_FLAGS", "")):
+        return {}  # the user's flag chooses the emitters of every program already
+    return {_EMITTERS: False}
 
 
-#: Passed as ``compiler_options`` to every top-level program diffenv jits itself (see the module docstring).
+#: Passed as ``compiler_options`` to the top-level programs diffenv jits itself inside
+#: :func:`applied` (see the module docstring).
 COMPILER_OPTIONS: dict[str, Any] = _options()
+
+_APPLIED: contextvars.ContextVar[bool] = contextvars.ContextVar("diffenv_compile_options_applied", default=False)
+
+
+@contextlib.contextmanager
+def applied(on: bool = True):
+    """Within this block, :func:`filter_jit` functions called at top level compile with
+    :data:`COMPILER_OPTIONS` (``on``), or with JAX's defaults (``on=False``, as outside any block).
+
+    A context variable: it holds in this thread, and in a thread that runs in a copy of this
+    context (:func:`fitting.progress.interruptible` runs its worker so); blocks nest.
+    """
+    token = _APPLIED.set(bool(on))
+    try:
+        yield
+    finally:
+        _APPLIED.reset(token)
+
+
+def is_applied() -> bool:
+    """Whether a top-level :func:`filter_jit` call now passes :data:`COMPILER_OPTIONS` (non-empty)."""
+    return _APPLIED.get() and bool(COMPILER_OPTIONS) and not in_transformation()
 
 
 def in_transformation() -> bool:
@@ -76,8 +107,8 @@ def in_transformation() -> bool:
 
 
 class _Jit:
-    """``equinox.filter_jit(fn)`` with :data:`COMPILER_OPTIONS` at top level, without them inside
-    another transformation (both made once, when wrapped)."""
+    """``equinox.filter_jit(fn)``, with :data:`COMPILER_OPTIONS` where :func:`is_applied` (both
+    made once, when wrapped: each keeps its own compiled programs)."""
 
     def __init__(self, fn: Callable):
         self._nested = eqx.filter_jit(fn)
@@ -85,17 +116,18 @@ class _Jit:
         functools.update_wrapper(self, fn)
 
     def __call__(self, *args, **kwargs):
-        return (self._nested if in_transformation() else self._top)(*args, **kwargs)
+        return (self._top if is_applied() else self._nested)(*args, **kwargs)
 
     def lower(self, *args, **kwargs):
         """``equinox.filter_jit``'s ``lower`` of the program a call now would run."""
-        return (self._nested if in_transformation() else self._top).lower(*args, **kwargs)
+        return (self._top if is_applied() else self._nested).lower(*args, **kwargs)
 
 
 def filter_jit(fn: Callable) -> Callable:
-    """``equinox.filter_jit(fn)``, compiled with :data:`COMPILER_OPTIONS` where called at top level.
+    """``equinox.filter_jit(fn)``, compiled with :data:`COMPILER_OPTIONS` where :func:`is_applied`.
 
-    Same calling convention as ``equinox.filter_jit``; inside another transformation (``jax.jit``,
-    ``jax.grad``, ...) it is plain ``equinox.filter_jit(fn)``, so it may be called anywhere.
+    Same calling convention as ``equinox.filter_jit``; outside :func:`applied`, and inside another
+    transformation (``jax.jit``, ``jax.grad``, ...), it is plain ``equinox.filter_jit(fn)``, so it
+    may be called anywhere.
     """
     return _Jit(fn)

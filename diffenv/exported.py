@@ -11,7 +11,8 @@ process that meets the same key loads it and calls it without tracing the Python
 (compiling it goes through JAX's persistent cache as usual). With no folder set (the library's
 default) a wrapped function is exactly ``equinox.filter_jit`` of it. Here and below,
 ``equinox.filter_jit`` stands for :func:`diffenv.compileopts.filter_jit`: every program, loaded
-or traced, compiles with :data:`diffenv.compileopts.COMPILER_OPTIONS`.
+or traced, compiles with :data:`diffenv.compileopts.COMPILER_OPTIONS` where
+:func:`diffenv.compileopts.applied` says so.
 
 Only what can be keyed exactly is cached; everything else runs through ``equinox.filter_jit``
 as if no folder were set, so that a key never stands for two programs:
@@ -165,13 +166,13 @@ def _atomic_write(path: Path, data: bytes) -> None:
 
 @dataclasses.dataclass
 class _Program:
-    call: Callable  # jax.jit(Exported.call): the array leaves in, the output's array leaves out
+    call: tuple[Callable, Callable]  # jax.jit(Exported.call) with and without COMPILER_OPTIONS: array leaves in, the output's out
     out_tree: Any
     out_static: tuple  # the output leaves: None where an array goes, else (value,)
     checked: bool = False  # a first call worked
 
     def __call__(self, dyn: list):
-        arrays = iter(self.call(*dyn))
+        arrays = iter(self.call[0 if compileopts.is_applied() else 1](*dyn))
         leaves = [next(arrays) if s is None else s[0] for s in self.out_static]
         out = jax.tree.unflatten(self.out_tree, leaves)
         self.checked = True
@@ -297,14 +298,15 @@ class _ExportedJit:
         except OSError:
             pass
 
-    def _jit_call(self, exp) -> Callable:
-        """``jax.jit(exp.call)``, named ``NAME_exported`` after the function (JAX's logs, its cache's file names)."""
+    def _jit_call(self, exp) -> tuple[Callable, Callable]:
+        """``jax.jit(exp.call)`` with and without :data:`diffenv.compileopts.COMPILER_OPTIONS`,
+        named ``NAME_exported`` after the function (JAX's logs, its cache's file names)."""
 
         def call(*dyn):
             return exp.call(*dyn)
 
         call.__name__ = call.__qualname__ = self._fn.__name__ + "_exported"
-        return jax.jit(call, compiler_options=compileopts.COMPILER_OPTIONS)
+        return jax.jit(call, compiler_options=dict(compileopts.COMPILER_OPTIONS)), jax.jit(call)
 
 
 def _cacheable(fn: Any) -> bool:

@@ -22,6 +22,7 @@ and keeps the lowest (the stages' own costs are not comparable: the scans run do
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import logging
 import math
 import signal
@@ -238,6 +239,9 @@ def interruptible(fn: Callable[[], Any], on_interrupt: Callable[[], None], stopp
     callback raised ``KeyboardInterrupt``), which counts as an interrupt.
     """
     box = {}
+    # The worker runs in a copy of the caller's context (context variables such as
+    # diffenv.compileopts.applied hold there too; a new thread would start without them).
+    ctx = contextvars.copy_context()
     # Fix (fitting tests): wait on an Event, not Thread.join: on Python 3.11 a KeyboardInterrupt
     # inside Thread.join can leave the thread marked as stopped while it still runs, so a join
     # loop after the interrupt returned at once.
@@ -245,7 +249,7 @@ def interruptible(fn: Callable[[], Any], on_interrupt: Callable[[], None], stopp
 
     def work():
         try:
-            box["value"] = fn()
+            box["value"] = ctx.run(fn)
         except BaseException as e:  # re-raised in the caller's thread
             box["error"] = e
         finally:

@@ -13,16 +13,47 @@ from collections.abc import Callable, Sequence
 import jax.numpy as jnp
 
 import diffenv
-from diffenv import InputError
+from diffenv import InputError, compileopts, kernel
 
-from .nuisance import check_names, nuisance_spec
+from .nuisance import check_names, is_nuisance, nuisance_spec
 from .options import DEFAULT_ETA_RANGE, SOLVERS, FitOptions, check_loss, check_strategy, default_tolerances
 from .problem import Image, Mask, Problem
 from .report import FitResult
 from .selection import AUTO_MODELS, candidate_options, select_model
 from .single import coarse_to_fine, fit_one, start_point
 
-__all__ = ["SOLVERS", "check_start", "fit"]
+__all__ = ["SOLVERS", "check_start", "fit", "kernel_fit"]
+
+# The geometry whose fits the kernel shades (the hits of a torus or plane found by the reference).
+_KERNEL_GEOMETRY = (diffenv.Sphere, diffenv.Torus, diffenv.Plane)
+
+
+def kernel_fit(scenes: Sequence[diffenv.Scene], model: str, free) -> bool:
+    """Whether the fused CPU kernel does the per-pixel work of this fit (its renders and
+    Jacobians): it is active; ``free`` names no pose (the nuisance parameters other than
+    ``exposure`` move the rays, and the reference then computes the Jacobians); and every scene
+    has no lights, a filter and (with ``model``, every candidate of ``"auto"``) a model the
+    kernel covers in the scenes' float type, and a sphere or no geometry, or with one interface a
+    torus or a plane (their hits found by the reference, a pass per view). A mesh counts as not:
+    its hit search is the reference's, and its cost was not measured under both options.
+
+    :func:`fit` compiles its programs with :data:`diffenv.compileopts.COMPILER_OPTIONS` where this
+    holds (see :mod:`diffenv.compileopts` for the measurements behind the rule).
+    """
+    if not kernel.active() or any(is_nuisance(n) and n != "exposure" for n in free or ()):
+        return False
+    models = (*AUTO_MODELS, "dielectric") if model == "auto" else (model,)  # auto's candidates (fitting.selection)
+    for s in scenes:
+        dtype = jnp.result_type(s.envmap.faces)
+        # The kernel's models are the materials' classes: a dispersion is a Fresnel with an RGB eta.
+        if s.lights or not all(kernel.covers("fresnel" if m == "dispersion" else m, s.filter, dtype) for m in models):
+            return False
+        if s.geometry is not None and not isinstance(s.geometry, _KERNEL_GEOMETRY):
+            return False
+        two = s.interfaces == 2 or model == "auto"
+        if two and not (s.geometry is None or isinstance(s.geometry, diffenv.Sphere)):
+            return False
+    return True
 
 
 def check_start(options: FitOptions) -> None:
@@ -174,10 +205,11 @@ def fit(
     )
     # Every parameter checked before anything is rendered (a bad start fails at once).
     check_start(options)
-    if model == "auto":
-        return select_model(scene_list, targets, masks, options, t0)
-    if len(schedule) == 1:
-        # A builder, not a Problem: no frame above fit_one then holds the per-view passes,
-        # which fit_one drops once it has stacked them (a many-view fit keeps one copy).
-        return fit_one(lambda: Problem.build(scene_list, targets, masks, model=model), options, t0)
-    return coarse_to_fine(Problem.build(scene_list, targets, masks, model=model), options, schedule, t0)
+    with compileopts.applied(kernel_fit(scene_list, model, free)):
+        if model == "auto":
+            return select_model(scene_list, targets, masks, options, t0)
+        if len(schedule) == 1:
+            # A builder, not a Problem: no frame above fit_one then holds the per-view passes,
+            # which fit_one drops once it has stacked them (a many-view fit keeps one copy).
+            return fit_one(lambda: Problem.build(scene_list, targets, masks, model=model), options, t0)
+        return coarse_to_fine(Problem.build(scene_list, targets, masks, model=model), options, schedule, t0)
