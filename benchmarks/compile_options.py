@@ -4,8 +4,8 @@
 
 Each cell is a fresh subprocess; each row runs once with diffenv's options (``XLA_FLAGS`` unset,
 so :data:`diffenv.compileopts.COMPILER_OPTIONS` applies) and once with JAX's default emitters
-(``XLA_FLAGS=--xla_cpu_use_fusion_emitters=true``: a user's flag, whose value diffenv's options
-then take). The workloads:
+(``XLA_FLAGS=--xla_cpu_use_fusion_emitters=true``: a user's flag, which leaves diffenv's options
+empty). The workloads:
 
 * ``fit``: :func:`fitting.fit` of the 6-parameter dispersion model on 2 views of 96² (float64,
   bilinear/clamp, a procedural 256² map, noise-free targets), the problem of

@@ -17,14 +17,15 @@ scale, the older one can run slower. Measured on the 2-core machine on 2026-12-2
 
 So :data:`COMPILER_OPTIONS` (the older emitters) is applied only inside :func:`applied`, and
 :func:`fitting.fit` applies it where the fused kernel does the fit's per-pixel work
-(:func:`fitting.solve.kernel_fit`: no pose among the free parameters, a model and filter the
-kernel covers, no lights, and a sphere or no geometry, or a torus or plane with one
-interface); everywhere else diffenv's programs compile with JAX's defaults. Only on the jaxlib
+(:func:`fitting.solve.kernel_fit`: no pose among the parameters it is given, a model and filter
+the kernel covers, every float array in the fit's float type, no lights, and a sphere or no
+geometry, or a torus or plane with one interface); the command line's fitted renders after such a
+fit too; everywhere else diffenv's programs compile with JAX's defaults. Only on the jaxlib
 versions this was measured on (a newer jaxlib may not know the option: XLA refuses an unknown
 one). Where the user's own ``XLA_FLAGS`` set ``--xla_cpu_use_fusion_emitters`` (whatever its
 value), the options are empty: that flag chooses the emitters of every program already, and the
 same value passed again per program would only keep a second copy of each program apart in
-JAX's caches. A function the user jits (``equinox.filter_jit(diffenv.render)``)
+JAX's caches. ``XLA_FLAGS`` is read once, when this module is imported. A function the user jits (``equinox.filter_jit(diffenv.render)``)
 compiles as JAX's defaults or the user's flags say. The option names the CPU backend's emitters
 (no GPU was lent to test another backend with it).
 
@@ -114,6 +115,9 @@ class _Jit:
         self._nested = eqx.filter_jit(fn)
         self._top = eqx.filter_jit(fn, compiler_options=dict(COMPILER_OPTIONS)) if COMPILER_OPTIONS else self._nested
         functools.update_wrapper(self, fn)
+
+    def __get__(self, instance, owner=None):  # as a method: the instance is the first argument, as in equinox
+        return self if instance is None else functools.partial(self, instance)
 
     def __call__(self, *args, **kwargs):
         return (self._top if is_applied() else self._nested)(*args, **kwargs)

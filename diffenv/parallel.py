@@ -19,7 +19,6 @@ from jax.sharding import AxisType, Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 from jaxtyping import Array, Float
 
-from . import compileopts
 from .errors import InputError
 from .materials import make_params
 from .render import GeometryPass, Scene, render
@@ -143,7 +142,7 @@ def _check_pass(gp, camera, field):
 # --- many views ------------------------------------------------------------------------------
 
 
-@compileopts.filter_jit
+@eqx.filter_jit
 def _render_stacked(index, batched, shared, params, out_sharding):
     # `index` (V,) is always mapped, so vmap has a batch axis even when every leaf is shared.
     def one(_, b):
@@ -247,7 +246,7 @@ def _constrain_rows(gp: GeometryPass, shape, sharding) -> GeometryPass:
     return jax.tree.map(f, gp)
 
 
-@compileopts.filter_jit
+@eqx.filter_jit
 def _render_rows(scene, params, gp, pad, row_sharding, out_sharding):
     cam = scene.camera
     if gp is None:

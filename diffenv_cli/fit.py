@@ -285,16 +285,21 @@ def _write_files(tmp: Path, data: dict, res, sf, targets, masks) -> None:
     import numpy as np
 
     import fitting
+    from diffenv import compileopts
     from diffenv.images import write_image
+    from fitting.solve import kernel_fit
 
     (tmp / "result.json").write_text(json.dumps(data, indent=2) + "\n")
     scenes = sf.scenes
     if res.selection is not None and res.selection.get("interfaces") is not None:
         # model="auto" chose a candidate traced through the object (fitting.selection).
         scenes = [dataclasses.replace(s, interfaces=res.selection["interfaces"]) for s in scenes]
-    problem = fitting.Problem.build(scenes, targets, masks, model=res.model)
     nuisance = {k: np.asarray(d["value"], dtype=float) for k, d in res.nuisance.items()}
-    renders = _renders_program()(problem, res.params, nuisance)
+    # Compiled as the fit compiled them (diffenv.compileopts), so that its geometry passes and
+    # texture are not compiled a second time.
+    with compileopts.applied(kernel_fit(scenes, res.model, list(nuisance))):
+        problem = fitting.Problem.build(scenes, targets, masks, model=res.model)
+        renders = _renders_program()(problem, res.params, nuisance)
     for i, (img, t) in enumerate(zip(renders, targets, strict=True)):
         img = np.asarray(img)
         write_image(tmp / f"fit_view{i}.png", img)

@@ -10,6 +10,8 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 
 import diffenv
@@ -19,7 +21,7 @@ from .nuisance import check_names, is_nuisance, nuisance_spec
 from .options import DEFAULT_ETA_RANGE, SOLVERS, FitOptions, check_loss, check_strategy, default_tolerances
 from .problem import Image, Mask, Problem
 from .report import FitResult
-from .selection import AUTO_MODELS, candidate_options, select_model
+from .selection import AUTO_MODELS, auto_candidates, candidate_options, select_model
 from .single import coarse_to_fine, fit_one, start_point
 
 __all__ = ["SOLVERS", "check_start", "fit", "kernel_fit"]
@@ -28,31 +30,38 @@ __all__ = ["SOLVERS", "check_start", "fit", "kernel_fit"]
 _KERNEL_GEOMETRY = (diffenv.Sphere, diffenv.Torus, diffenv.Plane)
 
 
-def kernel_fit(scenes: Sequence[diffenv.Scene], model: str, free) -> bool:
+def kernel_fit(scenes: Sequence[diffenv.Scene], model: str, names: Sequence[str] = ()) -> bool:
     """Whether the fused CPU kernel does the per-pixel work of this fit (its renders and
-    Jacobians): it is active; ``free`` names no pose (the nuisance parameters other than
-    ``exposure`` move the rays, and the reference then computes the Jacobians); and every scene
-    has no lights, a filter and (with ``model``, every candidate of ``"auto"``) a model the
-    kernel covers in the scenes' float type, and a sphere or no geometry, or with one interface a
-    torus or a plane (their hits found by the reference, a pass per view). A mesh counts as not:
-    its hit search is the reference's, and its cost was not measured under both options.
+    Jacobians), as :func:`diffenv.kernel.case` and :func:`fitting.normal.view_terms` decide it.
+
+    ``names``: every parameter name the fit is given (free, init and fixed). It holds when the
+    kernel is active; no name is a pose (the nuisance parameters other than ``exposure`` move
+    the rays, and the reference then computes the Jacobians); and for ``model`` (for ``"auto"``,
+    each of its candidates, :func:`fitting.selection.auto_candidates`) every scene has no lights,
+    a filter and model the kernel covers, every float array in the fit's float type (what
+    :meth:`fitting.Problem.build` casts the targets to: float32 scenes under x64 go to the
+    reference), and a sphere or no geometry, or with one interface a torus or a plane (their hits
+    found by the reference, once per view). A mesh counts as not: its hit search is the
+    reference's, and its cost was not measured under both options.
 
     :func:`fit` compiles its programs with :data:`diffenv.compileopts.COMPILER_OPTIONS` where this
     holds (see :mod:`diffenv.compileopts` for the measurements behind the rule).
     """
-    if not kernel.active() or any(is_nuisance(n) and n != "exposure" for n in free or ()):
+    if not kernel.active() or any(is_nuisance(n) and n != "exposure" for n in names):
         return False
-    models = (*AUTO_MODELS, "dielectric") if model == "auto" else (model,)  # auto's candidates (fitting.selection)
-    for s in scenes:
-        dtype = jnp.result_type(s.envmap.faces)
-        # The kernel's models are the materials' classes: a dispersion is a Fresnel with an RGB eta.
-        if s.lights or not all(kernel.covers("fresnel" if m == "dispersion" else m, s.filter, dtype) for m in models):
-            return False
-        if s.geometry is not None and not isinstance(s.geometry, _KERNEL_GEOMETRY):
-            return False
-        two = s.interfaces == 2 or model == "auto"
-        if two and not (s.geometry is None or isinstance(s.geometry, diffenv.Sphere)):
-            return False
+    dtype = jnp.result_type(float)
+    runs = [(c.model, c.scenes(scenes)) for c in auto_candidates(scenes)] if model == "auto" else [(model, scenes)]
+    for m, candidate_scenes in runs:
+        for s in candidate_scenes:
+            floats = {x.dtype for x in jax.tree.leaves(s) if eqx.is_array(x) and jnp.issubdtype(x.dtype, jnp.floating)}
+            # The kernel's models are the materials' classes: a dispersion is a Fresnel with an RGB eta.
+            if floats != {dtype} or s.lights or not kernel.covers("fresnel" if m == "dispersion" else m, s.filter, dtype):
+                return False
+            if s.geometry is not None and not isinstance(s.geometry, _KERNEL_GEOMETRY):
+                return False
+            refracts = m in ("glass", "fresnel", "dispersion", "dielectric")
+            if s.interfaces == 2 and refracts and not (s.geometry is None or isinstance(s.geometry, diffenv.Sphere)):
+                return False
     return True
 
 
@@ -205,7 +214,7 @@ def fit(
     )
     # Every parameter checked before anything is rendered (a bad start fails at once).
     check_start(options)
-    with compileopts.applied(kernel_fit(scene_list, model, free)):
+    with compileopts.applied(kernel_fit(scene_list, model, [*(free or ()), *(init or {}), *(fixed or {})])):
         if model == "auto":
             return select_model(scene_list, targets, masks, options, t0)
         if len(schedule) == 1:

@@ -5,6 +5,7 @@ The test run's ``XLA_FLAGS`` set ``--xla_cpu_use_fusion_emitters=false`` (tests/
 program); the tests of where the options go put one in it themselves.
 """
 
+import os
 from importlib.metadata import version
 
 import jax
@@ -37,29 +38,46 @@ def test_the_options_follow_the_users_flags(monkeypatch, flags, want):
     assert compileopts._options() == ({EMITTERS: False} if want and ON_0_10 else {})
 
 
-def test_the_test_run_sets_the_emitters_itself():
-    """tests/conftest.py's XLA_FLAGS name the emitters (on jaxlib 0.10): no options are added."""
-    assert compileopts.COMPILER_OPTIONS == {}
+def test_the_test_runs_options():
+    """tests/conftest.py's XLA_FLAGS name the emitters on jaxlib 0.10 (not under
+    DIFFENV_TEST_FULL_OPT=1): then no options are added."""
+    named = EMITTERS in os.environ.get("XLA_FLAGS", "")
+    assert compileopts.COMPILER_OPTIONS == ({EMITTERS: False} if ON_0_10 and not named else {})
 
 
-def test_the_options_compile_and_agree_with_the_defaults(monkeypatch):
-    """This jaxlib accepts the options (XLA refuses an unknown one), and a program compiled with
-    them computes what the same program compiled with JAX's defaults does: float64 sums of
-    n = 1001 terms may be ordered differently, so they agree to n * eps * sum|terms| (below 1e-12
-    for the sum, whose terms are at most 1, and 2e-10 for the running sum, whose partial sums
-    are at most 1500)."""
+def test_this_jaxlib_accepts_the_options(monkeypatch):
+    """XLA refuses an unknown option: a program compiled with the options computes k x^3 of exact
+    inputs exactly (float64; one rounding at most, rtol 2e-16)."""
     monkeypatch.delenv("XLA_FLAGS", raising=False)
     opts = compileopts._options()
     assert opts or not ON_0_10
+    x = np.array([0.5, -1.25, 2.0, 3.0])
+    got = jax.jit(lambda v: 2.0 * v**3, compiler_options=opts)(jnp.asarray(x))
+    np.testing.assert_allclose(np.asarray(got), 2.0 * x**3, rtol=2e-16, atol=0)
 
-    def f(x):
-        return jnp.sum(jnp.sin(x) * jnp.exp(-x * x)), jnp.cumsum(x)
 
-    x = jnp.linspace(-3.0, 3.0, 1001)
-    a = jax.jit(f, compiler_options=opts)(x)
-    b = jax.jit(f)(x)
-    np.testing.assert_allclose(np.asarray(a[0]), np.asarray(b[0]), rtol=0, atol=1e-12)
-    np.testing.assert_allclose(np.asarray(a[1]), np.asarray(b[1]), rtol=0, atol=2e-10)
+class _Poly:
+    """A class whose methods are wrapped (the wrapper binds the instance, as equinox's does)."""
+
+    def __init__(self, k):
+        self.k = k
+
+    @compileopts.filter_jit
+    def cube(self, x):
+        return self.k * x**3
+
+    @exported.filter_jit
+    def square(self, x):
+        return self.k * x**2
+
+
+def test_wrapped_methods_bind_their_instance():
+    x = jnp.array([0.5, -1.25, 2.0])
+    p = _Poly(2.0)
+    np.testing.assert_array_equal(np.asarray(p.cube(x)), np.asarray(2.0 * x**3))
+    np.testing.assert_array_equal(np.asarray(p.square(x)), np.asarray(2.0 * x**2))
+    with compileopts.applied():
+        np.testing.assert_array_equal(np.asarray(p.cube(x)), np.asarray(2.0 * x**3))
 
 
 def _cube(x, k):
@@ -160,61 +178,93 @@ def test_interruptible_runs_the_worker_in_the_callers_context():
     assert seen == [True, False]
 
 
-def _scene(geometry, interfaces=1, model="dispersion", filter="bilinear", lights=()):
+def _scene(geometry, interfaces=1, model="dispersion", filter="bilinear", dtype=None):
     import diffenv
+    from diffenv.presets import cast_floats
 
     cam = diffenv.Camera.look_at((0.0, 0.5, 4.0), (0, 0, 0), (0, 1, 0), 40.0, 8, 8)
     env = diffenv.procedural_envmap(8, "studio")
-    return diffenv.Scene(cam, geometry, env, model, filter=filter, interfaces=interfaces, lights=lights)
+    scene = diffenv.Scene(cam, geometry, env, model, filter=filter, interfaces=interfaces)
+    return scene if dtype is None else cast_floats(scene, dtype)
 
 
-def test_kernel_fit_says_where_the_kernel_does_the_work():
+def test_kernel_fit_where_no_fit_is_run():
+    """The rule's cases that are its own choices (a mesh, whose hits the reference finds, counts
+    as not) or that need many fits (auto): by hand."""
+    import trimesh
+
     import diffenv
     from diffenv import kernel
     from fitting.solve import kernel_fit
 
     if not kernel.active():
         pytest.skip("the fused kernel is not active here")
-    sphere, torus = diffenv.Sphere(), diffenv.Torus()
-    assert kernel_fit([_scene(sphere)], "dispersion", None)
-    assert kernel_fit([_scene(sphere, interfaces=2, model="dielectric")], "dielectric", ["eta", "exposure"])
-    assert kernel_fit([_scene(torus)], "dispersion", None)  # one interface: the hits by the reference, once per view
-    assert kernel_fit([_scene(sphere)], "auto", None)
-    assert not kernel_fit([_scene(sphere)], "dispersion", ["eta", "geometry.radius"])  # a pose: the reference's Jacobians
-    assert not kernel_fit([_scene(sphere), _scene(sphere, filter="trilinear")], "dispersion", None)
-    assert not kernel_fit([_scene(torus, interfaces=2, model="glass")], "glass", None)  # two interfaces need a sphere
-    assert not kernel_fit([_scene(torus)], "auto", None)  # auto tries two interfaces
-    assert not kernel_fit([_scene(sphere, model="glossy")], "glossy", None)  # Phong: the reference
-    import trimesh
-
+    sphere, torus, plane = diffenv.Sphere(), diffenv.Torus(), diffenv.Plane()
+    assert kernel_fit([_scene(sphere)], "auto")
+    assert kernel_fit([_scene(plane)], "auto")  # open: auto tries no two-interface candidate
+    assert not kernel_fit([_scene(torus)], "auto")  # closed: its two-interface candidates take the reference
+    assert not kernel_fit([_scene(sphere, model="glossy")], "glossy")  # Phong: the reference
+    assert not kernel_fit([_scene(sphere), _scene(sphere, filter="trilinear")], "dispersion")
+    assert not kernel_fit([_scene(torus, interfaces=2, model="glass")], "glass")  # two interfaces need a sphere
     mesh = diffenv.Mesh.from_trimesh(trimesh.creation.icosphere(subdivisions=1))
-    assert not kernel_fit([_scene(mesh)], "dispersion", None)  # the reference's hit search, not measured
+    assert not kernel_fit([_scene(mesh)], "dispersion")
 
 
-@pytest.mark.parametrize(("free", "want"), [(None, True), (["eta", "bias", "scale", "power", "geometry.radius"], False)])
-def test_a_fit_compiles_with_the_options_where_the_kernel_does_the_work(monkeypatch, free, want):
-    """fitting.fit applies the options (seen from its worker thread, by the progress callback)
-    exactly where kernel_fit holds; after the fit, nothing is applied."""
+@pytest.mark.parametrize(
+    ("case", "scene_kw", "fit_kw"),
+    [
+        ("sphere", {}, {}),
+        (
+            "sphere, two interfaces, exposure free",
+            {"interfaces": 2, "model": "dielectric"},
+            {"model": "dielectric", "free": ["eta", "exposure"]},
+        ),
+        ("torus", {"geometry": "torus"}, {}),
+        ("pose free", {}, {"free": ["eta", "bias", "scale", "power", "geometry.radius"]}),
+        ("pose given", {}, {"init": {"geometry.radius": 1.0}}),
+        # The reference's Jacobians of a float32 scene compile for about 20 s: a slow case.
+        pytest.param("float32 scene under x64", {"dtype": jnp.float32}, {}, marks=pytest.mark.slow),
+    ],
+)
+def test_kernel_fit_agrees_with_the_kernels_use(monkeypatch, case, scene_kw, fit_kw):
+    """kernel_fit says what the fit does: whether fitting.normal's kernel terms serve its normal
+    equations (a spy on _kernel_terms), and whether its worker compiles inside applied() (seen
+    from the progress callback, which runs there)."""
     import diffenv
     import fitting
     from diffenv import kernel
+    from fitting import normal
 
     if not kernel.active():
         pytest.skip("the fused kernel is not active here")
     # The test run's own flag leaves COMPILER_OPTIONS empty; the same value put in it changes no
     # program (the wrappers made at import pass none), and is_applied() then says where it would go.
     monkeypatch.setitem(compileopts.COMPILER_OPTIONS, EMITTERS, False)
-    scene = _scene(diffenv.Sphere())
-    target = np.asarray(diffenv.render(scene, diffenv.Dispersion()))
-    seen = set()
+    kw = dict(scene_kw)
+    geometry = diffenv.Torus() if kw.pop("geometry", None) == "torus" else diffenv.Sphere()
+    scene = _scene(geometry, **kw)
+    model = fit_kw.get("model", "dispersion")
+    params = diffenv.make_params(model, {"eta": [0.66, 0.67, 0.68]})
+    target = np.asarray(diffenv.render(scene, params), np.float64)
+    used, applied = [], set()
+    real = normal._kernel_terms
+
+    def spy(*a, **k):
+        out = real(*a, **k)
+        used.append(out is not None)
+        return out
+
+    monkeypatch.setattr(normal, "_kernel_terms", spy)
     fitting.fit(
         [scene],
         [target],
-        model="dispersion",
-        free=free,
         strategy="local",
         max_steps=1,
-        progress=lambda i, c: seen.add(compileopts.is_applied()),
+        progress=lambda i, c: applied.add(compileopts.is_applied()),
+        **{"model": model, **fit_kw},
     )
-    assert seen == {want}
+    names = [*fit_kw.get("free", ()), *fit_kw.get("init", {})]
+    want = fitting.solve.kernel_fit([scene], model, names)
+    assert used and set(used) == {want}, case
+    assert applied == {want}, case
     assert not compileopts.is_applied()
