@@ -240,8 +240,11 @@ def interruptible(fn: Callable[[], Any], on_interrupt: Callable[[], None], stopp
     """
     box = {}
     # The worker runs in a copy of the caller's context (context variables such as
-    # diffenv.compileopts.applied hold there too; a new thread would start without them).
+    # diffenv.compileopts.applied hold there too; a new thread would start without them) and
+    # with the caller's jax_enable_x64 (jax.enable_x64 blocks are thread-local: a worker would
+    # otherwise trace the fit in the global float type while its problem was built in another).
     ctx = contextvars.copy_context()
+    x64 = bool(jax.config.jax_enable_x64)
     # Fix (fitting tests): wait on an Event, not Thread.join: on Python 3.11 a KeyboardInterrupt
     # inside Thread.join can leave the thread marked as stopped while it still runs, so a join
     # loop after the interrupt returned at once.
@@ -249,7 +252,8 @@ def interruptible(fn: Callable[[], Any], on_interrupt: Callable[[], None], stopp
 
     def work():
         try:
-            box["value"] = ctx.run(fn)
+            with jax.enable_x64(x64):
+                box["value"] = ctx.run(fn)
         except BaseException as e:  # re-raised in the caller's thread
             box["error"] = e
         finally:

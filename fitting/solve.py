@@ -7,6 +7,7 @@ The global strategy for the rough cost in eta is described in :mod:`fitting.scan
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Callable, Sequence
 
@@ -28,6 +29,11 @@ __all__ = ["SOLVERS", "check_start", "fit", "kernel_fit"]
 
 # The geometry whose fits the kernel shades (the hits of a torus or plane found by the reference).
 _KERNEL_GEOMETRY = (diffenv.Sphere, diffenv.Torus, diffenv.Plane)
+
+
+def _all_floats(scenes: Sequence[diffenv.Scene]) -> set:
+    """The dtypes of every floating array in ``scenes``."""
+    return {x.dtype for s in scenes for x in jax.tree.leaves(s) if eqx.is_array(x) and jnp.issubdtype(x.dtype, jnp.floating)}
 
 
 def kernel_fit(scenes: Sequence[diffenv.Scene], model: str, names: Sequence[str] = ()) -> bool:
@@ -53,7 +59,7 @@ def kernel_fit(scenes: Sequence[diffenv.Scene], model: str, names: Sequence[str]
     runs = [(c.model, c.scenes(scenes)) for c in auto_candidates(scenes)] if model == "auto" else [(model, scenes)]
     for m, candidate_scenes in runs:
         for s in candidate_scenes:
-            floats = {x.dtype for x in jax.tree.leaves(s) if eqx.is_array(x) and jnp.issubdtype(x.dtype, jnp.floating)}
+            floats = _all_floats([s])
             # The kernel's models are the materials' classes: a dispersion is a Fresnel with an RGB eta.
             if floats != {dtype} or s.lights or not kernel.covers("fresnel" if m == "dispersion" else m, s.filter, dtype):
                 return False
@@ -149,6 +155,8 @@ def fit(
             scenes with the preset's filter, edges, samples per pixel, cube-map size and dtype,
             and fits coarse to fine by its ``schedule`` (each level starts from the previous
             one's result; levels after the first solve locally); ``solver`` defaults to its.
+            Scenes wholly in float32 (the ``fast`` and ``balanced`` presets, or scenes cast so)
+            are fitted in float32 even under x64: targets, parameters and the report.
         noise: the images' noise standard deviation (per channel value, the targets' units) for
             the verdict: a residual RMSE above 3 times it flags ``flags["model"]`` (the model
             does not explain the images; :mod:`fitting.verdict`). ``None`` estimates it from the
@@ -214,7 +222,15 @@ def fit(
     )
     # Every parameter checked before anything is rendered (a bad start fails at once).
     check_start(options)
-    with compileopts.applied(kernel_fit(scene_list, model, [*(free or ()), *(init or {}), *(fixed or {})])):
+    # Scenes wholly in float32 (a float32 preset, or scenes cast so) under x64 are fitted in
+    # float32, targets and parameters included: in float64 the kernel would refuse the mixed
+    # types, and the reference would do the work in float64 (the `fast` preset's command-line fit
+    # took 2.6x the default's).
+    narrow = not wide and _all_floats(scene_list) == {jnp.dtype(jnp.float32)} and jnp.result_type(float) == jnp.float64
+    with (
+        jax.enable_x64(False) if narrow else contextlib.nullcontext(),
+        compileopts.applied(kernel_fit(scene_list, model, [*(free or ()), *(init or {}), *(fixed or {})])),
+    ):
         if model == "auto":
             return select_model(scene_list, targets, masks, options, t0)
         if len(schedule) == 1:

@@ -5,6 +5,7 @@ The test run's ``XLA_FLAGS`` set ``--xla_cpu_use_fusion_emitters=false`` (tests/
 program); the tests of where the options go put one in it themselves.
 """
 
+import contextlib
 import os
 from importlib.metadata import version
 
@@ -168,14 +169,20 @@ def test_an_exported_function_called_inside_jit_with_constants(tmp_path, monkeyp
 
 
 def test_interruptible_runs_the_worker_in_the_callers_context():
-    """fitting.progress.interruptible's worker thread sees the caller's compileopts.applied()."""
+    """fitting.progress.interruptible's worker thread sees the caller's compileopts.applied() and
+    the caller's jax_enable_x64 (jax.enable_x64 blocks are thread-local; the test run is in x64)."""
     from fitting.progress import interruptible
 
     seen = []
+
+    def look():
+        seen.append((compileopts._APPLIED.get(), jnp.asarray(1.0).dtype))
+
     with compileopts.applied():
-        interruptible(lambda: seen.append(compileopts._APPLIED.get()), lambda: None, lambda: False)
-    interruptible(lambda: seen.append(compileopts._APPLIED.get()), lambda: None, lambda: False)
-    assert seen == [True, False]
+        interruptible(look, lambda: None, lambda: False)
+    with jax.enable_x64(False):
+        interruptible(look, lambda: None, lambda: False)
+    assert seen == [(True, jnp.dtype("float64")), (False, jnp.dtype("float32"))]
 
 
 def _scene(geometry, interfaces=1, model="dispersion", filter="bilinear", dtype=None):
@@ -222,8 +229,7 @@ def test_kernel_fit_where_no_fit_is_run():
         ("torus", {"geometry": "torus"}, {}),
         ("pose free", {}, {"free": ["eta", "bias", "scale", "power", "geometry.radius"]}),
         ("pose given", {}, {"init": {"geometry.radius": 1.0}}),
-        # The reference's Jacobians of a float32 scene compile for about 20 s: a slow case.
-        pytest.param("float32 scene under x64", {"dtype": jnp.float32}, {}, marks=pytest.mark.slow),
+        ("float32 scene under x64", {"dtype": jnp.float32}, {}),  # fitted in float32 (fitting.fit)
     ],
 )
 def test_kernel_fit_agrees_with_the_kernels_use(monkeypatch, case, scene_kw, fit_kw):
@@ -264,7 +270,10 @@ def test_kernel_fit_agrees_with_the_kernels_use(monkeypatch, case, scene_kw, fit
         **{"model": model, **fit_kw},
     )
     names = [*fit_kw.get("free", ()), *fit_kw.get("init", {})]
-    want = fitting.solve.kernel_fit([scene], model, names)
+    # A scene wholly in float32 is fitted in float32 (fitting.fit), where the rule then holds.
+    with jax.enable_x64(False) if "dtype" in scene_kw else contextlib.nullcontext():
+        want = fitting.solve.kernel_fit([scene], model, names)
+    assert want == (case not in ("pose free", "pose given")), case
     assert used and set(used) == {want}, case
     assert applied == {want}, case
     assert not compileopts.is_applied()
