@@ -69,7 +69,7 @@ def _border_taps(size: int, edges: str) -> tuple[np.ndarray, np.ndarray]:
 
     if edges == "clamp":
         first = own(f, rc, cc)
-        return np.repeat(first[:, None], 3, axis=1).astype(np.int64), np.broadcast_to(np.array([1.0, 0.0, 0.0]), (len(f), 3))
+        return np.repeat(first[:, None], 3, axis=1).astype(np.int32), np.broadcast_to(np.array([1.0, 0.0, 0.0]), (len(f), 3))
 
     def across(f, r, c):
         # Texel centre of (r, c) past the edge of face f, re-projected onto the face it lies on.
@@ -82,7 +82,7 @@ def _border_taps(size: int, edges: str) -> tuple[np.ndarray, np.ndarray]:
     first = np.where(corner, own(f, rc, cc), across(f, r, c))
     idx = np.stack([first, np.where(corner, across(f, rc, c), first), np.where(corner, across(f, r, cc), first)], axis=-1)
     wts = np.where(corner[:, None], np.full(3, 1.0 / 3.0), np.array([1.0, 0.0, 0.0]))
-    return idx.astype(np.int64), wts
+    return idx.astype(np.int32), wts  # < 6 S^2 < 2^31 (diffenv.limits.FACE_SIZE_MAX); int64 warns without x64
 
 
 def border_texels(faces: Float[Array, "6 S S C"], edges: str) -> Float[Array, "6 4S+4 C"]:
