@@ -122,10 +122,6 @@ class _Jit:
     def __call__(self, *args, **kwargs):
         return (self._top if is_applied() else self._nested)(*args, **kwargs)
 
-    def lower(self, *args, **kwargs):
-        """``equinox.filter_jit``'s ``lower`` of the program a call now would run."""
-        return (self._top if is_applied() else self._nested).lower(*args, **kwargs)
-
 
 def filter_jit(fn: Callable) -> Callable:
     """``equinox.filter_jit(fn)``, compiled with :data:`COMPILER_OPTIONS` where :func:`is_applied`.

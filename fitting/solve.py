@@ -45,8 +45,8 @@ def kernel_fit(scenes: Sequence[diffenv.Scene], model: str, names: Sequence[str]
     the rays, and the reference then computes the Jacobians); and for ``model`` (for ``"auto"``,
     each of its candidates, :func:`fitting.selection.auto_candidates`) every scene has no lights,
     a filter and model the kernel covers, every float array in the fit's float type (what
-    :meth:`fitting.Problem.build` casts the targets to: float32 scenes under x64 go to the
-    reference), and a sphere or no geometry, or with one interface a torus or a plane (their hits
+    :meth:`fitting.Problem.build` casts the targets to; :func:`fit` fits scenes wholly in float32
+    in float32), and a sphere or no geometry, or with one interface a torus or a plane (their hits
     found by the reference, once per view). A mesh counts as not: its hit search is the
     reference's, and its cost was not measured under both options.
 
@@ -226,7 +226,7 @@ def fit(
     # float32, targets and parameters included: in float64 the kernel would refuse the mixed
     # types, and the reference would do the work in float64 (the `fast` preset's command-line fit
     # took 2.6x the default's).
-    narrow = not wide and _all_floats(scene_list) == {jnp.dtype(jnp.float32)} and jnp.result_type(float) == jnp.float64
+    narrow = jnp.result_type(float) == jnp.float64 and _all_floats(scene_list) == {jnp.dtype(jnp.float32)}
     with (
         jax.enable_x64(False) if narrow else contextlib.nullcontext(),
         compileopts.applied(kernel_fit(scene_list, model, [*(free or ()), *(init or {}), *(fixed or {})])),
