@@ -15,6 +15,15 @@
 
 namespace {
 
+// The sphere's next hit from inside (sphere_inner_hit): through the sphere with the pose's
+// tangents where two carries one (shade2_tan) and S is a dual number, else through two.sphere.
+template <typename S, typename T>
+inline bool inner_hit(const Two<T>& two, const S* p, const S* dir, S* hpos, S* N) {
+  if constexpr (!std::is_same_v<S, T>)
+    if (two.tangent_sphere != nullptr) return sphere_inner_hit(*two.tangent_sphere, p, dir, hpos, N);
+  return sphere_inner_hit(two.sphere, p, dir, hpos, N);
+}
+
 // diffenv.inside.through_xyz for one ray entering at p along the unit dir: the exit direction
 // (out) and weight. A ray stops at its exit or when it finds no surface (lost); one still inside
 // after `bounces` internal reflections leaves along its last direction (weight 0 with tir black).
@@ -25,7 +34,7 @@ inline S through_s(const Two<T>& two, const S* p0, const S* dir, const S& inv_et
   bool done = false;
   for (int64_t step = 0; step <= two.bounces && !done; ++step) {
     S hpos[3], N[3], T2[3];
-    const bool mask = sphere_inner_hit(two.sphere, p, cur, hpos, N);
+    const bool mask = inner_hit(two, p, cur, hpos, N);
     const S d = dot3(N, cur);
     const bool tir = refract_s(cur, N, inv_eta, d, T2);
     if (!mask) {  // lost: leaves unbent
@@ -62,12 +71,14 @@ inline Dual<T> lookup_s(const Texture<T>& tex, const Dual<T>* r, int64_t ch) {
 }
 
 // What every refracting model starts from at a hit: the facing normal N, d = dot(N, I), the
-// reflection R and its located tap (the reflection carries no tangent), with I, N, R, d as S.
+// reflection R and its located tap, with I, N, R, d as S. The normal carries the tangents gs
+// gives (the geometry's: shade2_tan), and through it d and R; without gs none does. The values are
+// those computed in T, whatever S.
 template <typename S, typename T>
 struct Entry {
   Tap<T> ta;
   S I[3], N[3], R[3], d;
-  Entry(const Texture<T>& tex, const T* I_, const T* n_out, bool inside) {
+  Entry(const Texture<T>& tex, const T* I_, const T* n_out, bool inside, const GeoSeeds<T>* gs = nullptr) {
     const T sgn = inside ? T(-1) : T(1);
     const T Nt[3] = {n_out[0] * sgn, n_out[1] * sgn, n_out[2] * sgn};
     const T dt = Nt[0] * I_[0] + Nt[1] * I_[1] + Nt[2] * I_[2];
@@ -76,31 +87,72 @@ struct Entry {
     ta = tex.locate(Rt[0], Rt[1], Rt[2]);
     for (int i = 0; i < 3; ++i) I[i] = S(I_[i]), N[i] = S(Nt[i]), R[i] = S(Rt[i]);
     d = S(dt);
+    if constexpr (!std::is_same_v<S, T>) {
+      if (gs == nullptr) return;
+      for (int i = 0; i < 3; ++i)
+        for (int k = 0; k < 4; ++k) N[i].d[k] = gs->dn[k][i] * sgn;
+      d = dot3(N, I);
+      d.v = dt;
+      const S two_d = S(2) * d;
+      for (int i = 0; i < 3; ++i) R[i] = I[i] - two_d * N[i], R[i].v = Rt[i];
+    }
   }
 };
 
+// The reflection's colour in channel c: the texel read at its located tap; with the geometry's
+// tangents (gs) a lookup along R with its texel slope.
+template <typename S, typename T>
+inline S reflection_s(const Texture<T>& tex, const Entry<S, T>& en, const GeoSeeds<T>* gs, int64_t c) {
+  if constexpr (!std::is_same_v<S, T>)
+    if (gs != nullptr) return lookup_s(tex, en.R, c);
+  return S(tex.read(en.ta, c));
+}
+
+// A dual number's slots as the Jacobian targets write them: jac[c][j] = d col[c] / d prm[j] (eta_c
+// in slot 0, bias, scale, power in 1..3), or with the geometry's tangents (gs) jac[c][k] = slot k
+// for k < 4 and 0 after.
+template <typename T>
+inline void write_slots(const Dual<T>& v, int c, bool geometry, bool fresnel_terms, T (*jac)[6]) {
+  for (int j = 0; j < 6; ++j) jac[c][j] = T(0);
+  if (geometry) {
+    for (int k = 0; k < 4; ++k) jac[c][k] = v.d[k];
+    return;
+  }
+  jac[c][c] = v.d[0];
+  if (fresnel_terms)
+    for (int j = 0; j < 3; ++j) jac[c][3 + j] = v.d[1 + j];
+}
+
 // The colour of one hit ray with two interfaces in channels 0..2 (glass or Fresnel), and with
-// S = Dual<T> its Jacobian jac[c][j] = d col[c] / d prm[j] (prm = eta_0..2, bias, scale, power).
+// S = Dual<T> its Jacobian jac[c][j] = d col[c] / d prm[j] (prm = eta_0..2, bias, scale, power),
+// or with the geometry's tangents gs (and the sphere's in two) the colour's tangents along them
+// (write_slots).
 template <typename S, typename T>
 inline void shade_ray2(const Texture<T>& tex, const T* I_, const T* n_out, const T* pos, bool inside, const T* prm, int64_t model,
-                       bool black, const Two<T>& two, T* col, T (*jac)[6]) {
-  const Entry<S, T> en(tex, I_, n_out, inside);
+                       bool black, const Two<T>& two, T* col, T (*jac)[6], const GeoSeeds<T>* gs = nullptr) {
+  const Entry<S, T> en(tex, I_, n_out, inside, gs);
   const S *I = en.I, *N = en.N, &d = en.d;
-  const S P[3] = {S(pos[0]), S(pos[1]), S(pos[2])};
-  const S fres[3] = {seeded(S(prm[3]), 1), seeded(S(prm[4]), 2), seeded(S(prm[5]), 3)};
+  S P[3] = {S(pos[0]), S(pos[1]), S(pos[2])};
+  const int mslot = gs == nullptr ? 0 : -1;  // the material's slots (none with the geometry's tangents)
+  if constexpr (!std::is_same_v<S, T>)
+    if (gs != nullptr)
+      for (int i = 0; i < 3; ++i)
+        for (int k = 0; k < 4; ++k) P[i].d[k] = gs->dp[k][i];
+  const S fres[3] = {seed(S(prm[3]), mslot, 1), seed(S(prm[4]), mslot, 2), seed(S(prm[5]), mslot, 3)};
   const bool fresnel = model == kFresnel;
-  const S w = fresnel ? fresnel_s(S(T(1) + value(d)), fres[0], fres[1], fres[2]) : S(0);
-  T A3[3];  // the reflection's colour: read3 for the Fresnel blend; glass reads it only at TIR
-  if (fresnel) tex.read3(en.ta, A3);
+  const S w = fresnel ? fresnel_s(S(T(1)) + d, fres[0], fres[1], fres[2]) : S(0);
+  S A3[3];  // the reflection's colour: for the Fresnel blend; glass reads it only at TIR
+  if (fresnel)
+    for (int c = 0; c < 3; ++c) A3[c] = reflection_s(tex, en, gs, c);
   for (int c = 0; c < 3; ++c) {
-    const S eta = seeded(S(prm[c]), 0);
+    const S eta = seed(S(prm[c]), mslot, 0);
     const S e = inside ? inv_or_one(eta) : eta;
     S Tdir[3];
     S v;
     const bool tir = refract_s(I, N, e, d, Tdir);
-    const T A = fresnel ? A3[c] : (tir && !black ? tex.read(en.ta, c) : T(0));
+    const S A = fresnel ? A3[c] : (tir && !black ? reflection_s(tex, en, gs, c) : S(0));
     if (tir) {
-      v = S(black ? T(0) : A);
+      v = black ? S(0) : A;
     } else if (inside) {  // arrived from inside: it has just left, along the refraction
       v = lookup_s(tex, Tdir, c);
     } else {
@@ -109,13 +161,9 @@ inline void shade_ray2(const Texture<T>& tex, const T* I_, const T* n_out, const
       const S weight = through_s(two, P, Tdir, inv_or_one(e), two.exit_fresnel && fresnel ? fres : nullptr, black, out);
       v = lookup_s(tex, out, c) * weight;
     }
-    if (fresnel) v = w * S(A) + (S(1) - w) * v;
+    if (fresnel) v = w * A + (S(1) - w) * v;
     col[c] = value(v);
-    if constexpr (!std::is_same_v<S, T>) {
-      for (int j = 0; j < 6; ++j) jac[c][j] = T(0);
-      jac[c][c] = v.d[0];
-      for (int j = 0; j < 3; ++j) jac[c][3 + j] = v.d[1 + j];
-    }
+    if constexpr (!std::is_same_v<S, T>) write_slots(v, c, gs != nullptr, true, jac);
   }
 }
 
@@ -242,7 +290,7 @@ inline S chain_s(const Texture<T>& tex, const Two<T>& two, const S* p0, const S*
   bool lost = false;
   for (int64_t step = 0; step <= two.bounces && !lost; ++step) {
     S hpos[3], N[3], T2[3];
-    const bool mask = sphere_inner_hit(two.sphere, p, cur, hpos, N);
+    const bool mask = inner_hit(two, p, cur, hpos, N);
     const S d = dot3(N, cur);
     if (!mask) {  // no surface ahead: leaves unbent with all its weight (and carries nothing after)
       out = out + w * lookup_s(tex, cur, ch);
@@ -266,31 +314,33 @@ inline S chain_s(const Texture<T>& tex, const Two<T>& two, const S* p0, const S*
 // two through the sphere (two.on); with S = Dual<T> also d col / d eta_c in jac[c][c].
 template <typename S, typename T>
 inline void shade_dielectric_ray(const Texture<T>& tex, const T* I_, const T* n_out, const T* pos, bool inside, const T* prm, bool black,
-                                 const Two<T>& two, T* col, T (*jac)[6]) {
-  const Entry<S, T> en(tex, I_, n_out, inside);
+                                 const Two<T>& two, T* col, T (*jac)[6], const GeoSeeds<T>* gs = nullptr) {
+  const Entry<S, T> en(tex, I_, n_out, inside, gs);
   const S *I = en.I, *N = en.N, *R = en.R, &d = en.d;
+  const int mslot = gs == nullptr ? 0 : -1;  // the material's slot (none with the geometry's tangents)
   for (int c = 0; c < 3; ++c) {
-    const S eta = seeded(S(prm[c]), 0);
+    const S eta = seed(S(prm[c]), mslot, 0);
     const S e = inside ? inv_or_one(eta) : eta;
     const S F = fresnel_dielectric_s(d, e);
     S Tdir[3];
     refract_s(I, N, e, d, Tdir);
     normalize_s(Tdir);
-    const T A = tex.read(en.ta, c);
+    const S A = reflection_s(tex, en, gs, c);
     S v;
     if (!two.on) {
-      v = F * S(A) + (S(1) - F) * lookup_s(tex, Tdir, c);
+      v = F * A + (S(1) - F) * lookup_s(tex, Tdir, c);
     } else {
       // From outside the reflection leaves and the refraction enters; from inside the other way round.
-      v = inside ? (S(1) - F) * lookup_s(tex, Tdir, c) : F * S(A);
-      const S P[3] = {S(pos[0]), S(pos[1]), S(pos[2])};
+      v = inside ? (S(1) - F) * lookup_s(tex, Tdir, c) : F * A;
+      S P[3] = {S(pos[0]), S(pos[1]), S(pos[2])};
+      if constexpr (!std::is_same_v<S, T>)
+        if (gs != nullptr)
+          for (int i = 0; i < 3; ++i)
+            for (int k = 0; k < 4; ++k) P[i].d[k] = gs->dp[k][i];
       v = v + chain_s(tex, two, P, inside ? R : Tdir, inside ? F : S(1) - F, inv_or_one(eta), black, c);
     }
     col[c] = value(v);
-    if constexpr (!std::is_same_v<S, T>) {
-      for (int j = 0; j < 6; ++j) jac[c][j] = T(0);
-      jac[c][c] = v.d[0];
-    }
+    if constexpr (!std::is_same_v<S, T>) write_slots(v, c, gs != nullptr, false, jac);
   }
 }
 
@@ -316,13 +366,19 @@ inline void pixel_mean(const Texture<T>& tex, const Rays<T>& rays, const T* prm,
     }
     const bool second = two.on && ry.hit && (model == kGlass || model == kFresnel);
     T cr[3], jr[3][6];
+    GeoSeeds<T> seeds;
+    const GeoSeeds<T>* gs = nullptr;
+    if (rays.dN != nullptr && rr == nullptr && ry.hit) {  // shade2_tan: the geometry's tangents
+      rays.tangents(s * P + p, seeds);
+      gs = &seeds;
+    }
     if (model == kDielectric && ry.hit) {
       if (jac == nullptr)
         shade_dielectric_ray<T>(tex, ry.d, ry.n, ry.pos, ry.inside, prm, black, two, cr, jr);
       else
-        shade_dielectric_ray<Dual<T>>(tex, ry.d, ry.n, ry.pos, ry.inside, prm, black, two, cr, jr);
+        shade_dielectric_ray<Dual<T>>(tex, ry.d, ry.n, ry.pos, ry.inside, prm, black, two, cr, jr, gs);
     } else if (second) {  // with jac: run() takes the colours alone a tile row at a time (two_row_colours)
-      shade_ray2<Dual<T>>(tex, ry.d, ry.n, ry.pos, ry.inside, prm, model, black, two, cr, jr);
+      shade_ray2<Dual<T>>(tex, ry.d, ry.n, ry.pos, ry.inside, prm, model, black, two, cr, jr, gs);
     } else {  // a miss of any model (its background), or a skybox or mirror hit: no derivative
       shade_ray(tex, ry.d, ry.n, ry.hit, ry.inside, prm, model, black, cr);
       if (jac != nullptr)

@@ -74,6 +74,12 @@ inline Dual<T> seeded(const Dual<T>& x, int slot) {
   r.d[slot] = T(1);
   return r;
 }
+// seeded(x, slot) where base >= 0 (the material's slots), x itself where base < 0 (no slot: the
+// geometry's tangents fill them).
+template <typename S>
+inline S seed(const S& x, int base, int slot) {
+  return base < 0 ? x : seeded(x, slot);
+}
 
 // sqrt for a positive argument (callers guard x > 0, as safe_sqrt's double where does).
 template <typename T>
@@ -317,15 +323,24 @@ inline T lookup_gradient(const Texture<T>& tex, const Tap<T>& tp, T rx, T ry, T 
 // The reference (diffenv.shading._two_interfaces, diffenv.inside.through_xyz and chain_xyz) written
 // once for a scalar S (see the scalar helpers above).
 
+// The geometry's tangents of one ray in the four dual slots (shade2_tan: the pose's, through the
+// geometry pass): of its outward normal and of its hit point.
 template <typename T>
+struct GeoSeeds {
+  T dn[4][3], dp[4][3];
+};
+
+// U is T, or Dual<T> where the sphere's centre and radius carry tangents (the pose's: shade2_tan).
+template <typename U>
 struct Sphere {
-  T c[3], r, t_min;  // t_min = rel_eps * radius, as the reference's inner_hit
+  U c[3], r, t_min;  // t_min = rel_eps * radius, as the reference's inner_hit (compared, never differentiated)
 };
 
 // diffenv.geometry.Sphere.intersect_xyz from p along dir with t > t_min, and the inward normal
-// (the normal facing a ray inside); false where missed.
-template <typename S, typename T>
-inline bool sphere_inner_hit(const Sphere<T>& sp, const S* p, const S* dir, S* hpos, S* Nin) {
+// (the normal facing a ray inside); false where missed. The sphere is of T, or of S = Dual<T>.
+template <typename S, typename U>
+inline bool sphere_inner_hit(const Sphere<U>& sp, const S* p, const S* dir, S* hpos, S* Nin) {
+  using T = decltype(value(p[0]));
   S oc[3];
   for (int i = 0; i < 3; ++i) oc[i] = p[i] - S(sp.c[i]);
   const S b = dot3(oc, dir);
@@ -338,8 +353,9 @@ inline bool sphere_inner_hit(const Sphere<T>& sp, const S* p, const S* dir, S* h
   const S q = -b - S(value(b) >= 0 ? T(1) : T(-1)) * sq;
   const S ta = value(q) != 0 ? c / q : S(0);
   const S t0 = min_s(ta, q), t1 = max_s(ta, q);
-  const bool mask = value(disc) >= 0 && value(t1) > sp.t_min;
-  const S t = value(t0) > sp.t_min ? t0 : t1;
+  const T t_min = value(sp.t_min);
+  const bool mask = value(disc) >= 0 && value(t1) > t_min;
+  const S t = value(t0) > t_min ? t0 : t1;
   const S tt = mask ? t : S(0);
   for (int i = 0; i < 3; ++i) hpos[i] = p[i] + tt * dir[i];
   for (int i = 0; i < 3; ++i) Nin[i] = mask ? -((hpos[i] - S(sp.c[i])) / S(sp.r)) : S(i == 2 ? T(-1) : T(0));
@@ -352,6 +368,9 @@ struct Two {
   Sphere<T> sphere;
   int64_t bounces;
   bool exit_fresnel;
+  // shade2_tan: the sphere with the pose's tangents in its dual slots (null: the material's
+  // derivatives, the Jacobian targets' slots eta_c, bias, scale, power).
+  const Sphere<Dual<T>>* tangent_sphere = nullptr;
 };
 
 }  // namespace

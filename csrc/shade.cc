@@ -235,6 +235,49 @@ ffi::Error normal2_impl(ffi::ThreadPool pool, DIFFENV_IN(DT), ffi::Buffer<DT> po
   return normal_call(pool, in, &position, target, sw, cost, g, H, DIFFENV_ATTR_VALUES, two);
 }
 
+// The pose's tangents with two interfaces (diffenv_shade2_tan*): the shade2 target's inputs, then
+// dnormal and dposition (4, spp, P, 3), the tangents of the given rays' outward normals and hit
+// points in four slots, and dsphere (4, 4), the sphere's (centre, radius) tangents in those slots;
+// the directions, the texture and the parameters carry none. Outputs the colours (P, 3) and in
+// jac (P, 3, 6) the colours' tangents: jac[p, c, k] for slot k < 4, zero in 4 and 5. Glass,
+// Fresnel and the dielectric (the models that refract); a miss's tangent is zero.
+template <ffi::DataType DT>
+ffi::Error shade2_tan_impl(ffi::ThreadPool pool, DIFFENV_IN(DT), ffi::Buffer<DT> position, ffi::Buffer<DT> sphere, ffi::Buffer<DT> dnormal,
+                           ffi::Buffer<DT> dposition, ffi::Buffer<DT> dsphere, ffi::ResultBuffer<DT> out, ffi::ResultBuffer<DT> jac,
+                           DIFFENV_ATTR_PARAMS, int64_t bounces, int64_t exit, double eps) {
+  using T = ffi::NativeType<DT>;
+  Two<T> two{};
+  ffi::Error e = make_two(sphere, bounces, exit, eps, two);
+  if (e.failure()) return e;
+  if (model != kGlass && model != kFresnel && model != kDielectric)
+    return ffi::Error::InvalidArgument("diffenv_shade2_tan: the model must refract (glass, fresnel or dielectric)");
+  Inputs<DT> in{DIFFENV_IN_ARGS};
+  const Attrs a = DIFFENV_ATTR_VALUES;
+  Texture<T> tex{};
+  Rays<T> rays{};
+  int64_t n = 0;
+  e = texture_and_rays(in, &position, a, tex, rays, n);
+  if (e.failure()) return e;
+  if (rays.camera) return ffi::Error::InvalidArgument("diffenv_shade2_tan: the rays must be given");
+  if (dnormal.element_count() != size_t(12 * n) || dposition.element_count() != size_t(12 * n) || dsphere.element_count() != 16)
+    return ffi::Error::InvalidArgument("diffenv_shade2_tan: dnormal and dposition must be (4, spp, P, 3) and dsphere (4, 4)");
+  rays.dN = dnormal.typed_data();
+  rays.dP = dposition.typed_data();
+  rays.n = n;
+  Sphere<Dual<T>> tsph{};
+  const T* ds = dsphere.typed_data();
+  for (int i = 0; i < 3; ++i) {
+    tsph.c[i] = Dual<T>(two.sphere.c[i]);
+    for (int k = 0; k < 4; ++k) tsph.c[i].d[k] = ds[4 * k + i];
+  }
+  tsph.r = Dual<T>(two.sphere.r);
+  for (int k = 0; k < 4; ++k) tsph.r.d[k] = ds[4 * k + 3];
+  tsph.t_min = Dual<T>(two.sphere.t_min);
+  two.tangent_sphere = &tsph;
+  return run(pool, rays, n, tex, in.params.typed_data(), in.params.element_count(), out->typed_data(), out->element_count(), jac->typed_data(),
+             jac->element_count(), a, two);
+}
+
 }  // namespace
 
 // Whether this CPU has the instructions the library was compiled for (-march=native on another
@@ -314,3 +357,11 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShade2JacF64, shade2_jac_impl<ffi::F64>,
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvNormal2F32, normal2_impl<ffi::F32>, DIFFENV_NORMAL2(ffi::F32));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvNormal2F64, normal2_impl<ffi::F64>, DIFFENV_NORMAL2(ffi::F64));
+#define DIFFENV_TAN(DT) DIFFENV_TWO(DT).Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>()
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShade2TanF32, shade2_tan_impl<ffi::F32>,
+                              DIFFENV_ARGS(ffi::F32) DIFFENV_TAN(ffi::F32).Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()
+                                  DIFFENV_TWO_ATTRS);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShade2TanF64, shade2_tan_impl<ffi::F64>,
+                              DIFFENV_ARGS(ffi::F64) DIFFENV_TAN(ffi::F64).Ret<ffi::Buffer<ffi::F64>>().Ret<ffi::Buffer<ffi::F64>>()
+                                  DIFFENV_TWO_ATTRS);

@@ -69,6 +69,7 @@ __all__ = [
     "mode",
     "normal_terms",
     "param_vector",
+    "pose_tangents",
     "shade_image",
 ]
 
@@ -88,6 +89,8 @@ _SYMBOLS = {
     "diffenv_shade2_jac_f64": "DiffenvShade2JacF64",
     "diffenv_normal2_f32": "DiffenvNormal2F32",
     "diffenv_normal2_f64": "DiffenvNormal2F64",
+    "diffenv_shade2_tan_f32": "DiffenvShade2TanF32",
+    "diffenv_shade2_tan_f64": "DiffenvShade2TanF64",
 }
 ALL_TARGETS = tuple(_SYMBOLS)
 _LIBRARY = "libdiffenv_kernels.so"
@@ -278,6 +281,37 @@ def normal_terms(c: Case, target, sw) -> tuple[jax.Array, jax.Array, jax.Array]:
     extra = (jnp.asarray(target, dtype).reshape(n, 3), jnp.asarray(sw, dtype).reshape(n))
     cost, g, H = call(*inputs, *extra, **attrs)
     return cost[0], g, H
+
+
+def pose_tangents(c: Case, dnormal, dposition, dsphere) -> tuple[jax.Array, jax.Array]:
+    """The ``(H, W, 3)`` image of a two-interface :class:`Case` with given rays and its tangents
+    ``(H, W, 3, K)`` along ``K <= 4`` tangents of the geometry, in one pass: ``dnormal`` and
+    ``dposition`` ``(K, spp, H, W, 3)``, the tangents of the pass's outward normals and hit points,
+    and ``dsphere`` ``(K, 4)``, of the sphere's centre and radius (the directions, the texture and
+    the parameters held). These are the forward derivatives of the reference's image, as
+    ``jax.jvp`` of :func:`image` gives them with those tangents (``tests/test_kernel_pose.py``).
+    The fits use it for a free pose (:func:`fitting.normal.view_terms`): the tangents come from the
+    geometry pass's own JVP. Not differentiable itself.
+    """
+    if c.view or not c.geo or c.cfg[0] not in ("glass", "fresnel", "dielectric"):
+        raise ValueError("pose_tangents needs two interfaces through a sphere, given rays and a refracting model")
+    K = dsphere.shape[0]
+    if not 1 <= K <= 4:
+        raise ValueError(f"pose_tangents takes 1 to 4 tangents, got {K}")
+    dtype = np.dtype(c.prm.dtype)
+    inputs, attrs, pixels = _given_inputs(c.cfg, c.directions, c.normal, c.mask, c.inside, c.table, c.geo, c.prm)
+    n = int(np.prod(pixels, dtype=np.int64))
+    spp = c.directions.shape[0]
+
+    def slots(t, tail):  # (K, ...) -> (4, ...) with zero tangents in the unused slots
+        t = jnp.asarray(t, dtype).reshape(K, *tail)
+        return jnp.concatenate([t, jnp.zeros((4 - K, *tail), dtype)]) if K < 4 else t
+
+    extra = (slots(dnormal, (spp, n, 3)), slots(dposition, (spp, n, 3)), slots(dsphere, (4,)))
+    outs = [jax.ShapeDtypeStruct((n, 3), dtype), jax.ShapeDtypeStruct((n, 3, 6), dtype)]
+    call = jax.ffi.ffi_call(_target("shade_tan", c.cfg, dtype), outs, vmap_method="sequential")
+    img, tan = call(*inputs, *extra, **attrs)
+    return img.reshape(*pixels, 3), tan[..., :K].reshape(*pixels, 3, K)
 
 
 def shade_image(model: str, filter: str, tir: str, texture, directions, hits, eta, bias, scale, power):

@@ -1,0 +1,219 @@
+"""The fused kernel's pose tangents (``diffenv.kernel.pose_tangents``, the ``shade2_tan`` target)
+and the fit's pose columns built on them (``fitting.normal.view_terms`` with a free pose).
+
+With two interfaces through a sphere, a free pose (its centre and radius) moves the first hits,
+the normals there and every inner hit. The kernel carries four tangents of the normals, hit
+points and sphere through the same per-ray code as its material Jacobian (dual numbers, the
+reference's derivative conventions at the guards), so in float64 its tangents equal the
+reference's ``jax.jvp`` to rounding relative to their largest entry (1e-12; 3e-11 for the
+dielectric, whose chain of internal reflections compounds the rounding, as in
+tests/test_kernel_interfaces.py). Near the limb the inner hits' ``1 / sqrt(disc)`` makes the
+tangents large, and they are compared relative to that size.
+"""
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.flatten_util
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_kernel_interfaces import ETAS, MATERIALS, _scene
+
+import diffenv
+from diffenv import kernel
+from diffenv.kernelcall import reference, sphere_vector
+from fitting.normal import view_terms
+
+
+def _posed(scene, q):
+    """``scene`` with its sphere's centre and radius ``q`` ``(4,)``."""
+    g = eqx.tree_at(lambda s: (s.center, s.radius), scene.geometry, (q[:3], q[3]))
+    return eqx.tree_at(lambda s: s.geometry, scene, g)
+
+
+def _q(scene):
+    return jnp.concatenate([scene.geometry.center, scene.geometry.radius.reshape(1)])
+
+
+def _pass_tangents(scene, E):
+    """The geometry pass's tangents along the rows of ``E`` ``(K, 4)`` (d centre, d radius)."""
+
+    def passes(q):
+        s = _posed(scene, q)
+        gp = diffenv.geometry_pass(s)
+        return gp.hits.normal, gp.hits.position, sphere_vector(s.geometry)
+
+    return jax.vmap(lambda e: jax.jvp(passes, (_q(scene),), (e,))[1])(E)
+
+
+@eqx.filter_jit
+def _kernel_tangents(scene, params, tex, E):
+    c = kernel.case(scene, params, diffenv.geometry_pass(scene), tex)
+    return kernel.pose_tangents(c, *_pass_tangents(scene, E))
+
+
+@eqx.filter_jit
+def _reference_tangents(scene, params, tex, E):
+    def image(q):
+        s = _posed(scene, q)
+        c = kernel.case(s, params, diffenv.geometry_pass(s), tex)
+        return reference(c.cfg, c.directions, c.normal, c.mask, c.inside, c.table, c.geo, c.prm)
+
+    return jax.vmap(lambda e: jax.jvp(image, (_q(scene),), (e,)), out_axes=(None, -1))(E)
+
+
+@pytest.mark.parametrize(
+    "model,exit,tir,filt,camera",
+    [
+        ("dispersion", "fresnel", "reflect", "bilinear", "outside"),
+        ("glass", "transmit", "black", "nearest", "inside"),
+        ("dielectric", "transmit", "black", "bilinear", "outside"),
+        pytest.param("fresnel", "transmit", "reflect", "bilinear", "inside", marks=pytest.mark.slow),
+        pytest.param("dielectric", "transmit", "reflect", "nearest", "inside", marks=pytest.mark.slow),
+        pytest.param("glass", "transmit", "reflect", "bilinear", "outside", marks=pytest.mark.slow),
+    ],
+)
+def test_float64_pose_tangents_equal_the_reference_jvp(model, exit, tir, filt, camera):
+    """Four random pose tangents (and one: the unused slots padded), the three eta regimes
+    (glass; near 1; above 1, TIR at the entry), the limb's grazing rays and misses in view: the
+    image and the tangents against ``jax.jvp`` of the reference (zero with nearest lookups, whose
+    texel slope is zero, but for the Fresnel weights)."""
+    scene = _scene(model, camera == "inside", filt=filt, exit=exit, tir=tir, max_bounces=0 if camera == "inside" else 4)
+    tex = diffenv.prepare_texture(scene)
+    E = jnp.asarray(np.random.default_rng(3).standard_normal((4, 4)))
+    rel = 3e-11 if model == "dielectric" else 1e-12
+    for regime, eta in ETAS.items():
+        params = diffenv.make_params(scene.model, MATERIALS[model](jnp.asarray(eta)))
+        img, tan = _kernel_tangents(scene, params, tex, E)
+        want_img, want = _reference_tangents(scene, params, tex, E)
+        assert tan.shape == (17, 21, 3, 4) and np.all(np.isfinite(tan))
+        if filt == "bilinear" and regime == "glass":  # the pose moves the image (not with nearest
+            assert np.abs(want).max() > 1.0  # lookups, no texel slope; nor glass of eta 1: no bending)
+        np.testing.assert_allclose(img, want_img, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(tan, want, rtol=1e-10, atol=rel * max(1.0, float(np.abs(want).max())))
+        # One tangent (the other slots padded with zeros): the slots do not mix (to the rounding
+        # of the geometry pass's JVP, compiled for one tangent instead of four).
+        one = _kernel_tangents(scene, params, tex, E[2:3])[1]
+        np.testing.assert_allclose(one, tan[..., 2:3], rtol=1e-13, atol=1e-14 * max(1.0, float(np.abs(tan).max())))
+
+
+def test_float32_pose_tangents_agree_with_the_float32_reference():
+    """In float32 the kernel's tangents against the float32 reference's JVP of the same view. The
+    bound is in ulps of the largest tangent: the eta sets' bound of tests/test_kernel_interfaces.py
+    (a few ulps of direction through the texel slope), amplified near the limb where the inner
+    hits' ``1 / sqrt(disc)`` makes the tangents ~1e2 (measured: 20 ulps of the largest)."""
+    scene = _scene("dispersion", dtype=jnp.float32, exit="fresnel")
+    E = jnp.asarray(np.random.default_rng(4).standard_normal((4, 4)), jnp.float32)
+    p = diffenv.make_params("dispersion", MATERIALS["dispersion"](jnp.asarray(ETAS["glass"])))
+    p = jax.tree.map(lambda x: x.astype(jnp.float32), p)
+    tex = diffenv.prepare_texture(scene)
+    _, tan = _kernel_tangents(scene, p, tex, E)
+    _, want = _reference_tangents(scene, p, tex, E)
+    assert tan.dtype == want.dtype == jnp.float32 and np.all(np.isfinite(tan))
+    err = np.abs(np.asarray(tan, np.float64) - np.asarray(want, np.float64))
+    assert err.max() <= 64 * np.finfo(np.float32).eps * np.abs(np.asarray(want)).max()
+
+
+def test_zero_tangents_give_zero_and_the_inputs_are_checked():
+    """Zero geometry tangents give exactly zero colour tangents; a mirror or one interface is refused."""
+    scene = _scene("dielectric", exit="transmit")
+    tex = diffenv.prepare_texture(scene)
+    params = diffenv.make_params(scene.model, MATERIALS["dielectric"](jnp.asarray(ETAS["glass"])))
+    _, tan = _kernel_tangents(scene, params, tex, jnp.zeros((2, 4)))
+    assert np.all(np.asarray(tan) == 0.0)
+    one = dataclasses.replace(scene, interfaces=1)
+    c = kernel.case(one, params, diffenv.geometry_pass(one), tex)
+    with pytest.raises(ValueError, match="two interfaces"):
+        kernel.pose_tangents(c, *_pass_tangents(one, jnp.eye(4)))
+    c2 = kernel.case(scene, params, diffenv.geometry_pass(scene), tex)
+    with pytest.raises(ValueError, match="1 to 4 tangents"):
+        kernel.pose_tangents(c2, *_pass_tangents(scene, jnp.eye(5, 4)))
+
+
+def _pose_problem(model, interfaces, seed=5):
+    scene = _scene(model, exit="transmit" if model != "dispersion" else "fresnel")
+    scene = dataclasses.replace(scene, interfaces=interfaces)
+    gp, tex = diffenv.geometry_pass(scene), diffenv.prepare_texture(scene)
+    rng = np.random.default_rng(seed)
+    target = jnp.asarray(rng.uniform(size=(17, 21, 3)))
+    w = jnp.asarray(rng.uniform(0.5, 1.0, size=(17, 21, 1)))
+    z = {
+        "eta": jnp.array([0.4, 0.41, 0.42]),
+        "exposure": jnp.array([0.1, 0.0, -0.1]),
+        "geometry.center": jnp.array([0.05, -0.02, 0.1]),
+        "geometry.radius": jnp.asarray(0.01),
+    }
+    u, unravel = jax.flatten_util.ravel_pytree(z)
+
+    def material_fn(z):
+        eta = 0.5 + z["eta"] ** 2
+        m = diffenv.Dielectric(eta) if model == "dielectric" else diffenv.Dispersion(eta, 0.05, 1.2, 3.0)
+        pose = {"geometry.center": z["geometry.center"], "geometry.radius": jnp.exp(z["geometry.radius"])}
+        return m, {"exposure": jnp.exp(z["exposure"]), **pose}
+
+    def terms(v):
+        return view_terms(material_fn, v, (scene, (gp, tex, target, w), unravel), True)
+
+    return terms, u
+
+
+@pytest.mark.parametrize(
+    "model,interfaces,target",
+    [
+        ("dielectric", 2, "diffenv_shade2_tan"),
+        pytest.param("dispersion", 2, "diffenv_shade2_tan", marks=pytest.mark.slow),
+        ("dispersion", 1, "diffenv_shade_jac"),
+    ],
+)
+def test_view_terms_with_a_free_pose_equal_the_reference(monkeypatch, model, interfaces, target):
+    """The fit's terms with the exposure and the pose free: the kernel's material columns and (two
+    interfaces) its pose tangents, or (one) the reference's pose columns, against the reference's
+    ``view_terms`` with every tangent through the renderer."""
+    terms, u = _pose_problem(model, interfaces)
+    monkeypatch.setenv(kernel.ENV, "auto")
+    assert target in str(jax.make_jaxpr(lambda v: terms(v))(u))
+    got = jax.jit(lambda v: terms(v))(u)
+    monkeypatch.setenv(kernel.ENV, "jax")
+    want = jax.jit(lambda v: terms(v))(u)
+    rel = 3e-11 if model == "dielectric" else 1e-12
+    for a, b in zip(got, want, strict=True):
+        assert np.all(np.isfinite(a)) and np.abs(np.asarray(b)).max() > 1e-3
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=rel * float(np.abs(b).max()))
+
+
+def test_the_pose_gradient_matches_central_differences(monkeypatch):
+    """``g = J^T r`` in the pose entries is the gradient of the cost: central differences of the
+    cost (float64, h = 1e-6) over the pixels whose samples hit or miss alike at every point of
+    the stencil (the silhouette's jump is no derivative; their weight is zero)."""
+    scene = _scene("dielectric", exit="transmit")
+    tex = diffenv.prepare_texture(scene)
+    rng = np.random.default_rng(8)
+    target = jnp.asarray(rng.uniform(size=(17, 21, 3)))
+    params = diffenv.Dielectric(jnp.asarray(ETAS["glass"]))
+    q0, h = _q(scene), 1e-6
+    masks = [diffenv.geometry_pass(_posed(scene, q0 + s * h * e)).hits.mask for e in np.eye(4) for s in (-1, 1)]
+    steady = np.all([np.asarray(m) == np.asarray(masks[0]) for m in masks], axis=0).all(axis=0)  # (H, W)
+    assert steady.mean() > 0.9  # with h this small few pixels, if any, change at the limb
+    w = jnp.asarray(steady[..., None].astype(np.float64))
+    z = {"geometry.center": q0[:3], "geometry.radius": q0[3]}
+    u, unravel = jax.flatten_util.ravel_pytree(z)
+
+    def material_fn(z):
+        return params, dict(z)
+
+    monkeypatch.setenv(kernel.ENV, "auto")
+    gp = diffenv.geometry_pass(scene)
+    cost, g, _ = jax.jit(lambda v: view_terms(material_fn, v, (scene, (gp, tex, target, w), unravel)))(u)
+
+    def cost_at(v):
+        planes = diffenv.render_planes(_posed(scene, v), params, None, tex)  # u = (centre, radius)
+        r = jnp.sqrt(w[..., 0])[..., None] * (jnp.stack(planes, -1) - target)
+        return 0.5 * jnp.sum(r * r)
+
+    cost_jit = jax.jit(cost_at)
+    np.testing.assert_allclose(float(cost), float(cost_jit(u)), rtol=1e-12)
+    fd = np.array([(float(cost_jit(u + h * e)) - float(cost_jit(u - h * e))) / (2 * h) for e in np.eye(4)])
+    # Central differences: O(h^2) truncation and cost * eps / h rounding, ~1e-9 of |g| here.
+    np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-6, atol=1e-7 * np.abs(fd).max())
