@@ -39,9 +39,10 @@ from jax.sharding import PartitionSpec as P
 from jaxtyping import Array, ArrayLike, Bool, Float, PyTree
 
 import diffenv
-from diffenv import InputError, kernel
+from diffenv import InputError
 
-from .nuisance import apply_pose, render_planes
+from .kernelterms import kernel_terms as _kernel_terms
+from .nuisance import render_planes
 from .problem import Problem
 
 __all__ = [
@@ -158,112 +159,6 @@ def view_terms(
     g = sum(jnp.einsum("phw,hw->p", Jc, rc) for Jc, rc in zip(J, r, strict=True))
     H = sum(jnp.einsum("phw,qhw->pq", Jc, Jc) for Jc in J)
     return cost, g, H
-
-
-def _kernel_terms(material_fn, u, scene, gp, tex, t, sw, unravel):
-    """:func:`view_terms` by the fused CPU kernel, or ``None`` where it does not apply: a view
-    without a prepared pass or texture, targets of another dtype, or a case the kernel does not
-    cover.
-
-    The kernel returns the terms in the six material parameters ``prm`` (eta RGB, bias, scale,
-    power) in one pass over the pixels (:func:`diffenv.kernel.normal_terms`); with
-    ``A = d prm / d u`` (the reparametrisation, a ``(6, p)`` Jacobian without any rendering)
-    ``g = A^T g_prm`` and ``H = A^T H_prm A``. With an exposure ``e`` (per channel) the image is
-    ``e_c * colour_c``: the kernel gives the colours and their Jacobian in ``prm``
-    (:func:`diffenv.kernel.image_and_jacobian`), and the terms are summed here, with
-    ``d r / d u = sw (e_c d colour_c / d prm A + colour_c d e_c / d u)``.
-
-    With a pose (``geometry.*`` nuisance entries) the geometry pass is recomputed for the posed
-    object, the kernel gives the colours and their material columns there, and only the pose's
-    columns ``d colour / d u_pose`` (4 for a sphere) are the reference's forward derivatives
-    (:func:`_pose_columns`): the reference carries those tangents alone, not all ``p``.
-    """
-    z0 = unravel(u)
-    out = material_fn(z0)
-    material, nuisance = out if isinstance(out, tuple) else (out, None)
-    nuisance = nuisance or {}
-    pose = sorted(k for k in nuisance if k.startswith("geometry."))
-    if set(nuisance) - {"exposure", *pose}:
-        return None
-    material = diffenv.make_params(scene.model, material)
-    posed = scene
-    if pose:
-        posed = apply_pose(scene, nuisance)
-        gp = diffenv.geometry_pass(posed)
-    case = kernel.case(posed, material, gp, tex)
-    # Targets or weights of another dtype would promote the reference's residuals: it runs then.
-    if case is None or t.dtype != case.prm.dtype or sw.dtype != case.prm.dtype:
-        return None
-
-    def prm_of(v):
-        m = material_fn(unravel(v))
-        return kernel.param_vector(diffenv.make_params(scene.model, m[0] if isinstance(m, tuple) else m), case.prm.dtype)
-
-    A = jax.jacfwd(prm_of)(u)
-    if not nuisance:
-        cost, g6, H6 = kernel.normal_terms(case, t, sw)
-        return cost, A.T @ g6, A.T @ H6 @ A
-
-    def gain_of(v):
-        m = material_fn(unravel(v))
-        gain = m[1].get("exposure", 1.0)
-        return jnp.broadcast_to(jnp.asarray(gain, case.prm.dtype), (3,))
-
-    e, B = gain_of(u), jax.jacfwd(gain_of)(u)  # (3,), (3, p)
-    img, J6 = kernel.image_and_jacobian(case)  # (H, W, 3), (H, W, 3, 6)
-    Jc = J6 @ A  # (H, W, 3, p): d colour / d u
-    cols = _pose_columns(material_fn, u, unravel, case, scene, material, tex, pose) if pose else None
-    if cols is not None:
-        Jc = Jc.at[..., cols[0]].add(cols[1])
-    r = sw[..., None] * (e * img - t)
-    J = sw[..., None, None] * (e[:, None] * Jc + img[..., None] * B)  # (H, W, 3, p)
-    return 0.5 * jnp.sum(r * r), jnp.einsum("hwcp,hwc->p", J, r), jnp.einsum("hwcp,hwcq->pq", J, J)
-
-
-def _pose_columns(material_fn, u, unravel, case, scene, material, tex, pose):
-    """``(idx, cols)``: the entries ``idx`` of ``u`` that the pose names ``pose`` hold and
-    ``cols`` ``(H, W, 3, len(idx))``, d colour / d u along them with the material held at its
-    value; ``None`` where ``u`` holds no pose entry (a pose given, not fitted).
-
-    Forward mode, one tangent per pose entry: the geometry pass's own JVP gives the tangents of
-    the normals, hit points and sphere, and for two interfaces through a sphere (at most 4
-    tangents: its centre and radius) the kernel carries them through the shading in one pass
-    (:func:`diffenv.kernel.pose_tangents`); otherwise the renderer's JVP does (the kernel's custom
-    JVP hands such tangents to the reference).
-    """
-    from diffenv.kernelcall import sphere_vector
-
-    z0 = unravel(u)
-    names = sorted(z0)  # the order of ravel_pytree(z0), i.e. of u
-    sizes = [int(np.prod(np.shape(z0[n]))) for n in names]
-    start = dict(zip(names, np.cumsum([0] + sizes[:-1]).tolist(), strict=True))
-    idx = [i for n, k in zip(names, sizes, strict=True) if n in pose for i in range(start[n], start[n] + k)]
-    if not idx:
-        return None
-    idx = np.asarray(idx)
-    eye = jnp.asarray(np.eye(u.shape[0])[idx], u.dtype)
-
-    def posed_of(v):
-        m = material_fn(unravel(v))
-        return apply_pose(scene, {k: x for k, x in m[1].items() if k in pose})
-
-    if case.geo and not case.view and case.cfg[0] != "mirror" and len(idx) <= 4:
-
-        def pass_of(v):
-            s = posed_of(v)
-            gp = diffenv.geometry_pass(s)
-            return gp.hits.normal, gp.hits.position, sphere_vector(s.geometry)
-
-        _, (dn, dpos, dsph) = jax.vmap(lambda e: jax.jvp(pass_of, (u,), (e,)), out_axes=(None, 0))(eye)
-        dtype = case.prm.dtype
-        _, cols = kernel.pose_tangents(case, dn.astype(dtype), dpos.astype(dtype), dsph.astype(dtype))
-        return idx, cols
-
-    def colour(v):
-        s = posed_of(v)
-        return jnp.stack(diffenv.render_planes(s, material, diffenv.geometry_pass(s), tex), axis=-1)
-
-    return idx, jax.vmap(lambda e: jax.jvp(colour, (u,), (e,))[1], out_axes=-1)(eye)
 
 
 def _scan_group(view_fn, batched, shared, length):

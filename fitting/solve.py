@@ -41,20 +41,24 @@ def kernel_fit(scenes: Sequence[diffenv.Scene], model: str, names: Sequence[str]
     Jacobians), as :func:`diffenv.kernel.case` and :func:`fitting.normal.view_terms` decide it.
 
     ``names``: every parameter name the fit is given (free, init and fixed). It holds when the
-    kernel is active; no name is a pose (the nuisance parameters other than ``exposure`` move
-    the rays, and the reference then computes the Jacobians); and for ``model`` (for ``"auto"``,
-    each of its candidates, :func:`fitting.selection.auto_candidates`) every scene has no lights,
-    a filter and model the kernel covers, every float array in the fit's float type (what
+    kernel is active, and for ``model`` (for ``"auto"``, each of its candidates,
+    :func:`fitting.selection.auto_candidates`) every scene has no lights, a filter and model the
+    kernel covers, every float array in the fit's float type (what
     :meth:`fitting.Problem.build` casts the targets to; :func:`fit` fits scenes wholly in float32
     in float32), and a sphere or no geometry, or with one interface a torus or a plane (their hits
     found by the reference, once per view). A mesh counts as not: its hit search is the
-    reference's, and its cost was not measured under both options.
+    reference's, and its cost was not measured under both options. A pose among the names (the
+    nuisance parameters other than ``exposure``: they move the rays) needs a sphere with two
+    interfaces and a refracting model in every scene, where the kernel computes the pose's
+    columns too (:func:`diffenv.kernel.pose_tangents`); with one interface the reference
+    computes them, and that fit compiles with JAX's defaults.
 
     :func:`fit` compiles its programs with :data:`diffenv.compileopts.COMPILER_OPTIONS` where this
     holds (see :mod:`diffenv.compileopts` for the measurements behind the rule).
     """
-    if not kernel.active() or any(is_nuisance(n) and n != "exposure" for n in names):
+    if not kernel.active():
         return False
+    pose = any(is_nuisance(n) and n != "exposure" for n in names)
     dtype = jnp.result_type(float)
     runs = [(c.model, c.scenes(scenes)) for c in auto_candidates(scenes)] if model == "auto" else [(model, scenes)]
     for m, candidate_scenes in runs:
@@ -67,6 +71,8 @@ def kernel_fit(scenes: Sequence[diffenv.Scene], model: str, names: Sequence[str]
                 return False
             refracts = m in ("glass", "fresnel", "dispersion", "dielectric")
             if s.interfaces == 2 and refracts and not (s.geometry is None or isinstance(s.geometry, diffenv.Sphere)):
+                return False
+            if pose and not (s.interfaces == 2 and refracts and isinstance(s.geometry, diffenv.Sphere)):
                 return False
     return True
 

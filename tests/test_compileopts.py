@@ -229,13 +229,19 @@ def test_kernel_fit_where_no_fit_is_run():
         ("torus", {"geometry": "torus"}, {}),
         ("pose free", {}, {"free": ["eta", "bias", "scale", "power", "geometry.radius"]}),
         ("pose given", {}, {"init": {"geometry.radius": 1.0}}),
+        (
+            "sphere, two interfaces, pose free",
+            {"interfaces": 2, "model": "dielectric"},
+            {"model": "dielectric", "free": ["eta", "exposure", "geometry.center", "geometry.radius"]},
+        ),
         ("float32 scene under x64", {"dtype": jnp.float32}, {}),  # fitted in float32 (fitting.fit)
     ],
 )
 def test_kernel_fit_agrees_with_the_kernels_use(monkeypatch, case, scene_kw, fit_kw):
     """kernel_fit says what the fit does: whether fitting.normal's kernel terms serve its normal
     equations (a spy on _kernel_terms), and whether its worker compiles inside applied() (seen
-    from the progress callback, which runs there)."""
+    from the progress callback, which runs there). With one interface and a pose the kernel
+    serves the material's columns, the reference the pose's: that fit keeps JAX's defaults."""
     import diffenv
     import fitting
     from diffenv import kernel
@@ -273,7 +279,8 @@ def test_kernel_fit_agrees_with_the_kernels_use(monkeypatch, case, scene_kw, fit
     # A scene wholly in float32 is fitted in float32 (fitting.fit), where the rule then holds.
     with jax.enable_x64(False) if "dtype" in scene_kw else contextlib.nullcontext():
         want = fitting.solve.kernel_fit([scene], model, names)
-    assert want == (case not in ("pose free", "pose given")), case
-    assert used and set(used) == {want}, case
+    one_interface_pose = case in ("pose free", "pose given")
+    assert want == (not one_interface_pose), case
+    assert used and set(used) == {True}, case
     assert applied == {want}, case
     assert not compileopts.is_applied()

@@ -564,7 +564,8 @@ def test_kernel_cases_and_targets_of_matching_dtypes(monkeypatch):
 def test_normal_terms_with_an_exposure_equal_the_reference_view_terms(monkeypatch):
     """An exposure nuisance (per channel, as fitting.nuisance applies it) keeps the kernel: its
     image and Jacobian, summed with the exposure's own derivative, against the reference's
-    ``view_terms`` (which renders the planes with the gain); a pose still takes the reference."""
+    ``view_terms`` (which renders the planes with the gain). A pose keeps the kernel as well
+    (tests/test_kernel_pose.py)."""
     from fitting.normal import _kernel_terms, view_terms
 
     scene = _scene(spp=2)
@@ -590,4 +591,4 @@ def test_normal_terms_with_an_exposure_equal_the_reference_view_terms(monkeypatc
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-13 * float(np.abs(b).max()))
     monkeypatch.setenv(kernel.ENV, "auto")
     posed = lambda z: (material_fn(z)[0], {"geometry.radius": jnp.asarray(1.0)})  # noqa: E731
-    assert _kernel_terms(posed, u, scene, gp, tex, target, jnp.sqrt(w[..., 0]), unravel) is None
+    assert _kernel_terms(posed, u, scene, gp, tex, target, jnp.sqrt(w[..., 0]), unravel) is not None
