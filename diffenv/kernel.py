@@ -20,7 +20,9 @@ carry tangents (the fits, with a given geometry pass and texture) the kernel als
 d colour / d parameters, written from the reference's derivative conventions (``csrc/shade.cc``;
 they agree with the reference's automatic derivatives to rounding, ``tests/test_kernel.py``).
 Where the rays, normals, texels, the camera or the sphere carry tangents, the tangent is the
-reference's JVP. Forward
+reference's JVP. For a fit's free pose with two interfaces through a sphere,
+:func:`pose_tangents` carries up to four tangents of the normals, hit points and sphere through
+the kernel in one pass (``fitting.kernelterms`` calls it directly, not through the JVP). Forward
 and reverse mode work either way. Under ``vmap`` the call runs once per batch element.
 """
 
@@ -290,7 +292,7 @@ def pose_tangents(c: Case, dnormal, dposition, dsphere) -> tuple[jax.Array, jax.
     and ``dsphere`` ``(K, 4)``, of the sphere's centre and radius (the directions, the texture and
     the parameters held). These are the forward derivatives of the reference's image, as
     ``jax.jvp`` of :func:`image` gives them with those tangents (``tests/test_kernel_pose.py``).
-    The fits use it for a free pose (:func:`fitting.normal.view_terms`): the tangents come from the
+    The fits use it for a free pose (:func:`fitting.kernelterms.pose_columns`): the tangents come from the
     geometry pass's own JVP. Not differentiable itself.
     """
     if c.view or not c.geo or c.cfg[0] not in ("glass", "fresnel", "dielectric"):
