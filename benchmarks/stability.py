@@ -21,7 +21,9 @@ Three stages, each in float32 and float64:
   (the kernel's own Jacobian). The rays and normals of the render stage carry tangents, so its
   JVPs are the reference's; its values are the kernel's on the CPU. With ``fresnel-2`` and
   ``dielectric-2`` among the models, the kernel's two-interface rows trace the same rays from
-  hit points on a sphere (dispersion with a Fresnel exit; the dielectric's chain), ``max_bounces`` 4.
+  hit points on a sphere (dispersion with a Fresnel exit; the dielectric's chain), ``max_bounces`` 4;
+  their JVP count includes the pose's tangents (:func:`diffenv.kernel.pose_tangents`, a fit's
+  free pose) along random tangents of the normals, hit points and sphere.
 
 About 15% of each stage's configurations are extremes: normal and grazing incidence, TIR just
 below, at and above onset, eta 1, 1e-3 and 10, power 1e-4 and 200, saturated Fresnel clamps,
@@ -544,8 +546,23 @@ def _kernel_step(model, tex, d, hits, x, tx, ct):
     return _nonfinite_rows(y), _nonfinite_rows(jv), _nonfinite_rows(pull(ct)[0])
 
 
+@eqx.filter_jit
+def _pose_step(model, tex, d, hits, x, dn, dp, ds):
+    """The two-interface rows' pose tangents (:func:`diffenv.kernel.pose_tangents`) per parameter
+    set, along the geometry tangents ``dn``, ``dp`` ``(4, *rays, 3)`` and ``ds`` ``(4, 4)``."""
+    name, exit_mode = ("fresnel", "fresnel") if model.startswith("dispersion") else ("dielectric", "transmit")
+    cfg = (name, "bilinear", "reflect", int(tex.sizes[0]), 4, exit_mode, kernel.REL_EPS)
+    geo = (hits.position, jnp.asarray(KERNEL_SPHERE, d.dtype))
+
+    def one(prm):
+        c = kernel.Case(cfg, d, hits.normal, hits.mask, hits.inside, tex.table, prm, geo)
+        return kernel.pose_tangents(c, dn, dp, ds)[1]
+
+    return _nonfinite_rows(jax.vmap(one)(x))
+
+
 def sweep_kernel(n, model, dtype, fd_samples, seed):
-    rng = np.random.default_rng(seed)
+    rng, pose_rng = np.random.default_rng(seed), np.random.default_rng(seed + 1)
     p = max(n // KERNEL_RAYS, 1)
     dt = _dt(dtype)
     x = _kernel_sets(rng, model, p)
@@ -563,6 +580,11 @@ def sweep_kernel(n, model, dtype, fd_samples, seed):
         ct = rng.standard_normal((chunk,) + d.shape[1:])
         out = _kernel_step(model, tex, d, hits, *(jnp.asarray(a, dt) for a in (xs, tx, ct)))
         nf += np.asarray([int(np.asarray(o)[:valid].sum()) for o in out])
+        if model in KERNEL_TWO.values():  # the pose's tangents count with the JVPs
+            # Their own generator: the other draws (and so the rows' other counts) stay as they were.
+            dn, dp = (jnp.asarray(pose_rng.standard_normal((4, *d.shape)), dt) for _ in range(2))
+            ds = jnp.asarray(pose_rng.standard_normal((4, 4)), dt).at[3].set(0.0)  # one slot without the sphere's
+            nf[1] += int(np.asarray(_pose_step(model, tex, d, hits, jnp.asarray(xs, dt), dn, dp, ds))[:valid].sum())
     fd = None
     if dtype == "float64" and fd_samples:
         idx = rng.choice(p, min(fd_samples, p), replace=False)

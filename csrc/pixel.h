@@ -142,8 +142,13 @@ inline void shade_ray2(const Texture<T>& tex, const T* I_, const T* n_out, const
   const bool fresnel = model == kFresnel;
   const S w = fresnel ? fresnel_s(S(T(1)) + d, fres[0], fres[1], fres[2]) : S(0);
   S A3[3];  // the reflection's colour: for the Fresnel blend; glass reads it only at TIR
-  if (fresnel)
+  if (fresnel && gs == nullptr) {  // the texels read once for the three channels
+    T a3[3];
+    tex.read3(en.ta, a3);
+    for (int c = 0; c < 3; ++c) A3[c] = S(a3[c]);
+  } else if (fresnel) {
     for (int c = 0; c < 3; ++c) A3[c] = reflection_s(tex, en, gs, c);
+  }
   for (int c = 0; c < 3; ++c) {
     const S eta = seed(S(prm[c]), mslot, 0);
     const S e = inside ? inv_or_one(eta) : eta;

@@ -11,15 +11,17 @@ scale, the older one can run slower. Measured on the 2-core machine on 2026-12-2
 * the torus's geometry pass at 256² (float32, pure JAX; same script): 1.68 s -> 1.15 s the first
   call, 63.7 ms -> 13.7 ms steady;
 * the photo-like fit of ``benchmarks/physical_fits.py --only sphere_photo --fit "pose free"``
-  (the dielectric's two interfaces with the pose free, so the pure-JAX reference computes every
-  Jacobian, 2 views of 96² at 16 spp): 141-143 s with the default emitters, 186-193 s with the
-  older ones (at 4 spp the older ones were 7% faster).
+  (the dielectric's two interfaces with the pose free, 2 views of 96² at 16 spp), while the
+  pure-JAX reference computed every Jacobian: 141-143 s with the default emitters, 186-193 s with
+  the older ones (at 4 spp the older ones were 7% faster). Since the kernel computes its pose's
+  columns too (:func:`diffenv.kernel.pose_tangents`): 49.1 s with the older ones, 54.0 s without
+  (ad-hoc, a slow hour).
 
 So :data:`COMPILER_OPTIONS` (the older emitters) is applied only inside :func:`applied`, and
 :func:`fitting.fit` applies it where the fused kernel does the fit's per-pixel work
-(:func:`fitting.solve.kernel_fit`: no pose among the parameters it is given, a model and filter
-the kernel covers, every float array in the fit's float type, no lights, and a sphere or no
-geometry, or a torus or plane with one interface); the command line's fitted renders after such a
+(:func:`fitting.solve.kernel_fit`: a model and filter the kernel covers, every float array in
+the fit's float type, no lights, and a sphere or no geometry, or a torus or plane with one
+interface; a pose only with two interfaces through a sphere, where the kernel computes its columns); the command line's fitted renders after such a
 fit too; everywhere else diffenv's programs compile with JAX's defaults. Only on the jaxlib
 versions this was measured on (a newer jaxlib may not know the option: XLA refuses an unknown
 one). Where the user's own ``XLA_FLAGS`` set ``--xla_cpu_use_fusion_emitters`` (whatever its

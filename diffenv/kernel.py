@@ -70,6 +70,7 @@ __all__ = [
     "library_path",
     "mode",
     "normal_terms",
+    "has_pose_tangents",
     "param_vector",
     "pose_tangents",
     "shade_image",
@@ -285,6 +286,12 @@ def normal_terms(c: Case, target, sw) -> tuple[jax.Array, jax.Array, jax.Array]:
     return cost[0], g, H
 
 
+def has_pose_tangents(c: Case) -> bool:
+    """Whether :func:`pose_tangents` takes ``c``: two interfaces through a sphere, given rays, a
+    model that refracts (glass, Fresnel, dielectric)."""
+    return bool(c.geo) and not c.view and c.cfg[0] in ("glass", "fresnel", "dielectric")
+
+
 def pose_tangents(c: Case, dnormal, dposition, dsphere) -> tuple[jax.Array, jax.Array]:
     """The ``(H, W, 3)`` image of a two-interface :class:`Case` with given rays and its tangents
     ``(H, W, 3, K)`` along ``K <= 4`` tangents of the geometry, in one pass: ``dnormal`` and
@@ -295,7 +302,7 @@ def pose_tangents(c: Case, dnormal, dposition, dsphere) -> tuple[jax.Array, jax.
     The fits use it for a free pose (:func:`fitting.kernelterms.pose_columns`): the tangents come from the
     geometry pass's own JVP. Not differentiable itself.
     """
-    if c.view or not c.geo or c.cfg[0] not in ("glass", "fresnel", "dielectric"):
+    if not has_pose_tangents(c):
         raise ValueError("pose_tangents needs two interfaces through a sphere, given rays and a refracting model")
     K = dsphere.shape[0]
     if not 1 <= K <= 4:

@@ -36,9 +36,10 @@ def kernel_terms(material_fn, u, scene, gp, tex, t, sw, unravel):
     ``d r / d u = sw (e_c d colour_c / d prm A + colour_c d e_c / d u)``.
 
     With a pose (``geometry.*`` nuisance entries) the geometry pass is recomputed for the posed
-    object, the kernel gives the colours and their material columns there, and only the pose's
-    columns ``d colour / d u_pose`` (4 for a sphere) are the reference's forward derivatives
-    (:func:`pose_columns`): the reference carries those tangents alone, not all ``p``.
+    object, the kernel gives the colours and their material columns there, and the pose's columns
+    ``d colour / d u_pose`` (4 for a sphere) come from :func:`pose_columns`: the kernel's pose
+    tangents with two interfaces through a sphere, else the renderer's JVP with those tangents
+    alone (not all ``p``).
     """
     z0 = unravel(u)
     out = material_fn(z0)
@@ -109,7 +110,7 @@ def pose_columns(material_fn, u, unravel, case, scene, material, tex, pose):
         m = material_fn(unravel(v))
         return apply_pose(scene, {k: x for k, x in m[1].items() if k in pose})
 
-    if case.geo and not case.view and case.cfg[0] != "mirror" and len(idx) <= 4:
+    if kernel.has_pose_tangents(case) and len(idx) <= 4:
 
         def pass_of(v):
             s = posed_of(v)

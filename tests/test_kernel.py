@@ -589,6 +589,17 @@ def test_normal_terms_with_an_exposure_equal_the_reference_view_terms(monkeypatc
     for a, b in zip(got, want, strict=True):
         assert np.abs(np.asarray(b)).max() > 1e-3
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-13 * float(np.abs(b).max()))
+    # A pose given, not fitted (no entry of u): the kernel renders the posed object, and the terms
+    # are the reference's.
+    posed = lambda z: (material_fn(z)[0], {**material_fn(z)[1], "geometry.radius": jnp.asarray(1.05)})  # noqa: E731
+
+    def posed_terms(u):
+        return view_terms(posed, u, (scene, (gp, tex, target, w), unravel), False)
+
     monkeypatch.setenv(kernel.ENV, "auto")
-    posed = lambda z: (material_fn(z)[0], {"geometry.radius": jnp.asarray(1.0)})  # noqa: E731
     assert _kernel_terms(posed, u, scene, gp, tex, target, jnp.sqrt(w[..., 0]), unravel) is not None
+    got = jax.jit(lambda v: posed_terms(v))(u)
+    monkeypatch.setenv(kernel.ENV, "jax")
+    want = jax.jit(lambda v: posed_terms(v))(u)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-13 * float(np.abs(b).max()))

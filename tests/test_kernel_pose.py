@@ -68,11 +68,12 @@ def _reference_tangents(scene, params, tex, E):
     "model,exit,tir,filt,camera",
     [
         ("dispersion", "fresnel", "reflect", "bilinear", "outside"),
-        ("glass", "transmit", "black", "nearest", "inside"),
+        ("glass", "transmit", "black", "bilinear", "inside"),
         ("dielectric", "transmit", "black", "bilinear", "outside"),
         pytest.param("fresnel", "transmit", "reflect", "bilinear", "inside", marks=pytest.mark.slow),
         pytest.param("dielectric", "transmit", "reflect", "nearest", "inside", marks=pytest.mark.slow),
         pytest.param("glass", "transmit", "reflect", "bilinear", "outside", marks=pytest.mark.slow),
+        pytest.param("glass", "transmit", "black", "nearest", "outside", marks=pytest.mark.slow),
     ],
 )
 def test_float64_pose_tangents_equal_the_reference_jvp(model, exit, tir, filt, camera):
@@ -99,6 +100,38 @@ def test_float64_pose_tangents_equal_the_reference_jvp(model, exit, tir, filt, c
         np.testing.assert_allclose(one, tan[..., 2:3], rtol=1e-13, atol=1e-14 * max(1.0, float(np.abs(tan).max())))
 
 
+@pytest.mark.parametrize("model,exit", [("dielectric", "transmit"), ("dispersion", "fresnel")])
+def test_each_kind_of_geometry_tangent_equals_the_reference_jvp(model, exit):
+    """The target on its own, its four slots holding one kind of tangent each: the sphere's alone
+    (the inner hits move, the entry does not), the normals' alone (the entry's refraction and
+    reflection), the hit points' alone (where the traces start), and all three; against the
+    reference's JVP in the kernel's own inputs."""
+    scene = _scene(model, exit=exit)
+    tex = diffenv.prepare_texture(scene)
+    params = diffenv.make_params(scene.model, MATERIALS[model](jnp.asarray(ETAS["glass"])))
+    c = kernel.case(scene, params, diffenv.geometry_pass(scene), tex)
+    rng = np.random.default_rng(6)
+    dn, dp = (jnp.asarray(rng.standard_normal((4, *c.normal.shape))) for _ in range(2))
+    ds = jnp.asarray(rng.standard_normal((4, 4)))
+    keep = jnp.asarray([[0, 0, 1], [1, 0, 0], [0, 1, 0], [1, 1, 1]], jnp.float64)  # (normal, position, sphere) per slot
+    dn, dp, ds = dn * keep[:, 0, None, None, None, None], dp * keep[:, 1, None, None, None, None], ds * keep[:, 2, None]
+    _, tan = eqx.filter_jit(kernel.pose_tangents)(c, dn, dp, ds)
+
+    @eqx.filter_jit
+    def want(c, dn, dp, ds):
+        def image(n, pos, sph):
+            return reference(c.cfg, c.directions, n, c.mask, c.inside, c.table, (pos, sph), c.prm)
+
+        tangent = lambda a, b, e: jax.jvp(image, (c.normal, *c.geo), (a, b, e))[1]  # noqa: E731
+        return jax.vmap(tangent, out_axes=-1)(dn, dp, ds)
+
+    ref = want(c, dn, dp, ds)
+    rel = 3e-11 if model == "dielectric" else 1e-12
+    for k in range(4):
+        assert np.abs(np.asarray(ref[..., k])).max() > 1e-2, k  # each kind moves the image
+    np.testing.assert_allclose(tan, ref, rtol=1e-10, atol=rel * max(1.0, float(np.abs(ref).max())))
+
+
 def test_float32_pose_tangents_agree_with_the_float32_reference():
     """In float32 the kernel's tangents against the float32 reference's JVP of the same view. The
     bound is in ulps of the largest tangent: the eta sets' bound of tests/test_kernel_interfaces.py
@@ -117,7 +150,8 @@ def test_float32_pose_tangents_agree_with_the_float32_reference():
 
 
 def test_zero_tangents_give_zero_and_the_inputs_are_checked():
-    """Zero geometry tangents give exactly zero colour tangents; a mirror or one interface is refused."""
+    """Zero geometry tangents give exactly zero colour tangents; one interface, and more than
+    four tangents, are refused."""
     scene = _scene("dielectric", exit="transmit")
     tex = diffenv.prepare_texture(scene)
     params = diffenv.make_params(scene.model, MATERIALS["dielectric"](jnp.asarray(ETAS["glass"])))
@@ -133,6 +167,8 @@ def test_zero_tangents_give_zero_and_the_inputs_are_checked():
 
 
 def _pose_problem(model, interfaces, seed=5):
+    """A view's terms with eta, the exposure and the pose free (and for dispersion ``power``,
+    whose entries of ``u`` come after the pose's: the pose's offsets are exercised)."""
     scene = _scene(model, exit="transmit" if model != "dispersion" else "fresnel")
     scene = dataclasses.replace(scene, interfaces=interfaces)
     gp, tex = diffenv.geometry_pass(scene), diffenv.prepare_texture(scene)
@@ -141,15 +177,18 @@ def _pose_problem(model, interfaces, seed=5):
     w = jnp.asarray(rng.uniform(0.5, 1.0, size=(17, 21, 1)))
     z = {
         "eta": jnp.array([0.4, 0.41, 0.42]),
-        "exposure": jnp.array([0.1, 0.0, -0.1]),
         "geometry.center": jnp.array([0.05, -0.02, 0.1]),
         "geometry.radius": jnp.asarray(0.01),
     }
+    if model == "dielectric":
+        z["exposure"] = jnp.asarray(0.1)  # one gain for the three channels
+    else:
+        z["exposure"], z["power"] = jnp.array([0.1, 0.0, -0.1]), jnp.asarray(1.1)
     u, unravel = jax.flatten_util.ravel_pytree(z)
 
     def material_fn(z):
         eta = 0.5 + z["eta"] ** 2
-        m = diffenv.Dielectric(eta) if model == "dielectric" else diffenv.Dispersion(eta, 0.05, 1.2, 3.0)
+        m = diffenv.Dielectric(eta) if model == "dielectric" else diffenv.Dispersion(eta, 0.05, 1.2, jnp.exp(z["power"]))
         pose = {"geometry.center": z["geometry.center"], "geometry.radius": jnp.exp(z["geometry.radius"])}
         return m, {"exposure": jnp.exp(z["exposure"]), **pose}
 
@@ -205,7 +244,12 @@ def test_the_pose_gradient_matches_central_differences(monkeypatch):
 
     monkeypatch.setenv(kernel.ENV, "auto")
     gp = diffenv.geometry_pass(scene)
-    cost, g, _ = jax.jit(lambda v: view_terms(material_fn, v, (scene, (gp, tex, target, w), unravel)))(u)
+
+    def terms(v):
+        return view_terms(material_fn, v, (scene, (gp, tex, target, w), unravel))
+
+    assert "diffenv_shade2_tan" in str(jax.make_jaxpr(terms)(u))
+    cost, g, _ = jax.jit(terms)(u)
 
     def cost_at(v):
         planes = diffenv.render_planes(_posed(scene, v), params, None, tex)  # u = (centre, radius)
