@@ -172,6 +172,33 @@ inline void shade_ray2(const Texture<T>& tex, const T* I_, const T* n_out, const
   }
 }
 
+// One interface's colour of a hit ray (shade_ray: locate_ray and read_ray) written once for S,
+// with the geometry's tangents gs in its normal (shade_tan: a fit's free pose); jac gets the
+// colours' tangents (write_slots). A mirror shows the reflection; glass refracts (at TIR the
+// reflection, or black); Fresnel blends the two with the weight of d.
+template <typename S, typename T>
+inline void shade_ray1_tan(const Texture<T>& tex, const T* I_, const T* n_out, bool inside, const T* prm, int64_t model, bool black,
+                           T* col, T (*jac)[6], const GeoSeeds<T>* gs) {
+  const Entry<S, T> en(tex, I_, n_out, inside, gs);
+  const S *I = en.I, *N = en.N, &d = en.d;
+  const bool fresnel = model == kFresnel;
+  const S w = fresnel ? fresnel_s(S(T(1)) + d, S(prm[3]), S(prm[4]), S(prm[5])) : S(0);
+  for (int c = 0; c < 3; ++c) {
+    const S A = reflection_s(tex, en, gs, c);
+    S v = A;
+    if (model != kMirror) {
+      const S eta(prm[c]);
+      const S e = inside ? inv_or_one(eta) : eta;
+      S Tdir[3];
+      const bool tir = refract_s(I, N, e, d, Tdir);
+      v = tir ? (black ? S(0) : A) : lookup_s(tex, Tdir, c);
+      if (fresnel) v = w * A + (S(1) - w) * v;
+    }
+    col[c] = value(v);
+    if constexpr (!std::is_same_v<S, T>) write_slots(v, c, true, false, jac);
+  }
+}
+
 // shade_ray2's colours for the m <= 16 rays of one image row rr (from a camera, or given rays of
 // one sample; misses included: the background along the ray) into col: first each hit ray's
 // trace ray by ray (the refraction, and from outside the exit through the sphere, with its
@@ -384,6 +411,8 @@ inline void pixel_mean(const Texture<T>& tex, const Rays<T>& rays, const T* prm,
         shade_dielectric_ray<Dual<T>>(tex, ry.d, ry.n, ry.pos, ry.inside, prm, black, two, cr, jr, gs);
     } else if (second) {  // with jac: run() takes the colours alone a tile row at a time (two_row_colours)
       shade_ray2<Dual<T>>(tex, ry.d, ry.n, ry.pos, ry.inside, prm, model, black, two, cr, jr, gs);
+    } else if (gs != nullptr && !two.on && model != kSkybox) {  // shade_tan: one interface's hits
+      shade_ray1_tan<Dual<T>>(tex, ry.d, ry.n, ry.inside, prm, model, black, cr, jr, gs);
     } else {  // a miss of any model (its background), or a skybox or mirror hit: no derivative
       shade_ray(tex, ry.d, ry.n, ry.hit, ry.inside, prm, model, black, cr);
       if (jac != nullptr)

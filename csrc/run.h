@@ -104,7 +104,7 @@ ffi::Error run(ffi::ThreadPool& pool, const Rays<T>& rays, int64_t n, const Text
     });
     return ffi::Error::Success();
   }
-  if (jac != nullptr && !two.on && model != kDielectric) {
+  if (jac != nullptr && !two.on && model != kDielectric && rays.dN == nullptr) {
     // Colours and Jacobians, one interface: tile_jacobians (the taps located in vectorized loops).
     parallel_chunks(pool, nbands, [=](int64_t band) {
       const int64_t r0 = band * kTile, r1 = std::min(H, r0 + kTile);

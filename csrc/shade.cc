@@ -237,6 +237,28 @@ ffi::Error normal2_impl(ffi::ThreadPool pool, DIFFENV_IN(DT), ffi::Buffer<DT> po
   return normal_call(pool, in, &position, target, sw, cost, g, H, DIFFENV_ATTR_VALUES, two);
 }
 
+// The geometry's tangents with one interface (diffenv_shade_tan*): every target's inputs, then
+// dnormal (4, spp, P, 3), the tangents of the given rays' outward normals in four slots. Outputs
+// as shade2_tan. Any model (a skybox's colours have no normal: zero tangents).
+template <ffi::DataType DT>
+ffi::Error shade_tan_impl(ffi::ThreadPool pool, DIFFENV_IN(DT), ffi::Buffer<DT> dnormal, ffi::ResultBuffer<DT> out, ffi::ResultBuffer<DT> jac,
+                          DIFFENV_ATTR_PARAMS) {
+  using T = ffi::NativeType<DT>;
+  Inputs<DT> in{DIFFENV_IN_ARGS};
+  const Attrs a = DIFFENV_ATTR_VALUES;
+  Texture<T> tex{};
+  Rays<T> rays{};
+  int64_t n = 0;
+  ffi::Error e = texture_and_rays(in, static_cast<ffi::Buffer<DT>*>(nullptr), a, tex, rays, n);
+  if (e.failure()) return e;
+  if (rays.camera) return ffi::Error::InvalidArgument("diffenv_shade_tan: the rays must be given");
+  if (dnormal.element_count() != size_t(12 * n)) return ffi::Error::InvalidArgument("diffenv_shade_tan: dnormal must be (4, spp, P, 3)");
+  rays.dN = dnormal.typed_data();  // dP stays null: one interface reads no hit point
+  rays.n = n;
+  return run(pool, rays, n, tex, in.params.typed_data(), in.params.element_count(), out->typed_data(), out->element_count(), jac->typed_data(),
+             jac->element_count(), a, Two<T>{});
+}
+
 // The pose's tangents with two interfaces (diffenv_shade2_tan*): the shade2 target's inputs, then
 // dnormal and dposition (4, spp, P, 3), the tangents of the given rays' outward normals and hit
 // points in four slots, and dsphere (4, 4), the sphere's (centre, radius) tangents in those slots;
@@ -367,3 +389,9 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShade2TanF32, shade2_tan_impl<ffi::F32>,
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShade2TanF64, shade2_tan_impl<ffi::F64>,
                               DIFFENV_ARGS(ffi::F64) DIFFENV_TAN(ffi::F64).Ret<ffi::Buffer<ffi::F64>>().Ret<ffi::Buffer<ffi::F64>>()
                                   DIFFENV_TWO_ATTRS);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShadeTanF32, shade_tan_impl<ffi::F32>,
+                              DIFFENV_ARGS(ffi::F32).Arg<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()
+                                  DIFFENV_ATTRS);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffenvShadeTanF64, shade_tan_impl<ffi::F64>,
+                              DIFFENV_ARGS(ffi::F64).Arg<ffi::Buffer<ffi::F64>>().Ret<ffi::Buffer<ffi::F64>>().Ret<ffi::Buffer<ffi::F64>>()
+                                  DIFFENV_ATTRS);

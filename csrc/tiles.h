@@ -83,15 +83,15 @@ struct Rays {
   T eye[3], basis[9], th, aspect;
   Sphere<T> sphere;      // t_min 0
   int64_t W, H;
-  // shade2_tan: the geometry's tangents of the given rays, (4, n, 3) each (the normal's and the
-  // hit point's; null otherwise), and n.
+  // shade_tan, shade2_tan: the geometry's tangents of the given rays, (4, n, 3) each (the
+  // normal's and the hit point's; dP null for one interface, dN null otherwise), and n.
   const T *dN = nullptr, *dP = nullptr;
   int64_t n = 0;
 
   // Ray k's tangents (dN not null).
   inline void tangents(int64_t k, GeoSeeds<T>& gs) const {
     for (int j = 0; j < 4; ++j)
-      for (int i = 0; i < 3; ++i) gs.dn[j][i] = dN[3 * (j * n + k) + i], gs.dp[j][i] = dP[3 * (j * n + k) + i];
+      for (int i = 0; i < 3; ++i) gs.dn[j][i] = dN[3 * (j * n + k) + i], gs.dp[j][i] = dP == nullptr ? T(0) : dP[3 * (j * n + k) + i];
   }
 
   inline void get(int64_t k, Ray<T>& ry) const {

@@ -21,7 +21,7 @@ So :data:`COMPILER_OPTIONS` (the older emitters) is applied only inside :func:`a
 :func:`fitting.fit` applies it where the fused kernel does the fit's per-pixel work
 (:func:`fitting.solve.kernel_fit`: a model and filter the kernel covers, every float array in
 the fit's float type, no lights, and a sphere or no geometry, or a torus or plane with one
-interface; a pose only with two interfaces through a sphere, where the kernel computes its columns); the command line's fitted renders after such a
+interface; a pose only with two interfaces through a sphere, as measured); the command line's fitted renders after such a
 fit too; everywhere else diffenv's programs compile with JAX's defaults. Only on the jaxlib
 versions this was measured on (a newer jaxlib may not know the option: XLA refuses an unknown
 one). Where the user's own ``XLA_FLAGS`` set ``--xla_cpu_use_fusion_emitters`` (whatever its

@@ -20,9 +20,9 @@ carry tangents (the fits, with a given geometry pass and texture) the kernel als
 d colour / d parameters, written from the reference's derivative conventions (``csrc/shade.cc``;
 they agree with the reference's automatic derivatives to rounding, ``tests/test_kernel.py``).
 Where the rays, normals, texels, the camera or the sphere carry tangents, the tangent is the
-reference's JVP. For a fit's free pose with two interfaces through a sphere,
-:func:`pose_tangents` carries up to four tangents of the normals, hit points and sphere through
-the kernel in one pass (``fitting.kernelterms`` calls it directly, not through the JVP). Forward
+reference's JVP. For a fit's free pose, :func:`pose_tangents` carries tangents of the normals
+(and with two interfaces through a sphere, of the hit points and the sphere) through the kernel,
+four per pass (``fitting.kernelterms`` calls it directly, not through the JVP). Forward
 and reverse mode work either way. Under ``vmap`` the call runs once per batch element.
 """
 
@@ -92,6 +92,8 @@ _SYMBOLS = {
     "diffenv_shade2_jac_f64": "DiffenvShade2JacF64",
     "diffenv_normal2_f32": "DiffenvNormal2F32",
     "diffenv_normal2_f64": "DiffenvNormal2F64",
+    "diffenv_shade_tan_f32": "DiffenvShadeTanF32",
+    "diffenv_shade_tan_f64": "DiffenvShadeTanF64",
     "diffenv_shade2_tan_f32": "DiffenvShade2TanF32",
     "diffenv_shade2_tan_f64": "DiffenvShade2TanF64",
 }
@@ -287,40 +289,52 @@ def normal_terms(c: Case, target, sw) -> tuple[jax.Array, jax.Array, jax.Array]:
 
 
 def has_pose_tangents(c: Case) -> bool:
-    """Whether :func:`pose_tangents` takes ``c``: two interfaces through a sphere, given rays, a
-    model that refracts (glass, Fresnel, dielectric)."""
-    return bool(c.geo) and not c.view and c.cfg[0] in ("glass", "fresnel", "dielectric")
+    """Whether :func:`pose_tangents` takes ``c``: given rays (a geometry pass), with one interface
+    or with two through a sphere (a refracting model)."""
+    return not c.view and (not c.geo or c.cfg[0] in ("glass", "fresnel", "dielectric"))
 
 
-def pose_tangents(c: Case, dnormal, dposition, dsphere) -> tuple[jax.Array, jax.Array]:
-    """The ``(H, W, 3)`` image of a two-interface :class:`Case` with given rays and its tangents
-    ``(H, W, 3, K)`` along ``K <= 4`` tangents of the geometry, in one pass: ``dnormal`` and
-    ``dposition`` ``(K, spp, H, W, 3)``, the tangents of the pass's outward normals and hit points,
+def pose_tangents(c: Case, dnormal, dposition=None, dsphere=None) -> tuple[jax.Array, jax.Array]:
+    """The ``(H, W, 3)`` image of a :class:`Case` with given rays and its tangents ``(H, W, 3, K)``
+    along ``K`` tangents of the geometry: ``dnormal`` ``(K, spp, H, W, 3)``, the tangents of the
+    pass's outward normals, and with two interfaces ``dposition`` (same shape), of its hit points,
     and ``dsphere`` ``(K, 4)``, of the sphere's centre and radius (the directions, the texture and
-    the parameters held). These are the forward derivatives of the reference's image, as
-    ``jax.jvp`` of :func:`image` gives them with those tangents (``tests/test_kernel_pose.py``).
-    The fits use it for a free pose (:func:`fitting.kernelterms.pose_columns`): the tangents come from the
-    geometry pass's own JVP. Not differentiable itself.
+    the parameters held; one interface reads no hit point). These are the forward derivatives of
+    the reference's image, as ``jax.jvp`` of :func:`image` gives them with those tangents
+    (``tests/test_kernel_pose.py``): the ``shade_tan`` and ``shade2_tan`` targets carry four
+    tangents per pass through the per-ray dual numbers, so ``K > 4`` takes ``ceil(K / 4)`` passes.
+    The fits use it for a free pose (:func:`fitting.kernelterms.pose_columns`): the tangents come
+    from the geometry pass's own JVP. Not differentiable itself.
+
+    Raises ``ValueError`` where :func:`has_pose_tangents` is false, or two interfaces lack
+    ``dposition`` or ``dsphere``.
     """
     if not has_pose_tangents(c):
-        raise ValueError("pose_tangents needs two interfaces through a sphere, given rays and a refracting model")
-    K = dsphere.shape[0]
-    if not 1 <= K <= 4:
-        raise ValueError(f"pose_tangents takes 1 to 4 tangents, got {K}")
+        raise ValueError("pose_tangents needs given rays, and with two interfaces a sphere and a refracting model")
+    two = bool(c.geo)
+    if two and (dposition is None or dsphere is None):
+        raise ValueError("pose_tangents with two interfaces needs dposition and dsphere")
     dtype = np.dtype(c.prm.dtype)
     inputs, attrs, pixels = _given_inputs(c.cfg, c.directions, c.normal, c.mask, c.inside, c.table, c.geo, c.prm)
     n = int(np.prod(pixels, dtype=np.int64))
-    spp = c.directions.shape[0]
-
-    def slots(t, tail):  # (K, ...) -> (4, ...) with zero tangents in the unused slots
-        t = jnp.asarray(t, dtype).reshape(K, *tail)
-        return jnp.concatenate([t, jnp.zeros((4 - K, *tail), dtype)]) if K < 4 else t
-
-    extra = (slots(dnormal, (spp, n, 3)), slots(dposition, (spp, n, 3)), slots(dsphere, (4,)))
+    spp, K = c.directions.shape[0], dnormal.shape[0]
+    if K < 1:
+        raise ValueError("pose_tangents needs at least one tangent")
     outs = [jax.ShapeDtypeStruct((n, 3), dtype), jax.ShapeDtypeStruct((n, 3, 6), dtype)]
     call = jax.ffi.ffi_call(_target("shade_tan", c.cfg, dtype), outs, vmap_method="sequential")
-    img, tan = call(*inputs, *extra, **attrs)
-    return img.reshape(*pixels, 3), tan[..., :K].reshape(*pixels, 3, K)
+
+    def slots(t, tail, k0):  # tangents k0 .. k0 + 3 as (4, ...), zeros past K
+        t = jnp.asarray(t, dtype).reshape(K, *tail)[k0 : k0 + 4]
+        return jnp.concatenate([t, jnp.zeros((4 - t.shape[0], *tail), dtype)]) if t.shape[0] < 4 else t
+
+    img, parts = None, []
+    for k0 in range(0, K, 4):
+        extra = [slots(dnormal, (spp, n, 3), k0)]
+        if two:
+            extra += [slots(dposition, (spp, n, 3), k0), slots(dsphere, (4,), k0)]
+        img, tan = call(*inputs, *extra, **attrs)
+        parts.append(tan[..., : min(4, K - k0)])
+    return img.reshape(*pixels, 3), jnp.concatenate(parts, axis=-1).reshape(*pixels, 3, K)
 
 
 def shade_image(model: str, filter: str, tir: str, texture, directions, hits, eta, bias, scale, power):

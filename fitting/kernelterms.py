@@ -3,9 +3,8 @@
 :func:`kernel_terms` returns ``(cost, J^T r, J^T J)`` of one view from the kernel's one pass over
 the pixels where :func:`diffenv.kernel.case` covers the view, with the exposure's and the pose's
 columns added here; ``None`` sends the view to the reference's forward derivatives.
-:func:`pose_columns` gives the pose's columns: by the kernel's pose tangents
-(:func:`diffenv.kernel.pose_tangents`) for two interfaces through a sphere, else by the
-renderer's JVP.
+:func:`pose_columns` gives the pose's columns, by the kernel's pose tangents
+(:func:`diffenv.kernel.pose_tangents`).
 """
 
 from __future__ import annotations
@@ -37,9 +36,8 @@ def kernel_terms(material_fn, u, scene, gp, tex, t, sw, unravel):
 
     With a pose (``geometry.*`` nuisance entries) the geometry pass is recomputed for the posed
     object, the kernel gives the colours and their material columns there, and the pose's columns
-    ``d colour / d u_pose`` (4 for a sphere) come from :func:`pose_columns`: the kernel's pose
-    tangents with two interfaces through a sphere, else the renderer's JVP with those tangents
-    alone (not all ``p``).
+    ``d colour / d u_pose`` (4 for a sphere) come from :func:`pose_columns`, the kernel's pose
+    tangents.
     """
     z0 = unravel(u)
     out = material_fn(z0)
@@ -75,7 +73,7 @@ def kernel_terms(material_fn, u, scene, gp, tex, t, sw, unravel):
     e, B = gain_of(u), jax.jacfwd(gain_of)(u)  # (3,), (3, p)
     img, J6 = kernel.image_and_jacobian(case)  # (H, W, 3), (H, W, 3, 6)
     Jc = J6 @ A  # (H, W, 3, p): d colour / d u
-    cols = pose_columns(material_fn, u, unravel, case, scene, material, tex, pose) if pose else None
+    cols = pose_columns(material_fn, u, unravel, case, scene, pose) if pose else None
     if cols is not None:
         Jc = Jc.at[..., cols[0]].add(cols[1])
     r = sw[..., None] * (e * img - t)
@@ -83,16 +81,16 @@ def kernel_terms(material_fn, u, scene, gp, tex, t, sw, unravel):
     return 0.5 * jnp.sum(r * r), jnp.einsum("hwcp,hwc->p", J, r), jnp.einsum("hwcp,hwcq->pq", J, J)
 
 
-def pose_columns(material_fn, u, unravel, case, scene, material, tex, pose):
+def pose_columns(material_fn, u, unravel, case, scene, pose):
     """``(idx, cols)``: the entries ``idx`` of ``u`` that the pose names ``pose`` hold and
     ``cols`` ``(H, W, 3, len(idx))``, d colour / d u along them with the material held at its
     value; ``None`` where ``u`` holds no pose entry (a pose given, not fitted).
 
     Forward mode, one tangent per pose entry: the geometry pass's own JVP gives the tangents of
-    the normals, hit points and sphere, and for two interfaces through a sphere (at most 4
-    tangents: its centre and radius) the kernel carries them through the shading in one pass
-    (:func:`diffenv.kernel.pose_tangents`); otherwise the renderer's JVP does (the kernel's custom
-    JVP hands such tangents to the reference).
+    the normals (with two interfaces through a sphere, of the hit points and the sphere too), and
+    the kernel carries them through the shading, four per pass
+    (:func:`diffenv.kernel.pose_tangents`). ``case`` is the kernel's case of the posed view (given
+    rays: :func:`kernel_terms` recomputes the pass).
     """
     from diffenv.kernelcall import sphere_vector
 
@@ -110,20 +108,12 @@ def pose_columns(material_fn, u, unravel, case, scene, material, tex, pose):
         m = material_fn(unravel(v))
         return apply_pose(scene, {k: x for k, x in m[1].items() if k in pose})
 
-    if kernel.has_pose_tangents(case) and len(idx) <= 4:
-
-        def pass_of(v):
-            s = posed_of(v)
-            gp = diffenv.geometry_pass(s)
-            return gp.hits.normal, gp.hits.position, sphere_vector(s.geometry)
-
-        _, (dn, dpos, dsph) = jax.vmap(lambda e: jax.jvp(pass_of, (u,), (e,)), out_axes=(None, 0))(eye)
-        dtype = case.prm.dtype
-        _, cols = kernel.pose_tangents(case, dn.astype(dtype), dpos.astype(dtype), dsph.astype(dtype))
-        return idx, cols
-
-    def colour(v):
+    def pass_of(v):
         s = posed_of(v)
-        return jnp.stack(diffenv.render_planes(s, material, diffenv.geometry_pass(s), tex), axis=-1)
+        gp = diffenv.geometry_pass(s)
+        return gp.hits.normal, gp.hits.position, sphere_vector(s.geometry) if case.geo else jnp.zeros(4)
 
-    return idx, jax.vmap(lambda e: jax.jvp(colour, (u,), (e,))[1], out_axes=-1)(eye)
+    _, (dn, dpos, dsph) = jax.vmap(lambda e: jax.jvp(pass_of, (u,), (e,)), out_axes=(None, 0))(eye)
+    dtype = case.prm.dtype
+    _, cols = kernel.pose_tangents(case, dn.astype(dtype), dpos.astype(dtype), dsph.astype(dtype))
+    return idx, cols

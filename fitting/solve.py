@@ -48,10 +48,10 @@ def kernel_fit(scenes: Sequence[diffenv.Scene], model: str, names: Sequence[str]
     in float32), and a sphere or no geometry, or with one interface a torus or a plane (their hits
     found by the reference, once per view). A mesh counts as not: its hit search is the
     reference's, and its cost was not measured under both options. A pose among the names (the
-    nuisance parameters other than ``exposure``: they move the rays) needs a sphere with two
-    interfaces and a refracting model in every scene, where the kernel computes the pose's
-    columns too (:func:`diffenv.kernel.pose_tangents`); with one interface the reference
-    computes them, and that fit compiles with JAX's defaults.
+    nuisance parameters other than ``exposure``: they move the rays; the kernel computes their
+    columns, :func:`diffenv.kernel.pose_tangents`) needs a sphere with two interfaces and a
+    refracting model in every scene: the case measured under both options. Other posed fits
+    compile with JAX's defaults.
 
     :func:`fit` compiles its programs with :data:`diffenv.compileopts.COMPILER_OPTIONS` where this
     holds (see :mod:`diffenv.compileopts` for the measurements behind the rule).

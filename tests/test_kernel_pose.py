@@ -1,8 +1,10 @@
-"""The fused kernel's pose tangents (``diffenv.kernel.pose_tangents``, the ``shade2_tan`` target)
-and the fit's pose columns built on them (``fitting.normal.view_terms`` with a free pose).
+"""The fused kernel's pose tangents (``diffenv.kernel.pose_tangents``, the ``shade_tan`` and
+``shade2_tan`` targets) and the fit's pose columns built on them (``fitting.normal.view_terms``
+with a free pose).
 
-With two interfaces through a sphere, a free pose (its centre and radius) moves the first hits,
-the normals there and every inner hit. The kernel carries four tangents of the normals, hit
+With one interface a free pose moves the normals at the first hits; with two interfaces through
+a sphere (its centre and radius) it moves the first hits, the normals there and every inner hit.
+The kernel carries four tangents of the normals, hit
 points and sphere through the same per-ray code as its material Jacobian (dual numbers, the
 reference's derivative conventions at the guards), so in float64 its tangents equal the
 reference's ``jax.jvp`` to rounding relative to their largest entry (1e-12; 3e-11 for the
@@ -100,6 +102,66 @@ def test_float64_pose_tangents_equal_the_reference_jvp(model, exit, tir, filt, c
         np.testing.assert_allclose(one, tan[..., 2:3], rtol=1e-13, atol=1e-14 * max(1.0, float(np.abs(tan).max())))
 
 
+ONE = {"mirror": lambda eta: diffenv.Mirror(), **MATERIALS}
+
+
+@pytest.mark.parametrize(
+    "model,tir,filt,camera",
+    [
+        ("mirror", "reflect", "bilinear", "outside"),
+        ("dispersion", "reflect", "bilinear", "outside"),
+        ("glass", "black", "bilinear", "inside"),
+        ("dielectric", "reflect", "bilinear", "outside"),
+        pytest.param("fresnel", "black", "nearest", "inside", marks=pytest.mark.slow),
+    ],
+)
+def test_one_interface_pose_tangents_equal_the_reference_jvp(model, tir, filt, camera):
+    """One interface (``shade_tan``: the normals' tangents alone; a hit point moves no colour):
+    the three eta regimes, against ``jax.jvp`` of the reference through the same pass."""
+    scene = _scene(model, camera == "inside", filt=filt, tir=tir)
+    scene = dataclasses.replace(scene, interfaces=1)
+    tex = diffenv.prepare_texture(scene)
+    E = jnp.asarray(np.random.default_rng(9).standard_normal((4, 4)))
+    for regime, eta in ETAS.items():
+        params = diffenv.make_params(scene.model, ONE[model](jnp.asarray(eta)))
+        img, tan = _kernel_tangents(scene, params, tex, E)
+        want_img, want = _reference_tangents(scene, params, tex, E)
+        assert np.all(np.isfinite(tan))
+        if filt == "bilinear" and regime == "glass":
+            assert np.abs(want).max() > 1.0
+        np.testing.assert_allclose(img, want_img, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(tan, want, rtol=1e-10, atol=1e-12 * max(1.0, float(np.abs(want).max())))
+
+
+def test_a_torus_pose_takes_two_passes_and_equals_the_reference(monkeypatch):
+    """A torus's pose has five entries (centre, major, minor): the kernel's four slots take two
+    passes. The fit's terms against the reference's."""
+    scene = dataclasses.replace(_scene("dispersion"), interfaces=1, geometry=diffenv.Torus((0.0, 0.1, 0.0), (0.3, 1.0, 0.2), 1.0, 0.4))
+    gp, tex = diffenv.geometry_pass(scene), diffenv.prepare_texture(scene)
+    rng = np.random.default_rng(10)
+    target = jnp.asarray(rng.uniform(size=(17, 21, 3)))
+    w = jnp.ones((17, 21, 1))
+    z = {"eta": jnp.array([0.66, 0.67, 0.68]), "geometry.center": jnp.array([0.0, 0.1, 0.0]), "geometry.major": jnp.asarray(0.0)}
+    z["geometry.minor"] = jnp.asarray(np.log(0.4))
+    u, unravel = jax.flatten_util.ravel_pytree(z)
+
+    def material_fn(z):
+        pose = {"geometry.center": z["geometry.center"], "geometry.major": jnp.exp(z["geometry.major"])}
+        return diffenv.Dispersion(z["eta"], 0.05, 1.2, 3.0), {**pose, "geometry.minor": jnp.exp(z["geometry.minor"])}
+
+    def terms(v):
+        return view_terms(material_fn, v, (scene, (gp, tex, target, w), unravel), True)
+
+    monkeypatch.setenv(kernel.ENV, "auto")
+    assert str(jax.make_jaxpr(lambda v: terms(v))(u)).count("diffenv_shade_tan") == 2
+    got = jax.jit(lambda v: terms(v))(u)
+    monkeypatch.setenv(kernel.ENV, "jax")
+    want = jax.jit(lambda v: terms(v))(u)
+    for a, b in zip(got, want, strict=True):
+        assert np.abs(np.asarray(b)).max() > 1e-3
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * float(np.abs(b).max()))
+
+
 @pytest.mark.parametrize("model,exit", [("dielectric", "transmit"), ("dispersion", "fresnel")])
 def test_each_kind_of_geometry_tangent_equals_the_reference_jvp(model, exit):
     """The target on its own, its four slots holding one kind of tangent each: the sphere's alone
@@ -150,20 +212,22 @@ def test_float32_pose_tangents_agree_with_the_float32_reference():
 
 
 def test_zero_tangents_give_zero_and_the_inputs_are_checked():
-    """Zero geometry tangents give exactly zero colour tangents; one interface, and more than
-    four tangents, are refused."""
+    """Zero geometry tangents give exactly zero colour tangents; rays from a view (no pass), and
+    two interfaces without the hit points' and sphere's tangents, are refused."""
     scene = _scene("dielectric", exit="transmit")
     tex = diffenv.prepare_texture(scene)
     params = diffenv.make_params(scene.model, MATERIALS["dielectric"](jnp.asarray(ETAS["glass"])))
     _, tan = _kernel_tangents(scene, params, tex, jnp.zeros((2, 4)))
     assert np.all(np.asarray(tan) == 0.0)
-    one = dataclasses.replace(scene, interfaces=1)
-    c = kernel.case(one, params, diffenv.geometry_pass(one), tex)
-    with pytest.raises(ValueError, match="two interfaces"):
-        kernel.pose_tangents(c, *_pass_tangents(one, jnp.eye(4)))
-    c2 = kernel.case(scene, params, diffenv.geometry_pass(scene), tex)
-    with pytest.raises(ValueError, match="1 to 4 tangents"):
-        kernel.pose_tangents(c2, *_pass_tangents(scene, jnp.eye(5, 4)))
+    dn, dp, ds = _pass_tangents(scene, jnp.eye(4))
+    c = kernel.case(scene, params, diffenv.geometry_pass(scene), tex)
+    with pytest.raises(ValueError, match="needs dposition and dsphere"):
+        kernel.pose_tangents(c, dn)
+    one = dataclasses.replace(scene, interfaces=1, camera=scene.camera.with_spp(1))
+    view = kernel.case(one, params, None, tex)
+    assert view is not None and view.view
+    with pytest.raises(ValueError, match="given rays"):
+        kernel.pose_tangents(view, dn)
 
 
 def _pose_problem(model, interfaces, seed=5):
@@ -203,12 +267,12 @@ def _pose_problem(model, interfaces, seed=5):
     [
         ("dielectric", 2, "diffenv_shade2_tan"),
         pytest.param("dispersion", 2, "diffenv_shade2_tan", marks=pytest.mark.slow),
-        ("dispersion", 1, "diffenv_shade_jac"),
+        ("dispersion", 1, "diffenv_shade_tan"),
     ],
 )
 def test_view_terms_with_a_free_pose_equal_the_reference(monkeypatch, model, interfaces, target):
-    """The fit's terms with the exposure and the pose free: the kernel's material columns and (two
-    interfaces) its pose tangents, or (one) the reference's pose columns, against the reference's
+    """The fit's terms with the exposure and the pose free, the kernel's material columns and pose
+    tangents (two interfaces ``shade2_tan``, one ``shade_tan``), against the reference's
     ``view_terms`` with every tangent through the renderer."""
     terms, u = _pose_problem(model, interfaces)
     monkeypatch.setenv(kernel.ENV, "auto")
