@@ -184,13 +184,16 @@ inline void shade_ray1_tan(const Texture<T>& tex, const T* I_, const T* n_out, b
   const bool fresnel = model == kFresnel;
   const S w = fresnel ? fresnel_s(S(T(1)) + d, S(prm[3]), S(prm[4]), S(prm[5])) : S(0);
   for (int c = 0; c < 3; ++c) {
-    const S A = reflection_s(tex, en, gs, c);
-    S v = A;
-    if (model != kMirror) {
+    S v;
+    if (model == kMirror) {
+      v = reflection_s(tex, en, gs, c);
+    } else {
       const S eta(prm[c]);
       const S e = inside ? inv_or_one(eta) : eta;
       S Tdir[3];
       const bool tir = refract_s(I, N, e, d, Tdir);
+      // The reflection is read where the colour uses it (needs_a): the blend, or TIR shown.
+      const S A = fresnel || (tir && !black) ? reflection_s(tex, en, gs, c) : S(0);
       v = tir ? (black ? S(0) : A) : lookup_s(tex, Tdir, c);
       if (fresnel) v = w * A + (S(1) - w) * v;
     }
@@ -380,8 +383,10 @@ inline void shade_dielectric_ray(const Texture<T>& tex, const T* I_, const T* n_
 // not null, of their Jacobian: shade_dielectric_ray for a hit of the dielectric, shade_ray2 (with
 // dual numbers) for a hit of glass or Fresnel with two interfaces, else shade_ray (misses
 // included: their colour is the background along the ray, with zero derivative). What comes here
-// (run, band_jacobians): the dielectric, and with jac two interfaces; one interface's colours and
-// Jacobians, and two interfaces' colours alone, are the tiles' and tile rows'. rr: null, or
+// (run, band_jacobians): the dielectric, with jac two interfaces, and rays with the geometry's
+// tangents (shade_tan, shade2_tan: gs seeds the hits, one interface's through shade_ray1_tan);
+// one interface's other colours and Jacobians, and two interfaces' colours alone, are the tiles'
+// and tile rows'. rr: null, or
 // with rays from a camera (spp 1) the pixel's image row from Rays::row, the pixel in lane `lane`
 // (the rays of a row computed at once, in vectorized loops, not one call per pixel).
 template <typename T>
@@ -400,7 +405,7 @@ inline void pixel_mean(const Texture<T>& tex, const Rays<T>& rays, const T* prm,
     T cr[3], jr[3][6];
     GeoSeeds<T> seeds;
     const GeoSeeds<T>* gs = nullptr;
-    if (rays.dN != nullptr && rr == nullptr && ry.hit) {  // shade2_tan: the geometry's tangents
+    if (rays.dN != nullptr && rr == nullptr && ry.hit) {  // shade_tan, shade2_tan: the geometry's tangents
       rays.tangents(s * P + p, seeds);
       gs = &seeds;
     }
@@ -413,7 +418,7 @@ inline void pixel_mean(const Texture<T>& tex, const Rays<T>& rays, const T* prm,
       shade_ray2<Dual<T>>(tex, ry.d, ry.n, ry.pos, ry.inside, prm, model, black, two, cr, jr, gs);
     } else if (gs != nullptr && !two.on && model != kSkybox) {  // shade_tan: one interface's hits
       shade_ray1_tan<Dual<T>>(tex, ry.d, ry.n, ry.inside, prm, model, black, cr, jr, gs);
-    } else {  // a miss of any model (its background), or a skybox or mirror hit: no derivative
+    } else {  // a miss of any model (its background), or a skybox or (without gs) mirror hit: no derivative
       shade_ray(tex, ry.d, ry.n, ry.hit, ry.inside, prm, model, black, cr);
       if (jac != nullptr)
         for (int c = 0; c < 3; ++c)

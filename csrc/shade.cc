@@ -14,8 +14,9 @@
 // direction can differ by an ulp (docs/conventions.md §6.2). The Jacobian targets also return d colour / d params, the
 // derivatives the reference's automatic differentiation gives (diffenv.kernel uses them when only
 // the material parameters carry tangents, as in the fits; other tangents take the reference's JVP).
-// The pose target (diffenv_shade2_tan*, two interfaces) carries four tangents of the normals, hit
-// points and sphere instead, for a fit's free pose (diffenv.kernel.pose_tangents).
+// The pose targets (diffenv_shade_tan*, one interface: the normals; diffenv_shade2_tan*, two: the
+// normals, hit points and sphere) carry four tangents of the geometry instead, for a fit's free
+// pose (diffenv.kernel.pose_tangents).
 //
 // Inputs (n = spp * P rays, P pixels):
 //   dirs (spp, P, 3), normal (spp, P, 3) outward unit normals, mask (spp, P) and inside (spp, P)

@@ -49,7 +49,7 @@ def ray_inputs(directions, normal, mask, inside):
 
 
 def target_name(kind: str, cfg, dtype) -> str:
-    """The target's name: ``kind`` is ``shade``, ``shade_jac``, ``normal`` or ``shade_tan`` (two interfaces only); ``cfg`` with the
+    """The target's name: ``kind`` is ``shade``, ``shade_jac``, ``normal`` or ``shade_tan``; ``cfg`` with the
     two-interface fields takes the ``2`` variant."""
     two = "2" if len(cfg) > 4 else ""
     head, _, tail = kind.partition("_")

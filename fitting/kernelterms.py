@@ -111,7 +111,9 @@ def pose_columns(material_fn, u, unravel, case, scene, pose):
     def pass_of(v):
         s = posed_of(v)
         gp = diffenv.geometry_pass(s)
-        return gp.hits.normal, gp.hits.position, sphere_vector(s.geometry) if case.geo else jnp.zeros(4)
+        if not case.geo:  # one interface: the normals' tangents alone
+            return gp.hits.normal, jnp.zeros(()), jnp.zeros(())
+        return gp.hits.normal, gp.hits.position, sphere_vector(s.geometry)
 
     _, (dn, dpos, dsph) = jax.vmap(lambda e: jax.jvp(pass_of, (u,), (e,)), out_axes=(None, 0))(eye)
     dtype = case.prm.dtype

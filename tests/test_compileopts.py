@@ -241,7 +241,8 @@ def test_kernel_fit_agrees_with_the_kernels_use(monkeypatch, case, scene_kw, fit
     """kernel_fit says what the fit does: whether fitting.normal's kernel terms serve its normal
     equations (a spy on _kernel_terms), and whether its worker compiles inside applied() (seen
     from the progress callback, which runs there). With one interface and a pose the kernel
-    serves the material's columns, the reference the pose's: that fit keeps JAX's defaults."""
+    serves the terms, pose included, but that fit's options were not measured: it keeps JAX's
+    defaults."""
     import diffenv
     import fitting
     from diffenv import kernel

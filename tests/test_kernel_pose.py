@@ -69,7 +69,8 @@ def _reference_tangents(scene, params, tex, E):
 @pytest.mark.parametrize(
     "model,exit,tir,filt,camera",
     [
-        ("dispersion", "fresnel", "reflect", "bilinear", "outside"),
+        # The Fresnel exit through shade_ray2 runs in the default run in the test of each kind.
+        pytest.param("dispersion", "fresnel", "reflect", "bilinear", "outside", marks=pytest.mark.slow),
         ("glass", "transmit", "black", "bilinear", "inside"),
         ("dielectric", "transmit", "black", "bilinear", "outside"),
         pytest.param("fresnel", "transmit", "reflect", "bilinear", "inside", marks=pytest.mark.slow),
@@ -102,7 +103,7 @@ def test_float64_pose_tangents_equal_the_reference_jvp(model, exit, tir, filt, c
         np.testing.assert_allclose(one, tan[..., 2:3], rtol=1e-13, atol=1e-14 * max(1.0, float(np.abs(tan).max())))
 
 
-ONE = {"mirror": lambda eta: diffenv.Mirror(), **MATERIALS}
+ONE = {"mirror": lambda eta: diffenv.Mirror(), "skybox": lambda eta: diffenv.Skybox(), **MATERIALS}
 
 
 @pytest.mark.parametrize(
@@ -113,6 +114,7 @@ ONE = {"mirror": lambda eta: diffenv.Mirror(), **MATERIALS}
         ("glass", "black", "bilinear", "inside"),
         ("dielectric", "reflect", "bilinear", "outside"),
         pytest.param("fresnel", "black", "nearest", "inside", marks=pytest.mark.slow),
+        pytest.param("skybox", "reflect", "bilinear", "outside", marks=pytest.mark.slow),
     ],
 )
 def test_one_interface_pose_tangents_equal_the_reference_jvp(model, tir, filt, camera):
@@ -127,7 +129,9 @@ def test_one_interface_pose_tangents_equal_the_reference_jvp(model, tir, filt, c
         img, tan = _kernel_tangents(scene, params, tex, E)
         want_img, want = _reference_tangents(scene, params, tex, E)
         assert np.all(np.isfinite(tan))
-        if filt == "bilinear" and regime == "glass":
+        if model == "skybox":  # the environment along the ray: no normal in it
+            assert np.all(np.asarray(tan) == 0.0)
+        elif filt == "bilinear" and regime == "glass":
             assert np.abs(want).max() > 1.0
         np.testing.assert_allclose(img, want_img, rtol=0, atol=1e-12)
         np.testing.assert_allclose(tan, want, rtol=1e-10, atol=1e-12 * max(1.0, float(np.abs(want).max())))
