@@ -166,7 +166,8 @@ def test_a_torus_pose_takes_two_passes_and_equals_the_reference(monkeypatch):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * float(np.abs(b).max()))
 
 
-@pytest.mark.parametrize("model,exit", [("dielectric", "transmit"), ("dispersion", "fresnel")])
+# The dielectric's chain takes every kind of tangent at once in the float64 grid's default case.
+@pytest.mark.parametrize("model,exit", [pytest.param("dielectric", "transmit", marks=pytest.mark.slow), ("dispersion", "fresnel")])
 def test_each_kind_of_geometry_tangent_equals_the_reference_jvp(model, exit):
     """The target on its own, its four slots holding one kind of tangent each: the sphere's alone
     (the inner hits move, the entry does not), the normals' alone (the entry's refraction and
