@@ -89,8 +89,7 @@ struct Entry {
     d = S(dt);
     if constexpr (!std::is_same_v<S, T>) {
       if (gs == nullptr) return;
-      for (int i = 0; i < 3; ++i)
-        for (int k = 0; k < 4; ++k) N[i].d[k] = gs->dn[k][i] * sgn;
+      seed_vector(N, gs->dn, sgn);
       d = dot3(N, I);
       d.v = dt;
       const S two_d = S(2) * d;
@@ -134,10 +133,7 @@ inline void shade_ray2(const Texture<T>& tex, const T* I_, const T* n_out, const
   const S *I = en.I, *N = en.N, &d = en.d;
   S P[3] = {S(pos[0]), S(pos[1]), S(pos[2])};
   const int mslot = gs == nullptr ? 0 : -1;  // the material's slots (none with the geometry's tangents)
-  if constexpr (!std::is_same_v<S, T>)
-    if (gs != nullptr)
-      for (int i = 0; i < 3; ++i)
-        for (int k = 0; k < 4; ++k) P[i].d[k] = gs->dp[k][i];
+  if (gs != nullptr) seed_vector(P, gs->dp);
   const S fres[3] = {seed(S(prm[3]), mslot, 1), seed(S(prm[4]), mslot, 2), seed(S(prm[5]), mslot, 3)};
   const bool fresnel = model == kFresnel;
   const S w = fresnel ? fresnel_s(S(T(1)) + d, fres[0], fres[1], fres[2]) : S(0);
@@ -368,10 +364,7 @@ inline void shade_dielectric_ray(const Texture<T>& tex, const T* I_, const T* n_
       // From outside the reflection leaves and the refraction enters; from inside the other way round.
       v = inside ? (S(1) - F) * lookup_s(tex, Tdir, c) : F * A;
       S P[3] = {S(pos[0]), S(pos[1]), S(pos[2])};
-      if constexpr (!std::is_same_v<S, T>)
-        if (gs != nullptr)
-          for (int i = 0; i < 3; ++i)
-            for (int k = 0; k < 4; ++k) P[i].d[k] = gs->dp[k][i];
+      if (gs != nullptr) seed_vector(P, gs->dp);
       v = v + chain_s(tex, two, P, inside ? R : Tdir, inside ? F : S(1) - F, inv_or_one(eta), black, c);
     }
     col[c] = value(v);

@@ -330,6 +330,15 @@ struct GeoSeeds {
   T dn[4][3], dp[4][3];
 };
 
+// A vector's dual slots from one ray's tangents: x[i].d[k] = sign * dx[k][i] (values do nothing).
+template <typename T>
+inline void seed_vector(Dual<T>* x, const T (*dx)[3], T sign = T(1)) {
+  for (int i = 0; i < 3; ++i)
+    for (int k = 0; k < 4; ++k) x[i].d[k] = dx[k][i] * sign;
+}
+template <typename T>
+inline void seed_vector(T*, const T (*)[3], T = T(1)) {}
+
 // U is T, or Dual<T> where the sphere's centre and radius carry tangents (the pose's: shade2_tan).
 template <typename U>
 struct Sphere {

@@ -303,7 +303,7 @@ def pose_tangents(c: Case, dnormal, dposition=None, dsphere=None) -> tuple[jax.A
     the reference's image, as ``jax.jvp`` of :func:`image` gives them with those tangents
     (``tests/test_kernel_pose.py``): the ``shade_tan`` and ``shade2_tan`` targets carry four
     tangents per pass through the per-ray dual numbers, so ``K > 4`` takes ``ceil(K / 4)`` passes.
-    The fits use it for a free pose (:func:`fitting.kernelterms.pose_columns`): the tangents come
+    The fits use it for a free pose (:func:`fitting.kernelterms.kernel_terms`): the tangents come
     from the geometry pass's own JVP. Not differentiable itself.
 
     Raises ``ValueError`` where :func:`has_pose_tangents` is false, or two interfaces lack

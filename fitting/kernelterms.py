@@ -3,8 +3,8 @@
 :func:`kernel_terms` returns ``(cost, J^T r, J^T J)`` of one view from the kernel's one pass over
 the pixels where :func:`diffenv.kernel.case` covers the view, with the exposure's and the pose's
 columns added here; ``None`` sends the view to the reference's forward derivatives.
-:func:`pose_columns` gives the pose's columns, by the kernel's pose tangents
-(:func:`diffenv.kernel.pose_tangents`).
+:func:`posed_pass` gives the posed geometry pass and its tangents, which the kernel's pose
+tangents (:func:`diffenv.kernel.pose_tangents`) carry into the pose's columns.
 """
 
 from __future__ import annotations
@@ -17,8 +17,9 @@ import diffenv
 from diffenv import kernel
 
 from .nuisance import apply_pose
+from .params import flat_indices
 
-__all__ = ["kernel_terms", "pose_columns"]
+__all__ = ["kernel_terms", "posed_pass"]
 
 
 def kernel_terms(material_fn, u, scene, gp, tex, t, sw, unravel):
@@ -35,9 +36,10 @@ def kernel_terms(material_fn, u, scene, gp, tex, t, sw, unravel):
     ``d r / d u = sw (e_c d colour_c / d prm A + colour_c d e_c / d u)``.
 
     With a pose (``geometry.*`` nuisance entries) the geometry pass is recomputed for the posed
-    object, the kernel gives the colours and their material columns there, and the pose's columns
-    ``d colour / d u_pose`` (4 for a sphere) come from :func:`pose_columns`, the kernel's pose
-    tangents.
+    object with its forward derivatives (:func:`posed_pass`), the kernel gives the colours and
+    their material columns there, and the pose's columns ``d colour / d u_pose`` (4 for a sphere)
+    are those tangents carried through the shading by the kernel
+    (:func:`diffenv.kernel.pose_tangents`, four per pass).
     """
     z0 = unravel(u)
     out = material_fn(z0)
@@ -47,10 +49,10 @@ def kernel_terms(material_fn, u, scene, gp, tex, t, sw, unravel):
     if set(nuisance) - {"exposure", *pose}:
         return None
     material = diffenv.make_params(scene.model, material)
-    posed = scene
+    posed, tangents = scene, None
     if pose:
         posed = apply_pose(scene, nuisance)
-        gp = diffenv.geometry_pass(posed)
+        gp, tangents = posed_pass(material_fn, u, unravel, scene, pose)
     case = kernel.case(posed, material, gp, tex)
     # Targets or weights of another dtype would promote the reference's residuals: it runs then.
     if case is None or t.dtype != case.prm.dtype or sw.dtype != case.prm.dtype:
@@ -73,49 +75,34 @@ def kernel_terms(material_fn, u, scene, gp, tex, t, sw, unravel):
     e, B = gain_of(u), jax.jacfwd(gain_of)(u)  # (3,), (3, p)
     img, J6 = kernel.image_and_jacobian(case)  # (H, W, 3), (H, W, 3, 6)
     Jc = J6 @ A  # (H, W, 3, p): d colour / d u
-    cols = pose_columns(material_fn, u, unravel, case, scene, pose) if pose else None
-    if cols is not None:
-        Jc = Jc.at[..., cols[0]].add(cols[1])
+    if tangents is not None:  # the pose's columns: its tangents carried through the shading by the kernel
+        idx, dn, dpos, dsph = tangents
+        dt = case.prm.dtype
+        Jc = Jc.at[..., idx].add(kernel.pose_tangents(case, dn.astype(dt), dpos.astype(dt), dsph.astype(dt))[1])
     r = sw[..., None] * (e * img - t)
     J = sw[..., None, None] * (e[:, None] * Jc + img[..., None] * B)  # (H, W, 3, p)
     return 0.5 * jnp.sum(r * r), jnp.einsum("hwcp,hwc->p", J, r), jnp.einsum("hwcp,hwcq->pq", J, J)
 
 
-def pose_columns(material_fn, u, unravel, case, scene, pose):
-    """``(idx, cols)``: the entries ``idx`` of ``u`` that the pose names ``pose`` hold and
-    ``cols`` ``(H, W, 3, len(idx))``, d colour / d u along them with the material held at its
-    value; ``None`` where ``u`` holds no pose entry (a pose given, not fitted).
-
-    Forward mode, one tangent per pose entry: the geometry pass's own JVP gives the tangents of
-    the normals (with two interfaces through a sphere, of the hit points and the sphere too), and
-    the kernel carries them through the shading, four per pass
-    (:func:`diffenv.kernel.pose_tangents`). ``case`` is the kernel's case of the posed view (given
-    rays: :func:`kernel_terms` recomputes the pass).
+def posed_pass(material_fn, u, unravel, scene, pose):
+    """``(gp, tangents)``: the geometry pass of ``scene`` with the pose entries ``pose`` of the
+    nuisance applied, and its forward derivatives along the entries of ``u`` that the pose holds:
+    ``(idx, dnormal, dposition, dsphere)`` (one tangent per entry ``idx``: of the outward normals,
+    the hit points and, for a sphere, its centre and radius), or ``None`` where ``u`` holds no
+    pose entry (a pose given, not fitted). One trace: the pass is the JVP's primal.
     """
     from diffenv.kernelcall import sphere_vector
 
-    z0 = unravel(u)
-    names = sorted(z0)  # the order of ravel_pytree(z0), i.e. of u
-    sizes = [int(np.prod(np.shape(z0[n]))) for n in names]
-    start = dict(zip(names, np.cumsum([0] + sizes[:-1]).tolist(), strict=True))
-    idx = [i for n, k in zip(names, sizes, strict=True) if n in pose for i in range(start[n], start[n] + k)]
-    if not idx:
-        return None
-    idx = np.asarray(idx)
-    eye = jnp.asarray(np.eye(u.shape[0])[idx], u.dtype)
-
-    def posed_of(v):
-        m = material_fn(unravel(v))
-        return apply_pose(scene, {k: x for k, x in m[1].items() if k in pose})
-
     def pass_of(v):
-        s = posed_of(v)
+        m = material_fn(unravel(v))
+        s = apply_pose(scene, {k: x for k, x in m[1].items() if k in pose})
         gp = diffenv.geometry_pass(s)
-        if not case.geo:  # one interface: the normals' tangents alone
-            return gp.hits.normal, jnp.zeros(()), jnp.zeros(())
-        return gp.hits.normal, gp.hits.position, sphere_vector(s.geometry)
+        sphere = sphere_vector(s.geometry) if isinstance(s.geometry, diffenv.Sphere) else jnp.zeros(())
+        return (gp.hits.normal, gp.hits.position, sphere), gp
 
-    _, (dn, dpos, dsph) = jax.vmap(lambda e: jax.jvp(pass_of, (u,), (e,)), out_axes=(None, 0))(eye)
-    dtype = case.prm.dtype
-    _, cols = kernel.pose_tangents(case, dn.astype(dtype), dpos.astype(dtype), dsph.astype(dtype))
-    return idx, cols
+    idx = flat_indices(unravel(u), pose)
+    if not len(idx):
+        return pass_of(u)[1], None
+    eye = jnp.asarray(np.eye(u.shape[0])[idx], u.dtype)
+    _, (dn, dpos, dsph), gp = jax.vmap(lambda e: jax.jvp(pass_of, (u,), (e,), has_aux=True), out_axes=(None, 0, None))(eye)
+    return gp, (idx, dn, dpos, dsph)

@@ -43,6 +43,7 @@ from diffenv import InputError
 
 from .kernelterms import kernel_terms as _kernel_terms
 from .nuisance import render_planes
+from .params import flat_indices
 from .problem import Problem
 
 __all__ = [
@@ -141,13 +142,9 @@ def view_terms(
         return tuple(None if pl is None else sw * (pl - t[..., c]) for c, pl in enumerate(planes))
 
     p = u.shape[0]
-    z0 = unravel(u)
-    names = sorted(z0)  # the order of ravel_pytree(z0), i.e. of u
-    sizes = [int(np.prod(np.shape(z0[n]))) for n in names]
-    start = dict(zip(names, np.cumsum([0] + sizes[:-1]).tolist(), strict=True))
     eye = np.eye(p)
     if per_channel_eta:
-        eta_idx = np.arange(start["eta"], start["eta"] + 3)
+        eta_idx = flat_indices(unravel(u), ["eta"])
         other_idx = np.setdiff1d(np.arange(p), eta_idx)
         eye = np.concatenate([eye[eta_idx].sum(axis=0, keepdims=True), eye[other_idx]])
     r, J = jax.vmap(lambda e: jax.jvp(lambda v: res_z(unravel(v)), (u,), (e,)), out_axes=(None, 0))(jnp.asarray(eye, u.dtype))

@@ -44,6 +44,7 @@ __all__ = [
     "ParamSpace",
     "as_value",
     "check_in_bounds",
+    "flat_indices",
     "material_shapes",
     "ordered_eta_theta",
     "theta_at",
@@ -109,6 +110,19 @@ def ordered_eta_theta(eta: Float[ArrayLike, "*c"]) -> dict[str, float]:
     eta = np.broadcast_to(np.asarray(eta, dtype=float), (3,))
     spread = 0.5 * float(np.log(max(eta[0], 1e-6) / max(eta[2], 1e-6)))
     return {"eta_base": float(eta[1]), "eta_spread": max(spread, 1e-3)}
+
+
+def flat_indices(z: dict, names) -> np.ndarray:
+    """The entries of ``jax.flatten_util.ravel_pytree(z)`` that the keys ``names`` of the dict
+    ``z`` hold, in that vector's order (its keys sorted, each entry raveled); empty where ``z``
+    has none of them."""
+    out, at = [], 0
+    for n in sorted(z):
+        size = int(np.prod(np.shape(z[n])))
+        if n in names:
+            out.extend(range(at, at + size))
+        at += size
+    return np.asarray(out, dtype=np.int64)
 
 
 def material_shapes(name: str) -> tuple[tuple[int, ...], ...]:
