@@ -128,25 +128,25 @@ def _strong(tree):
 
 
 @exported.filter_jit
-def _normal_init(views, z0, fixed, space, mask, rtol, atol):
+def _normal_init(views, z0, fixed, space, mask, rtol, atol, stop):
     u0, unravel = jax.flatten_util.ravel_pytree(z0)
     fn, args = _normal_fn(space), (views, fixed, mask, unravel)
     f_struct, aux_struct = _normal_structs(u0)
-    return u0, _strong(NormalLM(rtol=rtol, atol=atol).init(fn, u0, args, {}, f_struct, aux_struct, _TAGS))
+    return u0, _strong(NormalLM(rtol=rtol, atol=atol, sigma_tol=stop[0], dof=stop[1]).init(fn, u0, args, {}, f_struct, aux_struct, _TAGS))
 
 
 @exported.filter_jit
-def _normal_step(views, z0, u, state, fixed, space, mask, rtol, atol):
+def _normal_step(views, z0, u, state, fixed, space, mask, rtol, atol, stop):
     """One Levenberg-Marquardt step: ``(u, state, aux, done, result)``."""
     unravel = jax.flatten_util.ravel_pytree(z0)[1]
     fn, args = _normal_fn(space), (views, fixed, mask, unravel)
-    solver = NormalLM(rtol=rtol, atol=atol)
+    solver = NormalLM(rtol=rtol, atol=atol, sigma_tol=stop[0], dof=stop[1])
     u, state, aux = solver.step(fn, u, args, {}, state, _TAGS)
     done, result = solver.terminate(fn, u, args, {}, state, _TAGS)
     return _strong((u, state, aux, done, result))
 
 
-def _solve_normal(views, z0, fixed, space, mask, max_steps, rtol, atol, recorder: Recorder | None = None) -> optx.Solution:
+def _solve_normal(views, z0, fixed, space, mask, max_steps, rtol, atol, stop, recorder: Recorder | None = None) -> optx.Solution:
     """Levenberg-Marquardt on per-view normal equations (``fitting.normal``); ``mask`` freezes entries.
 
     Stepped from Python (optimistix's ``init``/``step``/``terminate``, each compiled once): every
@@ -154,13 +154,13 @@ def _solve_normal(views, z0, fixed, space, mask, max_steps, rtol, atol, recorder
     callback, and JAX's persistent compilation cache can keep them (it does not store programs
     with callbacks). ``recorder`` raises :class:`fitting.progress.Stopped` after an interrupt.
     """
-    u, state = _normal_init(views, z0, fixed, space, mask, rtol, atol)
+    u, state = _normal_init(views, z0, fixed, space, mask, rtol, atol, stop)
     unravel = host_unravel(z0)
     aux, result, steps = None, optx.RESULTS.nonlinear_max_steps_reached, 0
     while steps < max_steps:
         if recorder is not None:
             recorder.check()
-        u, state, aux, done, res = _normal_step(views, z0, u, state, fixed, space, mask, rtol, atol)
+        u, state, aux, done, res = _normal_step(views, z0, u, state, fixed, space, mask, rtol, atol, stop)
         steps += 1
         if recorder is not None:
             recorder(state.last_f, unravel(state.last_y))
@@ -240,6 +240,7 @@ def local_solve(
     names=None,
     rtol=1e-8,
     atol=1e-10,
+    sigma_tol: float = 0.0,
     label: str = "joint solve",
 ) -> tuple[dict, optx.Solution]:
     """One local solve from the natural parameters ``theta``; returns ``(theta, solution)``.
@@ -257,7 +258,11 @@ def local_solve(
     recorder.begin(space, label)
     if views is not None:
         mask = free_mask(space, space.free if names is None else names)
-        sol = _solve_normal(views, z0, space.fixed_arrays(), space, mask, max_steps, rtol, atol, recorder)
+        # The statistical stop's scale: the residual's degrees of freedom in the solved entries.
+        dof = max(problem.num_residuals - int(np.sum(np.asarray(mask))), 1)
+        dt = jax.flatten_util.ravel_pytree(z0)[0].dtype
+        stop = (jnp.asarray(sigma_tol, dt), jnp.asarray(dof, dt))
+        sol = _solve_normal(views, z0, space.fixed_arrays(), space, mask, max_steps, rtol, atol, stop, recorder)
         z = host_unravel(z0)(sol.value)
     else:
         sol = _solve(problem, z0, space.fixed_arrays(), space, solver, max_steps, loss, delta)

@@ -250,6 +250,31 @@ def cauchy_converged(
     return small(y_diff, y) & small(f_diff, f)
 
 
+def gauss_newton_within(
+    g: Float[Array, " p"], H: Float[Array, "p p"], f: Float[Array, ""], dof: float | Array, sigma_tol: float | Array
+) -> Bool[Array, ""]:
+    """True when the Gauss-Newton step from here, ``dy = -H^+ g``, is shorter than ``sigma_tol``
+    standard errors: ``dy^T H dy = g^T H^+ g <= sigma_tol^2 s^2`` with ``s^2 = 2 f / dof`` (the
+    residual variance of ``f = 0.5 |r|^2`` over ``dof`` degrees of freedom).
+
+    ``s^2 H^+`` is the parameters' covariance (as :mod:`fitting.report` estimates it), so the
+    bound holds for the step's Mahalanobis length, and each entry of the step is then within
+    ``sigma_tol`` times its own standard error (Cauchy-Schwarz): the remaining steps could not
+    move the result by more than that. The pseudo-inverse is taken on the column-scaled ``H``
+    (directions the data do not determine count for nothing). ``sigma_tol = 0`` needs ``g = 0``;
+    a non-finite ``g``, ``H`` or ``f`` gives False.
+    """
+    d = jnp.sqrt(jnp.maximum(jnp.diag(H), 0.0))
+    live = d > 0
+    d_safe = jnp.where(live, d, 1.0)
+    Hs = jnp.where(live[:, None] & live[None, :], H / jnp.outer(d_safe, d_safe), 0.0)
+    gs = jnp.where(live, g / d_safe, 0.0)
+    x = jnp.linalg.pinv(0.5 * (Hs + Hs.T), hermitian=True) @ gs
+    decrement = gs @ x
+    dead = jnp.any(~live & (g != 0))  # a gradient along a column of H that is zero: no Newton step
+    return ~dead & (decrement <= jnp.asarray(sigma_tol) ** 2 * 2.0 * f / dof)
+
+
 def filter_cond(pred: Bool[ArrayLike, ""], true_fun: Callable[..., _T], false_fun: Callable[..., _T], *operands: Any) -> _T:
     """``lax.cond`` over pytrees that also hold non-array leaves (functions, strings, ...).
 
@@ -319,6 +344,8 @@ class NormalLM(optx.AbstractMinimiser):
 
     rtol: float
     atol: float
+    sigma_tol: float | Array = 0.0
+    dof: float | Array = 1.0
     norm: Callable = optx.max_norm
     descent: optx.DampedNewtonDescent = optx.DampedNewtonDescent(linear_solver=lx.QR())
     search: optx.ClassicalTrustRegion = optx.ClassicalTrustRegion()
@@ -350,7 +377,7 @@ class NormalLM(optx.AbstractMinimiser):
             descent_state = self.descent.query(state.y_eval, f_eval_info, descent_state)
             terminate = cauchy_converged(
                 self.rtol, self.atol, self.norm, state.y_eval, state.y_eval - y, f_eval_info.f, f_eval_info.f - state.f_info.f
-            )
+            ) | gauss_newton_within(aux_eval[0], aux_eval[1], f_eval_info.f, self.dof, self.sigma_tol)
             terminate = jnp.where(state.first_step, False, terminate)
             return state.y_eval, f_eval_info, aux_eval, descent_state, terminate
 

@@ -24,6 +24,7 @@ __all__ = [
     "FitOptions",
     "check_loss",
     "check_noise",
+    "check_sigma_tol",
     "check_scan_grid",
     "check_scan_start",
     "check_solver",
@@ -97,6 +98,13 @@ def check_noise(noise) -> None:
         raise InputError(f"expected a finite number > 0 (the images' noise standard deviation), got {noise!r}", field="noise")
 
 
+def check_sigma_tol(sigma_tol) -> None:
+    """Raise :class:`InputError` (field ``sigma_tol``) unless ``sigma_tol`` is a finite number >= 0."""
+    ok = isinstance(sigma_tol, (int, float, np.integer, np.floating)) and not isinstance(sigma_tol, bool)
+    if not ok or not (np.isfinite(float(sigma_tol)) and float(sigma_tol) >= 0):
+        raise InputError(f"expected a finite number >= 0 (standard errors), got {sigma_tol!r}", field="sigma_tol")
+
+
 def default_tolerances(wide: bool) -> tuple[float, float]:
     """``(rtol, atol)`` for a float64 (``wide``) or float32 fit.
 
@@ -121,6 +129,9 @@ class FitOptions:
         strategy: one of :data:`STRATEGIES`.
         loss: one of :data:`LOSSES`; loss_scale: the robust loss's scale ``delta``.
         max_steps, rtol, atol: solver controls (resolved: no ``None``).
+        sigma_tol: the normal-equations solves also stop where the Gauss-Newton step left is
+            shorter than this many standard errors (:func:`fitting.normal.gauss_newton_within`;
+            0: only the tolerances stop them).
         eta_range, n_grid: the global strategy's eta grid; scan_size: its scans' resolution;
             scan_spp: their samples per pixel (cameras with more are scanned at this many: the
             scans only find the basin, which the joint solve at the cameras' own spp refines).
@@ -133,7 +144,7 @@ class FitOptions:
             (:func:`fitting.nuisance.nuisance_spec`; ``None``: none may be named).
 
     Raises :class:`InputError` on construction for an unknown strategy, loss or solver, or a
-    bad scan grid (:func:`check_scan_grid`), or a bad ``noise`` (:func:`check_noise`).
+    bad scan grid (:func:`check_scan_grid`), a bad ``noise`` (:func:`check_noise`) or ``sigma_tol``.
     """
 
     model: str
@@ -148,6 +159,7 @@ class FitOptions:
     max_steps: int = 200
     rtol: float = 1e-8
     atol: float = 1e-10
+    sigma_tol: float = 0.01
     eta_range: tuple[float, float] = DEFAULT_ETA_RANGE
     n_grid: int = 60
     scan_size: int = 128
@@ -160,6 +172,7 @@ class FitOptions:
 
     def __post_init__(self):
         check_noise(self.noise)
+        check_sigma_tol(self.sigma_tol)
         check_strategy(self.strategy)
         check_loss(self.loss)
         check_solver(self.solver)

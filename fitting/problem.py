@@ -128,7 +128,8 @@ class Problem(eqx.Module):
             # included (an HDR capture's dead or clipped pixels), and is set to 0, so that no
             # product with its weight is NaN. Where a pixel carries weight, a value that is not
             # finite in the fit's float type is an error.
-            tc = np.asarray(np.where(m > 0, t, 0.0), dtype=dtype)
+            with np.errstate(over="ignore"):  # a value beyond the float type's range is the error below
+                tc = np.asarray(np.where(m > 0, t, 0.0), dtype=dtype)
             bad = ~np.isfinite(tc)
             if np.any(bad):
                 where = "where the mask gives weight" if given[-1] else "no mask, so every pixel weighs 1"

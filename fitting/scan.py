@@ -153,7 +153,19 @@ def global_scan(
         if views is not None:
             # One compiled solve for both stages: the joint space with eta frozen at g0.
             theta, sol = local_solve(
-                full_problem, space, at_g0, solver, max_steps, "l2", 1.0, recorder, views, fresnel_free, *tol, label="Fresnel solve"
+                full_problem,
+                space,
+                at_g0,
+                solver,
+                max_steps,
+                "l2",
+                1.0,
+                recorder,
+                views,
+                fresnel_free,
+                *tol,
+                options.sigma_tol,
+                label="Fresnel solve",
             )
             sub_theta = {n: theta[n] for n in fresnel_free}
         else:

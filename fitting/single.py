@@ -185,7 +185,19 @@ def fit_one(problem: Problem | Callable[[], Problem], options: FitOptions, t0: f
         if space.size == 0:
             return th, None
         th, sol = local_solve(
-            problem, space, th, solver, o.max_steps, o.loss, o.loss_scale, recorder, views, None, jnp.asarray(o.rtol), jnp.asarray(o.atol)
+            problem,
+            space,
+            th,
+            solver,
+            o.max_steps,
+            o.loss,
+            o.loss_scale,
+            recorder,
+            views,
+            None,
+            jnp.asarray(o.rtol),
+            jnp.asarray(o.atol),
+            o.sigma_tol,
         )
         converged = sol.result == optx.RESULTS.successful
         log.append(f"joint {o.solver} solve of {list(space.free)}: {num_steps(sol)} steps, {'converged' if converged else 'stopped'}")

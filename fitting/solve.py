@@ -114,6 +114,7 @@ def fit(
     max_steps: int = 200,
     rtol: float | None = None,
     atol: float | None = None,
+    sigma_tol: float = 0.01,
     eta_range: tuple[float, float] = DEFAULT_ETA_RANGE,
     n_grid: int = 60,
     progress: Callable[[int, float], object] | None = None,
@@ -155,6 +156,13 @@ def fit(
         max_steps, rtol, atol: solver controls; the tolerances default to 1e-8 and 1e-10 in
             float64 and 1e-5 and 1e-7 in float32 (where 1e-8 is below the rounding of the cost,
             so a solve would never meet it and ran to ``max_steps``). eta_range, n_grid: the scan grid.
+        sigma_tol: a normal-equations solve (``accumulate``, the default) also stops once the
+            Gauss-Newton step left is shorter than this many standard errors (the report's,
+            from the residual variance): further steps could move no parameter by more than
+            ``sigma_tol`` times its standard error. On noisy images (photographs) the tolerances
+            alone ask for digits the data do not hold, and the solve spends its steps in the
+            cost's last digits (the pose-free photo fit of data/physical/sphere_photo: 37 steps
+            against 7, the same values to a hundredth of their errors). 0 turns it off.
         scan_size: the global strategy's scans run on the views box-filtered down by an integer
             factor to about this many pixels across (the joint solve uses full resolution).
         preset: ``"fast"``, ``"balanced"`` or ``"accurate"`` (:mod:`diffenv.presets`): renders the
@@ -181,7 +189,7 @@ def fit(
         ``progress``) returns the best parameter set found so far with ``interrupted=True``.
 
     Raises:
-        InputError: bad options (field ``init.NAME``, ``fixed.NAME``, ``free``, ``model``,
+        InputError: bad options (field ``init.NAME``, ``fixed.NAME``, ``free``, ``model``, ``sigma_tol``,
             ``solver``, ``strategy``, ``loss``, ``eta_range``, ``n_grid``, ``noise``), checked before any
             rendering; a target or mask that does not fit its view, a mask that selects no
             pixel, or a view in which the object covers no selected pixel (``targets[i]``,
@@ -217,6 +225,7 @@ def fit(
         max_steps=max_steps,
         rtol=default_rtol if rtol is None else rtol,
         atol=default_atol if atol is None else atol,
+        sigma_tol=sigma_tol,
         eta_range=eta_range,
         n_grid=n_grid,
         scan_size=scan_size,

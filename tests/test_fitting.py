@@ -173,6 +173,18 @@ def test_noisy_truth_within_three_stderr(disp_noisy):
     assert 0.009 < res.rmse < 0.011
 
 
+def test_the_statistical_stop_moves_no_parameter_by_a_hundredth_of_its_stderr(disp_noisy):
+    """The default fit (``sigma_tol = 0.01``) against the same fit run to the tolerances alone
+    (``sigma_tol = 0``): no parameter differs by more than 0.01 of its standard error, and the
+    default takes no more steps."""
+    img, res = disp_noisy
+    tight = fitting.fit(scene("dispersion"), img, init=DISP_STARTS[2], sigma_tol=0.0)
+    assert res.steps <= tight.steps
+    for k in DISP_TRUTH:
+        d = np.abs(np.atleast_1d(res.params_dict[k]) - np.atleast_1d(tight.params_dict[k]))
+        assert np.all(d <= 0.01 * np.atleast_1d(tight.stderr[k])), (k, d, tight.stderr[k])
+
+
 # -- the parameter set is what the scene requires ------------------------------------------------
 def test_mirror_has_nothing_to_fit():
     img = np.asarray(_render(scene("mirror"), None))
@@ -458,7 +470,9 @@ def test_fit_options_are_frozen_and_validated():
     with pytest.raises(dataclasses.FrozenInstanceError):
         o.solver = "gn"
     assert o.replace(strategy="local").strategy == "local" and o.strategy == "scan"
-    for kw, field in [({"solver": "newton"}, "solver"), ({"strategy": "global"}, "strategy"), ({"loss": "l1"}, "loss")]:
+    bad = [({"solver": "newton"}, "solver"), ({"strategy": "global"}, "strategy"), ({"loss": "l1"}, "loss")]
+    bad += [({"sigma_tol": v}, "sigma_tol") for v in (-0.01, float("nan"), True, "0.01")]
+    for kw, field in bad:
         with pytest.raises(InputError) as err:
             FitOptions(model="fresnel", **kw)
         assert err.value.field == field

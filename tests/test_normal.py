@@ -17,7 +17,17 @@ import pytest
 import diffenv
 import fitting
 import fitting.local
-from fitting.normal import NormalLM, Views, cauchy_converged, filter_cond, masked, normal_equations, stack_views, sum_over_views
+from fitting.normal import (
+    NormalLM,
+    Views,
+    cauchy_converged,
+    filter_cond,
+    gauss_newton_within,
+    masked,
+    normal_equations,
+    stack_views,
+    sum_over_views,
+)
 from fitting.params import ParamSpace
 from fitting.problem import Problem
 
@@ -176,6 +186,52 @@ def test_normal_lm_solves_rosenbrock_like_optimistix_lm():
     assert float(jnp.abs(sol.aux[0]).max()) < 1e-8
 
 
+def test_gauss_newton_within_follows_the_documented_rule():
+    """Against numpy float64 written from the rule ``g^T H^+ g <= sigma_tol^2 * 2 f / dof``: just
+    inside and just outside the bound (a full-rank ``H``), a rank-deficient ``H`` with ``g`` in
+    its range (the pseudo-inverse), ``sigma_tol = 0`` (only ``g = 0`` passes), a NaN gradient."""
+    rng = np.random.default_rng(11)
+    M = rng.standard_normal((4, 4)) * np.array([1.0, 10.0, 0.1, 3.0])  # columns of unlike scale
+    H, g = M.T @ M, rng.standard_normal(4)
+    f, dof = 2.5, 17.0
+    dec = g @ np.linalg.solve(H, g)
+    tol = np.sqrt(dec * dof / (2 * f))  # the sigma_tol at which the step is exactly on the bound
+    within = lambda g_, H_, st: bool(gauss_newton_within(jnp.asarray(g_), jnp.asarray(H_), jnp.asarray(f), dof, st))  # noqa: E731
+    assert within(g, H, tol * (1 + 1e-6)) and not within(g, H, tol * (1 - 1e-6))
+    B = M[:, :3] @ rng.standard_normal((3, 4))  # rank 3
+    Hr = B.T @ B
+    gr = Hr @ rng.standard_normal(4)  # in the range of Hr, as J^T r is in that of J^T J
+    tol_r = np.sqrt((gr @ np.linalg.pinv(Hr, hermitian=True) @ gr) * dof / (2 * f))
+    assert within(gr, Hr, tol_r * (1 + 1e-6)) and not within(gr, Hr, tol_r * (1 - 1e-6))
+    assert within(np.zeros(4), H, 0.0) and not within(g, H, 0.0)
+    assert not within(np.array([np.nan, 0.0, 0.0, 0.0]), H, 1e3)
+
+
+def test_the_statistical_stop_stays_within_sigma_tol_of_the_tight_minimum():
+    """A large-residual problem (noise 0.3 on a decay plus a sine: Gauss-Newton converges only
+    linearly there): the solve with ``sigma_tol = 0.01`` stops in fewer steps than the tight
+    tolerances alone, and every parameter lies within 0.01 of its standard error (``s^2 H^-1``,
+    ``s^2 = |r|^2 / dof`` at the tight minimum) of the tight solve's."""
+    t = jnp.linspace(0.0, 4.0, 40)
+    y = 2.0 * jnp.exp(-1.3 * t) + 0.3 * jnp.asarray(np.random.default_rng(0).standard_normal(40))
+    residual = lambda p: p[0] * jnp.exp(-p[1] * t) + p[2] * jnp.sin(p[3] * t) - y  # noqa: E731
+
+    def fn(p, args):
+        r, J = residual(p), jax.jacfwd(residual)(p)
+        return 0.5 * r @ r, (J.T @ r, J.T @ J)
+
+    p0, dof = jnp.array([1.0, 0.5, 0.1, 1.0]), 40.0 - 4.0
+    tight, stat = (
+        optx.minimise(fn, NormalLM(rtol=1e-12, atol=1e-14, sigma_tol=st, dof=dof), p0, has_aux=True, max_steps=500) for st in (0.0, 0.01)
+    )
+    steps = int(stat.stats["num_steps"]), int(tight.stats["num_steps"])
+    assert steps[0] < steps[1], steps
+    r = np.asarray(residual(tight.value))
+    J = np.asarray(jax.jacfwd(residual)(tight.value))
+    se = np.sqrt(np.diag((r @ r / dof) * np.linalg.inv(J.T @ J)))
+    assert np.all(np.abs(np.asarray(stat.value - tight.value)) <= 0.01 * se), (stat.value, tight.value, se)
+
+
 CAUCHY_CASES = [
     # (rtol, atol, y, y_diff, f, f_diff): converged, not converged in y, not in f, a boundary
     # (norm exactly 1: not < 1), zeros with atol 0 (0/0 = NaN: not converged), a pytree y.
@@ -254,7 +310,9 @@ def test_filter_cond_rejects_branches_with_different_static_outputs():
 @pytest.mark.slow  # two full fits; every default fit runs the accumulated path
 def test_fit_accumulated_equals_full_residual_lm():
     scenes, targets = _views(((12, 10), (12, 10)))
-    kw = dict(init=dict(eta=[0.67, 0.67, 0.67], bias=0.1, scale=0.9, power=2.0), strategy="local")
+    # sigma_tol 0: both solves run to the tolerances (the statistical stop is the accumulated
+    # path's alone, and would leave it up to 0.01 standard errors from the other's minimum).
+    kw = dict(init=dict(eta=[0.67, 0.67, 0.67], bias=0.1, scale=0.9, power=2.0), strategy="local", sigma_tol=0.0)
     a = fitting.fit(scenes, targets, accumulate=True, **kw)
     b = fitting.fit(scenes, targets, accumulate=False, **kw)
     assert "normal equations" in a.strategy[0]
@@ -334,6 +392,7 @@ def test_the_solver_state_is_strongly_typed_so_the_command_line_keeps_its_progra
     views = stack_views(Problem.build(scenes, targets, model="dispersion"), 1)
     space, z, _ = _space_and_point()
     args = (space.fixed_arrays(), space, local.free_mask(space, space.free), jnp.asarray(1e-6), jnp.asarray(1e-8))
+    args += ((jnp.asarray(0.01), jnp.asarray(100.0)),)  # the statistical stop: sigma_tol, dof
     u, state = local._normal_init(views, z, *args)
     step = eqx.filter_eval_shape(local._normal_step.__wrapped__, views, z, u, state, *args)
     for name, out in (("init", (u, state)), ("step", step)):
