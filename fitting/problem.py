@@ -86,17 +86,20 @@ class Problem(eqx.Module):
             scenes = scenes * len(targets)
         if len(scenes) != len(targets):
             raise InputError(f"got {len(scenes)} scenes for {len(targets)} target images", field="targets")
+        if model is not None:
+            scenes = [with_model(s, model) for s in scenes]
+        passes = None
         if isinstance(masks, str):
             if masks != "object":
                 raise InputError(f"expected 'object', a mask or a list of masks, got {masks!r}", field="masks")
-            masks = [object_mask(s) for s in scenes]
+            # The views' own passes (kept for the fit below): one compiled program for both.
+            passes = [_geometry_pass(s) for s in scenes]
+            masks = [object_mask(s, geometry_pass=gp) for s, gp in zip(scenes, passes, strict=True)]
         if masks is None:
             masks = [None] * len(targets)
         masks = list(masks) if isinstance(masks, (list, tuple)) else [masks]
         if len(masks) != len(targets):
             raise InputError(f"got {len(masks)} masks for {len(targets)} target images", field="masks")
-        if model is not None:
-            scenes = [with_model(s, model) for s in scenes]
         dtype = jnp.result_type(float)
         # Every target and mask is checked before any geometry pass is computed (and compiled), so
         # that a bad last view fails at once.
@@ -142,7 +145,7 @@ class Problem(eqx.Module):
             wt.append(m)
         ps = []
         for i, (s, m) in enumerate(zip(scenes, wt, strict=True)):
-            gp = _geometry_pass(s)
+            gp = _geometry_pass(s) if passes is None else passes[i]
             # Where the object is not seen the render is the environment alone, which no material
             # parameter changes: a view without the object (where the mask selects) says nothing.
             seen = np.asarray(gp.hits.mask).any(axis=0) & (m[..., 0] > 0)
@@ -227,5 +230,7 @@ def _textures(scenes) -> tuple:
     return tuple(out)
 
 
-_geometry_pass = exported.filter_jit(diffenv.geometry_pass)
+# diffenv.geometry_pass is compiled itself (equinox.filter_jit); its plain function is wrapped here so
+# that diffenv.exported can keep the program across processes (it keeps module-level functions only).
+_geometry_pass = exported.filter_jit(diffenv.geometry_pass.__wrapped__)
 _prepare = exported.filter_jit(diffenv.prepare_texture)

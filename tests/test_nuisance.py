@@ -211,6 +211,42 @@ def test_object_mask_is_the_eroded_full_coverage():
     assert e.value.field == "masks"
 
 
+def test_geometry_pass_compiles_one_program_and_the_fit_reuses_its_mask_pass(monkeypatch):
+    """``diffenv.geometry_pass`` called outside a ``jit`` compiles one program (dispatched op by op
+    it compiled one per operation: about 60 for a sphere at 4 spp, 4.5 s of a photo fit's first
+    call), and equals its plain function; ``Problem.build(masks="object")`` computes each view's
+    pass once, through the function that diffenv.exported can keep across processes."""
+    import jax.monitoring
+
+    from diffenv import exported
+    from fitting import problem
+
+    cam = diffenv.Camera.look_at(eye=(0, 0.3, 4), target=(0, 0, 0), up=(0, 1, 0), fov_y=38, width=29, height=13, spp=3)
+    scene = diffenv.Scene(cam, diffenv.Sphere(), ENV, "glass")  # a shape no other test compiles
+    compiles = []
+    listener = lambda event, secs, **kw: compiles.append(event) if event == "/jax/core/compile/backend_compile_duration" else None  # noqa: E731
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        gp = diffenv.geometry_pass(scene)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert len(compiles) <= 1  # none where another test compiled this shape first
+    plain = diffenv.geometry_pass.__wrapped__(scene)
+    # Op by op against one fused program: XLA contracts multiply-adds there (measured 5e-15, a
+    # few float64 ulps of these unit-scale points).
+    np.testing.assert_allclose(np.asarray(gp.hits.position), np.asarray(plain.hits.position), rtol=0, atol=1e-13)
+    np.testing.assert_array_equal(np.asarray(gp.hits.mask), np.asarray(plain.hits.mask))
+    assert isinstance(problem._geometry_pass, exported._ExportedJit)
+    calls = []
+    real = problem._geometry_pass
+    public = diffenv.geometry_pass
+    monkeypatch.setattr(problem, "_geometry_pass", lambda s: calls.append(s) or real(s))
+    monkeypatch.setattr(diffenv, "geometry_pass", lambda s: calls.append("public") or public(s))
+    target = np.full((13, 29, 3), 0.5)
+    p = fitting.Problem.build([scene, scene], [target, target], masks="object")
+    assert len(calls) == 2 and "public" not in calls and all(np.any(np.asarray(w) > 0) for w in p.weights)
+
+
 def test_erode_by_a_disk():
     m = np.zeros((9, 9), bool)
     m[1:8, 1:8] = True
