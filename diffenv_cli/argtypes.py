@@ -57,6 +57,11 @@ def positive_float(text: str) -> float:
     return _number(text, float, lambda v: math.isfinite(v) and v > 0, "a positive number")
 
 
+def nonnegative_float(text: str) -> float:
+    """A finite number >= 0 (e.g. a tolerance, where 0 turns it off)."""
+    return _number(text, float, lambda v: math.isfinite(v) and v >= 0, "a number >= 0")
+
+
 def name_value(text: str) -> tuple[str, object]:
     """``"NAME=V"`` or ``"NAME=V1,V2,..."`` as ``(name, float)`` or ``(name, [floats])``; the values are finite."""
     if "=" not in text:

@@ -18,7 +18,7 @@ import json
 import sys
 from pathlib import Path
 
-from .argtypes import name_list, name_value, positive_float, positive_int
+from .argtypes import name_list, name_value, nonnegative_float, positive_float, positive_int
 from .fit_folder import TARGET_NAMES, FitFolder, load_folder
 from .fit_output import check_out_folder, remove_stale_tmp, signals_deferred, sigterm_interrupts, write_staged
 
@@ -226,6 +226,7 @@ def _cmd_fit(args) -> int:
                 strategy=strategy,
                 ordered=args.ordered,
                 max_steps=args.max_steps,
+                sigma_tol=args.sigma_tol,
                 progress=progress,
                 preset=preset,
                 noise=args.noise,
@@ -376,6 +377,13 @@ def register(sub) -> None:
         "(default: estimated from the images)",
     )
     p.add_argument("--max-steps", type=positive_int, default=200, help="solver step limit (default 200)")
+    p.add_argument(
+        "--sigma-tol",
+        type=nonnegative_float,
+        default=0.01,
+        metavar="K",
+        help="also stop a solve once the Gauss-Newton step left is shorter than K standard errors (default 0.01; 0: the tolerances alone)",
+    )
     p.add_argument("--out", default=None, help="output folder (default FOLDER/fit)")
     p.add_argument(
         "--resume",

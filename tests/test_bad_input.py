@@ -463,6 +463,10 @@ def c_max_steps_zero(d):
     return _fit(d, "--max-steps", "0")
 
 
+def c_sigma_tol_negative(d):
+    return _fit(d, "--sigma-tol", "-0.5")
+
+
 def c_model_option_unknown(d):
     return _fit(d, "--model", "velvet")
 
@@ -632,6 +636,7 @@ CLI_CASES = [
     ("--fix eta of 2", c_fix_eta_two, ["--fix", "eta"]),
     ("--fix unknown", c_fix_unknown, ["--fix", "power"]),
     ("--max-steps 0", c_max_steps_zero, ["--max-steps"]),
+    ("--sigma-tol negative", c_sigma_tol_negative, ["--sigma-tol", ">= 0", "-0.5"]),
     ("--model unknown", c_model_option_unknown, ["--model", "velvet"]),
     ("--out is a file", c_out_is_file, ["result.txt"]),
     ("--out under a file", c_out_under_file, ["result.txt"]),

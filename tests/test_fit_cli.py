@@ -302,3 +302,15 @@ def test_a_line_says_the_fit_is_compiling_before_the_first_evaluation(folder, tm
     lines = [ln for ln in err.split("\n") if "evaluation" in ln]
     assert len(lines) >= 2 and "\r" not in err and "compiling" not in err
     assert all(ln.strip().startswith("evaluation") for ln in lines)
+
+
+def test_sigma_tol_reaches_the_fit(folder, tmp_path, monkeypatch):
+    """``--sigma-tol K`` is the fit's ``sigma_tol`` (default 0.01, the library's)."""
+    import fitting
+
+    seen, real = [], fitting.fit
+    monkeypatch.setattr(fitting, "fit", lambda *a, **kw: seen.append(kw["sigma_tol"]) or real(*a, **kw))
+    base = ["fit", str(folder), "-q", "--strategy", "local", "--init", "eta=0.66,0.67,0.68", "--max-steps", "3"]
+    assert main([*base, "--out", str(tmp_path / "a")]) == 0
+    assert main([*base, "--out", str(tmp_path / "b"), "--sigma-tol", "0"]) == 0
+    assert seen == [0.01, 0.0]
