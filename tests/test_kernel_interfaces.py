@@ -268,12 +268,8 @@ def test_internal_reflections_and_trapped_rays_equal_the_reference(model, exit, 
     assert np.abs(images[0] - images[1]).max() > 1e-3
 
 
-def test_jacobian_is_finite_where_pow_overflows_at_a_constant_base():
-    """Review finding: the entry's Fresnel base ``1 + dot(N, I)`` carries no tangent, and with a
-    negative ``power`` its derivative ``p x^(p-1)`` overflows near normal incidence (x = 1 + d
-    small) while ``x^p`` does not; the dual numbers must skip it (as JAX's symbolic zeros do)
-    instead of giving ``0 * inf = NaN``. float32: one hit ray is set to x = 3e-5, where x^-8 is
-    1.5e36 and 8 x^-9 overflows."""
+def _overflow_case():
+    """A float32 Fresnel case (``power`` -8) with one hit ray at ``1 + dot(N, I) = 3e-5``."""
     scene = _scene("fresnel", dtype=jnp.float32, exit="fresnel")
     p = diffenv.Fresnel(*(jnp.asarray(x, jnp.float32) for x in (0.67, 0.5, 0.0, -8.0)))
     c = _case(scene, p)
@@ -284,7 +280,22 @@ def test_jacobian_is_finite_where_pow_overflows_at_a_constant_base():
     cos = 1.0 - 3e-5
     ray = -cos * n + np.sqrt(1 - cos * cos) * t
     c = c._replace(directions=c.directions.at[s, r, q].set(jnp.asarray(ray, jnp.float32)))
+    return c
+
+
+def test_jacobian_is_finite_where_pow_overflows_at_a_constant_base():
+    """Review finding: the entry's Fresnel base ``1 + dot(N, I)`` carries no tangent, and with a
+    negative ``power`` its derivative ``p x^(p-1)`` overflows near normal incidence (x = 1 + d
+    small) while ``x^p`` does not; the dual numbers must skip it (as JAX's symbolic zeros do)
+    instead of giving ``0 * inf = NaN``. float32: one hit ray is set to x = 3e-5, where x^-8 is
+    1.5e36 and 8 x^-9 overflows."""
+    c = _overflow_case()
     img, J = _ker_jit(c, c.prm, True)
     assert np.all(np.isfinite(np.asarray(img))) and np.all(np.isfinite(np.asarray(J)))
-    R = _ref_jac(c, c.prm)
-    assert np.all(np.isfinite(np.asarray(R)))
+
+
+@pytest.mark.slow  # its float32 reference Jacobian is a compile of its own (8 s of worker time)
+def test_the_reference_jacobian_is_finite_there_too():
+    """The same ray through the reference's ``jacfwd``: finite too (JAX's symbolic zeros)."""
+    c = _overflow_case()
+    assert np.all(np.isfinite(np.asarray(_ref_jac(c, c.prm))))

@@ -270,7 +270,10 @@ def _pose_problem(model, interfaces, seed=5):
 @pytest.mark.parametrize(
     "model,interfaces,target",
     [
-        ("dielectric", 2, "diffenv_shade2_tan"),
+        # Two interfaces in the slow run: the reference's terms take 14-21 s of compilation. The
+        # default run has the pose's two-interface tangents (test_float64_pose_tangents_...) and
+        # their gradient (test_the_pose_gradient_matches_central_differences) through view_terms.
+        pytest.param("dielectric", 2, "diffenv_shade2_tan", marks=pytest.mark.slow),
         pytest.param("dispersion", 2, "diffenv_shade2_tan", marks=pytest.mark.slow),
         ("dispersion", 1, "diffenv_shade_tan"),
     ],
