@@ -45,6 +45,7 @@ from .kernelterms import kernel_terms as _kernel_terms
 from .nuisance import render_planes
 from .params import flat_indices
 from .problem import Problem
+from .report import NULL_TOL
 
 __all__ = [
     "NormalLM",
@@ -260,17 +261,22 @@ def gauss_newton_within(
     ``s^2 H^+`` is the parameters' covariance (as :mod:`fitting.report` estimates it), so the
     bound holds for the step's Mahalanobis length, and each entry of the step is then within
     ``sigma_tol`` times its own standard error (Cauchy-Schwarz): the remaining steps could not
-    move the result by more than that. The pseudo-inverse is taken on the column-scaled ``H``
-    (directions the data do not determine count for nothing). ``sigma_tol = 0`` needs ``g = 0``;
-    a non-finite ``g``, ``H`` or ``f`` gives False.
+    move the result by more than that. ``H^+`` is taken on the column-scaled ``H`` by its
+    eigen-decomposition, with the report's rank rule: directions whose singular value is at most
+    ``fitting.report.NULL_TOL`` of the largest (the combinations the images do not determine,
+    which the report flags) count for nothing; every other direction counts, however weak, so a
+    rounding-noise eigenvalue (float32) only makes the test fail, and the tolerances decide.
+    ``sigma_tol = 0`` needs ``g = 0``; a non-finite ``g``, ``H`` or ``f`` gives False.
     """
     d = jnp.sqrt(jnp.maximum(jnp.diag(H), 0.0))
     live = d > 0
     d_safe = jnp.where(live, d, 1.0)
     Hs = jnp.where(live[:, None] & live[None, :], H / jnp.outer(d_safe, d_safe), 0.0)
     gs = jnp.where(live, g / d_safe, 0.0)
-    x = jnp.linalg.pinv(0.5 * (Hs + Hs.T), hermitian=True) @ gs
-    decrement = gs @ x
+    lam, V = jnp.linalg.eigh(0.5 * (Hs + Hs.T))
+    keep = lam > NULL_TOL**2 * jnp.max(lam)
+    proj = V.T @ gs
+    decrement = jnp.sum(jnp.where(keep, proj * proj / jnp.where(keep, lam, 1.0), 0.0))
     dead = jnp.any(~live & (g != 0))  # a gradient along a column of H that is zero: no Newton step
     return ~dead & (decrement <= jnp.asarray(sigma_tol) ** 2 * 2.0 * f / dof)
 
@@ -337,8 +343,10 @@ class NormalLM(optx.AbstractMinimiser):
     ``optx.minimise(fn, NormalLM(...), y0, args, has_aux=True)``. The step is optimistix's
     :class:`~optimistix.DampedNewtonDescent` (``(H + lambda I) dy = -g``, ``lambda = 1/step``)
     with its :class:`~optimistix.ClassicalTrustRegion`, exactly the pieces of
-    ``optx.LevenbergMarquardt``; termination is optimistix's Cauchy test on ``y`` and ``cost``
-    (:func:`cauchy_converged`), never at the first step.
+    ``optx.LevenbergMarquardt``. It stops on optimistix's Cauchy test on ``y`` and ``cost``
+    (:func:`cauchy_converged`), or (``sigma_tol > 0``) where the accepted point's Gauss-Newton
+    step is shorter than ``sigma_tol`` standard errors of a residual with ``dof`` degrees of
+    freedom (:func:`gauss_newton_within`); never at the first step.
     ``Solution.aux`` holds ``(g, H, ...)`` at the returned point.
     """
 

@@ -19,8 +19,9 @@ from .problem import Problem
 
 __all__ = ["FitResult", "uncertainty"]
 
-# Columns of the scaled Jacobian closer to dependent than sqrt(float64 eps) are not separable.
-_NULL_TOL = 1e-7
+# Columns of the scaled Jacobian closer to dependent than sqrt(float64 eps) are not separable
+# (the rank rule of the report, and of fitting.normal.gauss_newton_within).
+NULL_TOL = 1e-7
 
 
 def _fmt(x) -> str:
@@ -234,7 +235,7 @@ def uncertainty(
     cond = float(smax / live_sv.min()) if live_sv.size else math.inf
     if dead.any():
         cond = math.inf
-    small = sv <= _NULL_TOL * smax
+    small = sv <= NULL_TOL * smax
     rank = int((~small).sum())
     # Pseudo-inverse on the scaled problem, back to parameter units.
     inv_s2 = np.where(small, 0.0, 1.0 / np.where(small, 1.0, sv) ** 2)

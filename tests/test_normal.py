@@ -189,7 +189,8 @@ def test_normal_lm_solves_rosenbrock_like_optimistix_lm():
 def test_gauss_newton_within_follows_the_documented_rule():
     """Against numpy float64 written from the rule ``g^T H^+ g <= sigma_tol^2 * 2 f / dof``: just
     inside and just outside the bound (a full-rank ``H``), a rank-deficient ``H`` with ``g`` in
-    its range (the pseudo-inverse), ``sigma_tol = 0`` (only ``g = 0`` passes), a NaN gradient."""
+    its range (the pseudo-inverse), a weak direction that counts, ``sigma_tol = 0`` (only
+    ``g = 0`` passes), a NaN gradient."""
     rng = np.random.default_rng(11)
     M = rng.standard_normal((4, 4)) * np.array([1.0, 10.0, 0.1, 3.0])  # columns of unlike scale
     H, g = M.T @ M, rng.standard_normal(4)
@@ -203,6 +204,13 @@ def test_gauss_newton_within_follows_the_documented_rule():
     gr = Hr @ rng.standard_normal(4)  # in the range of Hr, as J^T r is in that of J^T J
     tol_r = np.sqrt((gr @ np.linalg.pinv(Hr, hermitian=True) @ gr) * dof / (2 * f))
     assert within(gr, Hr, tol_r * (1 + 1e-6)) and not within(gr, Hr, tol_r * (1 - 1e-6))
+    # A weak but determined direction (eigenvalue 1e-9 of the largest, singular value 3e-5: above
+    # the report's rank cut of 1e-7) counts in full; numpy's solve in float64 carries it to ~1e-7.
+    Q = np.linalg.qr(rng.standard_normal((4, 4)))[0]
+    Hw = (Q * np.array([2.0, 1.0, 0.5, 1e-9])) @ Q.T
+    gw = rng.standard_normal(4)
+    tol_w = np.sqrt((gw @ np.linalg.solve(Hw, gw)) * dof / (2 * f))
+    assert within(gw, Hw, tol_w * (1 + 1e-4)) and not within(gw, Hw, tol_w * (1 - 1e-4))
     assert within(np.zeros(4), H, 0.0) and not within(g, H, 0.0)
     assert not within(np.array([np.nan, 0.0, 0.0, 0.0]), H, 1e3)
 
