@@ -108,21 +108,26 @@ class GeometryPass(eqx.Module):
     hits: Hits
 
 
-@eqx.filter_jit
 def geometry_pass(scene: Scene) -> GeometryPass:
     """Primary rays and first hits ``(spp, H, W)`` for ``scene`` (compute once, reuse across parameters).
 
     Pass the result to :func:`render` as ``geometry_pass`` to skip the hit search when the same
     scene is shaded with many parameter sets (the fits do this). Compiled
-    (``equinox.filter_jit``): called outside a ``jit`` it runs one program instead of dispatching
-    every operation alone, which compiled each one (a 96x96 view at 16 spp: 1.5 s against 6.0 s
-    on its first call; inside a ``jit`` it is inlined as before).
+    (:func:`pass_of`, ``equinox.filter_jit``), and keyed on the camera and geometry alone (the
+    model, filter and cube map do not enter it): called outside a ``jit`` it runs one program
+    instead of dispatching every operation alone, which compiled each one (a 96x96 view at 16
+    spp: 1.5 s against 6.0 s on its first call); inside a ``jit`` it is inlined.
     """
-    return _first_hits((scene.camera, scene.geometry))
+    return _pass_jit((scene.camera, scene.geometry))
 
 
-def _first_hits(camera_geometry) -> GeometryPass:
+def pass_of(camera_geometry: tuple) -> GeometryPass:
+    """The geometry pass of a ``(camera, geometry)`` pair, uncompiled: what :func:`geometry_pass`
+    compiles (and :mod:`diffenv.exported` can keep across processes, as the fits do)."""
     return GeometryPass(*first_hits(camera_geometry))
+
+
+_pass_jit = eqx.filter_jit(pass_of)
 
 
 def prepare_texture(scene: Scene) -> Texture:
@@ -159,7 +164,7 @@ def _geometry_once(scene: Scene) -> GeometryPass:
     the geometry's first array value (the camera's position when it has none)."""
     leaves = [x for x in jax.tree.leaves(scene.geometry) if eqx.is_array(x) and x.size]
     probe = leaves[0].reshape(-1)[0] if leaves else scene.camera.eye[0]
-    return _once(_first_hits, (scene.camera, scene.geometry), probe)
+    return _once(pass_of, (scene.camera, scene.geometry), probe)
 
 
 def _texture_once(scene: Scene) -> Texture:

@@ -382,7 +382,8 @@ def register(sub) -> None:
         type=nonnegative_float,
         default=0.01,
         metavar="K",
-        help="also stop a solve once the Gauss-Newton step left is shorter than K standard errors (default 0.01; 0: the tolerances alone)",
+        help="also stop the lm solver once its predicted Gauss-Newton step is shorter than K standard errors "
+        "(default 0.01; 0: the tolerances alone; gn, dogleg and bfgs do not use it)",
     )
     p.add_argument("--out", default=None, help="output folder (default FOLDER/fit)")
     p.add_argument(

@@ -17,9 +17,18 @@ import numpy as np
 from jaxtyping import Float
 
 import diffenv
-from diffenv import InputError
+from diffenv import InputError, exported
+from diffenv.render import pass_of
 
-__all__ = ["erode", "object_mask"]
+__all__ = ["erode", "object_mask", "view_pass"]
+
+_pass = exported.filter_jit(pass_of)
+
+
+def view_pass(scene: diffenv.Scene):
+    """``diffenv.geometry_pass(scene)`` through :mod:`diffenv.exported` (the fits' passes: kept
+    across processes where the command line enables it; keyed on the camera and geometry)."""
+    return _pass((scene.camera, scene.geometry))
 
 
 def erode(mask: np.ndarray, radius: int) -> np.ndarray:
@@ -46,7 +55,7 @@ def object_mask(scene: diffenv.Scene, margin: int | None = None, geometry_pass=N
     """
     if margin is not None and (isinstance(margin, bool) or not isinstance(margin, (int, np.integer)) or margin < 0):
         raise InputError(f"expected an integer margin >= 0 (pixels), got {margin!r}", field="masks")
-    gp = diffenv.geometry_pass(scene) if geometry_pass is None else geometry_pass
+    gp = view_pass(scene) if geometry_pass is None else geometry_pass
     full = np.asarray(gp.hits.mask).all(axis=0)
     area = int(full.sum())
     if margin is None:

@@ -53,6 +53,7 @@ __all__ = [
     "cauchy_converged",
     "check_solver_for_normal",
     "filter_cond",
+    "gauss_newton_within",
     "masked",
     "normal_equations",
     "stack_views",
@@ -254,31 +255,37 @@ def cauchy_converged(
 def gauss_newton_within(
     g: Float[Array, " p"], H: Float[Array, "p p"], f: Float[Array, ""], dof: float | Array, sigma_tol: float | Array
 ) -> Bool[Array, ""]:
-    """True when the Gauss-Newton step from here, ``dy = -H^+ g``, is shorter than ``sigma_tol``
-    standard errors: ``dy^T H dy = g^T H^+ g <= sigma_tol^2 s^2`` with ``s^2 = 2 f / dof`` (the
-    residual variance of ``f = 0.5 |r|^2`` over ``dof`` degrees of freedom).
+    """True when the predicted Gauss-Newton step from here, ``dy = -H^+ g``, is shorter than
+    ``sigma_tol`` standard errors: ``dy^T H dy = g^T H^+ g <= sigma_tol^2 s^2`` with
+    ``s^2 = 2 f / dof`` (the residual variance of ``f = 0.5 |r|^2`` over ``dof`` degrees of freedom).
 
     ``s^2 H^+`` is the parameters' covariance (as :mod:`fitting.report` estimates it), so the
-    bound holds for the step's Mahalanobis length, and each entry of the step is then within
-    ``sigma_tol`` times its own standard error (Cauchy-Schwarz): the remaining steps could not
-    move the result by more than that. ``H^+`` is taken on the column-scaled ``H`` by its
-    eigen-decomposition, with the report's rank rule: directions whose singular value is at most
-    ``fitting.report.NULL_TOL`` of the largest (the combinations the images do not determine,
-    which the report flags) count for nothing; every other direction counts, however weak, so a
-    rounding-noise eigenvalue (float32) only makes the test fail, and the tolerances decide.
-    ``sigma_tol = 0`` needs ``g = 0``; a non-finite ``g``, ``H`` or ``f`` gives False.
+    bound holds for the step's Mahalanobis length, and each entry of that step is within
+    ``sigma_tol`` times its own standard error (Cauchy-Schwarz). ``H^+`` is taken on the
+    column-scaled ``H`` by its eigen-decomposition. Directions whose singular value is at most
+    ``fitting.report.NULL_TOL`` of the largest (combinations the images do not determine, which
+    the report flags) count for nothing. Where an eigenvalue lies between that cut and the float
+    type's resolution (``10 p eps`` of the largest: float32 cannot tell such a direction's
+    curvature from rounding) the answer is False, and the tolerances decide.
+    False for ``sigma_tol <= 0`` (the rule off) and for a non-finite ``g``, ``H`` or ``f``.
     """
+    p = H.shape[0]
     d = jnp.sqrt(jnp.maximum(jnp.diag(H), 0.0))
     live = d > 0
     d_safe = jnp.where(live, d, 1.0)
-    Hs = jnp.where(live[:, None] & live[None, :], H / jnp.outer(d_safe, d_safe), 0.0)
+    # Divided in two stages: the product of two tiny column norms underflows in float32.
+    Hs = jnp.where(live[:, None] & live[None, :], (H / d_safe[:, None]) / d_safe[None, :], 0.0)
     gs = jnp.where(live, g / d_safe, 0.0)
     lam, V = jnp.linalg.eigh(0.5 * (Hs + Hs.T))
-    keep = lam > NULL_TOL**2 * jnp.max(lam)
+    top = jnp.max(lam)
+    keep = lam > NULL_TOL**2 * top
+    resolved = jnp.all(~keep | (lam > 10 * p * jnp.finfo(H.dtype).eps * top))
     proj = V.T @ gs
     decrement = jnp.sum(jnp.where(keep, proj * proj / jnp.where(keep, lam, 1.0), 0.0))
     dead = jnp.any(~live & (g != 0))  # a gradient along a column of H that is zero: no Newton step
-    return ~dead & (decrement <= jnp.asarray(sigma_tol) ** 2 * 2.0 * f / dof)
+    finite = jnp.isfinite(f) & jnp.all(jnp.isfinite(g)) & jnp.all(jnp.isfinite(H))
+    on = jnp.asarray(sigma_tol) > 0
+    return on & finite & resolved & ~dead & (decrement <= jnp.asarray(sigma_tol) ** 2 * 2.0 * f / dof)
 
 
 def filter_cond(pred: Bool[ArrayLike, ""], true_fun: Callable[..., _T], false_fun: Callable[..., _T], *operands: Any) -> _T:

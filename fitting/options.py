@@ -129,7 +129,7 @@ class FitOptions:
         strategy: one of :data:`STRATEGIES`.
         loss: one of :data:`LOSSES`; loss_scale: the robust loss's scale ``delta``.
         max_steps, rtol, atol: solver controls (resolved: no ``None``).
-        sigma_tol: the normal-equations solves also stop where the Gauss-Newton step left is
+        sigma_tol: the normal-equations solves also stop where the predicted Gauss-Newton step is
             shorter than this many standard errors (:func:`fitting.normal.gauss_newton_within`;
             0: only the tolerances stop them).
         eta_range, n_grid: the global strategy's eta grid; scan_size: its scans' resolution;

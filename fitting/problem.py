@@ -13,7 +13,7 @@ from jaxtyping import Array, ArrayLike, Float
 import diffenv
 from diffenv import InputError, exported
 
-from .masks import object_mask
+from .masks import object_mask, view_pass
 from .nuisance import render_planes
 
 __all__ = ["Image", "Mask", "Problem", "with_model"]
@@ -74,7 +74,8 @@ class Problem(eqx.Module):
         negative or not finite, a mask selects no pixel (``masks[i]``: every weight 0), or the
         object covers no pixel of a view where its mask selects (``scenes[i]``: such a view has
         no pixel a material parameter changes). Every target and mask is checked before any
-        view's geometry pass is computed.
+        view's geometry pass is computed, but for ``masks="object"``, whose masks are made from
+        the passes (computed once, for the masks and the fit).
         """
         if isinstance(scenes, diffenv.Scene):
             scenes = [scenes]
@@ -102,7 +103,7 @@ class Problem(eqx.Module):
             raise InputError(f"got {len(masks)} masks for {len(targets)} target images", field="masks")
         dtype = jnp.result_type(float)
         # Every target and mask is checked before any geometry pass is computed (and compiled), so
-        # that a bad last view fails at once.
+        # that a bad last view fails at once (object masks excepted: they are made from the passes).
         tg, wt, given = [], [], []
         for i, (s, t, m) in enumerate(zip(scenes, targets, masks, strict=True)):
             t = np.asarray(t, dtype=np.float64)
@@ -230,7 +231,5 @@ def _textures(scenes) -> tuple:
     return tuple(out)
 
 
-# diffenv.geometry_pass is compiled itself (equinox.filter_jit); its plain function is wrapped here so
-# that diffenv.exported can keep the program across processes (it keeps module-level functions only).
-_geometry_pass = exported.filter_jit(diffenv.geometry_pass.__wrapped__)
+_geometry_pass = view_pass
 _prepare = exported.filter_jit(diffenv.prepare_texture)

@@ -17,7 +17,7 @@ from .nuisance import is_nuisance
 from .params import ParamSpace
 from .problem import Problem
 
-__all__ = ["FitResult", "uncertainty"]
+__all__ = ["NULL_TOL", "FitResult", "uncertainty"]
 
 # Columns of the scaled Jacobian closer to dependent than sqrt(float64 eps) are not separable
 # (the rank rule of the report, and of fitting.normal.gauss_newton_within).

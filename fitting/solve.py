@@ -157,8 +157,8 @@ def fit(
             float64 and 1e-5 and 1e-7 in float32 (where 1e-8 is below the rounding of the cost,
             so a solve would never meet it and ran to ``max_steps``). eta_range, n_grid: the scan grid.
         sigma_tol: a normal-equations solve (``accumulate``, the default) also stops once the
-            Gauss-Newton step left is shorter than this many standard errors (the report's,
-            from the residual variance): further steps could move no parameter by more than
+            predicted Gauss-Newton step is shorter than this many standard errors (the report's,
+            from the residual variance): that step would move no parameter by more than
             ``sigma_tol`` times its standard error. On noisy images (photographs) the tolerances
             alone ask for digits the data do not hold, and the solve spends its steps in the
             cost's last digits (the pose-free photo fit of data/physical/sphere_photo: 37 steps

@@ -175,11 +175,11 @@ def test_noisy_truth_within_three_stderr(disp_noisy):
 
 def test_the_statistical_stop_moves_no_parameter_by_a_hundredth_of_its_stderr(disp_noisy):
     """The default fit (``sigma_tol = 0.01``) against the same fit run to the tolerances alone
-    (``sigma_tol = 0``): no parameter differs by more than 0.01 of its standard error, and the
-    default takes no more steps."""
+    (``sigma_tol = 0``): the statistical stop ends the joint solve earlier (measured: 4 steps
+    against 7), and no parameter differs by more than 0.01 of its standard error."""
     img, res = disp_noisy
     tight = fitting.fit(scene("dispersion"), img, init=DISP_STARTS[2], sigma_tol=0.0)
-    assert res.steps <= tight.steps
+    assert res.steps < tight.steps
     for k in DISP_TRUTH:
         d = np.abs(np.atleast_1d(res.params_dict[k]) - np.atleast_1d(tight.params_dict[k]))
         assert np.all(d <= 0.01 * np.atleast_1d(tight.stderr[k])), (k, d, tight.stderr[k])

@@ -189,8 +189,8 @@ def test_normal_lm_solves_rosenbrock_like_optimistix_lm():
 def test_gauss_newton_within_follows_the_documented_rule():
     """Against numpy float64 written from the rule ``g^T H^+ g <= sigma_tol^2 * 2 f / dof``: just
     inside and just outside the bound (a full-rank ``H``), a rank-deficient ``H`` with ``g`` in
-    its range (the pseudo-inverse), a weak direction that counts, ``sigma_tol = 0`` (only
-    ``g = 0`` passes), a NaN gradient."""
+    its range (the pseudo-inverse), a weak direction that counts, frozen entries, float32 (and
+    its unresolved directions), ``sigma_tol = 0`` (off), a non-finite ``g``, ``H`` or ``f``."""
     rng = np.random.default_rng(11)
     M = rng.standard_normal((4, 4)) * np.array([1.0, 10.0, 0.1, 3.0])  # columns of unlike scale
     H, g = M.T @ M, rng.standard_normal(4)
@@ -211,8 +211,28 @@ def test_gauss_newton_within_follows_the_documented_rule():
     gw = rng.standard_normal(4)
     tol_w = np.sqrt((gw @ np.linalg.solve(Hw, gw)) * dof / (2 * f))
     assert within(gw, Hw, tol_w * (1 + 1e-4)) and not within(gw, Hw, tol_w * (1 - 1e-4))
-    assert within(np.zeros(4), H, 0.0) and not within(g, H, 0.0)
+    # Frozen entries (fitting.normal.masked: g zeroed, 1 on H's diagonal) add nothing: the free block's rule.
+    m = np.array([True, False, True, True])
+    gm, Hm = (np.asarray(x) for x in masked(jnp.asarray(g), jnp.asarray(H), jnp.asarray(m)))
+    free = np.ix_(m, m)
+    tol_m = np.sqrt((g[m] @ np.linalg.solve(H[free], g[m])) * dof / (2 * f))
+    assert within(gm, Hm, tol_m * (1 + 1e-6)) and not within(gm, Hm, tol_m * (1 - 1e-6))
+    # float32: a well-resolved H follows the same rule (to float32's rounding); an eigenvalue
+    # between the rank cut and float32's resolution (1e-7 of the largest, against 10 p eps =
+    # 4.8e-6) makes it False at any sigma_tol: the tolerances decide.
+    within32 = lambda g_, H_, st: bool(
+        gauss_newton_within(jnp.asarray(g_, jnp.float32), jnp.asarray(H_, jnp.float32), jnp.float32(f), dof, st)
+    )  # noqa: E731
+    H4 = (Q * np.array([2.0, 1.0, 0.5, 0.25])) @ Q.T
+    tol_4 = np.sqrt((gw @ np.linalg.solve(H4, gw)) * dof / (2 * f))
+    assert within32(gw, H4, tol_4 * (1 + 1e-3)) and not within32(gw, H4, tol_4 * (1 - 1e-3))
+    H7 = (Q * np.array([2.0, 1.0, 0.5, 1e-7])) @ Q.T
+    assert not within32(gw, H7, 1e6) and within(gw, H7, 1e6)
+    # Off, and not finite: False.
+    assert not within(np.zeros(4), H, 0.0) and not within(g, H, 0.0)
     assert not within(np.array([np.nan, 0.0, 0.0, 0.0]), H, 1e3)
+    assert not within(g, np.where(np.eye(4) > 0, np.nan, H), 1e3)
+    assert not bool(gauss_newton_within(jnp.asarray(g), jnp.asarray(H), jnp.asarray(np.inf), dof, 1e3))
 
 
 def test_the_statistical_stop_stays_within_sigma_tol_of_the_tight_minimum():
@@ -400,7 +420,7 @@ def test_the_solver_state_is_strongly_typed_so_the_command_line_keeps_its_progra
     views = stack_views(Problem.build(scenes, targets, model="dispersion"), 1)
     space, z, _ = _space_and_point()
     args = (space.fixed_arrays(), space, local.free_mask(space, space.free), jnp.asarray(1e-6), jnp.asarray(1e-8))
-    args += ((jnp.asarray(0.01), jnp.asarray(100.0)),)  # the statistical stop: sigma_tol, dof
+    args += ((jnp.asarray(0.01, jnp.float64), jnp.asarray(100.0, jnp.float64)),)  # sigma_tol, dof as local_solve passes them
     u, state = local._normal_init(views, z, *args)
     step = eqx.filter_eval_shape(local._normal_step.__wrapped__, views, z, u, state, *args)
     for name, out in (("init", (u, state)), ("step", step)):

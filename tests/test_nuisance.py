@@ -8,6 +8,7 @@ with noise: within 3 standard errors, each parameter).
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import equinox as eqx
@@ -213,13 +214,16 @@ def test_object_mask_is_the_eroded_full_coverage():
 
 def test_geometry_pass_compiles_one_program_and_the_fit_reuses_its_mask_pass(monkeypatch):
     """``diffenv.geometry_pass`` called outside a ``jit`` compiles one program (dispatched op by op
-    it compiled one per operation: about 60 for a sphere at 4 spp, 4.5 s of a photo fit's first
-    call), and equals its plain function; ``Problem.build(masks="object")`` computes each view's
-    pass once, through the function that diffenv.exported can keep across processes."""
+    it compiled one per operation: 73 for this view, 4.5 s of a photo fit's first call), keyed on
+    the camera and geometry alone (another model compiles nothing), and equals its uncompiled
+    ``pass_of``; ``Problem.build(masks="object")`` computes each view's pass once, for the mask
+    and the fit, through ``fitting.masks.view_pass`` (which diffenv.exported can keep across
+    processes), as does ``object_mask`` called alone (the command line's ``--mask object``)."""
     import jax.monitoring
 
     from diffenv import exported
-    from fitting import problem
+    from diffenv.render import pass_of
+    from fitting import masks, problem
 
     cam = diffenv.Camera.look_at(eye=(0, 0.3, 4), target=(0, 0, 0), up=(0, 1, 0), fov_y=38, width=29, height=13, spp=3)
     scene = diffenv.Scene(cam, diffenv.Sphere(), ENV, "glass")  # a shape no other test compiles
@@ -228,23 +232,29 @@ def test_geometry_pass_compiles_one_program_and_the_fit_reuses_its_mask_pass(mon
     jax.monitoring.register_event_duration_secs_listener(listener)
     try:
         gp = diffenv.geometry_pass(scene)
+        n_first = len(compiles)
+        diffenv.geometry_pass(dataclasses.replace(scene, model="fresnel", filter="nearest"))
     finally:
         jax.monitoring.unregister_event_duration_listener(listener)
-    assert len(compiles) <= 1  # none where another test compiled this shape first
-    plain = diffenv.geometry_pass.__wrapped__(scene)
+    assert n_first <= 1 and len(compiles) == n_first  # none where another test compiled this shape first
+    plain = pass_of((scene.camera, scene.geometry))
     # Op by op against one fused program: XLA contracts multiply-adds there (measured 5e-15, a
     # few float64 ulps of these unit-scale points).
     np.testing.assert_allclose(np.asarray(gp.hits.position), np.asarray(plain.hits.position), rtol=0, atol=1e-13)
     np.testing.assert_array_equal(np.asarray(gp.hits.mask), np.asarray(plain.hits.mask))
-    assert isinstance(problem._geometry_pass, exported._ExportedJit)
+    assert isinstance(masks._pass, exported._ExportedJit) and problem._geometry_pass is masks.view_pass
     calls = []
-    real = problem._geometry_pass
+    real = masks.view_pass
+    counting = lambda s: calls.append(s) or real(s)  # noqa: E731
+    monkeypatch.setattr(problem, "_geometry_pass", counting)
+    monkeypatch.setattr(masks, "view_pass", counting)
     public = diffenv.geometry_pass
-    monkeypatch.setattr(problem, "_geometry_pass", lambda s: calls.append(s) or real(s))
     monkeypatch.setattr(diffenv, "geometry_pass", lambda s: calls.append("public") or public(s))
     target = np.full((13, 29, 3), 0.5)
     p = fitting.Problem.build([scene, scene], [target, target], masks="object")
     assert len(calls) == 2 and "public" not in calls and all(np.any(np.asarray(w) > 0) for w in p.weights)
+    object_mask(scene)
+    assert len(calls) == 3 and calls[-1] is scene
 
 
 def test_erode_by_a_disk():
