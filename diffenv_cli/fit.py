@@ -183,12 +183,19 @@ def _cmd_fit(args) -> int:
         check_scan_start(init["eta"], DEFAULT_ETA_RANGE, field="--init eta", hint="--strategy local")
     if args.mask == "object":
         # The object's pixels in every view (shrunk by the pose margin), within the mask files' weights.
+        # Under the fit's compile options (fitting.solve.kernel_fit), so that the fit's geometry
+        # passes are these programs again, not a second compilation.
+        from diffenv import compileopts
+        from fitting.solve import kernel_fit
+
+        names = [*(free or ()), *(init or {}), *(fixed or {})]
         objects = []
-        for i, s in enumerate(sf.scenes):
-            try:
-                objects.append(fitting.object_mask(s))
-            except InputError as e:
-                raise InputError(f"--mask object: {e.message}", path=sf.path, field=f"cameras[{i}]") from None
+        with compileopts.applied(kernel_fit(sf.scenes, model or sf.scenes[0].model, names)):
+            for i, s in enumerate(sf.scenes):
+                try:
+                    objects.append(fitting.object_mask(s))
+                except InputError as e:
+                    raise InputError(f"--mask object: {e.message}", path=sf.path, field=f"cameras[{i}]") from None
         masks = [o[..., None] if m is None else o[..., None] * np.asarray(m) for o, m in zip(objects, masks, strict=True)]
     if sf.has_params:
         print("note: scene.json params are render parameters; the fit does not start from them (use --init)", file=sys.stderr)

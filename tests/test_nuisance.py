@@ -291,3 +291,48 @@ def test_cli_free_and_mask_object(tmp_path, capsys):
     assert data["nuisance"]["exposure"]["value"] == pytest.approx(0.8, abs=1e-5) and data["nuisance"]["exposure"]["stderr"] > 0
     assert "exposure" in capsys.readouterr().out
     assert (tmp_path / "fit" / "fit_view0.png").is_file()
+
+
+def test_cli_mask_object_computes_its_passes_under_the_fits_compile_options(tmp_path, monkeypatch):
+    """``diffenv fit --mask object``: the object masks' geometry passes are computed inside the
+    same ``compileopts.applied(...)`` as the fit's (``fitting.solve.kernel_fit``: here a sphere the
+    kernel serves, so the options are on), so the fit's own pass of each view is the same program,
+    not a second compilation (measured on the photo fit: 2.7 s of compiles -> 0.6 s). The test
+    run's XLA_FLAGS leave ``COMPILER_OPTIONS`` empty (tests/conftest.py), so ``applied`` is
+    recorded here rather than its effect."""
+    import contextlib
+    import json
+
+    from diffenv import compileopts
+    from diffenv_cli.main import main
+    from fitting import masks, problem
+
+    scene = {
+        "model": "glass",
+        "geometry": {"type": "sphere", "center": [0, 0, 0], "radius": 1.0},
+        "envmap": {"procedural": "studio", "size": 32},
+        "targets": {"encoding": "linear"},
+        "render": {"interfaces": 2},
+        "cameras": [{"eye": [0, 0.4, 4], "target": [0, 0, 0], "fov_y": 38, "width": 19, "height": 11, "spp": 2, "image": "view0.npy"}],
+    }
+    (tmp_path / "scene.json").write_text(json.dumps(scene))
+    np.save(tmp_path / "view0.npy", np.full((11, 19, 3), 0.4, np.float32))
+    inside, states = [], []
+    real_applied, real_pass = compileopts.applied, masks.view_pass
+
+    @contextlib.contextmanager
+    def applied(on=True):
+        inside.append(bool(on))
+        try:
+            with real_applied(on):
+                yield
+        finally:
+            inside.pop()
+
+    recording = lambda where: lambda s: states.append((where, tuple(inside))) or real_pass(s)  # noqa: E731
+    monkeypatch.setattr(compileopts, "applied", applied)
+    monkeypatch.setattr(masks, "view_pass", recording("mask"))
+    monkeypatch.setattr(problem, "_geometry_pass", recording("fit"))
+    assert main(["fit", str(tmp_path), "--mask", "object", "--strategy", "local", "--max-steps", "2", "-q", "--no-cache"]) == 0
+    assert states[0][0] == "mask" and {w for w, _ in states[1:]} == {"fit"}, states
+    assert all(ctx == (True,) for _, ctx in states), states
