@@ -170,7 +170,9 @@ def _solve_normal(views, z0, fixed, space, mask, max_steps, rtol, atol, stop, re
     if aux is None:  # max_steps 0: the start's terms
         c, g, H = normal_at(views, z0, fixed, space)
         aux = (*masked(g, H, mask), c)
-    return optx.Solution(value=u, result=result, aux=aux, stats={"num_steps": np.asarray(steps), "max_steps": max_steps}, state=state)
+    # "statistical": the solve stopped on the statistical test (NormalLM's sigma_tol), not the tolerances.
+    stats = {"num_steps": np.asarray(steps), "max_steps": max_steps, "statistical": bool(state.statistical)}
+    return optx.Solution(value=u, result=result, aux=aux, stats=stats, state=state)
 
 
 @exported.filter_jit

@@ -329,6 +329,8 @@ class _NormalState(eqx.Module):
     # and reports every evaluation; NaN before the first step).
     last_y: jax.Array
     last_f: jax.Array
+    # The solve stopped on the statistical test alone (gauss_newton_within), not the Cauchy test.
+    statistical: jax.Array
 
 
 def _info(fn, y, args):
@@ -380,6 +382,7 @@ class NormalLM(optx.AbstractMinimiser):
             result=optx.RESULTS.successful,
             last_y=y,
             last_f=jnp.full((), jnp.nan, f_info_struct.f.dtype),
+            statistical=jnp.array(False),
         )
 
     def step(self, fn, y, args, options, state, tags):
@@ -390,16 +393,17 @@ class NormalLM(optx.AbstractMinimiser):
 
         def accepted(descent_state):
             descent_state = self.descent.query(state.y_eval, f_eval_info, descent_state)
-            terminate = cauchy_converged(
+            cauchy = cauchy_converged(
                 self.rtol, self.atol, self.norm, state.y_eval, state.y_eval - y, f_eval_info.f, f_eval_info.f - state.f_info.f
-            ) | gauss_newton_within(aux_eval[0], aux_eval[1], f_eval_info.f, self.dof, self.sigma_tol)
-            terminate = jnp.where(state.first_step, False, terminate)
-            return state.y_eval, f_eval_info, aux_eval, descent_state, terminate
+            )
+            statistical = gauss_newton_within(aux_eval[0], aux_eval[1], f_eval_info.f, self.dof, self.sigma_tol) & ~cauchy
+            terminate = jnp.where(state.first_step, False, cauchy | statistical)
+            return state.y_eval, f_eval_info, aux_eval, descent_state, terminate, statistical & terminate
 
         def rejected(descent_state):
-            return y, state.f_info, state.aux, descent_state, jnp.array(False)
+            return y, state.f_info, state.aux, descent_state, jnp.array(False), jnp.array(False)
 
-        y, f_info, aux, descent_state, terminate = filter_cond(accept, accepted, rejected, state.descent_state)
+        y, f_info, aux, descent_state, terminate, statistical = filter_cond(accept, accepted, rejected, state.descent_state)
         y_descent, descent_result = self.descent.step(step_size, descent_state)
         result = optx.RESULTS.where(search_result == optx.RESULTS.successful, descent_result, search_result)
         new = _NormalState(
@@ -413,6 +417,7 @@ class NormalLM(optx.AbstractMinimiser):
             result=result,
             last_y=state.y_eval,
             last_f=f_eval_info.f,
+            statistical=statistical,
         )
         return y, new, aux
 

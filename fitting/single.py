@@ -200,7 +200,10 @@ def fit_one(problem: Problem | Callable[[], Problem], options: FitOptions, t0: f
             o.sigma_tol,
         )
         converged = sol.result == optx.RESULTS.successful
-        log.append(f"joint {o.solver} solve of {list(space.free)}: {num_steps(sol)} steps, {'converged' if converged else 'stopped'}")
+        how = "converged" if converged else "stopped"
+        if converged and sol.stats.get("statistical"):
+            how += f" (its predicted Gauss-Newton step within {o.sigma_tol:g} standard errors)"
+        log.append(f"joint {o.solver} solve of {list(space.free)}: {num_steps(sol)} steps, {how}")
         return th, sol
 
     def stop():

@@ -180,6 +180,7 @@ def test_the_statistical_stop_moves_no_parameter_by_a_hundredth_of_its_stderr(di
     img, res = disp_noisy
     tight = fitting.fit(scene("dispersion"), img, init=DISP_STARTS[2], sigma_tol=0.0)
     assert res.steps < tight.steps
+    assert "within 0.01 standard errors" in res.strategy[-1] and "standard errors" not in tight.strategy[-1]
     for k in DISP_TRUTH:
         d = np.abs(np.atleast_1d(res.params_dict[k]) - np.atleast_1d(tight.params_dict[k]))
         assert np.all(d <= 0.01 * np.atleast_1d(tight.stderr[k])), (k, d, tight.stderr[k])

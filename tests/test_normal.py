@@ -254,6 +254,7 @@ def test_the_statistical_stop_stays_within_sigma_tol_of_the_tight_minimum():
     )
     steps = int(stat.stats["num_steps"]), int(tight.stats["num_steps"])
     assert steps[0] < steps[1], steps
+    assert bool(stat.state.statistical) and not bool(tight.state.statistical)  # which test stopped each
     r = np.asarray(residual(tight.value))
     J = np.asarray(jax.jacfwd(residual)(tight.value))
     se = np.sqrt(np.diag((r @ r / dof) * np.linalg.inv(J.T @ J)))
