@@ -183,14 +183,12 @@ def _cmd_fit(args) -> int:
         check_scan_start(init["eta"], DEFAULT_ETA_RANGE, field="--init eta", hint="--strategy local")
     if args.mask == "object":
         # The object's pixels in every view (shrunk by the pose margin), within the mask files' weights.
-        # Under the fit's compile options (fitting.solve.kernel_fit), so that the fit's geometry
-        # passes are these programs again, not a second compilation.
-        from diffenv import compileopts
-        from fitting.solve import kernel_fit
+        # Under the fit's compile options, so that the fit's geometry passes are these programs
+        # again, not a second compilation.
+        from fitting.solve import compile_options
 
-        names = [*(free or ()), *(init or {}), *(fixed or {})]
         objects = []
-        with compileopts.applied(kernel_fit(sf.scenes, model or sf.scenes[0].model, names)):
+        with compile_options(sf.scenes, model or sf.scenes[0].model, free, init, fixed):
             for i, s in enumerate(sf.scenes):
                 try:
                     objects.append(fitting.object_mask(s))

@@ -262,7 +262,7 @@ def local_solve(
         mask = free_mask(space, space.free if names is None else names)
         # The statistical stop's scale: the residual's degrees of freedom in the solved entries.
         dof = max(problem.num_residuals - int(np.sum(np.asarray(mask))), 1)
-        dt = jax.flatten_util.ravel_pytree(z0)[0].dtype
+        dt = jnp.result_type(*jax.tree.leaves(z0))  # u's dtype (ravel_pytree's), without an eager concatenation
         stop = (jnp.asarray(sigma_tol, dt), jnp.asarray(dof, dt))
         sol = _solve_normal(views, z0, space.fixed_arrays(), space, mask, max_steps, rtol, atol, stop, recorder)
         z = host_unravel(z0)(sol.value)

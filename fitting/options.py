@@ -89,19 +89,22 @@ def check_scan_start(eta, eta_range, *, field: str = "init.eta", hint: str = "st
         )
 
 
+def _finite_number(x) -> bool:
+    """A real number (not a bool) whose value is finite."""
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool) and bool(np.isfinite(float(x)))
+
+
 def check_noise(noise) -> None:
     """Raise :class:`InputError` (field ``noise``) unless ``noise`` is ``None`` or a finite number > 0."""
     if noise is None:
         return
-    ok = isinstance(noise, (int, float, np.integer, np.floating)) and not isinstance(noise, bool)
-    if not ok or not (np.isfinite(float(noise)) and float(noise) > 0):
+    if not (_finite_number(noise) and float(noise) > 0):
         raise InputError(f"expected a finite number > 0 (the images' noise standard deviation), got {noise!r}", field="noise")
 
 
 def check_sigma_tol(sigma_tol) -> None:
     """Raise :class:`InputError` (field ``sigma_tol``) unless ``sigma_tol`` is a finite number >= 0."""
-    ok = isinstance(sigma_tol, (int, float, np.integer, np.floating)) and not isinstance(sigma_tol, bool)
-    if not ok or not (np.isfinite(float(sigma_tol)) and float(sigma_tol) >= 0):
+    if not (_finite_number(sigma_tol) and float(sigma_tol) >= 0):
         raise InputError(f"expected a finite number >= 0 (standard errors), got {sigma_tol!r}", field="sigma_tol")
 
 

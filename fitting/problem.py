@@ -94,7 +94,7 @@ class Problem(eqx.Module):
             if masks != "object":
                 raise InputError(f"expected 'object', a mask or a list of masks, got {masks!r}", field="masks")
             # The views' own passes (kept for the fit below): one compiled program for both.
-            passes = [_geometry_pass(s) for s in scenes]
+            passes = [view_pass(s) for s in scenes]
             masks = [object_mask(s, geometry_pass=gp) for s, gp in zip(scenes, passes, strict=True)]
         if masks is None:
             masks = [None] * len(targets)
@@ -146,7 +146,7 @@ class Problem(eqx.Module):
             wt.append(m)
         ps = []
         for i, (s, m) in enumerate(zip(scenes, wt, strict=True)):
-            gp = _geometry_pass(s) if passes is None else passes[i]
+            gp = view_pass(s) if passes is None else passes[i]
             # Where the object is not seen the render is the environment alone, which no material
             # parameter changes: a view without the object (where the mask selects) says nothing.
             seen = np.asarray(gp.hits.mask).any(axis=0) & (m[..., 0] > 0)
@@ -217,7 +217,7 @@ class Problem(eqx.Module):
             ww = np.asarray(w)[: H * factor, : W * factor].reshape(H, factor, W, factor, 1).min(axis=(1, 3))
             tg.append(jnp.asarray(tt, t.dtype))
             wt.append(jnp.asarray(ww, w.dtype))
-        return Problem(tuple(scenes), tuple(_geometry_pass(s) for s in scenes), tuple(tg), tuple(wt), self.textures)
+        return Problem(tuple(scenes), tuple(view_pass(s) for s in scenes), tuple(tg), tuple(wt), self.textures)
 
 
 def _textures(scenes) -> tuple:
@@ -231,5 +231,4 @@ def _textures(scenes) -> tuple:
     return tuple(out)
 
 
-_geometry_pass = view_pass
 _prepare = exported.filter_jit(diffenv.prepare_texture)

@@ -25,7 +25,7 @@ from .report import FitResult
 from .selection import AUTO_MODELS, auto_candidates, candidate_options, select_model
 from .single import coarse_to_fine, fit_one, start_point
 
-__all__ = ["SOLVERS", "check_start", "fit", "kernel_fit"]
+__all__ = ["SOLVERS", "check_start", "compile_options", "fit", "kernel_fit"]
 
 # The geometry whose fits the kernel shades (the hits of a torus or plane found by the reference).
 _KERNEL_GEOMETRY = (diffenv.Sphere, diffenv.Torus, diffenv.Plane)
@@ -95,6 +95,14 @@ def check_start(options: FitOptions) -> None:
                 raise InputError(f"no model of 'auto' ({', '.join(AUTO_MODELS)}) has a parameter {k!r}", field=f"{what}.{k}")
     for m in AUTO_MODELS:
         start_point(candidate_options(options, m))
+
+
+def compile_options(scenes: Sequence[diffenv.Scene], model: str, free=None, init=None, fixed=None):
+    """The context :func:`fit` compiles its programs in: ``compileopts.applied(kernel_fit(...))``
+    with every name ``free``, ``init`` and ``fixed`` give. A caller that compiles a fit's
+    programs ahead of it (the command line's object masks) enters it too, so that the fit finds
+    them compiled."""
+    return compileopts.applied(kernel_fit(scenes, model, [*(free or ()), *(init or {}), *(fixed or {})]))
 
 
 def fit(
@@ -244,7 +252,7 @@ def fit(
     narrow = jnp.result_type(float) == jnp.float64 and _all_floats(scene_list) == {jnp.dtype(jnp.float32)}
     with (
         jax.enable_x64(False) if narrow else contextlib.nullcontext(),
-        compileopts.applied(kernel_fit(scene_list, model, [*(free or ()), *(init or {}), *(fixed or {})])),
+        compile_options(scene_list, model, free, init, fixed),
     ):
         if model == "auto":
             return select_model(scene_list, targets, masks, options, t0)

@@ -408,7 +408,7 @@ def test_targets_are_checked_before_any_geometry_pass(disp_target, monkeypatch):
     def no_pass(scene):
         raise AssertionError("a geometry pass was computed before the targets were checked")
 
-    monkeypatch.setattr(fitting.problem, "_geometry_pass", no_pass)
+    monkeypatch.setattr(fitting.problem, "view_pass", no_pass)
     bad = disp_target.copy()
     bad[4, 4, 2] = math.nan
     with pytest.raises(InputError) as e:

@@ -242,11 +242,11 @@ def test_geometry_pass_compiles_one_program_and_the_fit_reuses_its_mask_pass(mon
     # few float64 ulps of these unit-scale points).
     np.testing.assert_allclose(np.asarray(gp.hits.position), np.asarray(plain.hits.position), rtol=0, atol=1e-13)
     np.testing.assert_array_equal(np.asarray(gp.hits.mask), np.asarray(plain.hits.mask))
-    assert isinstance(masks._pass, exported._ExportedJit) and problem._geometry_pass is masks.view_pass
+    assert isinstance(masks._pass, exported._ExportedJit) and problem.view_pass is masks.view_pass
     calls = []
     real = masks.view_pass
     counting = lambda s: calls.append(s) or real(s)  # noqa: E731
-    monkeypatch.setattr(problem, "_geometry_pass", counting)
+    monkeypatch.setattr(problem, "view_pass", counting)
     monkeypatch.setattr(masks, "view_pass", counting)
     public = diffenv.geometry_pass
     monkeypatch.setattr(diffenv, "geometry_pass", lambda s: calls.append("public") or public(s))
@@ -332,7 +332,7 @@ def test_cli_mask_object_computes_its_passes_under_the_fits_compile_options(tmp_
     recording = lambda where: lambda s: states.append((where, tuple(inside))) or real_pass(s)  # noqa: E731
     monkeypatch.setattr(compileopts, "applied", applied)
     monkeypatch.setattr(masks, "view_pass", recording("mask"))
-    monkeypatch.setattr(problem, "_geometry_pass", recording("fit"))
+    monkeypatch.setattr(problem, "view_pass", recording("fit"))
     assert main(["fit", str(tmp_path), "--mask", "object", "--strategy", "local", "--max-steps", "2", "-q", "--no-cache"]) == 0
     assert states[0][0] == "mask" and {w for w, _ in states[1:]} == {"fit"}, states
     assert all(ctx == (True,) for _, ctx in states), states
